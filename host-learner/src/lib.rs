@@ -1,0 +1,7 @@
+//! The SmoothRL host learner: base-policy clients, actor–critic ensemble, replay, training.
+//!
+//! The `smoothrl` binary only parses arguments and calls into this library.
+
+pub mod device;
+
+pub use device::{DeviceChoice, libtorch_summary};

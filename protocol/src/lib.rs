@@ -1,0 +1,8 @@
+//! The one table of messages shared by the SmoothRL controller and host.
+//!
+//! `no_std` and allocation-free, so the real-time controller can link it as it is.
+#![no_std]
+
+pub mod config;
+
+pub use config::{ConfigError, LoopConfig};

@@ -1,0 +1,74 @@
+//! `cargo xtask`: SmoothRL's project automation.
+//!
+//! - `cargo xtask setup`  installs what the build and tests need (idempotent).
+//! - `cargo xtask train`  setup if needed, then the main job: a simulated training run.
+//! - `cargo xtask test`   setup if needed, then the whole suite, with a summary.
+//! - `cargo xtask vm-test BIN [ARGS...]`  runs one test binary inside the vcan micro-VM.
+
+mod process;
+mod setup;
+mod suite;
+mod vm;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+const USAGE: &str = "\
+usage: cargo xtask <command>
+
+commands:
+  setup              install libtorch (and, where the kernel has no vcan, QEMU and a kernel)
+  train [ARGS...]    setup, then `smoothrl train` (extra ARGS are passed on)
+  test               setup, then fmt, clippy, all tests, the no_std proof and the vcan tests
+  vm-test BIN [ARGS...]
+                     run a test binary built on this host inside the vcan micro-VM
+  help               this text";
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let root = workspace_root();
+    let result = match args.first().map(String::as_str) {
+        Some("setup") => setup::run(&root).map(|_| ()),
+        Some("train") => suite::train(&root, &args[1..]),
+        Some("test") => suite::test(&root),
+        Some("vm-test") => vm_test(&root, &args[1..]),
+        Some("help" | "-h" | "--help") | None => {
+            println!("{USAGE}");
+            Ok(())
+        }
+        Some(other) => Err(anyhow::anyhow!("unknown command `{other}`\n\n{USAGE}")),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("xtask: error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn vm_test(root: &std::path::Path, args: &[String]) -> anyhow::Result<()> {
+    let (binary, rest) = args
+        .split_first()
+        .ok_or_else(|| anyhow::anyhow!("vm-test needs a test binary\n\n{USAGE}"))?;
+    let env = setup::run(root)?;
+    let vm = env
+        .vm
+        .ok_or_else(|| anyhow::anyhow!("this host has vcan: run the binary directly"))?;
+    let run = vm::TestRun {
+        name: binary.clone(),
+        binary: PathBuf::from(binary),
+        args: rest.to_vec(),
+    };
+    let outcome = vm.run(root, &[run])?;
+    outcome.ensure_passed()
+}
+
+/// The workspace root: the folder above this crate's manifest.
+fn workspace_root() -> PathBuf {
+    let manifest_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    manifest_dir
+        .parent()
+        .map(PathBuf::from)
+        .unwrap_or(manifest_dir)
+}

@@ -1,0 +1,434 @@
+//! `cargo xtask setup`: everything the build and tests need, installed idempotently.
+//!
+//! 1. libtorch for `tch` 0.27: the PyTorch 2.15.0 wheel from PyPI, into `.deps/pytorch`
+//!    (ignored by git; `.cargo/config.toml` points `LIBTORCH` at it).
+//! 2. vcan for the hardware-in-the-loop tests: the host's own where the kernel can create
+//!    one, else QEMU, a static busybox and a Debian 6.1 kernel for the micro-VM.
+
+use crate::process::{checked, quiet_stdout, say, status, which};
+use crate::vm::MicroVm;
+use anyhow::{Context, Result, bail};
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The PyTorch release `tch` 0.27 is built against (its build script checks it).
+pub const TORCH_VERSION: &str = "2.15.0";
+
+/// Interface the hardware-in-the-loop tests use, on the host or in the VM.
+pub const VCAN: &str = "vcan0";
+
+/// What setup found or installed.
+pub struct Environment {
+    /// The micro-VM to run vcan tests in; `None` when the host has `vcan0` itself.
+    pub vm: Option<MicroVm>,
+}
+
+/// Runs every setup step and reports what it found.
+pub fn run(root: &Path) -> Result<Environment> {
+    ensure_libtorch(root)?;
+    let vm = if host_has_vcan()? {
+        say(format!(
+            "vcan: {VCAN} is up on this host; vcan tests run here directly"
+        ));
+        None
+    } else {
+        say("vcan: this kernel cannot create a vcan interface; vcan tests run in a QEMU micro-VM");
+        Some(ensure_vm(root)?)
+    };
+    say("setup: done");
+    Ok(Environment { vm })
+}
+
+fn default_pytorch_dir(root: &Path) -> PathBuf {
+    root.join(".deps").join("pytorch")
+}
+
+/// The libtorch folder: `LIBTORCH` as cargo sets it from `.cargo/config.toml` (or as the
+/// user overrides it), installed there from PyPI when it is the project's own folder.
+fn ensure_libtorch(root: &Path) -> Result<PathBuf> {
+    let target = default_pytorch_dir(root);
+    let default_libtorch = target.join("torch");
+    let libtorch = std::env::var_os("LIBTORCH")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| default_libtorch.clone());
+
+    if let Some(found) = installed_torch_version(&libtorch) {
+        if found.starts_with(TORCH_VERSION) {
+            say(format!(
+                "libtorch: {found} found at {} (reused)",
+                libtorch.display()
+            ));
+            return Ok(libtorch);
+        }
+        if libtorch != default_libtorch {
+            bail!(
+                "LIBTORCH={} holds PyTorch {found}, but tch 0.27 needs {TORCH_VERSION}; \
+                 unset LIBTORCH to let setup install it into {}",
+                libtorch.display(),
+                target.display()
+            );
+        }
+        say(format!(
+            "libtorch: {found} at {} is not {TORCH_VERSION}; reinstalling",
+            libtorch.display()
+        ));
+    } else if libtorch != default_libtorch {
+        bail!(
+            "LIBTORCH={} has no libtorch (no lib/libtorch_cpu.so and torch/version.py); \
+             unset LIBTORCH to let setup install it into {}",
+            libtorch.display(),
+            target.display()
+        );
+    }
+
+    install_torch_wheel(&target)?;
+    match installed_torch_version(&default_libtorch) {
+        Some(found) if found.starts_with(TORCH_VERSION) => {
+            say(format!(
+                "libtorch: {found} installed at {}",
+                default_libtorch.display()
+            ));
+            Ok(default_libtorch)
+        }
+        other => bail!(
+            "pip finished, but {} holds {:?} instead of PyTorch {TORCH_VERSION}",
+            default_libtorch.display(),
+            other
+        ),
+    }
+}
+
+/// The PyTorch version in a `torch` folder, when it also carries libtorch's library.
+fn installed_torch_version(libtorch: &Path) -> Option<String> {
+    if !libtorch.join("lib").join("libtorch_cpu.so").is_file() {
+        return None;
+    }
+    let text = fs::read_to_string(libtorch.join("version.py")).ok()?;
+    text.lines()
+        .find_map(|line| line.strip_prefix("__version__ = "))
+        .map(|v| v.trim().trim_matches(['\'', '"']).to_owned())
+}
+
+/// `pip install --target` into a scratch folder, then a rename: an interrupted install
+/// never looks like a good one.
+fn install_torch_wheel(target: &Path) -> Result<()> {
+    let python = ["python3", "python"]
+        .into_iter()
+        .find(|py| quiet_stdout(Command::new(py).args(["-m", "pip", "--version"])).is_some())
+        .with_context(|| {
+            format!(
+                "libtorch: neither `python3 -m pip` nor `python -m pip` works. Install pip \
+                 (Debian: `apt-get install python3-pip`), or install PyTorch {TORCH_VERSION} \
+                 by hand and set LIBTORCH to its `torch` folder"
+            )
+        })?;
+    let scratch = target.with_extension("partial");
+    if scratch.exists() {
+        fs::remove_dir_all(&scratch)
+            .with_context(|| format!("removing stale {}", scratch.display()))?;
+    }
+    fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    say(format!(
+        "libtorch: installing torch=={TORCH_VERSION} from PyPI into {} \
+         (about 5 GB with its CUDA runtime wheels; a minute or two)",
+        target.display()
+    ));
+    let ok = status(
+        Command::new(python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--no-input",
+                "--disable-pip-version-check",
+            ])
+            .args(["--no-warn-script-location", "--quiet", "--target"])
+            .arg(&scratch)
+            .arg(format!("torch=={TORCH_VERSION}")),
+    )?;
+    if !ok {
+        bail!(
+            "libtorch: pip could not install torch=={TORCH_VERSION}. It needs PyPI \
+             (network) and about 6 GB of disk; or install it by hand and set LIBTORCH"
+        );
+    }
+    if target.exists() {
+        fs::remove_dir_all(target).with_context(|| format!("removing {}", target.display()))?;
+    }
+    fs::rename(&scratch, target)
+        .with_context(|| format!("moving {} to {}", scratch.display(), target.display()))?;
+    Ok(())
+}
+
+/// Whether `vcan0` exists on this host or can be made here (root, kernel with vcan).
+fn host_has_vcan() -> Result<bool> {
+    if Path::new("/sys/class/net").join(VCAN).exists() {
+        return Ok(true);
+    }
+    let Some(ip) = which("ip") else {
+        say("vcan: no `ip` command (Debian: iproute2), so no host vcan");
+        return Ok(false);
+    };
+    if let Some(modprobe) = which("modprobe") {
+        let _ = quiet_stdout(Command::new(modprobe).arg("vcan"));
+    }
+    let created =
+        quiet_stdout(Command::new(&ip).args(["link", "add", "dev", VCAN, "type", "vcan"]));
+    if created.is_none() {
+        return Ok(false);
+    }
+    // CAN FD needs the 72-byte MTU.
+    checked(Command::new(&ip).args(["link", "set", VCAN, "mtu", "72"]))?;
+    checked(Command::new(&ip).args(["link", "set", "up", VCAN]))?;
+    Ok(true)
+}
+
+/// QEMU, a static busybox and an unpacked Debian 6.1 kernel with its CAN modules.
+fn ensure_vm(root: &Path) -> Result<MicroVm> {
+    let mut apt = Apt::default();
+    let qemu = match which("qemu-system-x86_64") {
+        Some(qemu) => {
+            say(format!("vm: {} found", qemu.display()));
+            qemu
+        }
+        None => {
+            apt.install("qemu-system-x86")?;
+            which("qemu-system-x86_64")
+                .context("qemu-system-x86 installed, yet no qemu-system-x86_64")?
+        }
+    };
+    let busybox = PathBuf::from("/bin/busybox");
+    if is_static_busybox(&busybox) {
+        say(format!("vm: static {} found", busybox.display()));
+    } else {
+        apt.install("busybox-static")?;
+        if !is_static_busybox(&busybox) {
+            bail!(
+                "busybox-static installed, yet {} is not a static busybox",
+                busybox.display()
+            );
+        }
+    }
+
+    let vm_dir = root.join(".deps").join("vm");
+    let kernel_root = vm_dir.join("kernel");
+    let package_file = vm_dir.join("kernel-package.txt");
+    let kernel = match fs::read_to_string(&package_file) {
+        Ok(package) if kernel_root.is_dir() => {
+            say(format!(
+                "vm: kernel {} found in {}",
+                package.trim(),
+                kernel_root.display()
+            ));
+            KernelImage::find(&kernel_root)?
+        }
+        _ => {
+            let package = apt.newest_kernel_package()?;
+            fetch_kernel(&mut apt, &package, &vm_dir, &kernel_root)?;
+            fs::write(&package_file, format!("{package}\n"))?;
+            say(format!(
+                "vm: kernel {package} unpacked into {}",
+                kernel_root.display()
+            ));
+            KernelImage::find(&kernel_root)?
+        }
+    };
+    Ok(MicroVm {
+        qemu,
+        busybox,
+        vmlinuz: kernel.vmlinuz,
+        modules_dir: kernel.modules_dir,
+        work_dir: vm_dir,
+    })
+}
+
+fn is_static_busybox(path: &Path) -> bool {
+    // A static ELF has no program interpreter: no "ld-linux" string in its header area.
+    match fs::read(path) {
+        Ok(bytes) if bytes.starts_with(b"\x7fELF") => {
+            let head = &bytes[..bytes.len().min(4096)];
+            !head.windows(b"ld-linux".len()).any(|w| w == b"ld-linux")
+        }
+        _ => false,
+    }
+}
+
+fn fetch_kernel(apt: &mut Apt, package: &str, vm_dir: &Path, kernel_root: &Path) -> Result<()> {
+    let download_dir = vm_dir.join("download");
+    if download_dir.exists() {
+        fs::remove_dir_all(&download_dir)?;
+    }
+    fs::create_dir_all(&download_dir)?;
+    apt.update_once()?;
+    say(format!("vm: downloading {package} (about 70 MB)"));
+    checked(
+        Command::new("apt-get")
+            .arg("download")
+            .arg(package)
+            .current_dir(&download_dir),
+    )
+    .with_context(|| format!("apt-get download {package}"))?;
+    let deb = fs::read_dir(&download_dir)?
+        .filter_map(|entry| entry.ok().map(|e| e.path()))
+        .find(|path| path.extension().is_some_and(|ext| ext == "deb"))
+        .with_context(|| {
+            format!(
+                "apt-get download left no .deb in {}",
+                download_dir.display()
+            )
+        })?;
+    if kernel_root.exists() {
+        fs::remove_dir_all(kernel_root)?;
+    }
+    checked(Command::new("dpkg").arg("-x").arg(&deb).arg(kernel_root))?;
+    fs::remove_dir_all(&download_dir)?;
+    Ok(())
+}
+
+/// The kernel and module tree inside an unpacked `linux-image-*` package.
+struct KernelImage {
+    vmlinuz: PathBuf,
+    modules_dir: PathBuf,
+}
+
+impl KernelImage {
+    fn find(kernel_root: &Path) -> Result<Self> {
+        let boot = kernel_root.join("boot");
+        let vmlinuz = fs::read_dir(&boot)
+            .with_context(|| format!("reading {}", boot.display()))?
+            .filter_map(|entry| entry.ok().map(|e| e.path()))
+            .find(|path| {
+                path.file_name()
+                    .is_some_and(|name| name.to_string_lossy().starts_with("vmlinuz-"))
+            })
+            .with_context(|| format!("no vmlinuz-* in {}", boot.display()))?;
+        let release = vmlinuz
+            .file_name()
+            .map(|name| {
+                name.to_string_lossy()
+                    .trim_start_matches("vmlinuz-")
+                    .to_owned()
+            })
+            .unwrap_or_default();
+        let modules_dir = kernel_root.join("lib").join("modules").join(&release);
+        if !modules_dir.is_dir() {
+            bail!(
+                "kernel package has no modules folder {}",
+                modules_dir.display()
+            );
+        }
+        Ok(Self {
+            vmlinuz,
+            modules_dir,
+        })
+    }
+}
+
+/// Debian's package tools, with `apt-get update` run at most once per setup.
+#[derive(Default)]
+struct Apt {
+    updated: bool,
+}
+
+impl Apt {
+    fn ensure_available(&self) -> Result<()> {
+        if which("apt-get").is_none() || which("dpkg").is_none() {
+            bail!(
+                "the vcan micro-VM needs Debian's apt-get and dpkg to install qemu-system-x86, \
+                 busybox-static and a linux-image-6.1 kernel; install those by hand, or run \
+                 the vcan tests on a kernel with CAN (`ip link add dev vcan0 type vcan`)"
+            );
+        }
+        Ok(())
+    }
+
+    fn update_once(&mut self) -> Result<()> {
+        self.ensure_available()?;
+        if !self.updated {
+            say("apt: refreshing package lists");
+            checked(Command::new("apt-get").args(["update", "-q"]))
+                .context("apt-get update (needs root and Debian's package mirrors)")?;
+            self.updated = true;
+        }
+        Ok(())
+    }
+
+    fn install(&mut self, package: &str) -> Result<()> {
+        self.update_once()?;
+        say(format!("apt: installing {package}"));
+        checked(
+            Command::new("apt-get")
+                .args(["install", "-y", "-q", "--no-install-recommends", package])
+                .env("DEBIAN_FRONTEND", "noninteractive"),
+        )
+        .with_context(|| format!("apt-get install {package} (needs root)"))
+    }
+
+    /// The newest `linux-image-6.1.0-N-amd64-unsigned` the package lists know.
+    fn newest_kernel_package(&mut self) -> Result<String> {
+        self.update_once()?;
+        let listing = quiet_stdout(Command::new("apt-cache").args([
+            "search",
+            "--names-only",
+            r"^linux-image-6\.1\.0-[0-9]+-amd64-unsigned$",
+        ]))
+        .unwrap_or_default();
+        newest_kernel_in(&listing).with_context(|| {
+            "apt-cache knows no linux-image-6.1.0-*-amd64-unsigned package: is a Debian \
+             bookworm mirror in /etc/apt/sources.list?"
+        })
+    }
+}
+
+/// Picks the highest ABI number from `apt-cache search` output.
+fn newest_kernel_in(listing: &str) -> Option<String> {
+    listing
+        .lines()
+        .filter_map(|line| line.split_whitespace().next())
+        .filter_map(|name| {
+            let abi = name
+                .strip_prefix("linux-image-6.1.0-")?
+                .strip_suffix("-amd64-unsigned")?;
+            Some((abi.parse::<u32>().ok()?, name.to_owned()))
+        })
+        .max_by_key(|(abi, _)| *abi)
+        .map(|(_, name)| name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn newest_kernel_picks_the_highest_abi_not_the_last_line() {
+        let listing = "\
+linux-image-6.1.0-9-amd64-unsigned - Linux 6.1 for 64-bit PCs
+linux-image-6.1.0-58-amd64-unsigned - Linux 6.1 for 64-bit PCs
+linux-image-6.1.0-58-rt-amd64-unsigned - Linux 6.1 for 64-bit PCs, PREEMPT_RT
+linux-image-6.1.0-47-amd64-unsigned - Linux 6.1 for 64-bit PCs";
+        assert_eq!(
+            newest_kernel_in(listing).as_deref(),
+            Some("linux-image-6.1.0-58-amd64-unsigned")
+        );
+        assert_eq!(newest_kernel_in(""), None);
+    }
+
+    #[test]
+    fn torch_version_is_read_only_where_the_library_is() {
+        let dir = std::env::temp_dir().join(format!("xtask-torch-{}", std::process::id()));
+        fs::create_dir_all(dir.join("lib")).expect("temp dir");
+        fs::write(dir.join("version.py"), "__version__ = '2.15.0+cu132'\n").expect("write");
+        assert_eq!(
+            installed_torch_version(&dir),
+            None,
+            "no libtorch_cpu.so yet"
+        );
+        fs::write(dir.join("lib").join("libtorch_cpu.so"), b"").expect("write");
+        assert_eq!(
+            installed_torch_version(&dir).as_deref(),
+            Some("2.15.0+cu132")
+        );
+        fs::remove_dir_all(&dir).expect("cleanup");
+    }
+}

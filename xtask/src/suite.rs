@@ -1,0 +1,355 @@
+//! `cargo xtask test` (the whole suite, with a summary) and `cargo xtask train`.
+
+use crate::process::{cargo, say, status, streamed};
+use crate::setup::{self, Environment};
+use crate::vm::TestRun;
+use anyhow::{Context, Result, bail};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// Test targets of the `tests` crate that need a vcan interface. Their vcan tests are
+/// `#[ignore]`d in a plain `cargo test`; here they run with `--ignored`.
+const VCAN_TEST_TARGETS: &[&str] = &["vcan"];
+
+/// `cargo xtask train`: setup, then the main job.
+pub fn train(root: &Path, extra: &[String]) -> Result<()> {
+    setup::run(root)?;
+    let mut command = cargo();
+    command
+        .current_dir(root)
+        .args([
+            "run",
+            "--package",
+            "host-learner",
+            "--bin",
+            "smoothrl",
+            "--",
+            "train",
+        ])
+        .args(extra);
+    if !status(&mut command)? {
+        bail!("the training run failed");
+    }
+    Ok(())
+}
+
+/// `cargo xtask test`: every check, run to the end, then a summary; an error if any failed.
+pub fn test(root: &Path) -> Result<()> {
+    let started = Instant::now();
+    let env = setup::run(root)?;
+    let mut suite = Suite::default();
+
+    suite.run("cargo fmt --check", || {
+        plain(
+            cargo()
+                .current_dir(root)
+                .args(["fmt", "--all", "--", "--check"]),
+        )
+    });
+    suite.run("cargo clippy -D warnings", || {
+        plain(cargo().current_dir(root).args([
+            "clippy",
+            "--workspace",
+            "--all-targets",
+            "--",
+            "-D",
+            "warnings",
+        ]))
+    });
+    suite.run("unit, integration and doc tests", || {
+        counted(cargo().current_dir(root).args(["test", "--workspace"]))
+    });
+    suite.run(
+        "no_std proof (firmware-core + protocol, no std/alloc)",
+        || plain(&mut nostd_proof(root, false)),
+    );
+    suite.run("no_std proof rejects a std leak (canary)", || {
+        nostd_canary(root)
+    });
+    suite.run(vcan_step_name(&env), || vcan_tests(root, &env));
+
+    suite.report(started.elapsed())
+}
+
+/// Outcome of one step: passed or not, and the test counts it saw.
+#[derive(Default, Clone, Copy)]
+struct Counts {
+    passed: u64,
+    failed: u64,
+    ignored: u64,
+}
+
+impl Counts {
+    fn add(&mut self, other: Counts) {
+        self.passed += other.passed;
+        self.failed += other.failed;
+        self.ignored += other.ignored;
+    }
+
+    /// Sums libtest's `test result: ok. 3 passed; 0 failed; 1 ignored; ...` lines.
+    fn from_libtest(lines: &[String]) -> Self {
+        let mut counts = Self::default();
+        for line in lines {
+            let Some(rest) = line.trim().strip_prefix("test result: ") else {
+                continue;
+            };
+            for part in rest.split(['.', ';']) {
+                let mut words = part.split_whitespace();
+                if let (Some(number), Some(kind)) = (words.next(), words.next())
+                    && let Ok(n) = number.parse::<u64>()
+                {
+                    match kind {
+                        "passed" => counts.passed += n,
+                        "failed" => counts.failed += n,
+                        "ignored" => counts.ignored += n,
+                        _ => {}
+                    }
+                }
+            }
+        }
+        counts
+    }
+}
+
+type StepResult = Result<Counts>;
+
+#[derive(Default)]
+struct Suite {
+    steps: Vec<(String, Result<Counts, String>, Duration)>,
+}
+
+impl Suite {
+    fn run(&mut self, name: impl Into<String>, step: impl FnOnce() -> StepResult) {
+        let name = name.into();
+        say(format!("── {name}"));
+        let started = Instant::now();
+        let result = step().map_err(|error| format!("{error:#}"));
+        if let Err(error) = &result {
+            say(format!("FAILED: {name}: {error}"));
+        }
+        self.steps.push((name, result, started.elapsed()));
+    }
+
+    fn report(self, elapsed: Duration) -> Result<()> {
+        println!();
+        println!("xtask test summary");
+        let mut total = Counts::default();
+        let mut failed_steps = 0;
+        for (name, result, took) in &self.steps {
+            let verdict = match result {
+                Ok(counts) => {
+                    total.add(*counts);
+                    "ok"
+                }
+                Err(_) => {
+                    failed_steps += 1;
+                    "FAILED"
+                }
+            };
+            println!("  {verdict:<7} {:>7.1} s  {name}", took.as_secs_f64());
+        }
+        println!(
+            "  steps: {} passed, {failed_steps} failed in {:.0} s",
+            self.steps.len() - failed_steps,
+            elapsed.as_secs_f64()
+        );
+        // Every libtest line seen, vcan tests in the VM included. The vcan tests are
+        // counted once as ignored (plain run) and once as passed or failed (vcan run).
+        println!(
+            "tests: {} passed, {} failed, {} skipped",
+            total.passed, total.failed, total.ignored
+        );
+        if failed_steps > 0 {
+            bail!("{failed_steps} step(s) failed");
+        }
+        Ok(())
+    }
+}
+
+fn plain(command: &mut Command) -> StepResult {
+    if status(command)? {
+        Ok(Counts::default())
+    } else {
+        bail!("exited non-zero")
+    }
+}
+
+fn counted(command: &mut Command) -> StepResult {
+    let (ok, lines) = streamed(command)?;
+    let counts = Counts::from_libtest(&lines);
+    if !ok || counts.failed > 0 {
+        bail!("{} test(s) failed (or the build failed)", counts.failed);
+    }
+    if counts.passed == 0 {
+        bail!("no test ran");
+    }
+    Ok(counts)
+}
+
+fn nostd_proof(root: &Path, canary: bool) -> Command {
+    let mut command = cargo();
+    command.current_dir(root).args([
+        "build",
+        "--release",
+        "--manifest-path",
+        "nostd-proof/Cargo.toml",
+        "--target-dir",
+    ]);
+    if canary {
+        // Own target folder: a different RUSTFLAGS would otherwise rebuild everything.
+        command
+            .arg(root.join("target").join("nostd-canary"))
+            .env("RUSTFLAGS", "--cfg smoothrl_nostd_canary");
+    } else {
+        command.arg(root.join("target").join("nostd-proof"));
+    }
+    command
+}
+
+/// With `--cfg smoothrl_nostd_canary`, firmware-core links `std`: the proof must fail, and
+/// fail for that reason. Shows the proof can fail at all.
+fn nostd_canary(root: &Path) -> StepResult {
+    let mut command = nostd_proof(root, true);
+    say(format!(
+        "$ RUSTFLAGS='--cfg smoothrl_nostd_canary' {}",
+        crate::process::display(&command)
+    ));
+    let output = command.output().context("running the canary build")?;
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    if output.status.success() {
+        bail!("the no_std proof built although firmware-core linked std: it proves nothing");
+    }
+    if !stderr.contains("duplicate lang item") {
+        bail!("the canary build failed for another reason than the std leak:\n{stderr}");
+    }
+    say("canary: the proof failed as it must (duplicate `panic_impl`: std was linked)");
+    Ok(Counts::default())
+}
+
+fn vcan_step_name(env: &Environment) -> String {
+    match env.vm {
+        Some(_) => "vcan tests (QEMU micro-VM)".into(),
+        None => "vcan tests (host vcan0)".into(),
+    }
+}
+
+/// Builds the vcan test binaries and runs their ignored (vcan) tests on the host's vcan0
+/// or inside the micro-VM.
+fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
+    let binaries = build_test_binaries(root, "tests", VCAN_TEST_TARGETS)?;
+    let runs: Vec<TestRun> = binaries
+        .into_iter()
+        .map(|(name, binary)| TestRun {
+            name,
+            binary,
+            args: vec![
+                "--ignored".into(),
+                "--test-threads=1".into(),
+                "--color=never".into(),
+            ],
+        })
+        .collect();
+    let mut counts = Counts::default();
+    match &env.vm {
+        None => {
+            for run in &runs {
+                counts.add(counted(
+                    Command::new(&run.binary).args(&run.args).current_dir(root),
+                )?);
+            }
+        }
+        Some(vm) => {
+            let outcome = vm.run(root, &runs)?;
+            outcome.ensure_passed()?;
+            counts = Counts::from_libtest(&outcome.console);
+            if counts.passed == 0 {
+                bail!("the micro-VM ran no vcan test");
+            }
+            say(format!(
+                "vm: {} vcan test(s) passed in {:.1} s",
+                counts.passed,
+                outcome.elapsed.as_secs_f64()
+            ));
+        }
+    }
+    Ok(counts)
+}
+
+/// `cargo test --no-run` for the named test targets; returns (target, executable).
+fn build_test_binaries(
+    root: &Path,
+    package: &str,
+    targets: &[&str],
+) -> Result<Vec<(String, PathBuf)>> {
+    let mut command = cargo();
+    command.current_dir(root).args([
+        "test",
+        "--package",
+        package,
+        "--no-run",
+        "--message-format=json-render-diagnostics",
+    ]);
+    for target in targets {
+        command.args(["--test", target]);
+    }
+    let (ok, lines) = streamed_json(&mut command)?;
+    if !ok {
+        bail!("building the vcan test binaries failed");
+    }
+    let mut found = Vec::new();
+    for line in lines {
+        let Ok(message) = serde_json::from_str::<serde_json::Value>(&line) else {
+            continue;
+        };
+        if message["reason"] != "compiler-artifact" {
+            continue;
+        }
+        let name = message["target"]["name"].as_str().unwrap_or_default();
+        if let (true, Some(executable)) = (targets.contains(&name), message["executable"].as_str())
+        {
+            found.push((name.to_owned(), PathBuf::from(executable)));
+        }
+    }
+    if found.len() != targets.len() {
+        bail!(
+            "expected {} vcan test binaries, cargo built {}",
+            targets.len(),
+            found.len()
+        );
+    }
+    Ok(found)
+}
+
+/// Like `streamed`, but cargo's JSON lines are kept, not echoed.
+fn streamed_json(command: &mut Command) -> Result<(bool, Vec<String>)> {
+    say(format!("$ {}", crate::process::display(command)));
+    let output = command
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .context("running cargo")?;
+    let text = String::from_utf8_lossy(&output.stdout);
+    Ok((
+        output.status.success(),
+        text.lines().map(str::to_owned).collect(),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn libtest_counts_are_summed_over_binaries() {
+        let lines: Vec<String> = [
+            "running 3 tests",
+            "test result: ok. 3 passed; 0 failed; 1 ignored; 0 measured; 0 filtered out; finished in 0.01s",
+            "test result: FAILED. 1 passed; 2 failed; 0 ignored; 0 measured; 0 filtered out",
+            "unrelated: 9 passed",
+        ]
+        .map(String::from)
+        .to_vec();
+        let counts = Counts::from_libtest(&lines);
+        assert_eq!((counts.passed, counts.failed, counts.ignored), (4, 2, 1));
+    }
+}
