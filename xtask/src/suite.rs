@@ -45,7 +45,15 @@ pub fn test(root: &Path) -> Result<()> {
             cargo()
                 .current_dir(root)
                 .args(["fmt", "--all", "--", "--check"]),
-        )
+        )?;
+        // The no_std proof is a workspace of its own.
+        plain(cargo().current_dir(root).args([
+            "fmt",
+            "--manifest-path",
+            "nostd-proof/Cargo.toml",
+            "--",
+            "--check",
+        ]))
     });
     suite.run("cargo clippy -D warnings", || {
         plain(cargo().current_dir(root).args([
