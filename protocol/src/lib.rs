@@ -4,5 +4,7 @@
 #![no_std]
 
 pub mod config;
+pub mod messages;
 
 pub use config::{ConfigError, LoopConfig};
+pub use messages::*;
