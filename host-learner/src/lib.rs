@@ -2,6 +2,7 @@
 //!
 //! The `smoothrl` binary only parses arguments and calls into this library.
 
+pub mod cli;
 pub mod device;
 
 pub use device::{DeviceChoice, libtorch_summary};

@@ -1,7 +1,31 @@
-//! `smoothrl`: the SmoothRL command-line tool.
+//! `smoothrl`: the SmoothRL command-line tool. It parses arguments and calls the library.
+
+use clap::{Parser, Subcommand};
+use host_learner::cli::{TrainArgs, train};
+
+/// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
+#[derive(Parser)]
+#[command(name = "smoothrl", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train on a simulated task and write a report.
+    Train(TrainArgs),
+}
 
 fn main() -> anyhow::Result<()> {
-    println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
-    println!("{}", host_learner::libtorch_summary());
-    Ok(())
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Train(args)) => train(&args),
+        None => {
+            println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
+            println!("{}", host_learner::libtorch_summary());
+            println!("run `smoothrl --help` for the commands");
+            Ok(())
+        }
+    }
 }

@@ -2,7 +2,8 @@
 //!
 //! QEMU (software emulation) boots Debian's kernel with an initramfs holding only a static
 //! busybox and the virtio, 9p and CAN modules. Its `/init` mounts this host's root
-//! read-only over 9p, `chroot`s into it, brings up `vcan0` (CAN FD MTU) and runs a guest
+//! read-only over 9p, `chroot`s into it (a tmpfs on `/run` is the only writable place;
+//! `/tmp` is left alone, since the repository itself may live there), brings up `vcan0` (CAN FD MTU) and runs a guest
 //! script that runs each test binary between console markers. The host reads the serial
 //! console, echoes it, and takes each binary's exit status from its marker.
 
@@ -270,7 +271,6 @@ fn init_script_text(modules: &[String], guest_script: &Path) -> String {
          $B mount -t proc proc /host/proc\n\
          $B mount -t sysfs sys /host/sys\n\
          $B mount -t devtmpfs dev /host/dev\n\
-         $B mount -t tmpfs tmp /host/tmp\n\
          $B mount -t tmpfs run /host/run\n\
          $B chroot /host /bin/sh {}\n\
          echo \"{MARKER} GUEST-EXIT rc=$?\"\n\
@@ -283,7 +283,9 @@ fn init_script_text(modules: &[String], guest_script: &Path) -> String {
 /// The script run inside the chroot: vcan0 up, then each binary between markers.
 fn guest_script_text(root: &Path, runs: &[TestRun]) -> String {
     let mut text = format!(
-        "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin HOME=/tmp\n\
+        "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin\n\
+         export TMPDIR=/run/smoothrl-tmp HOME=/run/smoothrl-tmp\n\
+         mkdir -p \"$TMPDIR\"\n\
          ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link set up vcan0 \
            || {{ echo '{MARKER} vcan0 setup failed'; exit 1; }}\n\
          echo '{MARKER} READY'\n\
