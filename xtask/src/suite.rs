@@ -86,6 +86,8 @@ struct Counts {
     passed: u64,
     failed: u64,
     ignored: u64,
+    /// Tests ignored in the plain run that this step ran (the vcan tests).
+    ran_ignored: u64,
 }
 
 impl Counts {
@@ -93,6 +95,7 @@ impl Counts {
         self.passed += other.passed;
         self.failed += other.failed;
         self.ignored += other.ignored;
+        self.ran_ignored += other.ran_ignored;
     }
 
     /// Sums libtest's `test result: ok. 3 passed; 0 failed; 1 ignored; ...` lines.
@@ -162,11 +165,13 @@ impl Suite {
             self.steps.len() - failed_steps,
             elapsed.as_secs_f64()
         );
-        // Every libtest line seen, vcan tests in the VM included. The vcan tests are
-        // counted once as ignored (plain run) and once as passed or failed (vcan run).
+        // Every libtest line seen, vcan tests in the VM included; "skipped" are the
+        // ignored tests that no step ran.
         println!(
             "tests: {} passed, {} failed, {} skipped",
-            total.passed, total.failed, total.ignored
+            total.passed,
+            total.failed,
+            total.ignored.saturating_sub(total.ran_ignored)
         );
         if failed_steps > 0 {
             bail!("{failed_steps} step(s) failed");
@@ -281,6 +286,8 @@ fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
             ));
         }
     }
+    // Run with `--ignored`: every test counted here was ignored in the plain run.
+    counts.ran_ignored = counts.passed + counts.failed;
     Ok(counts)
 }
 
