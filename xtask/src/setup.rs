@@ -5,7 +5,7 @@
 //! 2. vcan for the hardware-in-the-loop tests: the host's own where the kernel can create
 //!    one, else QEMU, a static busybox and a Debian 6.1 kernel for the micro-VM.
 
-use crate::process::{checked, quiet_stdout, say, status, which};
+use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
 use anyhow::{Context, Result, bail};
 use std::fs;
@@ -22,6 +22,8 @@ pub const VCAN: &str = "vcan0";
 pub struct Environment {
     /// The micro-VM to run vcan tests in; `None` when the host has `vcan0` itself.
     pub vm: Option<MicroVm>,
+    /// `cargo fuzz` on a nightly toolchain, or why it cannot run here.
+    pub fuzzer: Result<(), String>,
 }
 
 /// Runs every setup step and reports what it found.
@@ -36,8 +38,36 @@ pub fn run(root: &Path) -> Result<Environment> {
         say("vcan: this kernel cannot create a vcan interface; vcan tests run in a QEMU micro-VM");
         Some(ensure_vm(root)?)
     };
+    let fuzzer = ensure_fuzzer()?;
     say("setup: done");
-    Ok(Environment { vm })
+    Ok(Environment { vm, fuzzer })
+}
+
+/// The nightly toolchain the image ships, and `cargo-fuzz` on it (installed from
+/// crates.io when missing). No nightly is not an error: the fuzz step says it skipped.
+fn ensure_fuzzer() -> Result<Result<(), String>> {
+    let nightly =
+        quiet_stdout(Command::new("rustup").args(["run", "nightly", "rustc", "--version"]));
+    let Some(nightly) = nightly else {
+        let reason = "no nightly toolchain (`rustup run nightly rustc` fails): cargo fuzz needs \
+                      one; install it with `rustup toolchain install nightly`"
+            .to_owned();
+        say(format!("fuzz: {reason}"));
+        return Ok(Err(reason));
+    };
+    if quiet_stdout(Command::new("rustup").args(["run", "nightly", "cargo", "fuzz", "--version"]))
+        .is_some()
+    {
+        say(format!("fuzz: cargo-fuzz found ({})", nightly.trim()));
+        return Ok(Ok(()));
+    }
+    say("fuzz: installing cargo-fuzz from crates.io (a minute or two)");
+    let mut install = cargo();
+    install.args(["install", "cargo-fuzz", "--locked"]);
+    if !status(&mut install)? {
+        bail!("`cargo install cargo-fuzz --locked` failed (it needs crates.io)");
+    }
+    Ok(Ok(()))
 }
 
 fn default_pytorch_dir(root: &Path) -> PathBuf {

@@ -12,6 +12,12 @@ use std::time::{Duration, Instant};
 /// `#[ignore]`d in a plain `cargo test`; here they run with `--ignored`.
 const VCAN_TEST_TARGETS: &[&str] = &["vcan"];
 
+/// cargo-fuzz targets in `fuzz/`, each run for a bounded time by `cargo xtask test`.
+const FUZZ_TARGETS: &[&str] = &["stream_decoder", "can_decoder"];
+
+/// Bounded fuzzing time per target inside the test suite (longer runs: by hand).
+const FUZZ_SECONDS_PER_TARGET: u32 = 20;
+
 /// `cargo xtask train`: setup, then the main job.
 pub fn train(root: &Path, extra: &[String]) -> Result<()> {
     setup::run(root)?;
@@ -76,6 +82,13 @@ pub fn test(root: &Path) -> Result<()> {
         nostd_canary(root)
     });
     suite.run(vcan_step_name(&env), || vcan_tests(root, &env));
+    match &env.fuzzer {
+        Ok(()) => suite.run(
+            format!("fuzz: {} s per target", FUZZ_SECONDS_PER_TARGET),
+            || fuzz(root),
+        ),
+        Err(reason) => suite.skip("fuzz", reason),
+    }
 
     suite.report(started.elapsed())
 }
@@ -125,9 +138,17 @@ impl Counts {
 
 type StepResult = Result<Counts>;
 
+/// How a step ended.
+enum Verdict {
+    Passed(Counts),
+    Failed(String),
+    /// Could not run here; the reason is printed in the summary.
+    Skipped(String),
+}
+
 #[derive(Default)]
 struct Suite {
-    steps: Vec<(String, Result<Counts, String>, Duration)>,
+    steps: Vec<(String, Verdict, Duration)>,
 }
 
 impl Suite {
@@ -135,34 +156,52 @@ impl Suite {
         let name = name.into();
         say(format!("── {name}"));
         let started = Instant::now();
-        let result = step().map_err(|error| format!("{error:#}"));
-        if let Err(error) = &result {
-            say(format!("FAILED: {name}: {error}"));
-        }
-        self.steps.push((name, result, started.elapsed()));
+        let verdict = match step() {
+            Ok(counts) => Verdict::Passed(counts),
+            Err(error) => {
+                let error = format!("{error:#}");
+                say(format!("FAILED: {name}: {error}"));
+                Verdict::Failed(error)
+            }
+        };
+        self.steps.push((name, verdict, started.elapsed()));
+    }
+
+    fn skip(&mut self, name: &str, reason: &str) {
+        say(format!("── {name}: SKIPPED: {reason}"));
+        self.steps.push((
+            name.to_owned(),
+            Verdict::Skipped(reason.to_owned()),
+            Duration::ZERO,
+        ));
     }
 
     fn report(self, elapsed: Duration) -> Result<()> {
         println!();
         println!("xtask test summary");
         let mut total = Counts::default();
-        let mut failed_steps = 0;
-        for (name, result, took) in &self.steps {
-            let verdict = match result {
-                Ok(counts) => {
+        let (mut passed_steps, mut failed_steps, mut skipped_steps) = (0, 0, 0);
+        for (name, verdict, took) in &self.steps {
+            let (label, detail) = match verdict {
+                Verdict::Passed(counts) => {
                     total.add(*counts);
-                    "ok"
+                    passed_steps += 1;
+                    ("ok", String::new())
                 }
-                Err(_) => {
+                Verdict::Failed(error) => {
                     failed_steps += 1;
-                    "FAILED"
+                    let first_line = error.lines().next().unwrap_or_default();
+                    ("FAILED", format!(" ({first_line})"))
+                }
+                Verdict::Skipped(reason) => {
+                    skipped_steps += 1;
+                    ("SKIPPED", format!(" ({reason})"))
                 }
             };
-            println!("  {verdict:<7} {:>7.1} s  {name}", took.as_secs_f64());
+            println!("  {label:<7} {:>7.1} s  {name}{detail}", took.as_secs_f64());
         }
         println!(
-            "  steps: {} passed, {failed_steps} failed in {:.0} s",
-            self.steps.len() - failed_steps,
+            "  steps: {passed_steps} passed, {failed_steps} failed, {skipped_steps} skipped in {:.0} s",
             elapsed.as_secs_f64()
         );
         // Every libtest line seen, vcan tests in the VM included; "skipped" are the
@@ -289,6 +328,21 @@ fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
     // Run with `--ignored`: every test counted here was ignored in the plain run.
     counts.ran_ignored = counts.passed + counts.failed;
     Ok(counts)
+}
+
+/// Runs each cargo-fuzz target for a bounded time; a crash (or a build failure) fails.
+fn fuzz(root: &Path) -> StepResult {
+    for target in FUZZ_TARGETS {
+        let mut command = Command::new("rustup");
+        command
+            .current_dir(root)
+            .args(["run", "nightly", "cargo", "fuzz", "run", target, "--"])
+            .arg(format!("-max_total_time={FUZZ_SECONDS_PER_TARGET}"));
+        if !status(&mut command)? {
+            bail!("fuzz target {target} failed: see fuzz/artifacts/{target}");
+        }
+    }
+    Ok(Counts::default())
 }
 
 /// `cargo test --no-run` for the named test targets; returns (target, executable).
