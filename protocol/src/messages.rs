@@ -2,7 +2,7 @@
 //!
 //! This module is the one table both sides share (postcard-rpc's habit). Sizes are const
 //! generics so other robots fit; the `S1*` aliases are the paper's reference platform.
-//! All messages are encoded with postcard (see `FRAMING.md` beside this crate).
+//! All messages are encoded with postcard (see `WIRE.md` beside this crate).
 
 use crate::config::LoopConfig;
 use serde::{Deserialize, Serialize};
