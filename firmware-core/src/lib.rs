@@ -1,14 +1,44 @@
 //! The real-time executor that sits next to the robot's CAN bus.
 //!
-//! `no_std`, allocation-free, and driven by time passed in: it never reads a clock.
+//! `no_std`, allocation-free, and driven by time passed in: it never reads a clock. Every
+//! size is a const generic checked once at construction ([`Executor::new`]); after that
+//! nothing panics on input: bad chunks are refused with a typed [`RejectReason`] and a
+//! counter, and the executor carries on with what it has.
+//!
+//! - [`executor`]: the budgeted handover schedule of DESIGN §3 at the frame rate, the tail
+//!   fallback and the safe stop; [`S1Executor`] for the paper's platform.
+//! - [`limiter`] and [`braking`]: position, velocity, acceleration and jerk limits that
+//!   hold for any command sequence.
+//! - [`servo`], [`interpolate`], [`can_out`]: servo-rate interpolation, limiting and CAN
+//!   packing; [`S1ServoExecutor`].
+//! - [`counters`]: telemetry; [`time`]: `Instant`, `Duration` and the fixed-rate clock.
 #![no_std]
+#![warn(clippy::indexing_slicing, clippy::expect_used, clippy::panic)]
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::indexing_slicing))]
 
 // A deliberate std leak, compiled only by the canary build of `cargo xtask test`, which
 // checks that the no_std proof really fails when std creeps into this crate.
 #[cfg(smoothrl_nostd_canary)]
 extern crate std;
 
+pub mod braking;
+pub mod can_out;
+pub mod counters;
+pub mod executor;
+pub mod interpolate;
+pub mod limiter;
+pub mod reject;
+pub mod servo;
+pub mod time;
+
+pub use can_out::CanOutput;
+pub use counters::Counters;
+pub use executor::{Event, Executor, Issued, Output, Phase, S1Executor, Source};
+pub use limiter::{Clamp, Kinematics, Limiter, LimitsError};
 pub use protocol::LoopConfig;
+pub use reject::{RejectReason, SetupError};
+pub use servo::{S1ServoExecutor, ServoExecutor, ServoOutput};
+pub use time::{Duration, Instant, Ticker};
 
 /// Episode frame at which decision step `k` requests its chunk: `t_k = k·n` (DESIGN §3).
 pub const fn request_frame(config: &LoopConfig, decision: u32) -> u32 {
