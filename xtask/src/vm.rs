@@ -101,8 +101,11 @@ impl VmOutcome {
 impl MicroVm {
     /// Boots the VM, runs `runs` in order with `root` as working folder, powers off.
     pub fn run(&self, root: &Path, runs: &[TestRun]) -> Result<VmOutcome> {
-        let run_dir = self.work_dir.join("run");
+        // One folder per run, so two runs at once (two clones sharing `.deps`) never mix
+        // their guest scripts; removed when the run ends.
+        let run_dir = self.work_dir.join(format!("run-{}", std::process::id()));
         fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+        let _cleanup = RemoveOnDrop(run_dir.clone());
         let guest_script = run_dir.join("guest.sh");
         fs::write(&guest_script, guest_script_text(root, runs))?;
         let initramfs = self.build_initramfs(&run_dir, &guest_script)?;
@@ -225,6 +228,15 @@ impl MicroVm {
             bail!("busybox cpio could not pack {}", staging.display());
         }
         Ok(archive)
+    }
+}
+
+/// Removes a folder when dropped (best effort: a leftover folder is harmless).
+struct RemoveOnDrop(PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = fs::remove_dir_all(&self.0);
     }
 }
 
