@@ -1,7 +1,34 @@
-//! Hardware-in-the-loop simulator: the robot, its CAN bus and the frozen base policy.
+//! Hardware-in-the-loop simulator: the robot, its tasks and the frozen base policy.
 //!
-//! The plant, motor nodes, tasks and simulated policy are built on top of this crate's
-//! bus and clock; see DESIGN §5.
+//! This is the simulation core (DESIGN §5), independent of the executor and the CAN bus:
+//!
+//! * [`rng`], [`clock`]: deterministic randomness from a `u64` seed, simulated time.
+//! * [`layout`]: the S1 action / state layout and the 20 trainable dims.
+//! * [`body`], [`trajectory`]: how the end effectors follow issued frames; keyframed motion.
+//! * [`tasks`]: `toss`, `pen-cap`, `box-open` — plants, evaluation sets, success rules.
+//! * [`base_policy`]: chunks with the paper's systematic errors, latency, the RL token.
+//! * [`residual`], [`operator`]: bounded corrections and simulated human interventions.
+//! * [`metrics`]: smoothness per chunk window.
+//! * [`bus`], [`motors`]: the CAN bus (in-process, SocketCAN, fault injection) and the
+//!   simulated motor nodes on it; the `hil-motors` binary runs the nodes on SocketCAN.
+//! * [`reference_loop`]: an idealised in-process schedule (asynchronous or synchronous)
+//!   used to calibrate and test all of the above until the real executor is wired in.
+//!
+//! Everything runs in simulated time and is bit-for-bit reproducible from its seed.
+
+pub mod base_policy;
+pub mod body;
+pub mod bus;
+pub mod clock;
+pub mod layout;
+pub mod metrics;
+pub mod motors;
+pub mod operator;
+pub mod reference_loop;
+pub mod residual;
+pub mod rng;
+pub mod tasks;
+pub mod trajectory;
 
 pub use firmware_core;
 pub use protocol;

@@ -4,5 +4,7 @@
 
 pub mod cli;
 pub mod device;
+pub mod learner;
+pub mod report;
 
 pub use device::{DeviceChoice, libtorch_summary};

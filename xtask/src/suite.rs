@@ -8,9 +8,14 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-/// Test targets of the `tests` crate that need a vcan interface. Their vcan tests are
+/// Test targets that need a vcan interface, as (package, target). Their vcan tests are
 /// `#[ignore]`d in a plain `cargo test`; here they run with `--ignored`.
-const VCAN_TEST_TARGETS: &[&str] = &["vcan"];
+const VCAN_TEST_TARGETS: &[(&str, &str)] = &[
+    ("tests", "vcan"),
+    ("tests", "vcan_motors"),
+    // In hil-sim itself: only a package's own tests see `CARGO_BIN_EXE_hil-motors`.
+    ("hil-sim", "vcan_motors_process"),
+];
 
 /// cargo-fuzz targets in `fuzz/`, each run for a bounded time by `cargo xtask test`.
 const FUZZ_TARGETS: &[&str] = &["stream_decoder", "can_decoder"];
@@ -289,7 +294,17 @@ fn vcan_step_name(env: &Environment) -> String {
 /// Builds the vcan test binaries and runs their ignored (vcan) tests on the host's vcan0
 /// or inside the micro-VM.
 fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
-    let binaries = build_test_binaries(root, "tests", VCAN_TEST_TARGETS)?;
+    let mut binaries = Vec::new();
+    let mut packages: Vec<&str> = VCAN_TEST_TARGETS.iter().map(|(p, _)| *p).collect();
+    packages.dedup();
+    for package in packages {
+        let targets: Vec<&str> = VCAN_TEST_TARGETS
+            .iter()
+            .filter(|(p, _)| *p == package)
+            .map(|(_, t)| *t)
+            .collect();
+        binaries.extend(build_test_binaries(root, package, &targets)?);
+    }
     let runs: Vec<TestRun> = binaries
         .into_iter()
         .map(|(name, binary)| TestRun {

@@ -1,0 +1,161 @@
+//! The S1 action and state layout the simulator uses.
+//!
+//! **Action (31 dims, 30 Hz).** Three 9-dim Cartesian delta poses, then grippers and head:
+//!
+//! | dims | meaning |
+//! |---|---|
+//! | `0..3` / `9..12` / `18..21` | left arm / right arm / torso end-effector position, metres, as an offset from that effector's home position |
+//! | `3..9` / `12..18` / `21..27` | its rotation in the 6D representation (first two columns of the rotation matrix relative to home), minus the identity's columns, so all zeros is "home orientation" |
+//! | `27`, `28` | left, right gripper: 0 open, 1 closed |
+//! | `29`, `30` | head pan, tilt, radians |
+//!
+//! Every dimension is a *position* target (the executor limits velocity, acceleration and
+//! jerk of these values), and [`protocol::Action::ZERO`] is the home pose with open
+//! grippers. The tasks are position tasks: rotations are tracked by the plant but commanded
+//! as identity by the policy and do not enter success.
+//!
+//! **Trainable dims (20).** Left arm 9 + right arm 9 + both grippers ([`TRAINABLE_DIMS`]):
+//! the paper's "20 arm-action dimensions"; the torso and head are left to the base policy.
+//!
+//! **State (64 dims).** Measured, in the action's frame where it has one:
+//!
+//! | dims | meaning |
+//! |---|---|
+//! | `0..31` | measured pose of every action dimension (same layout as the action) |
+//! | `31..40` | left, right, torso end-effector linear velocity, m/s |
+//! | `40..52` | task observation: the scene as the cameras see it (see each task) |
+//! | `52..60` | task progress flags (held, released, inserted, ...; see each task) |
+//! | `60..63` | task one-hot: toss, pen-cap, box-open |
+//! | `63` | episode progress, frame / episode length |
+
+/// Action dimensions (S1).
+pub const ACTION_DIMS: usize = protocol::S1_ACTION_DIMS;
+/// State dimensions (S1).
+pub const STATE_DIMS: usize = protocol::S1_STATE_DIMS;
+/// Latency budget `n` in frames (S1).
+pub const BUDGET: usize = protocol::S1_BUDGET;
+/// Chunk horizon `H` in frames (S1).
+pub const HORIZON: usize = protocol::S1_HORIZON;
+/// Control rate (S1), Hz.
+pub const FRAME_RATE_HZ: u32 = 30;
+
+/// One S1 action frame.
+pub type Action = protocol::Action<ACTION_DIMS>;
+/// One S1 state.
+pub type State = protocol::State<STATE_DIMS>;
+
+/// The three Cartesian end effectors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Effector {
+    /// Left arm.
+    Left = 0,
+    /// Right arm.
+    Right = 1,
+    /// Torso.
+    Torso = 2,
+}
+
+impl Effector {
+    /// All three, in layout order.
+    pub const ALL: [Self; 3] = [Self::Left, Self::Right, Self::Torso];
+
+    /// First action dim of this effector's 9-dim block (its x position).
+    pub const fn base(self) -> usize {
+        9 * self as usize
+    }
+
+    /// First state dim of this effector's velocity.
+    pub const fn velocity_base(self) -> usize {
+        31 + 3 * self as usize
+    }
+}
+
+/// Action dim of the left gripper.
+pub const LEFT_GRIPPER: usize = 27;
+/// Action dim of the right gripper.
+pub const RIGHT_GRIPPER: usize = 28;
+/// Action dim of the head pan joint.
+pub const HEAD_PAN: usize = 29;
+/// Action dim of the head tilt joint.
+pub const HEAD_TILT: usize = 30;
+
+/// Number of trainable action dims.
+pub const TRAINABLE: usize = 20;
+
+/// The action dims a residual actor may change: left arm, right arm, both grippers.
+pub const TRAINABLE_DIMS: [usize; TRAINABLE] = [
+    0,
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+    7,
+    8, // left arm
+    9,
+    10,
+    11,
+    12,
+    13,
+    14,
+    15,
+    16,
+    17, // right arm
+    LEFT_GRIPPER,
+    RIGHT_GRIPPER,
+];
+
+/// First state dim of the task observation.
+pub const OBS_BASE: usize = 40;
+/// Task observation dims.
+pub const OBS_DIMS: usize = 12;
+/// First state dim of the task progress flags.
+pub const FLAGS_BASE: usize = 52;
+/// Task progress flag dims.
+pub const FLAGS_DIMS: usize = 8;
+/// First state dim of the task one-hot.
+pub const TASK_ONE_HOT: usize = 60;
+/// State dim of episode progress.
+pub const PROGRESS: usize = 63;
+
+/// The position `[x, y, z]` of `effector` in an action (offset from its home).
+pub fn position(action: &Action, effector: Effector) -> [f64; 3] {
+    let b = effector.base();
+    [
+        f64::from(action.0[b]),
+        f64::from(action.0[b + 1]),
+        f64::from(action.0[b + 2]),
+    ]
+}
+
+/// Sets the position of `effector` in an action.
+pub fn set_position(action: &mut Action, effector: Effector, p: [f64; 3]) {
+    let b = effector.base();
+    for (k, x) in p.iter().enumerate() {
+        action.0[b + k] = *x as f32;
+    }
+}
+
+/// The position of `effector` in a state (same dims as the action).
+pub fn state_position(state: &State, effector: Effector) -> [f64; 3] {
+    let b = effector.base();
+    [
+        f64::from(state.0[b]),
+        f64::from(state.0[b + 1]),
+        f64::from(state.0[b + 2]),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trainable_dims_are_the_arms_and_grippers() {
+        assert!(TRAINABLE_DIMS.windows(2).all(|w| w[0] < w[1]));
+        assert!(TRAINABLE_DIMS.iter().all(|&d| d < 18 || d == 27 || d == 28));
+        assert_eq!(FLAGS_BASE + FLAGS_DIMS, TASK_ONE_HOT);
+        assert_eq!(OBS_BASE + OBS_DIMS, FLAGS_BASE);
+    }
+}

@@ -1,0 +1,155 @@
+//! Smoothness of executed motion: RMS acceleration and jerk per chunk window, and pauses.
+//!
+//! Derivatives are backward finite differences of the measured end-effector positions at
+//! the control rate: `a_t = (p_t − 2p_{t−1} + p_{t−2})·f²`, `j_t = (p_t − 3p_{t−1} +
+//! 3p_{t−2} − p_{t−3})·f³`, so a frame's value is attributed to the window containing it and
+//! the differences straddle window boundaries (a jolt at a chunk handover shows up).
+
+use crate::layout::{Effector, State, state_position};
+use core::ops::Range;
+
+/// RMS acceleration and jerk over one window, m/s² and m/s³.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct WindowStats {
+    /// RMS of |acceleration|.
+    pub rms_accel: f64,
+    /// RMS of |jerk|.
+    pub rms_jerk: f64,
+}
+
+/// One end effector over an episode.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EffectorSmoothness {
+    /// Per chunk window.
+    pub windows: Vec<WindowStats>,
+    /// Over the whole episode.
+    pub episode: WindowStats,
+    /// Largest |jerk| of any frame, m/s³.
+    pub max_jerk: f64,
+}
+
+/// Smoothness of an episode.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Smoothness {
+    /// Left arm, right arm, torso.
+    pub effectors: [EffectorSmoothness; 3],
+    /// Chunk boundaries at which the robot stood still waiting (synchronous inference,
+    /// safe stop).
+    pub pauses: u32,
+}
+
+fn second(p: &[[f64; 3]], t: usize, f: f64) -> f64 {
+    (0..3)
+        .map(|k| (p[t][k] - 2.0 * p[t - 1][k] + p[t - 2][k]) * f * f)
+        .map(|a| a * a)
+        .sum()
+}
+
+fn third(p: &[[f64; 3]], t: usize, f: f64) -> f64 {
+    (0..3)
+        .map(|k| (p[t][k] - 3.0 * p[t - 1][k] + 3.0 * p[t - 2][k] - p[t - 3][k]) * f * f * f)
+        .map(|j| j * j)
+        .sum()
+}
+
+/// RMS acceleration and jerk of `track` (one position per frame) over the frames of
+/// `window`; frames without enough history are skipped.
+pub fn window_stats(track: &[[f64; 3]], window: Range<usize>, rate_hz: f64) -> WindowStats {
+    let (mut sa, mut na, mut sj, mut nj) = (0.0, 0usize, 0.0, 0usize);
+    for t in window.start..window.end.min(track.len()) {
+        if t >= 2 {
+            sa += second(track, t, rate_hz);
+            na += 1;
+        }
+        if t >= 3 {
+            sj += third(track, t, rate_hz);
+            nj += 1;
+        }
+    }
+    WindowStats {
+        rms_accel: if na > 0 { (sa / na as f64).sqrt() } else { 0.0 },
+        rms_jerk: if nj > 0 { (sj / nj as f64).sqrt() } else { 0.0 },
+    }
+}
+
+/// Smoothness of one effector's `track` over `windows`.
+pub fn effector_smoothness(
+    track: &[[f64; 3]],
+    windows: &[Range<usize>],
+    rate_hz: f64,
+) -> EffectorSmoothness {
+    let max_jerk = (3..track.len())
+        .map(|t| third(track, t, rate_hz).sqrt())
+        .fold(0.0, f64::max);
+    EffectorSmoothness {
+        windows: windows
+            .iter()
+            .map(|w| window_stats(track, w.clone(), rate_hz))
+            .collect(),
+        episode: window_stats(track, 0..track.len(), rate_hz),
+        max_jerk,
+    }
+}
+
+/// Smoothness of an episode from its states (index 0: before the first frame, then one per
+/// frame), its chunk windows (ranges of state indices) and its pause count.
+pub fn smoothness(
+    states: &[State],
+    windows: &[Range<usize>],
+    pauses: u32,
+    rate_hz: f64,
+) -> Smoothness {
+    let effectors = Effector::ALL.map(|e| {
+        let track: Vec<[f64; 3]> = states.iter().map(|s| state_position(s, e)).collect();
+        effector_smoothness(&track, windows, rate_hz)
+    });
+    Smoothness { effectors, pauses }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_velocity_has_no_acceleration_or_jerk() {
+        let track: Vec<[f64; 3]> = (0..60)
+            .map(|t| [0.25 * t as f64 / 30.0, 0.1, -0.5 * t as f64 / 30.0])
+            .collect();
+        let s = effector_smoothness(&track, &[0..30, 30..60], 30.0);
+        for w in s.windows.iter().chain([&s.episode]) {
+            assert!(w.rms_accel < 1e-9 && w.rms_jerk < 1e-9, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn a_pause_shows_up_in_its_window() {
+        // Move at 0.5 m/s, stop dead for 5 frames at frame 30, move on.
+        let mut track = Vec::new();
+        let mut x = 0.0;
+        for t in 0..60 {
+            if !(30..35).contains(&t) {
+                x += 0.5 / 30.0;
+            }
+            track.push([x, 0.0, 0.0]);
+        }
+        let s = effector_smoothness(&track, &[0..24, 24..36, 36..60], 30.0);
+        assert!(s.windows[0].rms_accel < 1e-9);
+        assert!(s.windows[1].rms_accel > 1.0 && s.windows[1].rms_jerk > 50.0);
+        assert!(s.windows[2].rms_accel < 1e-9);
+    }
+
+    #[test]
+    fn constant_acceleration_has_that_acceleration_and_no_jerk() {
+        let track: Vec<[f64; 3]> = (0..40)
+            .map(|t| {
+                let s = t as f64 / 30.0;
+                [0.5 * 2.0 * s * s, 0.0, 0.0]
+            })
+            .collect();
+        let w = window_stats(&track, 3..40, 30.0);
+        assert!(
+            (w.rms_accel - 2.0).abs() < 1e-9 && w.rms_jerk < 1e-9,
+            "{w:?}"
+        );
+    }
+}

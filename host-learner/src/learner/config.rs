@@ -1,0 +1,368 @@
+//! Hyper-parameters of the learning rule (loadable from TOML) and the tensor shapes it
+//! runs on.
+//!
+//! Defaults are the paper's values where §4.3 gives them (`G`, `D`, batch, 3 × 512,
+//! correction bound 0.05, 50 seed episodes) and standard TD3 / REDQ practice where it
+//! says only "standard off-policy actor-critic practice"; each such choice is noted on
+//! its field.
+
+use super::error::{LearnerError, Result};
+use protocol::messages::{S1_ACTION_DIMS, S1_BUDGET, S1_STATE_DIMS};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The trainable action dimensions on S1: both arms (9 each) and the two grippers, in
+/// the protocol's order (left arm 0..9, right arm 9..18, torso 18..27, grippers 27..29,
+/// head 29..31). Torso and head keep the base policy's actions.
+pub const S1_TRAINABLE_DIMS: [usize; 20] = [
+    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 27, 28,
+];
+
+/// Hyper-parameters of the actor–critic update (paper §3.3–3.4, §4.3, Algorithm 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// `G`: critic iterations per episode appended to the replay (paper: 5).
+    pub critic_iterations_per_episode: u32,
+    /// `D`: the actor step and the soft target update run every `D`-th critic iteration
+    /// (paper: 5).
+    pub actor_delay: u32,
+    /// Transitions per batch (paper: 256).
+    pub batch_size: usize,
+    /// Hidden layers of the actor and of each critic (paper: 3).
+    pub hidden_layers: usize,
+    /// Units per hidden layer (paper: 512).
+    pub hidden_width: usize,
+    /// Largest |residual| the actor may add to the reference action (paper: 0.05).
+    pub correction_bound: f64,
+    /// `N`: critics in the REDQ ensemble (REDQ's default: 10).
+    pub critics: usize,
+    /// `M`: size of the random subset the target minimum is taken over (REDQ: 2).
+    pub critic_subset: usize,
+    /// Discount per control frame; a backup over the `2n`-frame span discounts by
+    /// `gamma^(2n)` (0.886 at S1's `n = 6`). 0.99 gives an effective horizon of about
+    /// 100 frames (3.3 s at 30 Hz), enough to carry a sparse end-of-episode reward back
+    /// over the final approach of each task.
+    pub gamma: f64,
+    /// Soft target update rate `tau` (TD3: 0.005).
+    pub tau: f64,
+    /// Adam step size of the actor (TD3: 3e-4).
+    pub actor_lr: f64,
+    /// Adam step size of the critics (TD3: 3e-4).
+    pub critic_lr: f64,
+    /// Standard deviation of the TD3 target-smoothing noise, as a fraction of
+    /// `correction_bound` (TD3's 0.2 of the action range, here of the residual range).
+    pub target_noise: f64,
+    /// Clip of the target-smoothing noise, as a fraction of `correction_bound` (TD3: 0.5).
+    pub target_noise_clip: f64,
+    /// Weight of the behaviour-cloning anchor `‖a − a_target‖²` (Eq. 5).
+    pub w_bc: f64,
+    /// Overall weight of the smoothness penalty (Eq. 5).
+    pub w_smooth: f64,
+    /// Relative weights `w_k` of `‖Δ^k a‖²` for k = 1 (velocity), 2 (acceleration),
+    /// 3 (jerk). Velocity is weighted lowest because the literal `‖Δ¹a‖²` also penalises
+    /// the base policy's own motion, not only a jump at the chunk boundary.
+    pub w_k: [f64; 3],
+    /// Base-policy-only episodes that seed the replay before any update (paper: 50).
+    pub seed_episodes: u32,
+    /// Seed of network initialisation, target noise, subset draws and batch sampling.
+    pub seed: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            critic_iterations_per_episode: 5,
+            actor_delay: 5,
+            batch_size: 256,
+            hidden_layers: 3,
+            hidden_width: 512,
+            correction_bound: 0.05,
+            critics: 10,
+            critic_subset: 2,
+            gamma: 0.99,
+            tau: 0.005,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            target_noise: 0.2,
+            target_noise_clip: 0.5,
+            w_bc: 1.0,
+            w_smooth: 1.0,
+            w_k: [0.1, 1.0, 1.0],
+            seed_episodes: 50,
+            seed: 0,
+        }
+    }
+}
+
+impl LearnerConfig {
+    /// Parses TOML text; keys left out keep their defaults, unknown keys are an error.
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        Self::parse(text, PathBuf::from("<string>"))
+    }
+
+    /// Reads and parses a TOML file, then validates it.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|source| LearnerError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, path.to_owned())
+    }
+
+    fn parse(text: &str, path: PathBuf) -> Result<Self> {
+        let config: Self =
+            toml::from_str(text).map_err(|source| LearnerError::Toml { path, source })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The standard deviation of the target noise in action units.
+    pub fn target_noise_std(&self) -> f64 {
+        self.target_noise * self.correction_bound
+    }
+
+    /// The clip of the target noise in action units.
+    pub fn target_noise_limit(&self) -> f64 {
+        self.target_noise_clip * self.correction_bound
+    }
+
+    /// Checks every value once, so the update code can rely on them.
+    pub fn validate(&self) -> Result<()> {
+        positive_int(
+            "critic_iterations_per_episode",
+            self.critic_iterations_per_episode,
+        )?;
+        positive_int("actor_delay", self.actor_delay)?;
+        positive_int("batch_size", self.batch_size)?;
+        positive_int("hidden_layers", self.hidden_layers)?;
+        positive_int("hidden_width", self.hidden_width)?;
+        positive_int("critics", self.critics)?;
+        if self.critic_subset == 0 || self.critic_subset > self.critics {
+            return Err(invalid(
+                "critic_subset",
+                format!(
+                    "{} must be between 1 and critics = {}",
+                    self.critic_subset, self.critics
+                ),
+            ));
+        }
+        positive_real("correction_bound", self.correction_bound)?;
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(invalid(
+                "gamma",
+                format!("{} must be in (0, 1]", self.gamma),
+            ));
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return Err(invalid("tau", format!("{} must be in (0, 1]", self.tau)));
+        }
+        positive_real("actor_lr", self.actor_lr)?;
+        positive_real("critic_lr", self.critic_lr)?;
+        non_negative("target_noise", self.target_noise)?;
+        non_negative("target_noise_clip", self.target_noise_clip)?;
+        non_negative("w_bc", self.w_bc)?;
+        non_negative("w_smooth", self.w_smooth)?;
+        for w in self.w_k {
+            non_negative("w_k", w)?;
+        }
+        Ok(())
+    }
+}
+
+fn invalid(field: &'static str, reason: String) -> LearnerError {
+    LearnerError::InvalidConfig { field, reason }
+}
+
+fn positive_int<T: TryInto<u64> + Copy>(field: &'static str, value: T) -> Result<()> {
+    if value.try_into().unwrap_or(u64::MAX) == 0 {
+        return Err(invalid(field, "must be at least 1".to_owned()));
+    }
+    Ok(())
+}
+
+fn positive_real(field: &'static str, value: f64) -> Result<()> {
+    if !(value.is_finite() && value > 0.0) {
+        return Err(invalid(
+            field,
+            format!("{value} must be a finite number > 0"),
+        ));
+    }
+    Ok(())
+}
+
+fn non_negative(field: &'static str, value: f64) -> Result<()> {
+    if !(value.is_finite() && value >= 0.0) {
+        return Err(invalid(
+            field,
+            format!("{value} must be a finite number >= 0"),
+        ));
+    }
+    Ok(())
+}
+
+/// The sizes the networks and the replay are built for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shapes {
+    /// Size of the RL token `z`.
+    pub z_dim: usize,
+    /// Size of the proprioceptive state `s`.
+    pub state_dim: usize,
+    /// Action dimensions per frame on the wire (S1: 31).
+    pub action_dim: usize,
+    /// Latency budget `n` in frames; the objective spans `2n` frames.
+    pub budget: usize,
+    /// The action dimensions the actor corrects and the critics see, ascending.
+    pub trainable_dims: Vec<usize>,
+}
+
+impl Shapes {
+    /// The S1 platform with an RL token of `z_dim` values.
+    pub fn s1(z_dim: usize) -> Self {
+        Self {
+            z_dim,
+            state_dim: S1_STATE_DIMS,
+            action_dim: S1_ACTION_DIMS,
+            budget: S1_BUDGET,
+            trainable_dims: S1_TRAINABLE_DIMS.to_vec(),
+        }
+    }
+
+    /// Number of trainable action dimensions `A`.
+    pub fn trainable(&self) -> usize {
+        self.trainable_dims.len()
+    }
+
+    /// Frames of the objective span, `2n`.
+    pub fn span(&self) -> usize {
+        2 * self.budget
+    }
+
+    /// Actor input width: `[z, s, ā[0,2n)]` on the trainable dims.
+    pub fn actor_input(&self) -> usize {
+        self.z_dim + self.state_dim + self.span() * self.trainable()
+    }
+
+    /// Actor output width: a residual for each trainable dim of each frame of `[0,2n)`.
+    pub fn actor_output(&self) -> usize {
+        self.span() * self.trainable()
+    }
+
+    /// Critic input width: `[z, s, ã[0,n), a[n,2n)]` on the trainable dims.
+    pub fn critic_input(&self) -> usize {
+        self.z_dim + self.state_dim + self.span() * self.trainable()
+    }
+
+    /// Checks the sizes once.
+    pub fn validate(&self) -> Result<()> {
+        if self.action_dim == 0 {
+            return Err(invalid("action_dim", "must be at least 1".to_owned()));
+        }
+        if self.budget == 0 {
+            return Err(invalid("budget", "must be at least 1".to_owned()));
+        }
+        if self.trainable_dims.is_empty() {
+            return Err(invalid(
+                "trainable_dims",
+                "must name at least one dimension".to_owned(),
+            ));
+        }
+        let ascending = self.trainable_dims.windows(2).all(|w| w[0] < w[1]);
+        let last = self.trainable_dims.last().copied().unwrap_or(0);
+        if !ascending || last >= self.action_dim {
+            return Err(invalid(
+                "trainable_dims",
+                format!(
+                    "{:?} must be strictly ascending and below action_dim = {}",
+                    self.trainable_dims, self.action_dim
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_values() {
+        let c = LearnerConfig::default();
+        assert_eq!(c.critic_iterations_per_episode, 5);
+        assert_eq!(c.actor_delay, 5);
+        assert_eq!(c.batch_size, 256);
+        assert_eq!((c.hidden_layers, c.hidden_width), (3, 512));
+        assert_eq!(c.correction_bound, 0.05);
+        assert_eq!((c.critics, c.critic_subset), (10, 2));
+        assert_eq!(c.seed_episodes, 50);
+        assert!((c.target_noise_std() - 0.01).abs() < 1e-12);
+        assert!((c.target_noise_limit() - 0.025).abs() < 1e-12);
+        c.validate().expect("defaults are valid");
+        let s = Shapes::s1(256);
+        s.validate().expect("S1 shapes are valid");
+        assert_eq!(s.trainable(), 20);
+        assert_eq!(s.actor_input(), 256 + 64 + 12 * 20);
+    }
+
+    #[test]
+    fn toml_overrides_some_keys_and_keeps_the_rest() {
+        let c = LearnerConfig::from_toml_str("critics = 4\ngamma = 0.98\nw_k = [1.0, 2.0, 3.0]\n")
+            .expect("valid TOML");
+        assert_eq!(c.critics, 4);
+        assert_eq!(c.gamma, 0.98);
+        assert_eq!(c.w_k, [1.0, 2.0, 3.0]);
+        assert_eq!(c.batch_size, 256);
+    }
+
+    #[test]
+    fn unknown_keys_are_an_error() {
+        let err = LearnerConfig::from_toml_str("critcs = 4\n").expect_err("typo must fail");
+        let text = err.to_string();
+        assert!(text.contains("critcs"), "{text}");
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let err = LearnerConfig::from_toml_str("critic_subset = 11\n").expect_err("M > N");
+        assert!(
+            err.to_string().contains("critic_subset") && err.to_string().contains("10"),
+            "{err}"
+        );
+        for text in [
+            "gamma = 1.5",
+            "tau = 0.0",
+            "actor_lr = -1.0",
+            "w_bc = nan",
+            "batch_size = 0",
+        ] {
+            let err = LearnerConfig::from_toml_str(text).expect_err(text);
+            let field = text.split(' ').next().unwrap_or_default();
+            assert!(err.to_string().contains(field), "{text}: {err}");
+        }
+    }
+
+    #[test]
+    fn config_file_round_trips() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("learner.toml");
+        let c = LearnerConfig {
+            seed: 42,
+            ..LearnerConfig::default()
+        };
+        std::fs::write(&path, toml::to_string(&c).expect("serialise")).expect("write");
+        assert_eq!(LearnerConfig::load(&path).expect("load"), c);
+        let missing = LearnerConfig::load(&dir.path().join("nope.toml")).expect_err("missing");
+        assert!(missing.to_string().contains("nope.toml"), "{missing}");
+    }
+
+    #[test]
+    fn trainable_dims_must_fit_the_action() {
+        let mut s = Shapes::s1(8);
+        s.trainable_dims = vec![3, 2];
+        assert!(s.validate().is_err());
+        s.trainable_dims = vec![30, 31];
+        assert!(s.validate().is_err());
+    }
+}

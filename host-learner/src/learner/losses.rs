@@ -1,0 +1,352 @@
+//! The critic target, the critic loss and the actor loss of Eq. 5, as free functions so
+//! each piece can be checked by hand.
+//!
+//! Norms: `‖x‖²` is the squared norm over frames and trainable dims, averaged over the
+//! batch. The critic loss averages the squared TD error over the batch and sums it over
+//! the ensemble members (Algorithm 1 sums over the batch; the mean only rescales the step).
+
+use super::batch::Batch;
+use super::nets::CriticEnsemble;
+use super::rng::LearnerRng;
+use tch::{Device, Kind, Tensor};
+
+/// `y = r + γ^{2n} (1 − done) · min_{i∈M} Q⁻_i`, from the subset's values `[M, B, 1]`.
+/// `span_discount` is `γ^{2n}`.
+pub fn critic_target(
+    reward: &Tensor,
+    done: &Tensor,
+    span_discount: f64,
+    subset_q: &Tensor,
+) -> Tensor {
+    let min_q = subset_q.amin(0, false);
+    let alive = done.neg() + 1.0;
+    reward + alive * min_q * span_discount
+}
+
+/// TD3's target noise: Gaussian with `std`, clipped to `±clip`, drawn from `rng`.
+pub fn clipped_noise(
+    rng: &mut LearnerRng,
+    dims: &[i64],
+    std: f64,
+    clip: f64,
+    device: Device,
+) -> Tensor {
+    let count = dims.iter().product::<i64>().max(0) as usize;
+    let mut values = vec![0f32; count];
+    rng.fill_normal(&mut values);
+    let noise = (Tensor::from_slice(&values).reshape(dims) * std).clamp(-clip, clip);
+    if device == Device::Cpu {
+        noise
+    } else {
+        noise.to_device(device)
+    }
+}
+
+/// `a' = π⁻(z', s', ā') + clip(ε)`, kept inside the residual bound around `ā'` so the
+/// smoothed action is one the actor could have produced.
+pub fn smoothed_target_action(
+    target_chunk: &Tensor,
+    reference: &Tensor,
+    clipped_noise: &Tensor,
+    bound: f64,
+) -> Tensor {
+    let lo = reference - bound;
+    let hi = reference + bound;
+    (target_chunk + clipped_noise).maximum(&lo).minimum(&hi)
+}
+
+/// `Σ_i mean_B (Q_i − y)²` for `q [N, B, 1]` and a fixed target `y [B, 1]`.
+pub fn critic_loss(q: &Tensor, y: &Tensor) -> Tensor {
+    let per_member = (q - y.detach()).square().mean_dim(1, false, Kind::Float);
+    per_member.sum(Kind::Float)
+}
+
+/// The value term `Q(z, s, sg[ã], a[n,2n))`, averaged over the ensemble and the batch (the
+/// ensemble mean, as REDQ's policy objective uses; the pessimistic subset minimum is kept
+/// for the TD target).
+///
+/// Gradient truncation: the committed region enters as the recorded, executed `ã`
+/// (detached), never as the actor's own `a[0,n)`, so the value gradient reaches the actor
+/// only through `a[n,2n)`.
+pub fn q_term(
+    critics: &CriticEnsemble,
+    z: &Tensor,
+    state: &Tensor,
+    committed: &Tensor,
+    chunk: &Tensor,
+    budget: i64,
+) -> Tensor {
+    let executed = chunk.narrow(1, budget, budget);
+    critics
+        .forward(z, state, &committed.detach(), &executed)
+        .mean(Kind::Float)
+}
+
+/// `‖a − a_target‖²` over `[0, 2n)`.
+pub fn bc_term(chunk: &Tensor, target: &Tensor) -> Tensor {
+    per_sample_sq_norm(&(chunk - target.detach()))
+}
+
+/// The sequence the robot executes over `[0, 2n)`: `sg[ã[0,n)] ++ a[n,2n)`.
+pub fn executed_sequence(committed: &Tensor, chunk: &Tensor, budget: i64) -> Tensor {
+    Tensor::cat(&[committed.detach(), chunk.narrow(1, budget, budget)], 1)
+}
+
+/// `Σ_k w_k ‖Δ^k x‖²` with `Δ` the difference between consecutive frames of `x [B, F, A]`.
+/// Orders with no difference left (`k ≥ F`) contribute nothing.
+pub fn smoothness_term(sequence: &Tensor, weights: [f64; 3]) -> Tensor {
+    let mut total = sequence.zeros_like().sum(Kind::Float);
+    let mut diff = sequence.shallow_clone();
+    for w in weights {
+        let frames = diff.size()[1];
+        if frames < 2 {
+            break;
+        }
+        diff = diff.narrow(1, 1, frames - 1) - diff.narrow(1, 0, frames - 1);
+        total += per_sample_sq_norm(&diff) * w;
+    }
+    total
+}
+
+/// Squared norm over every dim but the first, averaged over the first.
+fn per_sample_sq_norm(x: &Tensor) -> Tensor {
+    let batch = x.size()[0].max(1) as f64;
+    x.square().sum(Kind::Float) / batch
+}
+
+/// The actor loss and its terms (for logging).
+#[derive(Debug)]
+pub struct ActorLoss {
+    /// `−Q + w_bc·BC + w_smooth·Σ_k w_k·S_k`: what is minimised.
+    pub total: Tensor,
+    /// The value term `Q` (ensemble mean).
+    pub q: Tensor,
+    /// The BC term before weighting.
+    pub bc: Tensor,
+    /// The smoothness term `Σ_k w_k ‖Δ^k‖²` before `w_smooth`.
+    pub smooth: Tensor,
+}
+
+/// Weights of the actor loss.
+#[derive(Debug, Clone, Copy)]
+pub struct ActorWeights {
+    /// `w_bc`.
+    pub bc: f64,
+    /// `w_smooth`.
+    pub smooth: f64,
+    /// `w_k`, k = 1..3.
+    pub orders: [f64; 3],
+}
+
+/// Eq. 5 for the actor's chunk `a = π_θ(z, s, ā)`, `[B, 2n, A]`.
+pub fn actor_loss(
+    critics: &CriticEnsemble,
+    batch: &Batch,
+    chunk: &Tensor,
+    budget: i64,
+    weights: ActorWeights,
+) -> ActorLoss {
+    let q = q_term(
+        critics,
+        &batch.z,
+        &batch.state,
+        &batch.committed,
+        chunk,
+        budget,
+    );
+    let bc = bc_term(chunk, &batch.target);
+    let smooth = smoothness_term(
+        &executed_sequence(&batch.committed, chunk, budget),
+        weights.orders,
+    );
+    let total = -&q + &bc * weights.bc + &smooth * weights.smooth;
+    ActorLoss {
+        total,
+        q,
+        bc,
+        smooth,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learner::test_support::{set_constant_target_critics, tiny_learner, tiny_shapes};
+    use tch::Device;
+
+    fn randn(dims: &[i64]) -> Tensor {
+        Tensor::randn(dims, (Kind::Float, Device::Cpu))
+    }
+
+    fn max_abs(t: &Tensor) -> f64 {
+        t.abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn value_gradient_reaches_only_the_execution_region() {
+        tch::manual_seed(1);
+        let learner = tiny_learner();
+        let n = 2;
+        let chunk = randn(&[4, 2 * n, 2]).set_requires_grad(true);
+        let committed = randn(&[4, n, 2]).set_requires_grad(true);
+        let q = q_term(
+            learner.critics(),
+            &randn(&[4, 3]),
+            &randn(&[4, 2]),
+            &committed,
+            &chunk,
+            n,
+        );
+        q.backward();
+        let grad = chunk.grad();
+        assert_eq!(
+            max_abs(&grad.narrow(1, 0, n)),
+            0.0,
+            "a[0,n) must get no value gradient"
+        );
+        assert!(
+            max_abs(&grad.narrow(1, n, n)) > 0.0,
+            "a[n,2n) must get the value gradient"
+        );
+        let committed_grad = committed.grad();
+        assert!(
+            !committed_grad.defined() || max_abs(&committed_grad) == 0.0,
+            "ã is a stop-gradient input"
+        );
+    }
+
+    #[test]
+    fn actor_loss_gradient_on_the_committed_region_is_the_bc_gradient_alone() {
+        tch::manual_seed(2);
+        let mut learner = tiny_learner();
+        let shapes = tiny_shapes();
+        let batch = Batch::synthetic(&shapes, 4, learner.rng_mut(), Device::Cpu);
+        let n = 2;
+        let chunk = randn(&[4, 2 * n, 2]).set_requires_grad(true);
+        let weights = ActorWeights {
+            bc: 0.7,
+            smooth: 3.0,
+            orders: [1.0, 1.0, 1.0],
+        };
+        let loss = actor_loss(learner.critics(), &batch, &chunk, n, weights);
+        loss.total.backward();
+        let grad = chunk.grad().narrow(1, 0, n);
+        // d/da of w_bc · mean_B Σ (a − a_target)² is 2 w_bc (a − a_target) / B.
+        let want = (chunk.narrow(1, 0, n) - batch.target.narrow(1, 0, n)) * (2.0 * 0.7 / 4.0);
+        assert!(max_abs(&(grad - want)) < 1e-6);
+    }
+
+    #[test]
+    fn td_target_uses_gamma_to_the_two_n_and_masks_done() {
+        let learner = tiny_learner();
+        set_constant_target_critics(&learner, &[2.0; 5]);
+        let shapes = tiny_shapes();
+        let mut rng = LearnerRng::from_seed(0);
+        let mut batch = Batch::synthetic(&shapes, 3, &mut rng, Device::Cpu);
+        batch.reward = Tensor::from_slice(&[0.5f32, 0.5, -1.0]).reshape([3, 1]);
+        batch.done = Tensor::from_slice(&[0.0f32, 1.0, 0.0]).reshape([3, 1]);
+        let noise = Tensor::zeros([3, 4, 2], (Kind::Float, Device::Cpu));
+        let y = learner.td_target(&batch, &Tensor::from_slice(&[0i64, 1]), &noise);
+        let y = Vec::<f32>::try_from(y.reshape([-1])).expect("floats");
+        // γ = 0.9, n = 2: γ^{2n} = 0.9^4 = 0.6561.
+        let want = [0.5 + 0.6561 * 2.0, 0.5, -1.0 + 0.6561 * 2.0];
+        for (got, want) in y.iter().zip(want) {
+            assert!((f64::from(*got) - want).abs() < 1e-5, "{y:?} vs {want}");
+        }
+    }
+
+    #[test]
+    fn td_target_takes_the_minimum_over_the_drawn_subset_only() {
+        let mut learner = tiny_learner();
+        set_constant_target_critics(&learner, &[5.0, 3.0, 4.0, 1.0, 2.0]);
+        let shapes = tiny_shapes();
+        let mut batch = Batch::synthetic(&shapes, 2, learner.rng_mut(), Device::Cpu);
+        batch.reward = Tensor::zeros([2, 1], (Kind::Float, Device::Cpu));
+        batch.done = Tensor::zeros([2, 1], (Kind::Float, Device::Cpu));
+        let noise = Tensor::zeros([2, 4, 2], (Kind::Float, Device::Cpu));
+        let y_of = |subset: &[i64]| {
+            learner
+                .td_target(&batch, &Tensor::from_slice(subset), &noise)
+                .get(0)
+                .double_value(&[0])
+                / learner.span_discount()
+        };
+        assert!((y_of(&[1, 2]) - 3.0).abs() < 1e-5);
+        assert!((y_of(&[0, 3]) - 1.0).abs() < 1e-5);
+        assert!((y_of(&[0, 2]) - 4.0).abs() < 1e-5);
+        assert!((y_of(&[0, 1, 2, 3, 4]) - 1.0).abs() < 1e-5);
+        // The subsets the learner draws are M = 2 distinct members, and the target follows.
+        let values = [5.0, 3.0, 4.0, 1.0, 2.0];
+        for _ in 0..20 {
+            let (subset, noise) = learner.draw_target_randomness(&batch);
+            let members = Vec::<i64>::try_from(&subset).expect("indices");
+            assert_eq!(members.len(), 2);
+            assert_ne!(members[0], members[1]);
+            let want = members
+                .iter()
+                .map(|&m| values[m as usize])
+                .fold(f64::INFINITY, f64::min);
+            let got = learner
+                .td_target(&batch, &subset, &noise)
+                .get(0)
+                .double_value(&[0]);
+            assert!((got - want * learner.span_discount()).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn target_noise_is_clipped_and_the_target_action_stays_in_bounds() {
+        let mut rng = LearnerRng::from_seed(9);
+        let noise = clipped_noise(&mut rng, &[64, 4, 2], 10.0, 0.025, Device::Cpu);
+        assert!(max_abs(&noise) <= 0.025 + 1e-9);
+        assert!(
+            max_abs(&noise) >= 0.025 - 1e-9,
+            "a wide Gaussian must hit the clip"
+        );
+        let reference = randn(&[64, 4, 2]);
+        // A target actor already at the edge of its bound, pushed further by the noise.
+        let at_edge = &reference + 0.05 * randn(&[64, 4, 2]).sign();
+        let smoothed = smoothed_target_action(&at_edge, &reference, &noise, 0.05);
+        assert!(max_abs(&(&smoothed - &reference)) <= 0.05 + 1e-6);
+        assert!(max_abs(&(&smoothed - &at_edge)) <= 0.025 + 1e-6);
+        // Through the learner: defaults give σ = 0.01, clip 0.025.
+        let mut learner = tiny_learner();
+        let batch = Batch::synthetic(&tiny_shapes(), 64, learner.rng_mut(), Device::Cpu);
+        let (_, noise) = learner.draw_target_randomness(&batch);
+        assert!(max_abs(&noise) <= 0.025 + 1e-9);
+    }
+
+    #[test]
+    fn smoothness_penalises_the_jump_at_the_chunk_boundary() {
+        // n = 3, A = 2: ã = 0 over [0,3), the actor holds c over [0,6). Its own chunk is
+        // perfectly smooth; the executed sequence 0,0,0,c,c,c jumps at frame n.
+        let c = 0.1;
+        let n = 3;
+        let committed = Tensor::zeros([1, n, 2], (Kind::Float, Device::Cpu));
+        let chunk = Tensor::full([1, 2 * n, 2], c, (Kind::Float, Device::Cpu));
+        let own = smoothness_term(&chunk, [1.0, 1.0, 1.0]).double_value(&[]);
+        assert_eq!(own, 0.0);
+        let executed = executed_sequence(&committed, &chunk, n);
+        let per_order = |w| smoothness_term(&executed, w).double_value(&[]);
+        // Δ¹ has one c per dim, Δ² a (c, −c) pair, Δ³ (c, −2c, c): 1, 2 and 6 times c².
+        assert!((per_order([1.0, 0.0, 0.0]) - 2.0 * c * c).abs() < 1e-7);
+        assert!((per_order([0.0, 1.0, 0.0]) - 2.0 * 2.0 * c * c).abs() < 1e-7);
+        assert!((per_order([0.0, 0.0, 1.0]) - 2.0 * 6.0 * c * c).abs() < 1e-7);
+        assert!((per_order([1.0, 1.0, 1.0]) - 2.0 * 9.0 * c * c).abs() < 1e-7);
+    }
+
+    #[test]
+    fn bc_term_is_the_squared_norm_averaged_over_the_batch() {
+        let chunk = Tensor::full([2, 4, 2], 0.5, (Kind::Float, Device::Cpu));
+        let target = Tensor::zeros([2, 4, 2], (Kind::Float, Device::Cpu));
+        assert!((bc_term(&chunk, &target).double_value(&[]) - 8.0 * 0.25).abs() < 1e-7);
+    }
+
+    #[test]
+    fn critic_loss_sums_members_and_averages_the_batch() {
+        let q = Tensor::from_slice(&[1.0f32, 3.0, 0.0, 0.0]).reshape([2, 2, 1]);
+        let y = Tensor::from_slice(&[1.0f32, 1.0]).reshape([2, 1]);
+        // Member 0: (0² + 2²)/2 = 2; member 1: (1² + 1²)/2 = 1.
+        assert!((critic_loss(&q, &y).double_value(&[]) - 3.0).abs() < 1e-7);
+    }
+}

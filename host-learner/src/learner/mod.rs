@@ -1,0 +1,33 @@
+//! The learning core: the paper's chunk-level actor–critic under asynchronous execution
+//! (§3.3–3.4, Algorithm 1).
+//!
+//! * [`config`]: hyper-parameters (TOML) and shapes;
+//! * [`nets`]: the residual actor and the batched REDQ critic ensemble;
+//! * [`losses`]: the TD target and Eq. 5 with value-gradient truncation;
+//! * [`update`]: the [`Learner`] and its schedule (`G` critic iterations per episode, actor
+//!   and targets every `D`-th);
+//! * [`transition`]: transitions from per-decision records and execution reports;
+//! * [`replay`]: the crash-safe SQLite replay store;
+//! * [`checkpoint`]: atomic checkpoints of the whole learning state.
+
+pub mod batch;
+pub mod checkpoint;
+pub mod config;
+pub mod error;
+pub mod losses;
+pub mod nets;
+pub mod optim;
+pub mod replay;
+pub mod rng;
+#[cfg(test)]
+mod test_support;
+pub mod transition;
+pub mod update;
+
+pub use batch::Batch;
+pub use config::{LearnerConfig, Shapes};
+pub use error::{LearnerError, Result};
+pub use replay::{EpisodeId, EpisodeMeta, EpisodeRecord, ReplayStore};
+pub use rng::LearnerRng;
+pub use transition::{Decision, Transition, TransitionBuilder, WindowReport};
+pub use update::{ActorStats, Counters, CriticStats, IterationStats, Learner};

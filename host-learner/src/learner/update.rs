@@ -1,0 +1,501 @@
+//! The learner: actor, critic ensemble, their targets and optimisers, and the update
+//! schedule of Algorithm 1 (Process 2).
+
+use super::batch::Batch;
+use super::config::{LearnerConfig, Shapes};
+use super::error::{LearnerError, Result};
+use super::losses::{self, ActorWeights};
+use super::nets::{Actor, CriticEnsemble, soft_update};
+use super::optim::Adam;
+use super::rng::LearnerRng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn};
+
+/// How far training has gone (part of a checkpoint).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Critic iterations run.
+    pub critic_steps: u64,
+    /// Actor steps (and soft target updates) run.
+    pub actor_steps: u64,
+    /// Episodes trained on (each gave `G` critic iterations).
+    pub episodes: u64,
+}
+
+/// What a critic step measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CriticStats {
+    /// The summed critic loss.
+    pub loss: f64,
+    /// Mean prediction over members and batch.
+    pub q_mean: f64,
+    /// Mean target `y`.
+    pub target_mean: f64,
+}
+
+/// What an actor step measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActorStats {
+    /// The total actor loss.
+    pub loss: f64,
+    /// The value term (ensemble mean of Q).
+    pub q: f64,
+    /// The BC term before its weight.
+    pub bc: f64,
+    /// The smoothness term before `w_smooth`.
+    pub smooth: f64,
+}
+
+/// One iteration: a critic step and, every `D`-th, an actor step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IterationStats {
+    /// The critic step.
+    pub critic: CriticStats,
+    /// The actor step, when this was a `D`-th iteration.
+    pub actor: Option<ActorStats>,
+}
+
+/// Actor, critics, targets and optimisers on one libtorch device.
+#[derive(Debug)]
+pub struct Learner {
+    config: LearnerConfig,
+    shapes: Shapes,
+    device: Device,
+    pub(crate) actor_vs: nn::VarStore,
+    actor: Actor,
+    pub(crate) actor_target_vs: nn::VarStore,
+    actor_target: Actor,
+    pub(crate) critic_vs: nn::VarStore,
+    critics: CriticEnsemble,
+    pub(crate) critic_target_vs: nn::VarStore,
+    critic_targets: CriticEnsemble,
+    pub(crate) actor_opt: Adam,
+    pub(crate) critic_opt: Adam,
+    pub(crate) rng: LearnerRng,
+    pub(crate) counters: Counters,
+}
+
+impl Learner {
+    /// Fresh networks for `shapes` on `device`, targets equal to them, seeded by
+    /// `config.seed`.
+    pub fn new(config: LearnerConfig, shapes: Shapes, device: Device) -> Result<Self> {
+        config.validate()?;
+        shapes.validate()?;
+        // libtorch's generator draws the initial weights; the learner's own stream draws the
+        // rest, so a checkpoint can carry it.
+        tch::manual_seed(config.seed as i64);
+        let actor_vs = nn::VarStore::new(device);
+        let actor = Actor::new(&(actor_vs.root() / "actor"), &shapes, &config);
+        let mut actor_target_vs = nn::VarStore::new(device);
+        let actor_target = Actor::new(&(actor_target_vs.root() / "actor"), &shapes, &config);
+        let critic_vs = nn::VarStore::new(device);
+        let critics = CriticEnsemble::new(&(critic_vs.root() / "critic"), &shapes, &config);
+        let mut critic_target_vs = nn::VarStore::new(device);
+        let critic_targets =
+            CriticEnsemble::new(&(critic_target_vs.root() / "critic"), &shapes, &config);
+        actor_target_vs.copy(&actor_vs)?;
+        critic_target_vs.copy(&critic_vs)?;
+        // Targets move only by soft updates, never by gradients.
+        actor_target_vs.freeze();
+        critic_target_vs.freeze();
+        let actor_opt = Adam::new(&actor_vs, config.actor_lr);
+        let critic_opt = Adam::new(&critic_vs, config.critic_lr);
+        let rng = LearnerRng::from_seed(config.seed ^ 0x5EED_0F5A_1007);
+        Ok(Self {
+            config,
+            shapes,
+            device,
+            actor_vs,
+            actor,
+            actor_target_vs,
+            actor_target,
+            critic_vs,
+            critics,
+            critic_target_vs,
+            critic_targets,
+            actor_opt,
+            critic_opt,
+            rng,
+            counters: Counters::default(),
+        })
+    }
+
+    /// The hyper-parameters.
+    pub fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+
+    /// The shapes.
+    pub fn shapes(&self) -> &Shapes {
+        &self.shapes
+    }
+
+    /// The device the networks live on.
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The learner's random stream (batch sampling draws from it too).
+    pub fn rng_mut(&mut self) -> &mut LearnerRng {
+        &mut self.rng
+    }
+
+    /// The online actor.
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// The online critic ensemble.
+    pub fn critics(&self) -> &CriticEnsemble {
+        &self.critics
+    }
+
+    /// The target critic ensemble.
+    pub fn critic_targets(&self) -> &CriticEnsemble {
+        &self.critic_targets
+    }
+
+    /// The var stores: online actor, target actor, online critics, target critics.
+    pub fn var_stores(&self) -> [&nn::VarStore; 4] {
+        [
+            &self.actor_vs,
+            &self.actor_target_vs,
+            &self.critic_vs,
+            &self.critic_target_vs,
+        ]
+    }
+
+    /// `γ^{2n}`: the discount of one backup over the objective span.
+    pub fn span_discount(&self) -> f64 {
+        self.config.gamma.powi(self.shapes.span() as i32)
+    }
+
+    /// Whether the replay holds enough episodes to start training (the base-only seed).
+    pub fn ready_to_train(&self, complete_episodes: u64) -> bool {
+        complete_episodes >= u64::from(self.config.seed_episodes)
+    }
+
+    /// The TD target `y [B, 1]` for `batch`, with an explicit critic subset (int64
+    /// indices) and clipped noise `[B, 2n, A]`. No gradient flows through it.
+    pub fn td_target(&self, batch: &Batch, subset: &Tensor, clipped_noise: &Tensor) -> Tensor {
+        let n = self.shapes.budget as i64;
+        tch::no_grad(|| {
+            let chunk =
+                self.actor_target
+                    .forward(&batch.next_z, &batch.next_state, &batch.next_reference);
+            let smoothed = losses::smoothed_target_action(
+                &chunk,
+                &batch.next_reference,
+                clipped_noise,
+                self.actor_target.bound(),
+            );
+            let q = self.critic_targets.forward_members(
+                subset,
+                &batch.next_z,
+                &batch.next_state,
+                &batch.next_committed,
+                &smoothed.narrow(1, n, n),
+            );
+            losses::critic_target(&batch.reward, &batch.done, self.span_discount(), &q)
+        })
+    }
+
+    /// Draws this batch's subset `M` (one subset per batch, as REDQ does) and clipped noise.
+    pub fn draw_target_randomness(&mut self, batch: &Batch) -> (Tensor, Tensor) {
+        let members = self
+            .rng
+            .subset(self.config.critics, self.config.critic_subset);
+        let members: Vec<i64> = members.into_iter().map(|m| m as i64).collect();
+        let subset = Tensor::from_slice(&members).to_device(self.device);
+        let dims = [
+            batch.size(),
+            self.shapes.span() as i64,
+            self.shapes.trainable() as i64,
+        ];
+        let noise = losses::clipped_noise(
+            &mut self.rng,
+            &dims,
+            self.config.target_noise_std(),
+            self.config.target_noise_limit(),
+            self.device,
+        );
+        (subset, noise)
+    }
+
+    /// One gradient step of every critic towards the TD target (Algorithm 1, lines 24–28).
+    pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
+        let (subset, noise) = self.draw_target_randomness(batch);
+        let y = self.td_target(batch, &subset, &noise);
+        self.critic_opt.zero_grad();
+        let q = self
+            .critics
+            .forward(&batch.z, &batch.state, &batch.committed, &batch.executed);
+        let loss = losses::critic_loss(&q, &y);
+        loss.backward();
+        self.critic_opt.step();
+        self.counters.critic_steps += 1;
+        CriticStats {
+            loss: loss.double_value(&[]),
+            q_mean: q.mean(Kind::Float).double_value(&[]),
+            target_mean: y.mean(Kind::Float).double_value(&[]),
+        }
+    }
+
+    /// One gradient step of the actor on Eq. 5 (Algorithm 1, line 30). The critics are
+    /// frozen meanwhile: the value gradient flows through them to the actor's `a[n,2n)`
+    /// without accumulating in their weights.
+    pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
+        self.critic_vs.freeze();
+        self.actor_opt.zero_grad();
+        let chunk = self.actor.forward(&batch.z, &batch.state, &batch.reference);
+        let loss = losses::actor_loss(
+            &self.critics,
+            batch,
+            &chunk,
+            self.shapes.budget as i64,
+            self.actor_weights(),
+        );
+        loss.total.backward();
+        self.actor_opt.step();
+        self.critic_vs.unfreeze();
+        self.counters.actor_steps += 1;
+        ActorStats {
+            loss: loss.total.double_value(&[]),
+            q: loss.q.double_value(&[]),
+            bc: loss.bc.double_value(&[]),
+            smooth: loss.smooth.double_value(&[]),
+        }
+    }
+
+    /// The actor loss's weights from the configuration.
+    pub fn actor_weights(&self) -> ActorWeights {
+        ActorWeights {
+            bc: self.config.w_bc,
+            smooth: self.config.w_smooth,
+            orders: self.config.w_k,
+        }
+    }
+
+    /// `θ⁻ ← τθ + (1−τ)θ⁻`, `φ_i⁻ ← τφ_i + (1−τ)φ_i⁻` (Algorithm 1, lines 31–32).
+    pub fn soft_update_targets(&mut self) {
+        soft_update(&self.actor_target_vs, &self.actor_vs, self.config.tau);
+        soft_update(&self.critic_target_vs, &self.critic_vs, self.config.tau);
+    }
+
+    /// One iteration of the inner loop: a critic step, then on every `D`-th critic step the
+    /// actor step and the soft target update, on the same batch.
+    pub fn iterate(&mut self, batch: &Batch) -> IterationStats {
+        let critic = self.critic_step(batch);
+        let actor = if self
+            .counters
+            .critic_steps
+            .is_multiple_of(u64::from(self.config.actor_delay))
+        {
+            let stats = self.actor_step(batch);
+            self.soft_update_targets();
+            Some(stats)
+        } else {
+            None
+        };
+        IterationStats { critic, actor }
+    }
+
+    /// The `G` iterations owed to one appended episode; `sample` draws each batch.
+    pub fn train_on_episode<F>(&mut self, mut sample: F) -> Result<Vec<IterationStats>>
+    where
+        F: FnMut(&mut LearnerRng, usize) -> Result<Batch>,
+    {
+        let mut stats = Vec::with_capacity(self.config.critic_iterations_per_episode as usize);
+        for _ in 0..self.config.critic_iterations_per_episode {
+            let batch = sample(&mut self.rng, self.config.batch_size)?;
+            stats.push(self.iterate(&batch));
+        }
+        self.counters.episodes += 1;
+        Ok(stats)
+    }
+
+    /// The actor's chunk over `[0, 2n)` for one decision, at full action width: the
+    /// reference with the residual added on the trainable dims. `reference` is `2n ×
+    /// action_dim`.
+    pub fn act(&self, z: &[f32], state: &[f32], reference: &[f32]) -> Result<Vec<f32>> {
+        let s = &self.shapes;
+        let span = s.span();
+        let width = s.action_dim;
+        for (what, actual, expected) in [
+            ("act z", z.len(), s.z_dim),
+            ("act state", state.len(), s.state_dim),
+            ("act reference", reference.len(), span * width),
+        ] {
+            if actual != expected {
+                return Err(LearnerError::Shape {
+                    what: what.to_owned(),
+                    expected,
+                    actual,
+                });
+            }
+        }
+        let picked: Vec<f32> = reference
+            .chunks_exact(width)
+            .flat_map(|frame| s.trainable_dims.iter().map(move |&d| frame[d]))
+            .collect();
+        let a = s.trainable() as i64;
+        let on = |t: Tensor| t.to_device(self.device);
+        let chunk = tch::no_grad(|| {
+            self.actor.forward(
+                &on(Tensor::from_slice(z).reshape([1, -1])),
+                &on(Tensor::from_slice(state).reshape([1, -1])),
+                &on(Tensor::from_slice(&picked).reshape([1, span as i64, a])),
+            )
+        });
+        let values = Vec::<f32>::try_from(chunk.to_device(Device::Cpu).reshape([-1]))?;
+        let mut out = reference.to_vec();
+        for (frame, corrected) in out
+            .chunks_exact_mut(width)
+            .zip(values.chunks_exact(s.trainable()))
+        {
+            for (&d, &v) in s.trainable_dims.iter().zip(corrected) {
+                frame[d] = v;
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learner::nets::weight_fingerprint;
+    use crate::learner::test_support::{tiny_config, tiny_learner, tiny_shapes};
+
+    fn fingerprints(l: &Learner) -> [f64; 4] {
+        l.var_stores().map(weight_fingerprint)
+    }
+
+    #[test]
+    fn critic_step_moves_only_the_critics_and_actor_step_only_the_actor() {
+        let mut l = tiny_learner();
+        let batch = Batch::synthetic(&tiny_shapes(), 8, l.rng_mut(), Device::Cpu);
+        let before = fingerprints(&l);
+        l.critic_step(&batch);
+        let after = fingerprints(&l);
+        assert_eq!(
+            (after[0], after[1], after[3]),
+            (before[0], before[1], before[3])
+        );
+        assert_ne!(after[2], before[2]);
+        let before = after;
+        l.actor_step(&batch);
+        let after = fingerprints(&l);
+        assert_ne!(after[0], before[0]);
+        assert_eq!(
+            (after[1], after[2], after[3]),
+            (before[1], before[2], before[3])
+        );
+        // The critics get gradients again after the actor step.
+        l.critic_step(&batch);
+        assert_ne!(fingerprints(&l)[2], after[2]);
+    }
+
+    #[test]
+    fn actor_and_targets_update_every_d_th_iteration() {
+        let mut l = tiny_learner();
+        let batch = Batch::synthetic(&tiny_shapes(), 8, l.rng_mut(), Device::Cpu);
+        let mut target_changes = Vec::new();
+        for i in 1..=10 {
+            let before = fingerprints(&l);
+            let stats = l.iterate(&batch);
+            let after = fingerprints(&l);
+            assert_eq!(stats.actor.is_some(), i % 5 == 0, "iteration {i}");
+            if after[1] != before[1] || after[3] != before[3] {
+                target_changes.push(i);
+            }
+        }
+        assert_eq!(target_changes, [5, 10]);
+        assert_eq!(l.counters().critic_steps, 10);
+        assert_eq!(l.counters().actor_steps, 2);
+    }
+
+    #[test]
+    fn train_on_episode_runs_g_iterations() {
+        let mut l = tiny_learner();
+        let shapes = tiny_shapes();
+        let stats = l
+            .train_on_episode(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
+            .expect("training");
+        assert_eq!(stats.len(), 5);
+        assert_eq!(l.counters().episodes, 1);
+        assert!(!l.ready_to_train(49) && l.ready_to_train(50));
+    }
+
+    fn fixed_batch(l: &mut Learner, reward: f32, done: f32) -> Batch {
+        let mut batch = Batch::synthetic(&tiny_shapes(), 32, l.rng_mut(), Device::Cpu);
+        batch.reward = Tensor::full([32, 1], f64::from(reward), (Kind::Float, Device::Cpu));
+        batch.done = Tensor::full([32, 1], f64::from(done), (Kind::Float, Device::Cpu));
+        batch
+    }
+
+    #[test]
+    fn a_few_hundred_critic_steps_fit_a_constant_reward() {
+        let config = LearnerConfig {
+            critic_lr: 1e-3,
+            ..tiny_config()
+        };
+        let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+        let batch = fixed_batch(&mut l, 0.7, 1.0);
+        let first = l.critic_step(&batch);
+        let mut last = first;
+        for _ in 0..300 {
+            last = l.critic_step(&batch);
+        }
+        assert!((last.q_mean - 0.7).abs() < 0.03, "{first:?} -> {last:?}");
+        assert!(last.loss < 0.05 * first.loss, "{first:?} -> {last:?}");
+    }
+
+    #[test]
+    fn bootstrapped_critics_reach_the_discounted_fixed_point() {
+        // Q* = r / (1 − γ^{2n}) with γ = 0.5, n = 1: 0.5 / 0.75.
+        let config = LearnerConfig {
+            critic_lr: 1e-3,
+            gamma: 0.5,
+            tau: 0.05,
+            actor_delay: 1,
+            ..tiny_config()
+        };
+        let shapes = Shapes {
+            budget: 1,
+            ..tiny_shapes()
+        };
+        let mut l = Learner::new(config, shapes.clone(), Device::Cpu).expect("learner");
+        let mut batch = Batch::synthetic(&shapes, 32, l.rng_mut(), Device::Cpu);
+        batch.reward = Tensor::full([32, 1], 0.5, (Kind::Float, Device::Cpu));
+        batch.done = Tensor::zeros([32, 1], (Kind::Float, Device::Cpu));
+        let mut last = None;
+        for _ in 0..400 {
+            last = Some(l.iterate(&batch).critic);
+        }
+        let last = last.expect("ran");
+        assert!((last.q_mean - 0.5 / 0.75).abs() < 0.05, "{last:?}");
+    }
+
+    #[test]
+    fn act_corrects_only_the_trainable_dims_within_the_bound() {
+        let l = tiny_learner();
+        let reference: Vec<f32> = (0..16).map(|i| i as f32 * 0.1).collect();
+        let chunk = l
+            .act(&[0.1, 0.2, 0.3], &[1.0, -1.0], &reference)
+            .expect("act");
+        for (i, (a, r)) in chunk.iter().zip(&reference).enumerate() {
+            if [0, 2].contains(&(i % 4)) {
+                assert!((a - r).abs() <= 0.05 + 1e-6, "dim {i}");
+            } else {
+                assert_eq!(a, r, "dim {i} is not trainable");
+            }
+        }
+        assert!(l.act(&[0.0], &[1.0, -1.0], &reference).is_err());
+    }
+}

@@ -1,0 +1,311 @@
+//! Run reports: `report.json`, `report.csv`, a learning-curve PNG and a terminal table.
+//!
+//! The JSON shape is the contract tools read:
+//! `{"task", "seed", "checkpoints": [{"episodes", "successes", "trials", "success_rate"}],
+//! "smoothness": {"rms_acc", "rms_jerk"}}`.
+
+use anyhow::{Context, Result, bail};
+use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// One evaluation point: the task's evaluation set after `episodes` cumulative episodes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointResult {
+    /// Cumulative training episodes (seed episodes included) before this evaluation; 0 is
+    /// the base policy alone.
+    pub episodes: u32,
+    /// Successful evaluation episodes.
+    pub successes: u32,
+    /// Evaluation episodes (one per configuration of the evaluation set).
+    pub trials: u32,
+    /// `successes / trials`.
+    pub success_rate: f64,
+}
+
+impl CheckpointResult {
+    /// A result with its rate computed.
+    pub fn new(episodes: u32, successes: u32, trials: u32) -> Self {
+        let success_rate = if trials == 0 {
+            0.0
+        } else {
+            f64::from(successes) / f64::from(trials)
+        };
+        Self {
+            episodes,
+            successes,
+            trials,
+            success_rate,
+        }
+    }
+}
+
+/// Smoothness of the executed motion over the last evaluation (paper's teaser figure).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Smoothness {
+    /// RMS end-effector acceleration, m/s².
+    pub rms_acc: f64,
+    /// RMS end-effector jerk, m/s³.
+    pub rms_jerk: f64,
+}
+
+/// Everything a training or evaluation run reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Task name as on the command line (`toss`, `pen-cap`, `box-open`).
+    pub task: String,
+    /// Seed of the run.
+    pub seed: u64,
+    /// Evaluation points in increasing episode order.
+    pub checkpoints: Vec<CheckpointResult>,
+    /// Smoothness of the last evaluation.
+    pub smoothness: Smoothness,
+}
+
+/// The files [`Report::write`] produced.
+#[derive(Debug, Clone)]
+pub struct ReportFiles {
+    /// `report.json`.
+    pub json: PathBuf,
+    /// `report.csv`.
+    pub csv: PathBuf,
+    /// `learning_curve.png`.
+    pub plot: PathBuf,
+}
+
+impl Report {
+    /// Writes `report.json`, `report.csv` and `learning_curve.png` into `dir`, each
+    /// through a temporary file and a rename, so a reader never sees half a file.
+    pub fn write(&self, dir: &Path) -> Result<ReportFiles> {
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let json = dir.join("report.json");
+        write_atomically(&json, serde_json::to_string_pretty(self)?.as_bytes())?;
+        let csv = dir.join("report.csv");
+        write_atomically(&csv, self.to_csv().as_bytes())?;
+        let plot = dir.join("learning_curve.png");
+        self.plot(&plot)?;
+        Ok(ReportFiles { json, csv, plot })
+    }
+
+    /// Reads a `report.json`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text =
+            fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    /// One row per checkpoint; the smoothness repeats on every row so each row stands alone.
+    pub fn to_csv(&self) -> String {
+        let mut csv =
+            String::from("task,seed,episodes,successes,trials,success_rate,rms_acc,rms_jerk\n");
+        for point in &self.checkpoints {
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{:.4},{:.6},{:.6}",
+                self.task,
+                self.seed,
+                point.episodes,
+                point.successes,
+                point.trials,
+                point.success_rate,
+                self.smoothness.rms_acc,
+                self.smoothness.rms_jerk
+            );
+        }
+        csv
+    }
+
+    /// The final table for the terminal.
+    pub fn table(&self) -> String {
+        let mut table = format!("{} (seed {})\n", self.task, self.seed);
+        table.push_str("  episodes  successes  success rate\n");
+        for point in &self.checkpoints {
+            let label = if point.episodes == 0 {
+                "base".to_owned()
+            } else {
+                point.episodes.to_string()
+            };
+            let _ = writeln!(
+                table,
+                "  {label:>8}  {:>4} / {:<4} {:>8.1} %",
+                point.successes,
+                point.trials,
+                100.0 * point.success_rate
+            );
+        }
+        let _ = write!(
+            table,
+            "  smoothness: RMS acceleration {:.3} m/s², RMS jerk {:.3} m/s³",
+            self.smoothness.rms_acc, self.smoothness.rms_jerk
+        );
+        table
+    }
+
+    /// Success rate against cumulative episodes, as a PNG.
+    fn plot(&self, path: &Path) -> Result<()> {
+        register_font()?;
+        // The image encoder picks the format from the extension: keep `.png` last.
+        let partial = path.with_extension("partial.png");
+        {
+            let root = BitMapBackend::new(&partial, (800, 500)).into_drawing_area();
+            root.fill(&WHITE).map_err(plot_error)?;
+            let max_episodes = self
+                .checkpoints
+                .iter()
+                .map(|p| p.episodes)
+                .max()
+                .unwrap_or(0)
+                .max(1);
+            let mut chart = ChartBuilder::on(&root)
+                .caption(
+                    format!("{}: success rate (seed {})", self.task, self.seed),
+                    ("sans-serif", 24),
+                )
+                .margin(15)
+                .x_label_area_size(45)
+                .y_label_area_size(55)
+                .build_cartesian_2d(0u32..max_episodes + max_episodes / 20 + 1, 0f64..100f64)
+                .map_err(plot_error)?;
+            chart
+                .configure_mesh()
+                .x_desc("cumulative episodes (seed episodes included)")
+                .y_desc("success rate, %")
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(plot_error)?;
+            let points: Vec<(u32, f64)> = self
+                .checkpoints
+                .iter()
+                .map(|p| (p.episodes, 100.0 * p.success_rate))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(
+                    points.iter().copied(),
+                    BLUE.stroke_width(2),
+                ))
+                .map_err(plot_error)?;
+            chart
+                .draw_series(
+                    points
+                        .iter()
+                        .map(|&(x, y)| Circle::new((x, y), 4, BLUE.filled())),
+                )
+                .map_err(plot_error)?;
+            root.present().map_err(plot_error)?;
+        }
+        fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
+        Ok(())
+    }
+}
+
+/// Fonts plotters can use for text; the first that exists is registered.
+const FONT_CANDIDATES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Plotters draws text with `ab_glyph`, which needs a font given to it once.
+fn register_font() -> Result<()> {
+    static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            let Some(bytes) = FONT_CANDIDATES.iter().find_map(|path| fs::read(path).ok()) else {
+                return Err(format!(
+                    "no DejaVu Sans font for the learning-curve plot (looked in {}); \
+                     install it with `apt-get install fonts-dejavu-core`",
+                    FONT_CANDIDATES.join(", ")
+                ));
+            };
+            // Registered for the life of the process: plotters wants 'static bytes.
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+                .map_err(|_| "the DejaVu Sans font file is not a usable font".to_owned())
+        })
+        .clone()
+        .map_err(anyhow::Error::msg)
+}
+
+fn plot_error<E: std::fmt::Debug>(error: E) -> anyhow::Error {
+    anyhow::anyhow!("drawing the learning curve: {error:?}")
+}
+
+fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let partial = path.with_extension("partial");
+    fs::write(&partial, bytes).with_context(|| format!("writing {}", partial.display()))?;
+    fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
+    if !path.exists() {
+        bail!("{} vanished after writing", path.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Report {
+        Report {
+            task: "toss".into(),
+            seed: 7,
+            checkpoints: vec![
+                CheckpointResult::new(0, 7, 18),
+                CheckpointResult::new(150, 14, 18),
+                CheckpointResult::new(250, 17, 18),
+            ],
+            smoothness: Smoothness {
+                rms_acc: 1.25,
+                rms_jerk: 30.5,
+            },
+        }
+    }
+
+    #[test]
+    fn json_has_the_documented_shape_and_round_trips() {
+        let report = sample();
+        let value = serde_json::to_value(&report).expect("serialise");
+        assert_eq!(value["task"], "toss");
+        assert_eq!(value["seed"], 7);
+        assert_eq!(value["checkpoints"][1]["episodes"], 150);
+        assert_eq!(value["checkpoints"][1]["successes"], 14);
+        assert_eq!(value["checkpoints"][1]["trials"], 18);
+        let rate = value["checkpoints"][1]["success_rate"]
+            .as_f64()
+            .expect("rate");
+        assert!((rate - 14.0 / 18.0).abs() < 1e-12);
+        assert_eq!(value["smoothness"]["rms_jerk"], 30.5);
+        let back: Report = serde_json::from_value(value).expect("deserialise");
+        assert_eq!(back, report);
+    }
+
+    #[test]
+    fn writes_json_csv_and_a_png() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let files = sample().write(dir.path()).expect("write report");
+        assert_eq!(Report::read(&files.json).expect("read"), sample());
+        let csv = fs::read_to_string(&files.csv).expect("csv");
+        assert_eq!(csv.lines().count(), 4, "header + 3 checkpoints:\n{csv}");
+        assert!(
+            csv.lines()
+                .nth(3)
+                .expect("row")
+                .starts_with("toss,7,250,17,18,0.9444,")
+        );
+        let png = fs::read(&files.plot).expect("png");
+        assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "not a PNG");
+        assert!(
+            png.len() > 2000,
+            "an 800x500 chart is more than a blank header"
+        );
+    }
+
+    #[test]
+    fn table_labels_the_base_policy() {
+        let table = sample().table();
+        assert!(table.contains("base"), "{table}");
+        assert!(table.contains("94.4 %"), "{table}");
+    }
+}
