@@ -4,7 +4,7 @@
 //!    (ignored by git; `.cargo/config.toml` points `LIBTORCH` at it).
 //! 2. vcan for the hardware-in-the-loop tests: the host's own where the kernel can create
 //!    one, else QEMU, a static busybox and a Debian 6.1 kernel for the micro-VM.
-//! 3. `can-utils` for the vcan tests' `candump` check (optional: skipped without it).
+//! 3. `can-utils` (`candump`) for the vcan tests' bus logs.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
@@ -40,25 +40,24 @@ pub fn run(root: &Path) -> Result<Environment> {
         Some(ensure_vm(root)?)
     };
     // The VM chroots into this host's root, so the host's can-utils serve both cases.
-    ensure_can_utils();
+    ensure_can_utils()?;
     let fuzzer = ensure_fuzzer()?;
     say("setup: done");
     Ok(Environment { vm, fuzzer })
 }
 
-/// Debian's `can-utils` (`candump`): the hil-motors vcan test checks the bus log with it.
-/// Optional: without it that check is skipped, so a failed install only warns.
-fn ensure_can_utils() {
+/// Debian's `can-utils` (`candump`): the vcan tests record the bus with it and decode the
+/// log with the shipped DBC.
+fn ensure_can_utils() -> Result<()> {
     if let Some(candump) = which("candump") {
         say(format!("can-utils: {} found", candump.display()));
-        return;
+        return Ok(());
     }
-    match Apt::default().install("can-utils") {
-        Ok(()) => say("can-utils: installed"),
-        Err(error) => say(format!(
-            "can-utils: not installed ({error:#}); the candump check of the vcan tests is skipped"
-        )),
-    }
+    Apt::default()
+        .install("can-utils")
+        .context("can-utils (candump) is needed by the vcan tests")?;
+    say("can-utils: installed");
+    Ok(())
 }
 
 /// The nightly toolchain the image ships, and `cargo-fuzz` on it (installed from
