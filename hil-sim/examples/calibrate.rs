@@ -1,15 +1,79 @@
 //! Prints the base policy's success on each evaluation set over several seeds, in
-//! asynchronous and synchronous execution and with the oracle residual, with per-episode
-//! diagnostics (landing error, misalignment, blade error), and the simulation throughput.
+//! asynchronous and synchronous execution and with the oracle residual or an operator, for
+//! both loops: the idealised reference loop and the loop on the real stack (executor, CAN,
+//! motor nodes), with per-episode diagnostics (landing error, misalignment, blade error)
+//! and the simulation throughput of each.
 //!
-//! `cargo run -p hil-sim --release --example calibrate [seeds]`
+//! `cargo run -p hil-sim --release --example calibrate [seeds] [-v] [--servo]`
+//! (`--servo`: the real stack with the servo-rate executor on CAN FD).
 
 use hil_sim::operator::{InterventionMode, Operator, OperatorConfig};
-use hil_sim::reference_loop::{ExecutionMode, ReferenceLoop};
-use hil_sim::residual::OracleResidual;
+use hil_sim::reference_loop::{EpisodeRecord, ExecutionMode, ReferenceLoop};
+use hil_sim::residual::{OracleResidual, Residual};
 use hil_sim::rng::episode_seed;
+use hil_sim::sim_loop::{SimLoop, StackConfig};
 use hil_sim::tasks::{Task, TaskConfig, TaskKind};
 use std::time::Instant;
+
+/// What the calibration needs of a loop; both loops have these methods under these names.
+trait Episode: Sized {
+    fn make(config: TaskConfig, seed: u64, mode: ExecutionMode, servo: bool) -> Self;
+    fn residual(self, r: Box<dyn Residual>) -> Self;
+    fn operator(self, op: Operator) -> Self;
+    fn step(&mut self) -> bool;
+    fn task(&self) -> &Task;
+    fn finish(self) -> EpisodeRecord;
+}
+
+impl Episode for ReferenceLoop {
+    fn make(config: TaskConfig, seed: u64, mode: ExecutionMode, _servo: bool) -> Self {
+        ReferenceLoop::new(config, seed, mode)
+    }
+    fn residual(self, r: Box<dyn Residual>) -> Self {
+        self.with_residual(r)
+    }
+    fn operator(self, op: Operator) -> Self {
+        self.with_operator(op)
+    }
+    fn step(&mut self) -> bool {
+        self.decision_step()
+    }
+    fn task(&self) -> &Task {
+        ReferenceLoop::task(self)
+    }
+    fn finish(self) -> EpisodeRecord {
+        self.into_record()
+    }
+}
+
+impl Episode for SimLoop {
+    fn make(config: TaskConfig, seed: u64, mode: ExecutionMode, servo: bool) -> Self {
+        let stack = if servo {
+            StackConfig::s1_servo(20)
+        } else {
+            StackConfig::s1()
+        };
+        match SimLoop::with_stack_config(config, seed, mode, stack) {
+            Ok(lp) => lp,
+            Err(e) => panic!("S1 stack: {e}"),
+        }
+    }
+    fn residual(self, r: Box<dyn Residual>) -> Self {
+        self.with_residual(r)
+    }
+    fn operator(self, op: Operator) -> Self {
+        self.with_operator(op)
+    }
+    fn step(&mut self) -> bool {
+        self.decision_step()
+    }
+    fn task(&self) -> &Task {
+        SimLoop::task(self)
+    }
+    fn finish(self) -> EpisodeRecord {
+        self.into_record()
+    }
+}
 
 fn diagnose(task: &Task) -> String {
     match task {
@@ -25,45 +89,43 @@ fn diagnose(task: &Task) -> String {
     }
 }
 
-fn main() {
-    let seeds: u64 = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5);
-    let verbose = std::env::args().any(|a| a == "-v");
+const RUNS: [(&str, ExecutionMode, bool, Option<InterventionMode>); 5] = [
+    ("async", ExecutionMode::Asynchronous, false, None),
+    ("sync", ExecutionMode::Synchronous, false, None),
+    ("oracle", ExecutionMode::Asynchronous, true, None),
+    (
+        "op-abs",
+        ExecutionMode::Asynchronous,
+        false,
+        Some(InterventionMode::Absolute),
+    ),
+    (
+        "op-res",
+        ExecutionMode::Asynchronous,
+        false,
+        Some(InterventionMode::Residual),
+    ),
+];
+
+fn calibrate<L: Episode>(name: &str, seeds: u64, verbose: bool, servo: bool) {
+    println!("== {name}");
     for kind in TaskKind::ALL {
-        for (label, mode, oracle, operator) in [
-            ("async", ExecutionMode::Asynchronous, false, None),
-            ("sync", ExecutionMode::Synchronous, false, None),
-            ("oracle", ExecutionMode::Asynchronous, true, None),
-            (
-                "op-abs",
-                ExecutionMode::Asynchronous,
-                false,
-                Some(InterventionMode::Absolute),
-            ),
-            (
-                "op-res",
-                ExecutionMode::Asynchronous,
-                false,
-                Some(InterventionMode::Residual),
-            ),
-        ] {
+        for (label, mode, oracle, operator) in RUNS {
             let mut per_seed = Vec::new();
             for seed in 0..seeds {
                 let mut ok = 0;
                 for config in TaskConfig::eval_set(kind) {
-                    let mut lp = ReferenceLoop::new(config, episode_seed(seed, config), mode);
+                    let episode = episode_seed(seed, config);
+                    let mut lp = L::make(config, episode, mode, servo);
                     if oracle {
-                        lp = lp.with_residual(Box::new(OracleResidual));
+                        lp = lp.residual(Box::new(OracleResidual));
                     }
                     if let Some(m) = operator {
-                        let op = Operator::new(OperatorConfig::new(m), episode_seed(seed, config));
-                        lp = lp.with_operator(op);
+                        lp = lp.operator(Operator::new(OperatorConfig::new(m), episode));
                     }
-                    while lp.decision_step() {}
+                    while lp.step() {}
                     let d = diagnose(lp.task());
-                    let rec = lp.into_record();
+                    let rec = lp.finish();
                     if rec.succeeded() {
                         ok += 1;
                     }
@@ -91,22 +153,45 @@ fn main() {
             );
         }
     }
+}
+
+fn throughput<L: Episode>(name: &str, servo: bool) {
     let start = Instant::now();
     let mut episodes = 0;
-    for seed in 0..20 {
+    for seed in 0..10 {
         for config in TaskConfig::eval_set(TaskKind::Toss) {
-            ReferenceLoop::new(
+            let mut lp = L::make(
                 config,
                 episode_seed(seed, config),
                 ExecutionMode::Asynchronous,
-            )
-            .run();
+                servo,
+            );
+            while lp.step() {}
             episodes += 1;
         }
     }
     let secs = start.elapsed().as_secs_f64();
     println!(
-        "toss throughput: {:.0} episodes/s ({episodes} episodes in {secs:.2} s)",
+        "{name} toss throughput: {:.0} episodes/s ({episodes} episodes in {secs:.2} s)",
         episodes as f64 / secs
     );
+}
+
+fn main() {
+    let seeds: u64 = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
+    let verbose = std::env::args().any(|a| a == "-v");
+    let servo = std::env::args().any(|a| a == "--servo");
+    let stack = if servo {
+        "real stack, servo executor on CAN FD"
+    } else {
+        "real stack, frame executor on classic CAN"
+    };
+    calibrate::<ReferenceLoop>("reference loop (idealised)", seeds, verbose, false);
+    calibrate::<SimLoop>(stack, seeds, verbose, servo);
+    throughput::<ReferenceLoop>("reference loop", false);
+    throughput::<SimLoop>("real stack", false);
+    throughput::<SimLoop>("real stack (servo, 600 Hz)", true);
 }

@@ -13,6 +13,8 @@
 //!   simulated motor nodes on it; the `hil-motors` binary runs the nodes on SocketCAN.
 //! * [`reference_loop`]: an idealised in-process schedule (asynchronous or synchronous)
 //!   used to calibrate and test all of the above until the real executor is wired in.
+//! * [`sim_loop`]: the loop everything uses: the same episode on the real stack, with the
+//!   `firmware-core` executor, CAN frames, the motor nodes and the plant in one process.
 //!
 //! Everything runs in simulated time and is bit-for-bit reproducible from its seed.
 
@@ -27,6 +29,7 @@ pub mod operator;
 pub mod reference_loop;
 pub mod residual;
 pub mod rng;
+pub mod sim_loop;
 pub mod tasks;
 pub mod trajectory;
 
