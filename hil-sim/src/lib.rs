@@ -1,6 +1,6 @@
 //! Hardware-in-the-loop simulator: the robot, its tasks and the frozen base policy.
 //!
-//! This is the simulation core (DESIGN §5), independent of the executor and the CAN bus:
+//! The simulated robot of DESIGN §5, from its physics up to its CAN bus:
 //!
 //! * [`rng`], [`clock`]: deterministic randomness from a `u64` seed, simulated time.
 //! * [`layout`]: the S1 action / state layout and the 20 trainable dims.
@@ -11,8 +11,8 @@
 //! * [`metrics`]: smoothness per chunk window.
 //! * [`bus`], [`motors`]: the CAN bus (in-process, SocketCAN, fault injection) and the
 //!   simulated motor nodes on it; the `hil-motors` binary runs the nodes on SocketCAN.
-//! * [`reference_loop`]: an idealised in-process schedule (asynchronous or synchronous)
-//!   used to calibrate and test all of the above until the real executor is wired in.
+//! * [`reference_loop`]: an idealised in-process schedule (asynchronous or synchronous),
+//!   without CAN or limits: the yardstick the real stack is compared against.
 //! * [`sim_loop`]: the loop everything uses: the same episode on the real stack, with the
 //!   `firmware-core` executor, CAN frames, the motor nodes and the plant in one process.
 //!
