@@ -15,6 +15,8 @@
 //!   without CAN or limits: the yardstick the real stack is compared against.
 //! * [`sim_loop`]: the loop everything uses: the same episode on the real stack, with the
 //!   `firmware-core` executor, CAN frames, the motor nodes and the plant in one process.
+//! * [`realtime`]: the real-time mode: the controller (`hil-controller`) and the host
+//!   (`hil-host`) as processes over TCP, the motor nodes (`hil-motors`) over SocketCAN.
 //!
 //! Everything runs in simulated time and is bit-for-bit reproducible from its seed.
 
@@ -26,6 +28,7 @@ pub mod layout;
 pub mod metrics;
 pub mod motors;
 pub mod operator;
+pub mod realtime;
 pub mod reference_loop;
 pub mod residual;
 pub mod rng;

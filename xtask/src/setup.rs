@@ -5,6 +5,8 @@
 //! 2. vcan for the hardware-in-the-loop tests: the host's own where the kernel can create
 //!    one, else QEMU, a static busybox and a Debian 6.1 kernel for the micro-VM.
 //! 3. `can-utils` (`candump`) for the vcan tests' bus logs.
+//! 4. python `cantools` in `.deps/python`: the vcan tests decode `candump` logs with the
+//!    shipped DBC.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
@@ -41,6 +43,7 @@ pub fn run(root: &Path) -> Result<Environment> {
     };
     // The VM chroots into this host's root, so the host's can-utils serve both cases.
     ensure_can_utils()?;
+    ensure_cantools(root)?;
     let fuzzer = ensure_fuzzer()?;
     say("setup: done");
     Ok(Environment { vm, fuzzer })
@@ -57,6 +60,41 @@ fn ensure_can_utils() -> Result<()> {
         .install("can-utils")
         .context("can-utils (candump) is needed by the vcan tests")?;
     say("can-utils: installed");
+    Ok(())
+}
+
+/// Python `cantools` under `.deps/python` (the vcan tests set `PYTHONPATH` to it), installed
+/// with pip when missing.
+fn ensure_cantools(root: &Path) -> Result<()> {
+    let target = root.join(".deps/python");
+    if target.join("cantools").is_dir() {
+        say(format!("cantools: {} found", target.display()));
+        return Ok(());
+    }
+    say(format!(
+        "cantools: installing from PyPI into {}",
+        target.display()
+    ));
+    let ok = status(
+        Command::new("python3")
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--no-input",
+                "--disable-pip-version-check",
+            ])
+            .args(["--no-warn-script-location", "--quiet", "--target"])
+            .arg(&target)
+            .arg("cantools"),
+    )?;
+    if !ok {
+        bail!(
+            "cantools: `python3 -m pip install --target {} cantools` failed; the vcan tests \
+             decode candump logs with it",
+            target.display()
+        );
+    }
     Ok(())
 }
 

@@ -15,6 +15,8 @@ const VCAN_TEST_TARGETS: &[(&str, &str)] = &[
     ("tests", "vcan_motors"),
     // In hil-sim itself: only a package's own tests see `CARGO_BIN_EXE_hil-motors`.
     ("hil-sim", "vcan_motors_process"),
+    // Controller and motor nodes as processes; needs `CARGO_BIN_EXE_hil-controller` too.
+    ("hil-sim", "vcan_hil"),
 ];
 
 /// cargo-fuzz targets in `fuzz/`, each run for a bounded time by `cargo xtask test`.
@@ -23,22 +25,34 @@ const FUZZ_TARGETS: &[&str] = &["stream_decoder", "can_decoder"];
 /// Bounded fuzzing time per target inside the test suite (longer runs: by hand).
 const FUZZ_SECONDS_PER_TARGET: u32 = 20;
 
-/// `cargo xtask train`: setup, then the main job.
+/// `cargo xtask train`: setup, then `smoothrl train --task toss --seed 0` (arguments after
+/// `train` replace those defaults or add to them). Release mode: the simulator and the
+/// sample decoding run about an order of magnitude slower in a debug build.
 pub fn train(root: &Path, extra: &[String]) -> Result<()> {
     setup::run(root)?;
     let mut command = cargo();
-    command
-        .current_dir(root)
-        .args([
-            "run",
-            "--package",
-            "host-learner",
-            "--bin",
-            "smoothrl",
-            "--",
-            "train",
-        ])
-        .args(extra);
+    command.current_dir(root).args([
+        "run",
+        "--release",
+        "--package",
+        "host-learner",
+        "--bin",
+        "smoothrl",
+        "--",
+        "train",
+    ]);
+    let given = |flag: &str| {
+        extra
+            .iter()
+            .any(|a| a == flag || a.starts_with(&format!("{flag}=")))
+    };
+    if !given("--task") {
+        command.args(["--task", "toss"]);
+    }
+    if !given("--seed") {
+        command.args(["--seed", "0"]);
+    }
+    command.args(extra);
     if !status(&mut command)? {
         bail!("the training run failed");
     }

@@ -292,12 +292,14 @@ fn init_script_text(modules: &[String], guest_script: &Path) -> String {
     text
 }
 
-/// The script run inside the chroot: vcan0 up, then each binary between markers.
+/// The script run inside the chroot: loopback (the HIL tests' controller talks TCP on
+/// 127.0.0.1) and vcan0 up, then each binary between markers.
 fn guest_script_text(root: &Path, runs: &[TestRun]) -> String {
     let mut text = format!(
         "export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin\n\
          export TMPDIR=/run/smoothrl-tmp HOME=/run/smoothrl-tmp\n\
          mkdir -p \"$TMPDIR\"\n\
+         ip link set up lo || {{ echo '{MARKER} lo setup failed'; exit 1; }}\n\
          ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link set up vcan0 \
            || {{ echo '{MARKER} vcan0 setup failed'; exit 1; }}\n\
          echo '{MARKER} READY'\n\

@@ -1,0 +1,94 @@
+//! `hil-host`: serves the simulated base policy to one `hil-controller` for N episodes of a
+//! task and prints the success rate and the late / fallback / safe-stop counts. Parses
+//! arguments and calls `hil_sim::realtime::host::serve`.
+
+use clap::Parser;
+use hil_sim::base_policy::LatencyModel;
+use hil_sim::protocol::LoopConfig;
+use hil_sim::realtime::host::{self, BasePolicySource, HostConfig};
+use hil_sim::tasks::{TaskConfig, TaskKind};
+use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+/// The host side of the real-time link: base policy and task plant.
+#[derive(Parser, Debug)]
+#[command(name = "hil-host", version)]
+struct Args {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:7878")]
+    listen: String,
+    /// Task: toss, pen-cap or box-open.
+    #[arg(long, default_value = "toss")]
+    task: String,
+    /// Configuration of the evaluation set (default: all of them in turn).
+    #[arg(long)]
+    config: Option<usize>,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 1)]
+    episodes: u32,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// End each episode after this many frames at most.
+    #[arg(long)]
+    max_frames: Option<u32>,
+    /// Probability that an inference overruns the budget (S1: 0.02).
+    #[arg(long)]
+    overrun_probability: Option<f64>,
+    /// Skip the move to each task's start pose.
+    #[arg(long)]
+    no_reset: bool,
+    /// Seconds to wait for the controller.
+    #[arg(long, default_value_t = 60.0)]
+    accept_timeout_s: f64,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let Some(kind) = TaskKind::ALL.into_iter().find(|k| k.name() == args.task) else {
+        eprintln!(
+            "hil-host: unknown task {:?} (toss, pen-cap, box-open)",
+            args.task
+        );
+        return ExitCode::FAILURE;
+    };
+    let tasks = match args.config {
+        Some(index) if index < kind.eval_size() => vec![TaskConfig { kind, index }],
+        Some(index) => {
+            eprintln!(
+                "hil-host: --config {index}: {} has configurations 0..{}",
+                kind.name(),
+                kind.eval_size()
+            );
+            return ExitCode::FAILURE;
+        }
+        None => TaskConfig::eval_set(kind),
+    };
+    let mut latency = LatencyModel::S1;
+    if let Some(p) = args.overrun_probability {
+        latency.overrun_probability = p;
+    }
+    let config = HostConfig {
+        listen: args.listen,
+        loop_config: LoopConfig::S1,
+        tasks,
+        episodes: args.episodes,
+        seed: args.seed,
+        max_frames: args.max_frames,
+        reset: !args.no_reset,
+        accept_timeout: Duration::from_secs_f64(args.accept_timeout_s.max(0.0)),
+    };
+    let mut source = BasePolicySource::new().with_latency(latency);
+    let shutdown = AtomicBool::new(false);
+    match host::serve(&config, &mut source, &shutdown) {
+        Ok(report) => {
+            print!("{report}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("hil-host: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

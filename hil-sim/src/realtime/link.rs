@@ -1,0 +1,251 @@
+//! One end of the controller–host TCP link: `protocol` framing over a non-blocking stream.
+//!
+//! Both sides use it. Sending encodes one message as one frame (`COBS(postcard ++ crc32) ++
+//! 00`); receiving feeds whatever bytes the socket has to a [`FrameDecoder`]. A damaged frame
+//! (bad COBS, bad CRC, undecodable message, overlong) is counted in
+//! [`LinkCounters::bad_frames`] and skipped: the decoder resynchronises at the next `00`, so
+//! the frame after it is decoded as usual (WIRE.md §2).
+
+use core::fmt;
+use protocol::framing::FrameError;
+use protocol::{FrameDecoder, encode};
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use std::io::{ErrorKind, Read, Write};
+use std::marker::PhantomData;
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+/// What a link saw and did.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct LinkCounters {
+    /// Messages decoded.
+    pub messages_in: u64,
+    /// Messages sent.
+    pub messages_out: u64,
+    /// Bytes read from the stream.
+    pub bytes_in: u64,
+    /// Frames that failed to decode and were skipped.
+    pub bad_frames: u64,
+    /// Lone delimiters (a sender's flush; harmless, not counted as bad).
+    pub empty_frames: u64,
+    /// The last decoding error, for diagnostics.
+    pub last_error: Option<FrameError>,
+}
+
+/// Why the link stopped working.
+#[derive(Debug)]
+pub enum LinkError {
+    /// The peer closed the connection.
+    Closed,
+    /// A socket error.
+    Io(std::io::Error),
+    /// A message could not be encoded (a bug: every message fits the buffer).
+    Encode(FrameError),
+}
+
+impl fmt::Display for LinkError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Closed => f.write_str("the peer closed the connection"),
+            Self::Io(e) => write!(f, "link socket error: {e}"),
+            Self::Encode(e) => write!(f, "encoding a message: {e}"),
+        }
+    }
+}
+
+impl std::error::Error for LinkError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            Self::Io(e) => Some(e),
+            Self::Encode(e) => Some(e),
+            Self::Closed => None,
+        }
+    }
+}
+
+impl From<std::io::Error> for LinkError {
+    fn from(e: std::io::Error) -> Self {
+        Self::Io(e)
+    }
+}
+
+/// How long a blocked write may wait for the peer to drain its receive buffer.
+const WRITE_PATIENCE: Duration = Duration::from_secs(2);
+
+/// A framed, non-blocking TCP link receiving `In` messages in frames of at most `MAX` bytes.
+#[derive(Debug)]
+pub struct Link<In, const MAX: usize> {
+    stream: TcpStream,
+    decoder: Box<FrameDecoder<MAX>>,
+    pending: Vec<u8>,
+    pos: usize,
+    out: Vec<u8>,
+    counters: LinkCounters,
+    closed: bool,
+    _in: PhantomData<fn() -> In>,
+}
+
+impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
+    /// Wraps a connected stream (made non-blocking, Nagle off: every message is urgent).
+    pub fn new(stream: TcpStream) -> std::io::Result<Self> {
+        stream.set_nodelay(true)?;
+        stream.set_nonblocking(true)?;
+        Ok(Self {
+            stream,
+            decoder: Box::new(FrameDecoder::new()),
+            pending: Vec::with_capacity(16 * 1024),
+            pos: 0,
+            // Both directions' largest frames fit.
+            out: vec![
+                0;
+                protocol::framing::S1_HOST_FRAME_MAX
+                    .max(protocol::framing::S1_CONTROLLER_FRAME_MAX)
+            ],
+            counters: LinkCounters::default(),
+            closed: false,
+            _in: PhantomData,
+        })
+    }
+
+    /// Sends one message as one frame.
+    pub fn send<T: Serialize>(&mut self, msg: &T) -> Result<(), LinkError> {
+        let len = encode(msg, &mut self.out).map_err(LinkError::Encode)?;
+        let frame = self
+            .out
+            .get(..len)
+            .ok_or(LinkError::Encode(FrameError::BufferTooSmall))?;
+        write_all(&mut self.stream, frame)?;
+        self.counters.messages_out += 1;
+        Ok(())
+    }
+
+    /// Sends raw bytes (tests: garbage on the stream).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
+        write_all(&mut self.stream, bytes)
+    }
+
+    /// The next message the stream has now, if any; never blocks.
+    pub fn try_recv(&mut self) -> Result<Option<In>, LinkError> {
+        loop {
+            if let Some(msg) = self.decode_pending() {
+                return Ok(Some(msg));
+            }
+            if self.closed {
+                return Err(LinkError::Closed);
+            }
+            if !self.fill()? {
+                return Ok(None);
+            }
+        }
+    }
+
+    /// The next message within `timeout`, if one comes.
+    pub fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<In>, LinkError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(msg) = self.try_recv()? {
+                return Ok(Some(msg));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            // Polling keeps one code path for both sides; 200 µs is far below a frame.
+            std::thread::sleep(left.min(Duration::from_micros(200)));
+        }
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> &LinkCounters {
+        &self.counters
+    }
+
+    /// Whether the peer closed the connection.
+    pub fn is_closed(&self) -> bool {
+        self.closed
+    }
+
+    /// The stream.
+    pub fn stream(&self) -> &TcpStream {
+        &self.stream
+    }
+
+    /// Reads what the socket has; `false` when nothing was there.
+    fn fill(&mut self) -> Result<bool, LinkError> {
+        let mut buf = [0u8; 8192];
+        match self.stream.read(&mut buf) {
+            Ok(0) => {
+                self.closed = true;
+                Ok(true)
+            }
+            Ok(n) => {
+                if self.pos >= self.pending.len() {
+                    self.pending.clear();
+                    self.pos = 0;
+                }
+                self.pending
+                    .extend_from_slice(buf.get(..n).unwrap_or_default());
+                self.counters.bytes_in += n as u64;
+                Ok(true)
+            }
+            Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(false),
+            Err(e) if e.kind() == ErrorKind::Interrupted => Ok(true),
+            Err(e) if e.kind() == ErrorKind::ConnectionReset => {
+                self.closed = true;
+                Ok(true)
+            }
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    fn decode_pending(&mut self) -> Option<In> {
+        while self.pos < self.pending.len() {
+            let input = self.pending.get(self.pos..).unwrap_or_default();
+            let (outcome, rest) = self.decoder.feed::<In>(input);
+            self.pos += input.len() - rest.len();
+            match outcome {
+                None => {}
+                Some(Ok(msg)) => {
+                    self.counters.messages_in += 1;
+                    return Some(msg);
+                }
+                Some(Err(FrameError::Empty)) => self.counters.empty_frames += 1,
+                Some(Err(e)) => {
+                    self.counters.bad_frames += 1;
+                    self.counters.last_error = Some(e);
+                }
+            }
+        }
+        None
+    }
+}
+
+fn write_all(stream: &mut TcpStream, mut bytes: &[u8]) -> Result<(), LinkError> {
+    let deadline = Instant::now() + WRITE_PATIENCE;
+    while !bytes.is_empty() {
+        match stream.write(bytes) {
+            Ok(0) => return Err(LinkError::Closed),
+            Ok(n) => bytes = bytes.get(n..).unwrap_or_default(),
+            Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                if Instant::now() > deadline {
+                    return Err(LinkError::Io(e));
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::BrokenPipe
+                        | ErrorKind::ConnectionReset
+                        | ErrorKind::ConnectionAborted
+                ) =>
+            {
+                return Err(LinkError::Closed);
+            }
+            Err(e) => return Err(LinkError::Io(e)),
+        }
+    }
+    Ok(())
+}

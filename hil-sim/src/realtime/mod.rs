@@ -1,0 +1,66 @@
+//! Real-time mode: the controller, the motor nodes and the host as three processes.
+//!
+//! ```text
+//!  hil-host (host::serve)         hil-controller (controller::run)          hil-motors
+//!  task plant, base policy  <-TCP->  firmware-core executor at 30 Hz  <-CAN->  5 motor nodes
+//!  (+ residual hook)         framing  or servo executor at 600 Hz     vcan0   at 600 Hz
+//! ```
+//!
+//! * **Link.** TCP with the `protocol` framing ([`link`]). The controller connects and sends
+//!   `Hello`; the host answers with `protocol::answer_hello`; anything but `Accepted` ends
+//!   the connection with a typed error on both sides. Then the host sends `EpisodeStart`,
+//!   `Chunk` and `EpisodeEnd`; the controller sends `ChunkRequest`, `ExecReport`, `Fault`,
+//!   `EpisodeEnd` (safe stop) and `Telemetry`.
+//! * **Controller** ([`controller`]): one std thread on a monotonic deadline loop at the
+//!   frame rate (frame-rate executor, one CAN tick per frame) or at the servo rate (servo
+//!   executor, CAN FD or classic); the executor gets the loop's deadline as `now`. It
+//!   drives the motor nodes only through CAN frames and learns where the robot is only from
+//!   their feedback frames.
+//! * **What the controller knows.** Only what it measures: each `ChunkRequest`'s state has
+//!   the proprioceptive part filled in ([`PROPRIO_DIMS`]: measured poses from the feedback
+//!   frames, end-effector velocities from their differences over a frame) and the rest zero.
+//!   The scene (what the cameras see), the task's progress flags, the task one-hot and the
+//!   episode progress are the host's: it merges them into the state from its plant
+//!   ([`merge_scene`]) before the chunk source sees the request, as a host that runs the
+//!   cameras next to the policy would.
+//! * **Plant** ([`host`]): the task's physics runs host-side. It is stepped frame by frame
+//!   with the actions the controller reports as issued: the hold window `[0, n)` from the
+//!   first request's committed region (confirmed by the next request), then every
+//!   `ExecReport`'s window. It therefore trails the robot by up to two budgets, which
+//!   only delays the host's verdict: the outcome is decided on the plant and sent as
+//!   `EpisodeEnd`. The scene part merged into a request is the plant's at the last reported
+//!   frame.
+//! * **Reset.** Before each episode the host moves the robot to the task's start pose with
+//!   a short reset episode (a minimum-jerk move planned from the measured pose), so every
+//!   episode starts where its plant does whatever the previous one left.
+
+pub mod controller;
+pub mod host;
+pub mod link;
+
+use crate::layout::{ACTION_DIMS, Effector, OBS_BASE, STATE_DIMS, State};
+
+/// State dims the controller fills in from its own measurements: poses and velocities.
+pub const PROPRIO_DIMS: core::ops::Range<usize> = 0..OBS_BASE;
+
+/// Episode numbers from this one up are the host's reset moves, not task episodes.
+pub const RESET_EPISODE_BASE: u32 = 0x8000_0000;
+
+/// The controller's state: measured poses (`0..31`) and effector velocities (`31..40`);
+/// everything the controller cannot measure is zero.
+pub fn proprio_state(measured: &[f32; ACTION_DIMS], velocity: &[f32; 9]) -> State {
+    let mut s = [0.0f32; STATE_DIMS];
+    s[..ACTION_DIMS].copy_from_slice(measured);
+    for e in Effector::ALL {
+        let b = e.velocity_base();
+        let v = 3 * e as usize;
+        s[b..b + 3].copy_from_slice(&velocity[v..v + 3]);
+    }
+    protocol::State(s)
+}
+
+/// Copies the host's part of the state (scene, flags, task one-hot, progress: dims
+/// `40..64`) from `observed` into `state`, keeping the controller's measurements.
+pub fn merge_scene(state: &mut State, observed: &State) {
+    state.0[OBS_BASE..].copy_from_slice(&observed.0[OBS_BASE..]);
+}

@@ -1,0 +1,204 @@
+//! The real-time host/controller session over loopback TCP, with the motor nodes on the
+//! in-process bus (no vcan needed): handshake refusals, bad frames on the stream, and a
+//! whole short episode in real time.
+
+// In a test a failed unwrap is a failed test, with its location.
+#![allow(clippy::unwrap_used)]
+
+use hil_sim::base_policy::LatencyModel;
+use hil_sim::layout::BUDGET;
+use hil_sim::protocol::can::CanMode;
+use hil_sim::protocol::framing::S1_HOST_FRAME_MAX;
+use hil_sim::protocol::{
+    ControllerMessage, HandshakeError, Hello, HelloReply, HostMessage, LoopConfig, Outcome,
+    PROTOCOL_VERSION, S1ControllerMessage, S1HostMessage, Telemetry,
+};
+use hil_sim::realtime::controller::{
+    self, BusBackend, ControllerConfig, ControllerError, ControllerReport, OutputStage,
+};
+use hil_sim::realtime::host::{self, BasePolicySource, EpisodeSpec, HostError};
+use hil_sim::realtime::link::Link;
+use hil_sim::sim_loop::{s1_limits, s1_motor_config};
+use hil_sim::tasks::{TaskConfig, TaskKind};
+use std::net::{TcpListener, TcpStream};
+use std::sync::atomic::AtomicBool;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+fn listener() -> TcpListener {
+    TcpListener::bind("127.0.0.1:0").unwrap()
+}
+
+fn controller_config(listener: &TcpListener, output: OutputStage) -> ControllerConfig {
+    let mode = match output {
+        OutputStage::Frame(m) | OutputStage::Servo { mode: m, .. } => m,
+    };
+    ControllerConfig {
+        bus: BusBackend::InProcess(s1_motor_config(mode)),
+        output,
+        ..ControllerConfig::s1(&listener.local_addr().unwrap().to_string(), "unused")
+    }
+}
+
+fn spawn_controller(
+    config: ControllerConfig,
+) -> JoinHandle<Result<ControllerReport, ControllerError>> {
+    std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)))
+}
+
+#[test]
+fn a_different_loop_is_refused_on_both_sides() {
+    let l = listener();
+    let c = spawn_controller(controller_config(&l, OutputStage::Frame(CanMode::Classic)));
+    let host_config = LoopConfig {
+        frame_rate_hz: 50,
+        ..LoopConfig::S1
+    };
+    let err = host::accept(&l, &host_config, Duration::from_secs(10))
+        .err()
+        .unwrap();
+    let expected = HandshakeError::ConfigMismatch { host: host_config };
+    assert!(
+        matches!(err, HostError::Handshake(e) if e == expected),
+        "{err}"
+    );
+    let err = c.join().unwrap().unwrap_err();
+    assert!(
+        matches!(err, ControllerError::Handshake(e) if e == expected),
+        "{err}"
+    );
+    assert!(err.to_string().contains("ConfigMismatch"), "{err}");
+}
+
+#[test]
+fn another_version_is_refused_on_both_sides() {
+    let l = listener();
+    let mut config = controller_config(&l, OutputStage::Frame(CanMode::Classic));
+    config.version = PROTOCOL_VERSION + 1;
+    let c = spawn_controller(config);
+    let err = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10))
+        .err()
+        .unwrap();
+    let expected = HandshakeError::VersionMismatch {
+        host: PROTOCOL_VERSION,
+        controller: PROTOCOL_VERSION + 1,
+    };
+    assert!(
+        matches!(err, HostError::Handshake(e) if e == expected),
+        "{err}"
+    );
+    let err = c.join().unwrap().unwrap_err();
+    assert!(
+        matches!(err, ControllerError::Handshake(e) if e == expected),
+        "{err}"
+    );
+}
+
+/// A hand-made controller end: garbage between two good frames costs only the garbage.
+#[test]
+fn bad_frames_from_the_controller_are_counted_and_skipped() {
+    let l = listener();
+    let addr = l.local_addr().unwrap();
+    let fake = std::thread::spawn(move || {
+        let mut link: Link<S1HostMessage, S1_HOST_FRAME_MAX> =
+            Link::new(TcpStream::connect(addr).unwrap()).unwrap();
+        let hello: S1ControllerMessage = ControllerMessage::Hello(Hello {
+            version: PROTOCOL_VERSION,
+            config: LoopConfig::S1,
+            limits: s1_limits(),
+        });
+        link.send(&hello).unwrap();
+        let reply = link.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert!(matches!(
+            reply,
+            Some(HostMessage::HelloReply(HelloReply::Accepted { .. }))
+        ));
+        // Line noise ending in a delimiter, then a frame with a flipped byte.
+        link.send_raw(&[0x13, 0x37, 0xff, 0x00]).unwrap();
+        let mut frame = [0u8; 64];
+        let t: S1ControllerMessage = ControllerMessage::Telemetry(Telemetry {
+            frames: 7,
+            ..Telemetry::default()
+        });
+        let len = hil_sim::protocol::encode(&t, &mut frame).unwrap();
+        let mut bad = frame;
+        bad[2] ^= 0x40;
+        link.send_raw(&bad[..len]).unwrap();
+        link.send(&t).unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    });
+    let mut session = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10)).unwrap();
+    let msg = session
+        .link()
+        .recv_timeout(Duration::from_secs(10))
+        .unwrap();
+    assert!(
+        matches!(msg, Some(ControllerMessage::Telemetry(t)) if t.frames == 7),
+        "{msg:?}"
+    );
+    assert_eq!(session.link_counters().bad_frames, 2);
+    fake.join().unwrap();
+}
+
+fn short_episode(output: OutputStage, garbage: bool) {
+    let l = listener();
+    let c = spawn_controller(controller_config(&l, output));
+    let mut session = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10)).unwrap();
+    if garbage {
+        // Noise on the host's side of the stream, before the episode's messages.
+        session.link().send_raw(&[0x05, 0xaa, 0xbb, 0x00]).unwrap();
+        session.link().send_raw(&[0x02, 0x00]).unwrap();
+    }
+    let mut source = BasePolicySource::new().with_latency(LatencyModel {
+        overrun_probability: 0.0,
+        ..LatencyModel::S1
+    });
+    let spec = EpisodeSpec {
+        episode: 1,
+        task: TaskConfig {
+            kind: TaskKind::Toss,
+            index: 0,
+        },
+        seed: 11,
+        max_frames: Some(48),
+        reset: true,
+    };
+    let s = session.run_episode(&spec, &mut source).unwrap();
+    drop(session);
+    let report = c.join().unwrap().unwrap();
+    eprintln!("{report}");
+    assert_ne!(s.outcome, Outcome::Aborted, "{s:?}");
+    assert!(s.reset_frames >= 30, "{}", s.reset_frames);
+    assert!(s.frames >= 48, "{}", s.frames);
+    // A report for every window since the first handover, in order, none late.
+    let seqs: Vec<u32> = s.reports.iter().map(|r| r.seq).collect();
+    assert!(seqs.len() >= 48 / BUDGET - 2, "{seqs:?}");
+    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
+    assert_eq!(s.late, 0);
+    assert_eq!(s.committed_mismatches, 0);
+    assert_eq!(s.report_gaps, 0);
+    assert!(s.telemetry.is_some());
+    assert!(report.host_lost);
+    assert_eq!(report.feedback.lost, 0);
+    if garbage {
+        assert_eq!(report.link.bad_frames, 2, "{:?}", report.link);
+    } else {
+        assert_eq!(report.link.bad_frames, 0);
+    }
+}
+
+#[test]
+fn a_short_episode_runs_in_real_time_at_the_frame_rate() {
+    short_episode(OutputStage::Frame(CanMode::Classic), true);
+}
+
+#[test]
+fn a_short_episode_runs_in_real_time_at_the_servo_rate() {
+    short_episode(
+        OutputStage::Servo {
+            ratio: 20,
+            mode: CanMode::Fd,
+        },
+        false,
+    );
+}
