@@ -1,11 +1,18 @@
 //! The `smoothrl` subcommands, as library functions the thin binary calls.
 
 use crate::device::DeviceChoice;
+use crate::learner::LearnerConfig;
+use crate::report::Report;
+use crate::train::{
+    self, EvalPoint, Observer, RunError, RunOptions, load_learner, policy_of, report_of,
+};
+use anyhow::Context;
 use clap::{Args, ValueEnum};
-use std::path::PathBuf;
-use std::time::Instant;
-use tch::nn::{self, Module, OptimizerConfig};
-use tch::{Kind, Tensor};
+use hil_sim::tasks::TaskKind;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
 
 /// The simulator's tasks (DESIGN §5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -18,109 +25,263 @@ pub enum Task {
     BoxOpen,
 }
 
+impl Task {
+    /// The simulator's task.
+    pub fn kind(self) -> TaskKind {
+        match self {
+            Self::Toss => TaskKind::Toss,
+            Self::PenCap => TaskKind::PenCap,
+            Self::BoxOpen => TaskKind::BoxOpen,
+        }
+    }
+}
+
 /// `smoothrl train`.
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     /// Simulated task.
-    #[arg(long, value_enum, default_value = "toss")]
+    #[arg(long, value_enum)]
     pub task: Task,
-    /// Seed of the whole run.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the whole run (episodes, evaluation, learner).
+    #[arg(long)]
     pub seed: u64,
-    /// Cumulative episodes, the 50 base-only seed episodes included.
+    /// Cumulative episodes, the base-only seed episodes included.
     #[arg(long, default_value_t = 250)]
     pub episodes: u32,
-    /// Output folder for the report.
-    #[arg(long, default_value = "runs/latest")]
-    pub out: PathBuf,
-    /// libtorch device: `cpu` or `cuda`.
+    /// Evaluation points (cumulative episodes), besides the base policy's at 0.
+    #[arg(long, value_delimiter = ',', default_value = "150,200,250")]
+    pub eval_at: Vec<u32>,
+    /// Learner hyper-parameters (TOML; keys left out keep their defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// libtorch device of the trainer: `cpu` or `cuda` (the rollout's actor runs on CPU).
     #[arg(long, default_value_t = DeviceChoice::Cpu)]
     pub device: DeviceChoice,
+    /// Continue the run in `--out` from its checkpoint and replay store.
+    #[arg(long)]
+    pub resume: bool,
+    /// Run the updates inline after each episode instead of on the training thread:
+    /// slower, but a seed then reproduces the run exactly.
+    #[arg(long)]
+    pub sync_updates: bool,
+    /// libtorch intra-op threads (0: libtorch's default).
+    #[arg(long, default_value_t = 1)]
+    pub threads: i32,
+    /// Output folder [default: runs/<task>-seed<seed>].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
-/// Runs the parts of the training path that exist, each clearly labelled.
+/// `smoothrl eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Simulated task.
+    #[arg(long, value_enum)]
+    pub task: Task,
+    /// Seed of the evaluation (the same seed as a training run gives its evaluation set).
+    #[arg(long)]
+    pub seed: u64,
+    /// A checkpoint folder (`<run>/checkpoint`) or learner file; without it, the base
+    /// policy alone.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Output folder [default: runs/<task>-seed<seed>-eval].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+fn task_name(task: Task) -> &'static str {
+    task.kind().name()
+}
+
+/// Progress on a terminal (bars), or one line per evaluation elsewhere.
+struct Progress {
+    bar: Option<ProgressBar>,
+}
+
+impl Progress {
+    fn new() -> Self {
+        let bar = std::io::stdout().is_terminal().then(|| {
+            let bar = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stdout());
+            if let Ok(style) = ProgressStyle::with_template(
+                "{prefix:>10} [{bar:30}] {pos}/{len} {msg} ({elapsed_precise}, eta {eta})",
+            ) {
+                bar.set_style(style.progress_chars("=> "));
+            }
+            bar
+        });
+        Self { bar }
+    }
+
+    fn line(&self, text: &str) {
+        match &self.bar {
+            Some(bar) => bar.println(text),
+            None => println!("{text}"),
+        }
+    }
+
+    fn done(&self) {
+        if let Some(bar) = &self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+impl Observer for Progress {
+    fn start(&mut self, done: u32, total: u32) {
+        if let Some(bar) = &self.bar {
+            bar.set_prefix("episodes");
+            bar.set_length(u64::from(total));
+            bar.set_position(u64::from(done));
+        }
+    }
+
+    fn episode(&mut self, index: u32, _success: bool, counters: crate::learner::Counters) {
+        if let Some(bar) = &self.bar {
+            bar.set_prefix("episodes");
+            bar.set_position(u64::from(index));
+            bar.set_message(fmt_counters(counters));
+        }
+    }
+
+    fn evaluating(&mut self, episodes: u32, done: usize, total: usize) {
+        if let Some(bar) = &self.bar {
+            bar.set_message(format!("evaluating @{episodes}: {done}/{total}"));
+        }
+    }
+
+    fn evaluated(&mut self, p: &EvalPoint) {
+        let label = if p.episodes == 0 {
+            "base".to_owned()
+        } else {
+            format!("{} episodes", p.episodes)
+        };
+        self.line(&format!(
+            "eval {label}: {}/{} success ({:.1} %)",
+            p.successes,
+            p.trials,
+            100.0 * f64::from(p.successes) / f64::from(p.trials.max(1))
+        ));
+    }
+}
+
+fn fmt_counters(c: crate::learner::Counters) -> String {
+    format!("critic {} actor {}", c.critic_steps, c.actor_steps)
+}
+
+fn set_threads(threads: i32) {
+    if threads > 0 {
+        tch::set_num_threads(threads);
+    }
+}
+
+/// Checks that `dir` can be created and written, with a clear error.
+fn writable_out(dir: &Path) -> Result<(), RunError> {
+    let io = |source| RunError::OutDir {
+        path: dir.to_owned(),
+        source,
+    };
+    std::fs::create_dir_all(dir).map_err(io)?;
+    let probe = dir.join(".smoothrl-probe");
+    std::fs::write(&probe, b"").map_err(io)?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}
+
+/// `smoothrl train`: a full run; the report lands in `--out`.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    set_threads(args.threads);
     let device = args.device.resolve()?;
-    let task = args
-        .task
-        .to_possible_value()
-        .map(|value| value.get_name().to_owned())
-        .unwrap_or_default();
+    let config = match &args.config {
+        Some(path) => LearnerConfig::load(path)?,
+        None => LearnerConfig::default(),
+    };
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!("runs/{}-seed{}", task_name(args.task), args.seed))
+    });
+    let mut eval_at = args.eval_at.clone();
+    eval_at.sort_unstable();
+    eval_at.dedup();
+    let options = RunOptions {
+        task: args.task.kind(),
+        seed: args.seed,
+        episodes: args.episodes,
+        eval_at,
+        config,
+        device,
+        out: out.clone(),
+        resume: args.resume,
+        sync_updates: args.sync_updates,
+    };
+    train::validate(&options)?;
+    writable_out(&out)?;
     println!(
-        "smoothrl train: task {task}, seed {}, {} episodes, device {}",
-        args.seed, args.episodes, args.device
+        "smoothrl train: task {}, seed {}, {} episodes, evaluation at 0,{}, device {}, {} -> {}",
+        task_name(args.task),
+        args.seed,
+        args.episodes,
+        options
+            .eval_at
+            .iter()
+            .map(u32::to_string)
+            .collect::<Vec<_>>()
+            .join(","),
+        args.device,
+        if args.sync_updates {
+            "inline updates"
+        } else {
+            "concurrent rollout and training"
+        },
+        out.display()
     );
+    let mut progress = Progress::new();
+    let summary = train::train(&options, &mut progress);
+    progress.done();
+    let summary = summary?;
+    println!("{}", summary.report.table());
     println!(
-        "NOTE: the simulator and the online-RL learner are not built yet, so no policy is \
-         trained and no report is written. This run exercises the part of the path that \
-         exists:"
-    );
-    println!("[1/1] learner compute on libtorch: actor-sized MLP, Adam steps");
-    tch::manual_seed(args.seed as i64);
-    let timing = actor_sized_adam_steps(device, 20)?;
-    println!(
-        "      {} Adam steps, batch 256, 3 x 512 LayerNorm MLP: {:.2} ms/step, loss {:.4} -> {:.4}",
-        timing.steps, timing.ms_per_step, timing.loss_before, timing.loss_after
+        "{} critic iterations, {} actor steps; wall time {:.1} s; report in {}",
+        summary.counters.critic_steps,
+        summary.counters.actor_steps,
+        summary.wall.as_secs_f64(),
+        out.join("report.json").display()
     );
     Ok(())
 }
 
-/// What [`actor_sized_adam_steps`] measured.
-#[derive(Debug, Clone, Copy)]
-pub struct StepTiming {
-    /// Steps taken.
-    pub steps: u32,
-    /// Mean wall time per step.
-    pub ms_per_step: f64,
-    /// Loss before the first step.
-    pub loss_before: f64,
-    /// Loss after the last step.
-    pub loss_after: f64,
-}
-
-/// Regresses random targets with the actor's shape at S1 sizes (`z` 256, `s` 64,
-/// `ā` 12 frames × 20 dims in, 12 × 20 out) to show libtorch trains on `device`.
-pub fn actor_sized_adam_steps(device: tch::Device, steps: u32) -> anyhow::Result<StepTiming> {
-    const INPUT: i64 = 256 + 64 + 12 * 20;
-    const OUTPUT: i64 = 12 * 20;
-    const HIDDEN: i64 = 512;
-    let vs = nn::VarStore::new(device);
-    let root = vs.root();
-    let mut net = nn::seq();
-    let mut width = INPUT;
-    for layer in 0..3 {
-        net = net
-            .add(nn::linear(
-                &root / format!("l{layer}"),
-                width,
-                HIDDEN,
-                Default::default(),
-            ))
-            .add(nn::layer_norm(
-                &root / format!("ln{layer}"),
-                vec![HIDDEN],
-                Default::default(),
-            ))
-            .add_fn(|x| x.relu());
-        width = HIDDEN;
-    }
-    let net = net.add(nn::linear(&root / "out", width, OUTPUT, Default::default()));
-    let mut adam = nn::Adam::default().build(&vs, 1e-3)?;
-    let x = Tensor::randn([256, INPUT], (Kind::Float, device));
-    let y = Tensor::randn([256, OUTPUT], (Kind::Float, device)) * 0.05;
-    let loss = |net: &nn::Sequential| (net.forward(&x) - &y).square().mean(Kind::Float);
-
-    let loss_before = loss(&net).double_value(&[]);
-    let started = Instant::now();
-    for _ in 0..steps {
-        adam.backward_step(&loss(&net));
-    }
-    let elapsed = started.elapsed();
-    let loss_after = loss(&net).double_value(&[]);
-    Ok(StepTiming {
-        steps,
-        ms_per_step: elapsed.as_secs_f64() * 1e3 / f64::from(steps.max(1)),
-        loss_before,
-        loss_after,
-    })
+/// `smoothrl eval`: the evaluation set once, base policy alone or a checkpoint's actor.
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    set_threads(1);
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/{}-seed{}-eval",
+            task_name(args.task),
+            args.seed
+        ))
+    });
+    let (net, episodes) = match &args.checkpoint {
+        Some(path) => {
+            let (learner, trained) = load_learner(path, tch::Device::Cpu)?;
+            (Some(Rc::new(policy_of(&learner)?)), trained.unwrap_or(0))
+        }
+        None => (None, 0),
+    };
+    writable_out(&out)?;
+    let mut progress = Progress::new();
+    progress.start(0, 0);
+    let point = train::evaluate(
+        args.task.kind(),
+        args.seed,
+        episodes,
+        net.as_ref(),
+        &mut progress,
+    );
+    progress.done();
+    progress.evaluated(&point);
+    let report: Report = report_of(args.task.kind(), args.seed, &[point]);
+    report
+        .write(&out)
+        .with_context(|| format!("writing the report into {}", out.display()))?;
+    println!("{}", report.table());
+    Ok(())
 }

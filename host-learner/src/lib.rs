@@ -4,7 +4,9 @@
 
 pub mod cli;
 pub mod device;
+pub mod episode;
 pub mod learner;
 pub mod report;
+pub mod train;
 
 pub use device::{DeviceChoice, libtorch_summary};

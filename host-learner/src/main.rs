@@ -1,7 +1,7 @@
 //! `smoothrl`: the SmoothRL command-line tool. It parses arguments and calls the library.
 
 use clap::{Parser, Subcommand};
-use host_learner::cli::{TrainArgs, train};
+use host_learner::cli::{EvalArgs, TrainArgs, eval, train};
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
 #[derive(Parser)]
@@ -13,14 +13,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Train on a simulated task and write a report.
+    /// Train on a simulated task (online RL in the asynchronous loop) and write a report.
     Train(TrainArgs),
+    /// Evaluate the base policy, or a checkpoint's actor, on a task's evaluation set.
+    Eval(EvalArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Some(Command::Train(args)) => train(&args),
+        Some(Command::Eval(args)) => eval(&args),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

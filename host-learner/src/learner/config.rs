@@ -65,6 +65,16 @@ pub struct LearnerConfig {
     pub w_k: [f64; 3],
     /// Base-policy-only episodes that seed the replay before any update (paper: 50).
     pub seed_episodes: u32,
+    /// Standard deviation of the Gaussian exploration noise added to the actor's residual
+    /// in training episodes, as a fraction of `correction_bound` (TD3 explores with 0.1 of
+    /// the action range). Evaluation episodes never explore.
+    pub exploration_noise: f64,
+    /// How many appended episodes the trainer may still owe updates for when the rollout
+    /// starts an online episode. On a robot an episode takes longer than its `G`
+    /// updates, so the trainer keeps up by itself; the simulator runs far faster than real
+    /// time and, unthrottled, would roll out most online episodes with the initial actor.
+    /// 1: the trainer trains on episode `e − 1` while episode `e` runs.
+    pub max_trainer_lag: u32,
     /// Seed of network initialisation, target noise, subset draws and batch sampling.
     pub seed: u64,
 }
@@ -90,6 +100,8 @@ impl Default for LearnerConfig {
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,
+            exploration_noise: 0.1,
+            max_trainer_lag: 1,
             seed: 0,
         }
     }
@@ -163,6 +175,7 @@ impl LearnerConfig {
         non_negative("target_noise_clip", self.target_noise_clip)?;
         non_negative("w_bc", self.w_bc)?;
         non_negative("w_smooth", self.w_smooth)?;
+        non_negative("exploration_noise", self.exploration_noise)?;
         for w in self.w_k {
             non_negative("w_k", w)?;
         }

@@ -120,8 +120,12 @@ pub struct ReplayStore {
     conn: Connection,
     path: PathBuf,
     shapes: Shapes,
-    /// Row ids of trainable transitions (complete episodes, not excluded).
+    /// Row ids of trainable transitions (complete episodes, not excluded), ascending.
     eligible: Vec<i64>,
+    /// The episode of each entry of `eligible` (non-decreasing: the one writer inserts an
+    /// episode's transitions together, so the transitions of episodes up to any id form a
+    /// prefix of `eligible`).
+    eligible_episode: Vec<i64>,
     /// Highest transition id already scanned.
     scanned: i64,
 }
@@ -195,6 +199,7 @@ impl ReplayStore {
             path: path.to_owned(),
             shapes: shapes.clone(),
             eligible: Vec::new(),
+            eligible_episode: Vec::new(),
             scanned: 0,
         })
     }
@@ -293,17 +298,22 @@ impl ReplayStore {
     /// Picks up transitions of episodes completed since the last look (by any process).
     pub fn refresh(&mut self) -> Result<()> {
         let mut stmt = self.conn.prepare_cached(
-            "SELECT t.id, t.excluded FROM transitions t JOIN episodes e ON t.episode = e.id \
-             WHERE e.complete = 1 AND t.id > ?1 ORDER BY t.id",
+            "SELECT t.id, t.excluded, t.episode FROM transitions t JOIN episodes e \
+             ON t.episode = e.id WHERE e.complete = 1 AND t.id > ?1 ORDER BY t.id",
         )?;
         let rows = stmt.query_map([self.scanned], |r| {
-            Ok((r.get::<_, i64>(0)?, r.get::<_, bool>(1)?))
+            Ok((
+                r.get::<_, i64>(0)?,
+                r.get::<_, bool>(1)?,
+                r.get::<_, i64>(2)?,
+            ))
         })?;
         for row in rows {
-            let (id, excluded) = row?;
+            let (id, excluded, episode) = row?;
             self.scanned = self.scanned.max(id);
             if !excluded {
                 self.eligible.push(id);
+                self.eligible_episode.push(episode);
             }
         }
         Ok(())
@@ -378,9 +388,29 @@ impl ReplayStore {
         Ok(out)
     }
 
+    /// Trainable transitions of the complete episodes up to and including `episode` (as
+    /// far as this connection has [`ReplayStore::refresh`]ed).
+    pub fn trainable_len_through(&self, episode: EpisodeId) -> usize {
+        self.eligible_episode.partition_point(|&e| e <= episode.0)
+    }
+
     /// `count` trainable transitions drawn uniformly with replacement.
     pub fn sample(&self, rng: &mut LearnerRng, count: usize) -> Result<Vec<Transition>> {
-        if self.eligible.is_empty() {
+        self.sample_first(rng, count, self.eligible.len())
+    }
+
+    /// `count` transitions drawn uniformly with replacement from the first `limit`
+    /// trainable ones (see [`ReplayStore::trainable_len_through`]): a trainer that lags
+    /// behind the writer samples exactly what the replay held when its episode was
+    /// appended, whatever has been appended since.
+    pub fn sample_first(
+        &self,
+        rng: &mut LearnerRng,
+        count: usize,
+        limit: usize,
+    ) -> Result<Vec<Transition>> {
+        let limit = limit.min(self.eligible.len());
+        if limit == 0 {
             return Err(LearnerError::Replay(
                 "no trainable transitions to sample".to_owned(),
             ));
@@ -390,7 +420,7 @@ impl ReplayStore {
             .prepare_cached(&format!("{SELECT_TRANSITION} WHERE id = ?1"))?;
         let mut out = Vec::with_capacity(count);
         for _ in 0..count {
-            let id = self.eligible[rng.index(self.eligible.len())];
+            let id = self.eligible[rng.index(limit)];
             let t = stmt.query_row([id], read_row)?;
             t.check(&self.shapes)?;
             out.push(t);

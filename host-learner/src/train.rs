@@ -1,0 +1,947 @@
+//! A training run: Algorithm 1's two processes, evaluation points, checkpoints and resume.
+//!
+//! * **Rollout** (process 1) is a task on a single-threaded tokio runtime. Before each
+//!   episode it loads the newest actor weights the trainer published, runs the episode
+//!   through [`crate::episode::run_episode`], turns the controller's execution reports into
+//!   transitions and appends the episode to the replay store in one transaction. The first
+//!   `seed_episodes` episodes run the base policy alone.
+//! * **Training** (process 2) runs on its own thread with its own read connection to the
+//!   store. For each appended episode (from the replay's `seed_episodes`-th on) it runs `G`
+//!   critic iterations, the actor step and the soft target update every `D`-th, and
+//!   publishes a weight snapshot after each actor step. An online episode starts only once
+//!   the trainer owes updates for at most `max_trainer_lag` episodes: the simulator runs
+//!   far faster than a robot, and an unthrottled rollout would outrun the updates.
+//! * **Evaluation points** (`--eval-at`, plus the base policy at 0): the rollout waits until
+//!   the trainer has consumed every appended episode, evaluates the snapshot on the task's
+//!   evaluation set without exploration noise, then has the trainer write a checkpoint.
+//!
+//! **Reproducibility.** Episode seeds, configurations and exploration noise derive from the
+//! run seed and the episode's index; the trainer samples each episode's batches from the
+//! replay as it stood when that episode was appended ([`ReplayStore::sample_first`]), with
+//! its own checkpointed random stream. What thread timing still decides is which snapshot an
+//! online episode runs with (the trainer may be up to `max_trainer_lag` episodes behind,
+//! and an episode takes the newest snapshot when it starts). With
+//! `sync_updates` the updates run inline after each append, so a seed reproduces the run
+//! exactly, across a `kill -9` and `--resume` too.
+//!
+//! **Crash safety.** The replay store loses at most the episode in flight. A checkpoint is
+//! `<out>/checkpoint/`: the learner file (atomic) and `run.json` (atomic, written last, it
+//! names the learner file). Resume loads both, lets the trainer catch up on episodes the
+//! replay holds beyond the checkpoint (evaluating any evaluation point among them), and goes
+//! on rolling out from there.
+
+use crate::episode::{
+    ActorResidual, ActorSnapshot, PolicyNet, run_episode, sim_shapes, transitions_from_record,
+};
+use crate::learner::{
+    Counters, EpisodeId, EpisodeMeta, Learner, LearnerConfig, LearnerError, LearnerRng,
+    ReplayStore, Shapes,
+};
+use crate::report::{CheckpointResult, Report, Smoothness};
+use hil_sim::reference_loop::EpisodeRecord;
+use hil_sim::rng::episode_seed;
+use hil_sim::tasks::{TaskConfig, TaskKind};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use tch::Device;
+use tokio::sync::{oneshot, watch};
+
+/// Why a run could not start or finish.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// An evaluation point lies beyond the run's episodes.
+    #[error("--eval-at {eval} is beyond --episodes {episodes}")]
+    EvalBeyondEpisodes {
+        /// The evaluation point.
+        eval: u32,
+        /// Episodes of the run.
+        episodes: u32,
+    },
+    /// `--episodes` is 0 or the evaluation points are not positive.
+    #[error("invalid run: {0}")]
+    InvalidRun(String),
+    /// The output folder cannot be created or written.
+    #[error("output folder {}: {source}", path.display())]
+    OutDir {
+        /// The folder.
+        path: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// `--resume` without a checkpoint to resume from.
+    #[error("--resume: no checkpoint at {} (nothing to resume)", path.display())]
+    NoCheckpoint {
+        /// Where the checkpoint was looked for.
+        path: PathBuf,
+    },
+    /// A fresh run into a folder that already holds one.
+    #[error(
+        "{} already holds a run (replay or checkpoint); pass --resume to continue it or choose another --out",
+        path.display()
+    )]
+    RunExists {
+        /// The output folder.
+        path: PathBuf,
+    },
+    /// The checkpoint belongs to another run or is inconsistent with the replay.
+    #[error("checkpoint {}: {reason}", path.display())]
+    Checkpoint {
+        /// The checkpoint folder or file.
+        path: PathBuf,
+        /// What does not fit.
+        reason: String,
+    },
+    /// The learner failed (configuration, replay, libtorch, checkpoint file).
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    /// The training thread stopped.
+    #[error("training process failed: {0}")]
+    Trainer(String),
+    /// Writing the report failed.
+    #[error("writing the report: {0:#}")]
+    Report(anyhow::Error),
+}
+
+/// Shorthand for run results.
+pub type RunResult<T> = std::result::Result<T, RunError>;
+
+/// Everything a training run needs.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The task.
+    pub task: TaskKind,
+    /// The run seed (episodes, evaluation, learner).
+    pub seed: u64,
+    /// Cumulative episodes, the seed episodes included.
+    pub episodes: u32,
+    /// Evaluation points after the base policy's (cumulative episodes, ascending).
+    pub eval_at: Vec<u32>,
+    /// Hyper-parameters; `seed` is replaced by the run seed.
+    pub config: LearnerConfig,
+    /// Where the learner trains.
+    pub device: Device,
+    /// Output folder: `replay.sqlite`, `checkpoint/`, the report.
+    pub out: PathBuf,
+    /// Continue the run in `out`.
+    pub resume: bool,
+    /// Run the updates inline after each episode (exactly reproducible).
+    pub sync_updates: bool,
+}
+
+/// What a run reports while it goes (a progress bar, log lines, a test's counter).
+pub trait Observer {
+    /// The run starts at `done` of `total` episodes.
+    fn start(&mut self, _done: u32, _total: u32) {}
+    /// Episode `index` (1-based) is in the replay; `success` of it, the trainer's counters.
+    fn episode(&mut self, _index: u32, _success: bool, _counters: Counters) {}
+    /// An evaluation is running (`done` of `total` episodes).
+    fn evaluating(&mut self, _episodes: u32, _done: usize, _total: usize) {}
+    /// An evaluation point finished.
+    fn evaluated(&mut self, _point: &EvalPoint) {}
+}
+
+/// An observer that reports nothing.
+#[derive(Debug, Default)]
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// One evaluation point's result.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EvalPoint {
+    /// Cumulative training episodes before it (0: the base policy alone).
+    pub episodes: u32,
+    /// Successful episodes.
+    pub successes: u32,
+    /// Evaluation episodes.
+    pub trials: u32,
+    /// RMS end-effector acceleration over the arms, m/s².
+    pub rms_acc: f64,
+    /// RMS end-effector jerk over the arms, m/s³.
+    pub rms_jerk: f64,
+}
+
+/// What a finished run returns.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    /// The report (also written to `out`).
+    pub report: Report,
+    /// The trainer's counters at the end.
+    pub counters: Counters,
+    /// Wall time of this invocation.
+    pub wall: Duration,
+}
+
+/// The checkpoint's run state (`checkpoint/run.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Layout version.
+    pub format: u32,
+    /// Task name.
+    pub task: String,
+    /// Run seed.
+    pub seed: u64,
+    /// Episodes the trainer had consumed (the replay's first ones).
+    pub trained_through: u32,
+    /// The learner file in the checkpoint folder.
+    pub learner_file: String,
+    /// The trainer's counters (also inside the learner file).
+    pub counters: Counters,
+    /// Evaluation points done so far.
+    pub evaluations: Vec<EvalPoint>,
+    /// Whether the run's updates are inline.
+    pub sync_updates: bool,
+}
+
+const RUN_STATE_FORMAT: u32 = 1;
+
+/// `<out>/checkpoint`.
+pub fn checkpoint_dir(out: &Path) -> PathBuf {
+    out.join("checkpoint")
+}
+
+/// `<out>/replay.sqlite`.
+pub fn replay_path(out: &Path) -> PathBuf {
+    out.join("replay.sqlite")
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The seed the evaluation episodes of run `seed` derive from (the same at every point,
+/// so the points differ only by training; unrelated to the training episodes' seeds).
+pub fn eval_seed(seed: u64) -> u64 {
+    splitmix(seed ^ 0x4556_414C_5345_4544)
+}
+
+/// Training episode `index` (1-based): its configuration (cycling through the task's
+/// configurations, which are the evaluation set's, as in the paper) and seed.
+pub fn training_episode(task: TaskKind, seed: u64, index: u32) -> (TaskConfig, u64) {
+    let configs = TaskConfig::eval_set(task);
+    let config = configs[(index as usize - 1) % configs.len()];
+    (config, splitmix(splitmix(seed) ^ u64::from(index)))
+}
+
+/// Runs the task's evaluation set once with `net` in the loop (`None`: the base policy
+/// alone), no exploration noise.
+pub fn evaluate(
+    task: TaskKind,
+    seed: u64,
+    episodes: u32,
+    net: Option<&Rc<PolicyNet>>,
+    observer: &mut dyn Observer,
+) -> EvalPoint {
+    let configs = TaskConfig::eval_set(task);
+    let mut successes = 0;
+    let (mut acc, mut jerk) = (0.0, 0.0);
+    let es = eval_seed(seed);
+    for (i, config) in configs.iter().enumerate() {
+        observer.evaluating(episodes, i, configs.len());
+        let residual = net.map(|n| {
+            Box::new(ActorResidual::new(Some(Rc::clone(n)), None))
+                as Box<dyn hil_sim::residual::Residual>
+        });
+        let record = run_episode(*config, episode_seed(es, *config), residual);
+        successes += u32::from(record.succeeded());
+        let (a, j) = arm_smoothness(&record);
+        acc += a * a;
+        jerk += j * j;
+    }
+    let n = configs.len().max(1) as f64;
+    EvalPoint {
+        episodes,
+        successes,
+        trials: configs.len() as u32,
+        rms_acc: (acc / n).sqrt(),
+        rms_jerk: (jerk / n).sqrt(),
+    }
+}
+
+/// RMS acceleration and jerk of an episode over both arms' end effectors.
+fn arm_smoothness(record: &EpisodeRecord) -> (f64, f64) {
+    let arms = &record.smoothness.effectors[..2];
+    let mean_sq = |f: fn(&hil_sim::metrics::WindowStats) -> f64| {
+        (arms.iter().map(|e| f(&e.episode).powi(2)).sum::<f64>() / arms.len() as f64).sqrt()
+    };
+    (mean_sq(|w| w.rms_accel), mean_sq(|w| w.rms_jerk))
+}
+
+/// The report of `points`.
+pub fn report_of(task: TaskKind, seed: u64, points: &[EvalPoint]) -> Report {
+    let last = points.last();
+    Report {
+        task: task.name().to_owned(),
+        seed,
+        checkpoints: points
+            .iter()
+            .map(|p| CheckpointResult::new(p.episodes, p.successes, p.trials))
+            .collect(),
+        smoothness: Smoothness {
+            rms_acc: last.map_or(0.0, |p| p.rms_acc),
+            rms_jerk: last.map_or(0.0, |p| p.rms_jerk),
+        },
+    }
+}
+
+/// Process 2: the learner and its view of the replay.
+struct Trainer {
+    learner: Learner,
+    replay: ReplayStore,
+    seed_episodes: u32,
+    trained_through: u32,
+    snapshot: Arc<ActorSnapshot>,
+    publish: watch::Sender<Arc<ActorSnapshot>>,
+    progress: Arc<TrainerProgress>,
+    consumed: watch::Sender<u32>,
+}
+
+/// Counters the trainer shares with the rollout for progress display.
+#[derive(Debug, Default)]
+struct TrainerProgress {
+    critic_steps: AtomicU64,
+    actor_steps: AtomicU64,
+    episodes: AtomicU64,
+}
+
+impl TrainerProgress {
+    fn counters(&self) -> Counters {
+        Counters {
+            critic_steps: self.critic_steps.load(Ordering::Relaxed),
+            actor_steps: self.actor_steps.load(Ordering::Relaxed),
+            episodes: self.episodes.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl Trainer {
+    /// Algorithm 1, process 2, for the `index`-th appended episode (row `id`).
+    fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
+        if index != self.trained_through + 1 {
+            return Err(RunError::Trainer(format!(
+                "episode {index} appended after {}",
+                self.trained_through
+            )));
+        }
+        self.replay.refresh()?;
+        if index >= self.seed_episodes {
+            let limit = self.replay.trainable_len_through(id);
+            let device = self.learner.device();
+            let iterations = self.learner.config().critic_iterations_per_episode;
+            let batch_size = self.learner.config().batch_size;
+            for _ in 0..iterations {
+                let rows = self
+                    .replay
+                    .sample_first(self.learner.rng_mut(), batch_size, limit)?;
+                let batch =
+                    crate::learner::Batch::from_transitions(self.learner.shapes(), &rows, device)?;
+                let stats = self.learner.iterate(&batch);
+                if stats.actor.is_some() {
+                    self.publish_snapshot()?;
+                }
+            }
+            self.learner.counters.episodes += 1;
+        }
+        self.trained_through = index;
+        let _ = self.consumed.send(index);
+        let c = self.learner.counters();
+        self.progress
+            .critic_steps
+            .store(c.critic_steps, Ordering::Relaxed);
+        self.progress
+            .actor_steps
+            .store(c.actor_steps, Ordering::Relaxed);
+        self.progress.episodes.store(c.episodes, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn publish_snapshot(&mut self) -> RunResult<()> {
+        let steps = self.learner.counters().actor_steps;
+        self.snapshot = Arc::new(ActorSnapshot::of(self.learner.var_stores()[0], steps)?);
+        // No receiver left only means the rollout is gone; it reports why.
+        let _ = self.publish.send(Arc::clone(&self.snapshot));
+        Ok(())
+    }
+
+    /// Writes the learner file, then `run.json` naming it, then drops older learner files.
+    fn checkpoint(&self, dir: &Path, mut state: RunState) -> RunResult<()> {
+        std::fs::create_dir_all(dir).map_err(|source| RunError::OutDir {
+            path: dir.to_owned(),
+            source,
+        })?;
+        state.trained_through = self.trained_through;
+        state.counters = self.learner.counters();
+        state.learner_file = format!("learner-{:06}.pt", self.trained_through);
+        self.learner
+            .save_checkpoint(&dir.join(&state.learner_file))?;
+        let json = serde_json::to_vec_pretty(&state)
+            .map_err(|e| RunError::Trainer(format!("run state: {e}")))?;
+        write_atomically(&dir.join("run.json"), &json)?;
+        if let Ok(entries) = std::fs::read_dir(dir) {
+            for entry in entries.flatten() {
+                let name = entry.file_name().to_string_lossy().into_owned();
+                if name.starts_with("learner-") && name != state.learner_file {
+                    let _ = std::fs::remove_file(entry.path());
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn write_atomically(path: &Path, bytes: &[u8]) -> RunResult<()> {
+    let io = |source| RunError::OutDir {
+        path: path.to_owned(),
+        source,
+    };
+    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
+    let mut file = std::fs::File::create(&tmp).map_err(io)?;
+    file.write_all(bytes).map_err(io)?;
+    file.sync_all().map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)?;
+    if let Some(dir) = path.parent()
+        && let Ok(d) = std::fs::File::open(dir)
+    {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Reads `<dir>/run.json`.
+pub fn read_run_state(dir: &Path) -> RunResult<RunState> {
+    let path = dir.join("run.json");
+    let text = std::fs::read(&path).map_err(|_| RunError::NoCheckpoint {
+        path: dir.to_owned(),
+    })?;
+    let state: RunState = serde_json::from_slice(&text).map_err(|e| RunError::Checkpoint {
+        path: path.clone(),
+        reason: e.to_string(),
+    })?;
+    if state.format != RUN_STATE_FORMAT {
+        return Err(RunError::Checkpoint {
+            path,
+            reason: format!(
+                "run state format {} is not {RUN_STATE_FORMAT}",
+                state.format
+            ),
+        });
+    }
+    Ok(state)
+}
+
+/// Loads the learner a checkpoint names: `path` is a checkpoint folder (with `run.json`)
+/// or a learner file. Returns it with the episodes it was trained through (if known).
+pub fn load_learner(path: &Path, device: Device) -> RunResult<(Learner, Option<u32>)> {
+    if path.is_dir() {
+        let state = read_run_state(path)?;
+        let learner = Learner::load_checkpoint(&path.join(&state.learner_file), device)?;
+        Ok((learner, Some(state.trained_through)))
+    } else if path.is_file() {
+        Ok((Learner::load_checkpoint(path, device)?, None))
+    } else {
+        Err(RunError::NoCheckpoint {
+            path: path.to_owned(),
+        })
+    }
+}
+
+/// A rollout-side network holding `learner`'s current actor.
+pub fn policy_of(learner: &Learner) -> RunResult<PolicyNet> {
+    let mut net = PolicyNet::new(learner.shapes(), learner.config());
+    net.load(&ActorSnapshot::of(
+        learner.var_stores()[0],
+        learner.counters().actor_steps,
+    )?)?;
+    Ok(net)
+}
+
+/// Checks the options once.
+pub fn validate(options: &RunOptions) -> RunResult<()> {
+    if options.episodes == 0 {
+        return Err(RunError::InvalidRun("--episodes must be at least 1".into()));
+    }
+    for &e in &options.eval_at {
+        if e == 0 {
+            return Err(RunError::InvalidRun(
+                "--eval-at points must be at least 1 (the base policy is always evaluated)".into(),
+            ));
+        }
+        if e > options.episodes {
+            return Err(RunError::EvalBeyondEpisodes {
+                eval: e,
+                episodes: options.episodes,
+            });
+        }
+    }
+    options.config.validate()?;
+    Ok(())
+}
+
+/// How the rollout reaches the trainer: inline, or over channels to its thread.
+enum TrainerLink {
+    Inline(Box<Trainer>),
+    Thread {
+        tx: Option<mpsc::Sender<ToTrainer>>,
+        handle: Option<std::thread::JoinHandle<RunResult<()>>>,
+        snapshots: watch::Receiver<Arc<ActorSnapshot>>,
+        consumed: watch::Receiver<u32>,
+    },
+}
+
+enum ToTrainer {
+    Appended(u32, EpisodeId),
+    Barrier(oneshot::Sender<Arc<ActorSnapshot>>),
+    Checkpoint(PathBuf, Box<RunState>, oneshot::Sender<RunResult<()>>),
+}
+
+impl TrainerLink {
+    fn spawn(
+        mut trainer: Trainer,
+        snapshots: watch::Receiver<Arc<ActorSnapshot>>,
+        consumed: watch::Receiver<u32>,
+    ) -> RunResult<Self> {
+        let (tx, rx) = mpsc::channel::<ToTrainer>();
+        let handle = std::thread::Builder::new()
+            .name("smoothrl-trainer".into())
+            .spawn(move || -> RunResult<()> {
+                while let Ok(msg) = rx.recv() {
+                    match msg {
+                        ToTrainer::Appended(index, id) => trainer.appended(index, id)?,
+                        ToTrainer::Barrier(reply) => {
+                            let _ = reply.send(Arc::clone(&trainer.snapshot));
+                        }
+                        ToTrainer::Checkpoint(dir, state, reply) => {
+                            let _ = reply.send(trainer.checkpoint(&dir, *state));
+                        }
+                    }
+                }
+                Ok(())
+            });
+        let handle = handle.map_err(|e| RunError::Trainer(format!("starting its thread: {e}")))?;
+        Ok(Self::Thread {
+            tx: Some(tx),
+            handle: Some(handle),
+            snapshots,
+            consumed,
+        })
+    }
+
+    /// The trainer's error if its thread has stopped.
+    fn failure(&mut self) -> RunError {
+        if let Self::Thread { tx, handle, .. } = self {
+            tx.take();
+            if let Some(h) = handle.take() {
+                return match h.join() {
+                    Ok(Err(e)) => e,
+                    Ok(Ok(())) => RunError::Trainer("stopped early".into()),
+                    Err(_) => RunError::Trainer("the training thread panicked".into()),
+                };
+            }
+        }
+        RunError::Trainer("stopped".into())
+    }
+
+    fn send(&mut self, msg: ToTrainer) -> RunResult<()> {
+        let sent = match self {
+            Self::Thread { tx: Some(tx), .. } => tx.send(msg).is_ok(),
+            _ => false,
+        };
+        if sent { Ok(()) } else { Err(self.failure()) }
+    }
+
+    fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
+        match self {
+            Self::Inline(t) => t.appended(index, id),
+            Self::Thread { handle, .. } => {
+                if handle.as_ref().is_some_and(|h| h.is_finished()) {
+                    return Err(self.failure());
+                }
+                self.send(ToTrainer::Appended(index, id))
+            }
+        }
+    }
+
+    /// The newest published weights, without waiting.
+    fn newest(&self) -> Arc<ActorSnapshot> {
+        match self {
+            Self::Inline(t) => Arc::clone(&t.snapshot),
+            Self::Thread { snapshots, .. } => Arc::clone(&snapshots.borrow()),
+        }
+    }
+
+    /// Waits until the trainer has consumed the first `episodes` appended episodes.
+    async fn wait_consumed(&mut self, episodes: u32) -> RunResult<()> {
+        let waited = match self {
+            Self::Inline(_) => return Ok(()),
+            Self::Thread { consumed, .. } => consumed.wait_for(|&c| c >= episodes).await.is_ok(),
+        };
+        if waited { Ok(()) } else { Err(self.failure()) }
+    }
+
+    /// Waits until the trainer has consumed every appended episode; its weights then.
+    async fn barrier(&mut self) -> RunResult<Arc<ActorSnapshot>> {
+        if let Self::Inline(t) = self {
+            return Ok(Arc::clone(&t.snapshot));
+        }
+        let (reply, answer) = oneshot::channel();
+        self.send(ToTrainer::Barrier(reply))?;
+        match answer.await {
+            Ok(s) => Ok(s),
+            Err(_) => Err(self.failure()),
+        }
+    }
+
+    async fn checkpoint(&mut self, dir: PathBuf, state: RunState) -> RunResult<()> {
+        if let Self::Inline(t) = self {
+            return t.checkpoint(&dir, state);
+        }
+        let (reply, answer) = oneshot::channel();
+        self.send(ToTrainer::Checkpoint(dir, Box::new(state), reply))?;
+        match answer.await {
+            Ok(r) => r,
+            Err(_) => Err(self.failure()),
+        }
+    }
+
+    /// Stops the thread and returns its final error, if any.
+    fn finish(mut self) -> RunResult<()> {
+        if let Self::Thread { tx, handle, .. } = &mut self {
+            tx.take();
+            if let Some(h) = handle.take() {
+                return match h.join() {
+                    Ok(r) => r,
+                    Err(_) => Err(RunError::Trainer("the training thread panicked".into())),
+                };
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs (or resumes) a training run and writes its report into `options.out`.
+pub fn train(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<RunSummary> {
+    validate(options)?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .map_err(|e| RunError::Trainer(format!("tokio runtime: {e}")))?;
+    runtime.block_on(run(options, observer))
+}
+
+async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<RunSummary> {
+    let started = Instant::now();
+    let out = &options.out;
+    std::fs::create_dir_all(out).map_err(|source| RunError::OutDir {
+        path: out.clone(),
+        source,
+    })?;
+    // Fail before any work if the folder is not writable.
+    write_atomically(&out.join(".writable"), b"")?;
+    let _ = std::fs::remove_file(out.join(".writable"));
+    let ckpt = checkpoint_dir(out);
+    let replay_file = replay_path(out);
+    let shapes: Shapes = sim_shapes();
+
+    let (learner, state) = if options.resume {
+        let state = read_run_state(&ckpt)?;
+        if state.task != options.task.name() || state.seed != options.seed {
+            return Err(RunError::Checkpoint {
+                path: ckpt,
+                reason: format!(
+                    "it belongs to task {} seed {}, not task {} seed {}",
+                    state.task,
+                    state.seed,
+                    options.task.name(),
+                    options.seed
+                ),
+            });
+        }
+        let learner = Learner::load_checkpoint(&ckpt.join(&state.learner_file), options.device)?;
+        if learner.counters() != state.counters {
+            return Err(RunError::Checkpoint {
+                path: ckpt,
+                reason: "learner file and run.json disagree".into(),
+            });
+        }
+        (learner, Some(state))
+    } else {
+        if replay_file.exists() || ckpt.exists() {
+            return Err(RunError::RunExists { path: out.clone() });
+        }
+        let config = LearnerConfig {
+            seed: options.seed,
+            ..options.config.clone()
+        };
+        (Learner::new(config, shapes.clone(), options.device)?, None)
+    };
+    let config = learner.config().clone();
+    let sync_updates = state
+        .as_ref()
+        .map_or(options.sync_updates, |s| s.sync_updates);
+    let trained_through = state.as_ref().map_or(0, |s| s.trained_through);
+    let mut evaluations = state
+        .as_ref()
+        .map_or_else(Vec::new, |s| s.evaluations.clone());
+
+    let mut replay = ReplayStore::open(&replay_file, &shapes)?;
+    let stored: Vec<EpisodeId> = replay.episodes()?.into_iter().map(|e| e.id).collect();
+    if (stored.len() as u64) < u64::from(trained_through) {
+        return Err(RunError::Checkpoint {
+            path: ckpt,
+            reason: format!(
+                "trained through {trained_through} episodes, the replay holds only {}",
+                stored.len()
+            ),
+        });
+    }
+    let reader = ReplayStore::open_reader(&replay_file, &shapes)?;
+    let initial = Arc::new(ActorSnapshot::of(
+        learner.var_stores()[0],
+        learner.counters().actor_steps,
+    )?);
+    let (publish, snapshots) = watch::channel(Arc::clone(&initial));
+    let progress = Arc::new(TrainerProgress::default());
+    let (consumed, consumed_rx) = watch::channel(trained_through);
+    let trainer = Trainer {
+        consumed,
+        seed_episodes: config.seed_episodes,
+        learner,
+        replay: reader,
+        trained_through,
+        snapshot: initial,
+        publish,
+        progress: Arc::clone(&progress),
+    };
+    let mut link = if sync_updates {
+        TrainerLink::Inline(Box::new(trainer))
+    } else {
+        TrainerLink::spawn(trainer, snapshots, consumed_rx)?
+    };
+    let run_state = |evaluations: &Vec<EvalPoint>| RunState {
+        format: RUN_STATE_FORMAT,
+        task: options.task.name().to_owned(),
+        seed: options.seed,
+        trained_through: 0,
+        learner_file: String::new(),
+        counters: Counters::default(),
+        evaluations: evaluations.clone(),
+        sync_updates,
+    };
+
+    let mut net = Rc::new(PolicyNet::new(&shapes, &config));
+    if evaluations.is_empty() {
+        let point = evaluate(options.task, options.seed, 0, None, observer);
+        observer.evaluated(&point);
+        evaluations.push(point);
+        link.checkpoint(ckpt.clone(), run_state(&evaluations))
+            .await?;
+        write_report(options, &evaluations)?;
+    }
+
+    observer.start(trained_through, options.episodes);
+    let noise_std = (config.exploration_noise * config.correction_bound) as f32;
+    for index in trained_through + 1..=options.episodes {
+        let (id, success) = if let Some(&id) = stored.get(index as usize - 1) {
+            (id, None)
+        } else {
+            let (episode_config, seed) = training_episode(options.task, options.seed, index);
+            let online = index > config.seed_episodes;
+            let residual = if online {
+                link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
+                    .await?;
+                let newest = link.newest();
+                if newest.actor_steps != net.actor_steps() || index == config.seed_episodes + 1 {
+                    load_into(&mut net, &newest, &shapes, &config)?;
+                }
+                let noise = (noise_std > 0.0)
+                    .then(|| (LearnerRng::from_seed(seed ^ 0xE8B1_0E00), noise_std));
+                ActorResidual::new(Some(Rc::clone(&net)), noise)
+            } else {
+                ActorResidual::new(None, None)
+            };
+            let references = residual.references();
+            let record = run_episode(episode_config, seed, Some(Box::new(residual)));
+            let references = references.borrow().clone();
+            let (transitions, interventions) =
+                transitions_from_record(&record, &references, &shapes, config.gamma)?;
+            let id = replay.begin_episode(&EpisodeMeta {
+                task: options.task.name().to_owned(),
+                configuration: episode_config.index as u32,
+                seed,
+            })?;
+            replay.finish_episode(id, record.outcome, interventions, &transitions)?;
+            (id, Some(record.succeeded()))
+        };
+        link.appended(index, id)?;
+        if sync_updates {
+            tokio::task::yield_now().await;
+        }
+        observer.episode(index, success.unwrap_or(false), progress.counters());
+        if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
+            let snapshot = link.barrier().await?;
+            load_into(&mut net, &snapshot, &shapes, &config)?;
+            let point = evaluate(options.task, options.seed, index, Some(&net), observer);
+            observer.evaluated(&point);
+            evaluations.push(point);
+            link.checkpoint(ckpt.clone(), run_state(&evaluations))
+                .await?;
+            write_report(options, &evaluations)?;
+        }
+        tokio::task::yield_now().await;
+    }
+    let counters = match &link {
+        TrainerLink::Inline(t) => t.learner.counters(),
+        TrainerLink::Thread { .. } => {
+            link.barrier().await?;
+            progress.counters()
+        }
+    };
+    link.finish()?;
+    let report = write_report(options, &evaluations)?;
+    Ok(RunSummary {
+        report,
+        counters,
+        wall: started.elapsed(),
+    })
+}
+
+/// Loads `snapshot` into the rollout's network (a new one if an episode still holds it).
+fn load_into(
+    net: &mut Rc<PolicyNet>,
+    snapshot: &ActorSnapshot,
+    shapes: &Shapes,
+    config: &LearnerConfig,
+) -> RunResult<()> {
+    if Rc::get_mut(net).is_none() {
+        *net = Rc::new(PolicyNet::new(shapes, config));
+    }
+    if let Some(n) = Rc::get_mut(net) {
+        n.load(snapshot)?;
+    }
+    Ok(())
+}
+
+fn write_report(options: &RunOptions, points: &[EvalPoint]) -> RunResult<Report> {
+    let mut points = points.to_vec();
+    points.sort_by_key(|p| p.episodes);
+    let report = report_of(options.task, options.seed, &points);
+    report.write(&options.out).map_err(RunError::Report)?;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tiny networks, 3 seed episodes, G = 2, D = 2.
+    fn tiny(out: &Path, episodes: u32, eval_at: Vec<u32>, sync_updates: bool) -> RunOptions {
+        RunOptions {
+            task: TaskKind::Toss,
+            seed: 7,
+            episodes,
+            eval_at,
+            config: LearnerConfig {
+                hidden_layers: 1,
+                hidden_width: 32,
+                critics: 3,
+                critic_subset: 2,
+                batch_size: 16,
+                seed_episodes: 3,
+                critic_iterations_per_episode: 2,
+                actor_delay: 2,
+                ..LearnerConfig::default()
+            },
+            device: Device::Cpu,
+            out: out.to_owned(),
+            resume: false,
+            sync_updates,
+        }
+    }
+
+    fn counters_after(episodes: u64, seed: u64, g: u64, d: u64) -> Counters {
+        let trained = episodes + 1 - seed;
+        Counters {
+            critic_steps: trained * g,
+            actor_steps: trained * g / d,
+            episodes: trained,
+        }
+    }
+
+    #[test]
+    fn both_schedules_run_g_critic_iterations_per_episode_and_the_actor_every_d() {
+        for sync in [true, false] {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let options = tiny(dir.path(), 6, vec![6], sync);
+            let summary = train(&options, &mut Quiet).expect("run");
+            assert_eq!(summary.counters, counters_after(6, 3, 2, 2), "sync {sync}");
+            let replay =
+                ReplayStore::open_reader(&replay_path(dir.path()), &sim_shapes()).expect("replay");
+            let episodes = replay.episodes().expect("episodes");
+            assert_eq!(episodes.len(), 6);
+            for (i, e) in episodes.iter().enumerate() {
+                let (config, seed) = training_episode(TaskKind::Toss, 7, i as u32 + 1);
+                assert_eq!(
+                    (e.meta.configuration, e.meta.seed),
+                    (config.index as u32, seed)
+                );
+                assert!(e.transitions > 0);
+            }
+            let points: Vec<u32> = summary
+                .report
+                .checkpoints
+                .iter()
+                .map(|c| c.episodes)
+                .collect();
+            assert_eq!(points, [0, 6]);
+            let state = read_run_state(&checkpoint_dir(dir.path())).expect("run state");
+            assert_eq!(state.trained_through, 6);
+            assert_eq!(state.counters, summary.counters);
+        }
+    }
+
+    #[test]
+    fn resume_continues_the_counters_and_reproduces_the_uninterrupted_run() {
+        let whole = tempfile::tempdir().expect("tempdir");
+        let reference = train(&tiny(whole.path(), 7, vec![4, 7], true), &mut Quiet).expect("run");
+
+        let split = tempfile::tempdir().expect("tempdir");
+        let first = train(&tiny(split.path(), 4, vec![4], true), &mut Quiet).expect("first");
+        assert_eq!(first.counters, counters_after(4, 3, 2, 2));
+        let mut options = tiny(split.path(), 7, vec![4, 7], true);
+        assert!(matches!(
+            train(&options, &mut Quiet),
+            Err(RunError::RunExists { .. })
+        ));
+        options.resume = true;
+        let resumed = train(&options, &mut Quiet).expect("resumed");
+        assert_eq!(resumed.counters, counters_after(7, 3, 2, 2));
+        assert_eq!(resumed.counters, reference.counters);
+        assert_eq!(resumed.report, reference.report);
+    }
+
+    #[test]
+    fn resume_needs_a_checkpoint_and_eval_points_must_lie_within_the_run() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut options = tiny(dir.path(), 5, vec![5], true);
+        options.resume = true;
+        assert!(matches!(
+            train(&options, &mut Quiet),
+            Err(RunError::NoCheckpoint { .. })
+        ));
+        let options = tiny(dir.path(), 5, vec![6], true);
+        assert!(matches!(
+            train(&options, &mut Quiet),
+            Err(RunError::EvalBeyondEpisodes {
+                eval: 6,
+                episodes: 5
+            })
+        ));
+    }
+}
