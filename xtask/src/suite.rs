@@ -80,11 +80,25 @@ pub fn test(root: &Path) -> Result<()> {
             "--check",
         ]))
     });
-    suite.run("cargo clippy -D warnings", || {
+    suite.run("cargo clippy -D warnings (and with defmt)", || {
         plain(cargo().current_dir(root).args([
             "clippy",
             "--workspace",
             "--all-targets",
+            "--",
+            "-D",
+            "warnings",
+        ]))?;
+        // The embedded crates' `defmt` logging compiles too (checked, not linked: a
+        // microcontroller build brings the global logger).
+        plain(cargo().current_dir(root).args([
+            "clippy",
+            "--package",
+            "firmware-core",
+            "--package",
+            "protocol",
+            "--features",
+            "firmware-core/defmt,protocol/defmt",
             "--",
             "-D",
             "warnings",
