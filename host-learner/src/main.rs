@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use host_learner::cli::{EvalArgs, TrainArgs, eval, train};
+use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
 #[derive(Parser)]
@@ -19,8 +20,18 @@ enum Command {
     Eval(EvalArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> ExitCode {
     let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("smoothrl: error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),

@@ -41,16 +41,33 @@ pub fn train(root: &Path, extra: &[String]) -> Result<()> {
         "--",
         "train",
     ]);
-    let given = |flag: &str| {
-        extra
-            .iter()
-            .any(|a| a == flag || a.starts_with(&format!("{flag}=")))
+    let value_of = |flag: &str| -> Option<String> {
+        let prefix = format!("{flag}=");
+        extra.iter().enumerate().find_map(|(i, arg)| {
+            if arg == flag {
+                Some(extra.get(i + 1).cloned().unwrap_or_default())
+            } else {
+                arg.strip_prefix(&prefix).map(str::to_owned)
+            }
+        })
     };
-    if !given("--task") {
+    let task = value_of("--task").unwrap_or_else(|| {
         command.args(["--task", "toss"]);
-    }
-    if !given("--seed") {
+        "toss".to_owned()
+    });
+    let seed = value_of("--seed").unwrap_or_else(|| {
         command.args(["--seed", "0"]);
+        "0".to_owned()
+    });
+    // `smoothrl train` refuses a folder that holds a run (it would mix two runs' data), so
+    // a repeated `cargo xtask train` gets the next free folder instead of an error.
+    if value_of("--out").is_none() && !extra.iter().any(|a| a == "--resume") {
+        let base = format!("runs/{task}-seed{seed}");
+        let out = std::iter::once(base.clone())
+            .chain((2..).map(|n| format!("{base}-{n}")))
+            .find(|dir| !root.join(dir).exists())
+            .unwrap_or(base);
+        command.args(["--out", &out]);
     }
     command.args(extra);
     if !status(&mut command)? {
