@@ -33,6 +33,7 @@ pub mod reference_loop;
 pub mod residual;
 pub mod rng;
 pub mod sim_loop;
+mod stage;
 pub mod tasks;
 pub mod trajectory;
 

@@ -64,11 +64,10 @@ use crate::reference_loop::{
 };
 use crate::residual::{Residual, apply_residual};
 use crate::rng::{SimRng, Stream, episode_seed};
+use crate::stage::StageExecutor;
 use crate::tasks::{Plant, Task, TaskConfig, TaskKind, TaskStatus};
 use core::fmt;
-use firmware_core::{
-    Counters, Event, Instant, RejectReason, S1Executor, S1ServoExecutor, SetupError, Source,
-};
+use firmware_core::{Counters, Event, Instant, RejectReason, S1Executor, SetupError, Source};
 use protocol::can::{CanFrame, CanLayout, CanMode, NodeStatus, SeqClass, SequenceTracker};
 use protocol::{
     EpisodeEnd, EpisodeStart, Fault, Limits, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
@@ -351,31 +350,6 @@ impl CanBus for ControllerBus {
     }
 }
 
-/// The executor, in the output stage chosen.
-enum Controller {
-    Frame {
-        exec: Box<S1Executor>,
-        mode: CanMode,
-    },
-    Servo(Box<S1ServoExecutor>),
-}
-
-impl Controller {
-    fn frames(&self) -> &S1Executor {
-        match self {
-            Self::Frame { exec, .. } => exec,
-            Self::Servo(s) => s.frames(),
-        }
-    }
-
-    fn frames_mut(&mut self) -> &mut S1Executor {
-        match self {
-            Self::Frame { exec, .. } => exec,
-            Self::Servo(s) => s.frames_mut(),
-        }
-    }
-}
-
 /// The latest measured pose of every dimension, from feedback frames.
 struct FeedbackReader {
     layout: CanLayout<ACTION_DIMS>,
@@ -409,7 +383,7 @@ impl FeedbackReader {
 /// Everything below the host: executor, bus, fault layer, motor nodes.
 struct Stack {
     bus: InProcessBus,
-    controller: Controller,
+    controller: StageExecutor,
     link: ControllerBus,
     motors: MotorNodes<BusEndpoint, ACTION_DIMS>,
     feedback: FeedbackReader,
@@ -432,27 +406,18 @@ impl Stack {
                 FaultyBus::new(endpoint, plan.clone()).map_err(StackError::Faults)?,
             )),
         };
-        let layout = CanLayout::S1;
-        let controller = match config.output {
-            OutputStage::Frame(mode) => Controller::Frame {
-                exec: Box::new(
-                    S1Executor::new(LoopConfig::S1, &config.limits, initial)
-                        .map_err(StackError::Executor)?,
-                ),
-                mode,
-            },
-            OutputStage::Servo { ratio } => Controller::Servo(Box::new(
-                S1ServoExecutor::new(
-                    LoopConfig::S1,
-                    &config.limits,
-                    initial,
-                    ratio,
-                    layout,
-                    CanMode::Fd,
-                )
-                .map_err(StackError::Executor)?,
-            )),
+        let servo_ratio = match config.output {
+            OutputStage::Frame(_) => None,
+            OutputStage::Servo { ratio } => Some(ratio),
         };
+        let mode = match config.output {
+            OutputStage::Frame(mode) => mode,
+            OutputStage::Servo { .. } => CanMode::Fd,
+        };
+        let controller =
+            StageExecutor::new(LoopConfig::S1, &config.limits, initial, mode, servo_ratio)
+                .map_err(StackError::Executor)?;
+        let layout = CanLayout::S1;
         Ok(Self {
             bus,
             controller,
@@ -899,7 +864,7 @@ impl SimLoop {
         self.exec_ticks += 1;
         self.events.clear();
         let issued = match &mut self.stack.controller {
-            Controller::Frame { exec, mode } => {
+            StageExecutor::Frame { exec, mode } => {
                 let mode = *mode;
                 let out = exec.tick(exec_now, &state);
                 self.events.extend_from_slice(out.events);
@@ -910,7 +875,7 @@ impl SimLoop {
                 }
                 issued
             }
-            Controller::Servo(exec) => {
+            StageExecutor::Servo(exec) => {
                 let out = exec.tick(exec_now, &state);
                 self.events.extend_from_slice(out.events);
                 let issued = out.frame;

@@ -25,8 +25,9 @@ use crate::bus::{
 use crate::layout::{ACTION_DIMS, Effector, FRAME_RATE_HZ};
 use crate::motors::{MotorConfig, MotorError, MotorNodes};
 use crate::sim_loop::s1_limits;
+use crate::stage::StageExecutor;
 use core::fmt;
-use firmware_core::{Counters, Event, Instant as ExecInstant, Phase, S1Executor, S1ServoExecutor};
+use firmware_core::{Counters, Event, Instant as ExecInstant, Phase};
 use firmware_core::{RejectReason, SetupError};
 use protocol::can::{CanFrame, CanLayout, CanMode, SequenceTracker};
 use protocol::framing::S1_HOST_FRAME_MAX;
@@ -280,31 +281,6 @@ impl fmt::Display for ControllerReport {
     }
 }
 
-/// The executor in the output stage chosen.
-enum Exec {
-    Frame {
-        exec: Box<S1Executor>,
-        mode: CanMode,
-    },
-    Servo(Box<S1ServoExecutor>),
-}
-
-impl Exec {
-    fn frames(&self) -> &S1Executor {
-        match self {
-            Self::Frame { exec, .. } => exec,
-            Self::Servo(s) => s.frames(),
-        }
-    }
-
-    fn frames_mut(&mut self) -> &mut S1Executor {
-        match self {
-            Self::Frame { exec, .. } => exec,
-            Self::Servo(s) => s.frames_mut(),
-        }
-    }
-}
-
 /// The controller's end of the bus, and the simulated nodes when they are in-process.
 struct Can {
     bus: Box<dyn CanBus>,
@@ -503,26 +479,18 @@ pub fn run(
         std::thread::sleep(Duration::from_millis(1));
     }
     let initial = Action(feedback.measured);
-    let mut exec = match config.output {
-        OutputStage::Frame(mode) => Exec::Frame {
-            exec: Box::new(
-                S1Executor::new(config.loop_config, &config.limits, &initial)
-                    .map_err(ControllerError::Setup)?,
-            ),
-            mode,
-        },
-        OutputStage::Servo { ratio, mode } => Exec::Servo(Box::new(
-            S1ServoExecutor::new(
-                config.loop_config,
-                &config.limits,
-                &initial,
-                ratio,
-                CanLayout::S1,
-                mode,
-            )
-            .map_err(ControllerError::Setup)?,
-        )),
+    let (mode, servo_ratio) = match config.output {
+        OutputStage::Frame(mode) => (mode, None),
+        OutputStage::Servo { ratio, mode } => (mode, Some(ratio)),
     };
+    let mut exec = StageExecutor::new(
+        config.loop_config,
+        &config.limits,
+        &initial,
+        mode,
+        servo_ratio,
+    )
+    .map_err(ControllerError::Setup)?;
     {
         use std::io::Write;
         let mut out = std::io::stdout().lock();
@@ -640,7 +608,7 @@ pub fn run(
         pending_events.clear();
         frames_buf.clear();
         let issued = match &mut exec {
-            Exec::Frame { exec, mode } => {
+            StageExecutor::Frame { exec, mode } => {
                 let out = exec.tick(exec_now, &state);
                 pending_events.extend_from_slice(out.events);
                 if let Some(issued) = out.issued {
@@ -652,7 +620,7 @@ pub fn run(
                 }
                 out.issued
             }
-            Exec::Servo(exec) => {
+            StageExecutor::Servo(exec) => {
                 let out = exec.tick(exec_now, &state);
                 pending_events.extend_from_slice(out.events);
                 frames_buf.extend_from_slice(out.can_frames);
