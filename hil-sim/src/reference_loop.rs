@@ -419,6 +419,24 @@ impl Evaluation {
     pub fn rate(&self) -> f64 {
         self.successes() as f64 / self.outcomes.len().max(1) as f64
     }
+
+    /// Runs `episode(config, episode seed)` once per configuration of `kind`'s evaluation
+    /// set, the episode seeds derived from `seed`; any loop can evaluate through this.
+    pub fn over_set(
+        kind: TaskKind,
+        seed: u64,
+        mut episode: impl FnMut(TaskConfig, u64) -> Outcome,
+    ) -> Self {
+        let outcomes = TaskConfig::eval_set(kind)
+            .into_iter()
+            .map(|config| episode(config, episode_seed(seed, config)))
+            .collect();
+        Self {
+            kind,
+            seed,
+            outcomes,
+        }
+    }
 }
 
 /// Evaluates `kind`'s evaluation set once from `seed`; `build` may add a residual or an
@@ -429,18 +447,11 @@ pub fn evaluate_with(
     mode: ExecutionMode,
     mut build: impl FnMut(ReferenceLoop) -> ReferenceLoop,
 ) -> Evaluation {
-    let outcomes = TaskConfig::eval_set(kind)
-        .into_iter()
-        .map(|config| {
-            let lp = ReferenceLoop::new(config, episode_seed(seed, config), mode);
-            build(lp).run().outcome
-        })
-        .collect();
-    Evaluation {
-        kind,
-        seed,
-        outcomes,
-    }
+    Evaluation::over_set(kind, seed, |config, episode_seed| {
+        build(ReferenceLoop::new(config, episode_seed, mode))
+            .run()
+            .outcome
+    })
 }
 
 /// Evaluates the base policy alone on `kind`'s evaluation set from `seed`.

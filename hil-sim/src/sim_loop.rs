@@ -63,7 +63,7 @@ use crate::reference_loop::{
     DecisionContext, DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord,
 };
 use crate::residual::{Residual, apply_residual};
-use crate::rng::{SimRng, Stream, episode_seed};
+use crate::rng::{SimRng, Stream};
 use crate::stage::StageExecutor;
 use crate::tasks::{Plant, Task, TaskConfig, TaskKind, TaskStatus};
 use core::fmt;
@@ -1066,18 +1066,11 @@ pub fn evaluate_with(
     mode: ExecutionMode,
     mut build: impl FnMut(SimLoop) -> SimLoop,
 ) -> Evaluation {
-    let outcomes = TaskConfig::eval_set(kind)
-        .into_iter()
-        .map(|config| {
-            let lp = SimLoop::new(config, episode_seed(seed, config), mode);
-            build(lp).run().outcome
-        })
-        .collect();
-    Evaluation {
-        kind,
-        seed,
-        outcomes,
-    }
+    Evaluation::over_set(kind, seed, |config, episode_seed| {
+        build(SimLoop::new(config, episode_seed, mode))
+            .run()
+            .outcome
+    })
 }
 
 /// Evaluates the base policy alone on `kind`'s evaluation set from `seed`.
