@@ -3,16 +3,20 @@
 use crate::device::DeviceChoice;
 use crate::learner::LearnerConfig;
 use crate::report::Report;
+use crate::serve::{LearnOptions, ServeOptions};
 use crate::train::{
     self, EvalPoint, Observer, RunError, RunOptions, load_learner, policy_of, report_of,
 };
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+use hil_sim::base_policy::LatencyModel;
 use hil_sim::tasks::TaskKind;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
 
 /// The simulator's tasks (DESIGN §5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -87,6 +91,52 @@ pub struct EvalArgs {
     pub checkpoint: Option<PathBuf>,
     /// Output folder [default: runs/<task>-seed<seed>-eval].
     #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// `smoothrl serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Simulated task whose plant and base policy this side runs.
+    #[arg(long, value_enum)]
+    pub task: Task,
+    /// Address to listen on for the controller (`hil-controller --host`).
+    #[arg(long, default_value = "127.0.0.1:7878")]
+    pub listen: String,
+    /// A checkpoint folder (`<run>/checkpoint`) or learner file whose actor is served;
+    /// without it, the base policy alone.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// One configuration of the evaluation set (default: all of them in turn).
+    #[arg(long)]
+    pub configuration: Option<usize>,
+    /// Episodes to run [default: one per configuration].
+    #[arg(long)]
+    pub episodes: Option<u32>,
+    /// Base seed of the episodes.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// End each episode after this many frames at most.
+    #[arg(long)]
+    pub max_frames: Option<u32>,
+    /// Skip the move to each task's start pose before its episode.
+    #[arg(long)]
+    pub no_reset: bool,
+    /// Probability that a base-policy inference overruns the budget [default: S1's 0.02].
+    #[arg(long)]
+    pub overrun_probability: Option<f64>,
+    /// Seconds to wait for the controller to connect.
+    #[arg(long, default_value_t = 60.0)]
+    pub accept_timeout_s: f64,
+    /// Learn from the episodes: append their transitions to `--out`'s replay store and
+    /// train after each one (base policy alone for the first `seed_episodes`).
+    #[arg(long)]
+    pub learn: bool,
+    /// Learner hyper-parameters with `--learn` (TOML; keys left out keep their defaults).
+    #[arg(long, requires = "learn")]
+    pub config: Option<PathBuf>,
+    /// Run folder with `--learn` [default: runs/<task>-serve-seed<seed>].
+    #[arg(long, requires = "learn")]
     pub out: Option<PathBuf>,
 }
 
@@ -246,6 +296,70 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         summary.wall.as_secs_f64(),
         out.join("report.json").display()
     );
+    Ok(())
+}
+
+/// `smoothrl serve`: the actor (or the base policy) for a real-time controller over TCP.
+pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+    set_threads(1);
+    let kind = args.task.kind();
+    let episodes = args.episodes.unwrap_or(match args.configuration {
+        Some(_) => 1,
+        None => kind.eval_size() as u32,
+    });
+    let accept_timeout = Duration::try_from_secs_f64(args.accept_timeout_s).map_err(|_| {
+        anyhow::anyhow!(
+            "--accept-timeout-s {}: not a duration",
+            args.accept_timeout_s
+        )
+    })?;
+    let learn = if args.learn {
+        let config = match &args.config {
+            Some(path) => LearnerConfig::load(path)?,
+            None => LearnerConfig::default(),
+        };
+        let out = args.out.clone().unwrap_or_else(|| {
+            PathBuf::from(format!("runs/{}-serve-seed{}", kind.name(), args.seed))
+        });
+        Some(LearnOptions { out, config })
+    } else {
+        None
+    };
+    let mut latency = LatencyModel::S1;
+    if let Some(p) = args.overrun_probability {
+        if !(0.0..=1.0).contains(&p) {
+            anyhow::bail!("--overrun-probability {p}: must be in [0, 1]");
+        }
+        latency.overrun_probability = p;
+    }
+    let options = ServeOptions {
+        latency,
+        learn,
+        listen: args.listen.clone(),
+        task: kind,
+        configuration: args.configuration,
+        episodes,
+        seed: args.seed,
+        max_frames: args.max_frames,
+        reset: !args.no_reset,
+        accept_timeout,
+        checkpoint: args.checkpoint.clone(),
+    };
+    println!(
+        "smoothrl serve: task {}, {} episodes, {}{}",
+        kind.name(),
+        episodes,
+        match &args.checkpoint {
+            Some(p) => format!("actor of {}", p.display()),
+            None => "base policy alone".to_owned(),
+        },
+        match &options.learn {
+            Some(l) => format!(", learning into {}", l.out.display()),
+            None => String::new(),
+        }
+    );
+    let report = crate::serve::serve(&options, &AtomicBool::new(false))?;
+    print!("{report}");
     Ok(())
 }
 

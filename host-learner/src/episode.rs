@@ -14,17 +14,18 @@
 //! issued, never from the chunks the host sent; windows reported late, as a fallback or
 //! rejected are marked excluded by the [`TransitionBuilder`].
 
-use crate::learner::config::LearnerConfig;
+use crate::learner::config::{InterventionChoice, LearnerConfig};
 use crate::learner::nets::{Actor, sorted_variables};
 use crate::learner::{
     Decision, LearnerError, LearnerRng, Result, Shapes, Transition, TransitionBuilder, WindowReport,
 };
 use hil_sim::base_policy::TOKEN_DIMS;
 use hil_sim::layout::{Action, BUDGET, TRAINABLE, TRAINABLE_DIMS};
+use hil_sim::operator::{InterventionMode, Operator};
 use hil_sim::reference_loop::{DecisionContext, EpisodeRecord, ExecutionMode};
 use hil_sim::residual::{Residual, ResidualChunk};
-use hil_sim::tasks::TaskConfig;
-use protocol::Outcome;
+use hil_sim::tasks::{TaskConfig, TaskKind};
+use protocol::{Outcome, S1ExecReport};
 use std::cell::RefCell;
 use std::rc::Rc;
 use tch::{Device, Tensor, nn};
@@ -45,11 +46,28 @@ pub fn run_episode(
     config: TaskConfig,
     seed: u64,
     residual: Option<Box<dyn Residual>>,
+    operator: Option<Operator>,
 ) -> EpisodeRecord {
-    let episode = EpisodeLoop::new(config, seed, ExecutionMode::Asynchronous);
-    match residual {
-        Some(r) => episode.with_residual(r).run(),
-        None => episode.run(),
+    let mut episode = EpisodeLoop::new(config, seed, ExecutionMode::Asynchronous);
+    if let Some(r) = residual {
+        episode = episode.with_residual(r);
+    }
+    if let Some(op) = operator {
+        episode = episode.with_operator(op);
+    }
+    episode.run()
+}
+
+/// The intervention mode `choice` gives on `task` (`None`: no operator).
+pub fn intervention_mode(choice: InterventionChoice, task: TaskKind) -> Option<InterventionMode> {
+    match choice {
+        InterventionChoice::Auto => Some(match task {
+            TaskKind::Toss => InterventionMode::Residual,
+            TaskKind::PenCap | TaskKind::BoxOpen => InterventionMode::Absolute,
+        }),
+        InterventionChoice::Residual => Some(InterventionMode::Residual),
+        InterventionChoice::Absolute => Some(InterventionMode::Absolute),
+        InterventionChoice::None => None,
     }
 }
 
@@ -234,24 +252,46 @@ pub fn transitions_from_record(
             references.len()
         )));
     }
-    let mut builder = TransitionBuilder::new(shapes.clone(), gamma)?;
-    let mut out = Vec::new();
-    let mut reports = record.reports.iter().peekable();
     let per_decision = record
         .requests
         .iter()
         .zip(&record.tokens)
         .zip(&record.decisions)
-        .zip(references);
-    for (((request, token), decision), reference) in per_decision {
-        out.extend(builder.push_decision(Decision::from_request(
-            request,
-            &token.0,
-            reference,
-            decision.intervention,
-        ))?);
-        // The loop reports window k−1 right after request k; keep that order.
-        while let Some(report) = reports.next_if(|r| r.seq < request.seq) {
+        .zip(references)
+        .map(|(((request, token), decision), reference)| {
+            Decision::from_request(request, &token.0, reference, decision.intervention)
+        })
+        .collect();
+    let end_frame = record.frames.last().map_or(0, |f| f.action_frame);
+    episode_transitions(
+        per_decision,
+        &record.reports,
+        end_frame,
+        record.outcome,
+        shapes,
+        gamma,
+    )
+}
+
+/// Builds an episode's transitions from its decisions (in order) and the controller's
+/// execution reports (in order), for an episode that ended after frame `end_frame − 1`
+/// with `outcome`. Returns them with the number of intervened chunks.
+pub fn episode_transitions(
+    decisions: Vec<Decision>,
+    reports: &[S1ExecReport],
+    end_frame: u32,
+    outcome: Outcome,
+    shapes: &Shapes,
+    gamma: f64,
+) -> Result<(Vec<Transition>, u32)> {
+    let mut builder = TransitionBuilder::new(shapes.clone(), gamma)?;
+    let mut out = Vec::new();
+    let mut reports = reports.iter().peekable();
+    for decision in decisions {
+        let seq = decision.seq;
+        out.extend(builder.push_decision(decision)?);
+        // Window k−1 is reported right after request k; keep that order.
+        while let Some(report) = reports.next_if(|r| r.seq < seq) {
             out.extend(builder.push_report(WindowReport::from_exec(report))?);
         }
     }
@@ -259,15 +299,13 @@ pub fn transitions_from_record(
         out.extend(builder.push_report(WindowReport::from_exec(report))?);
     }
     let interventions = builder.interventions();
-    let end_frame = record.frames.last().map_or(0, |f| f.action_frame);
-    out.extend(builder.finish(end_frame, terminal_reward(record.outcome))?);
+    out.extend(builder.finish(end_frame, terminal_reward(outcome))?);
     Ok((out, interventions))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hil_sim::tasks::TaskKind;
 
     fn episode() -> (EpisodeRecord, Vec<Vec<Action>>) {
         let residual = ActorResidual::new(None, None);
@@ -276,7 +314,7 @@ mod tests {
             kind: TaskKind::Toss,
             index: 4,
         };
-        let record = run_episode(config, 11, Some(Box::new(residual)));
+        let record = run_episode(config, 11, Some(Box::new(residual)), None);
         let references = log.borrow().clone();
         (record, references)
     }

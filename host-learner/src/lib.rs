@@ -7,6 +7,7 @@ pub mod device;
 pub mod episode;
 pub mod learner;
 pub mod report;
+pub mod serve;
 pub mod train;
 
 pub use device::{DeviceChoice, libtorch_summary};

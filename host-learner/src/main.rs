@@ -1,7 +1,7 @@
 //! `smoothrl`: the SmoothRL command-line tool. It parses arguments and calls the library.
 
 use clap::{Parser, Subcommand};
-use host_learner::cli::{EvalArgs, TrainArgs, eval, train};
+use host_learner::cli::{EvalArgs, ServeArgs, TrainArgs, eval, serve, train};
 use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
@@ -18,6 +18,8 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate the base policy, or a checkpoint's actor, on a task's evaluation set.
     Eval(EvalArgs),
+    /// Serve the actor (or the base policy) to a real-time controller process over TCP.
+    Serve(ServeArgs),
 }
 
 fn main() -> ExitCode {
@@ -35,6 +37,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),
+        Some(Command::Serve(args)) => serve(&args),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

@@ -31,13 +31,15 @@
 //! on rolling out from there.
 
 use crate::episode::{
-    ActorResidual, ActorSnapshot, PolicyNet, run_episode, sim_shapes, transitions_from_record,
+    ActorResidual, ActorSnapshot, PolicyNet, intervention_mode, run_episode, sim_shapes,
+    transitions_from_record,
 };
 use crate::learner::{
     Counters, EpisodeId, EpisodeMeta, Learner, LearnerConfig, LearnerError, LearnerRng,
     ReplayStore, Shapes,
 };
 use crate::report::{CheckpointResult, Report, Smoothness};
+use hil_sim::operator::{Operator, OperatorConfig};
 use hil_sim::reference_loop::EpisodeRecord;
 use hil_sim::rng::episode_seed;
 use hil_sim::tasks::{TaskConfig, TaskKind};
@@ -250,7 +252,7 @@ pub fn evaluate(
             Box::new(ActorResidual::new(Some(Rc::clone(n)), None))
                 as Box<dyn hil_sim::residual::Residual>
         });
-        let record = run_episode(*config, episode_seed(es, *config), residual);
+        let record = run_episode(*config, episode_seed(es, *config), residual, None);
         successes += u32::from(record.succeeded());
         let (a, j) = arm_smoothness(&record);
         acc += a * a;
@@ -747,6 +749,11 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
 
     observer.start(trained_through, options.episodes);
     let noise_std = (config.exploration_noise * config.correction_bound) as f32;
+    let operator =
+        intervention_mode(config.intervention, options.task).map(|mode| OperatorConfig {
+            threshold: config.intervention_threshold,
+            ..OperatorConfig::new(mode).with_rate(config.intervention_rate)
+        });
     for index in trained_through + 1..=options.episodes {
         let (id, success) = if let Some(&id) = stored.get(index as usize - 1) {
             (id, None)
@@ -767,7 +774,12 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
                 ActorResidual::new(None, None)
             };
             let references = residual.references();
-            let record = run_episode(episode_config, seed, Some(Box::new(residual)));
+            // The operator watches online episodes only: seed episodes are the base
+            // policy alone (Algorithm 1's initialisation), evaluations never have one.
+            let operator = operator
+                .filter(|_| online)
+                .map(|config| Operator::new(config, seed));
+            let record = run_episode(episode_config, seed, Some(Box::new(residual)), operator);
             let references = references.borrow().clone();
             let (transitions, interventions) =
                 transitions_from_record(&record, &references, &shapes, config.gamma)?;
@@ -904,6 +916,37 @@ mod tests {
             assert_eq!(state.trained_through, 6);
             assert_eq!(state.counters, summary.counters);
         }
+    }
+
+    #[test]
+    fn the_operator_steps_in_on_online_episodes_only_and_not_at_all_when_off() {
+        use crate::learner::config::InterventionChoice;
+        let interventions = |choice| {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let mut options = tiny(dir.path(), 9, vec![9], true);
+            options.config.intervention = choice;
+            train(&options, &mut Quiet).expect("run");
+            let replay =
+                ReplayStore::open_reader(&replay_path(dir.path()), &sim_shapes()).expect("replay");
+            replay
+                .episodes()
+                .expect("episodes")
+                .iter()
+                .map(|e| {
+                    let stored = replay.episode_transitions(e.id).expect("transitions");
+                    let flagged = stored.iter().filter(|t| t.intervened).count();
+                    (e.interventions, flagged)
+                })
+                .collect::<Vec<_>>()
+        };
+        // An untrained actor in toss episodes strays from the motion that succeeds: the
+        // residual operator steps in on every online episode, never on the seed episodes,
+        // and its chunks are flagged in the stored transitions.
+        let auto = interventions(InterventionChoice::Auto);
+        assert!(auto[..3].iter().all(|&e| e == (0, 0)), "{auto:?}");
+        assert!(auto[3..].iter().all(|&(n, f)| n > 0 && f > 0), "{auto:?}");
+        let none = interventions(InterventionChoice::None);
+        assert!(none.iter().all(|&e| e == (0, 0)), "{none:?}");
     }
 
     #[test]

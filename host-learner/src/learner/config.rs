@@ -55,7 +55,11 @@ pub struct LearnerConfig {
     pub target_noise: f64,
     /// Clip of the target-smoothing noise, as a fraction of `correction_bound` (TD3: 0.5).
     pub target_noise_clip: f64,
-    /// Weight of the behaviour-cloning anchor `‖a − a_target‖²` (Eq. 5).
+    /// Weight of the behaviour-cloning anchor `‖a − a_target‖²` (Eq. 5; the paper gives no
+    /// value). 10: the operator's corrections on the toss swing are about 0.016 on a few
+    /// dims, so at weight 1 the anchor's pull toward them is small next to the value
+    /// gradient of a critic still learning, and toss stays at the base policy's rate
+    /// through 150 episodes; at 10 the actor takes the corrections up.
     pub w_bc: f64,
     /// Overall weight of the smoothness penalty (Eq. 5).
     pub w_smooth: f64,
@@ -66,8 +70,10 @@ pub struct LearnerConfig {
     /// Base-policy-only episodes that seed the replay before any update (paper: 50).
     pub seed_episodes: u32,
     /// Standard deviation of the Gaussian exploration noise added to the actor's residual
-    /// in training episodes, as a fraction of `correction_bound` (TD3 explores with 0.1 of
-    /// the action range). Evaluation episodes never explore.
+    /// in training episodes, as a fraction of `correction_bound`. 0: as in the paper, the
+    /// operator's interventions are the exploration. Independent noise per frame is jitter
+    /// on position targets (0.1 of the bound is 5 mm a frame, 0.15 m/s at 30 Hz), which by
+    /// itself spoils most toss releases. Evaluation episodes never explore.
     pub exploration_noise: f64,
     /// How many appended episodes the trainer may still owe updates for when the rollout
     /// starts an online episode. On a robot an episode takes longer than its `G`
@@ -75,8 +81,33 @@ pub struct LearnerConfig {
     /// time and, unthrottled, would roll out most online episodes with the initial actor.
     /// 1: the trainer trains on episode `e − 1` while episode `e` runs.
     pub max_trainer_lag: u32,
+    /// How the simulated operator intervenes in online training episodes (paper §3.4,
+    /// §4.3). Evaluation episodes never have an operator.
+    pub intervention: InterventionChoice,
+    /// Probability that the operator steps in at a decision where failure impends (its
+    /// judgement: the chunk strays from the motion that succeeds by more than the task's
+    /// precision). 1: it intervenes whenever needed.
+    pub intervention_rate: f64,
+    /// How far the chunk may stray from the motion that succeeds before the operator
+    /// judges that failure impends, in units of the task's precision.
+    pub intervention_threshold: f64,
     /// Seed of network initialisation, target noise, subset draws and batch sampling.
     pub seed: u64,
+}
+
+/// Which operator steps in during online training episodes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InterventionChoice {
+    /// The paper's choice per task: residual correction for the dynamic toss, absolute
+    /// teleoperation for the precise pen-cap and box-open.
+    Auto,
+    /// Hand-controller corrections added to the policy's chunk.
+    Residual,
+    /// VR teleoperation that replaces the policy's chunk.
+    Absolute,
+    /// No operator: the policy learns from its own episodes alone.
+    None,
 }
 
 impl Default for LearnerConfig {
@@ -96,12 +127,15 @@ impl Default for LearnerConfig {
             critic_lr: 3e-4,
             target_noise: 0.2,
             target_noise_clip: 0.5,
-            w_bc: 1.0,
+            w_bc: 10.0,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,
-            exploration_noise: 0.1,
+            exploration_noise: 0.0,
             max_trainer_lag: 1,
+            intervention: InterventionChoice::Auto,
+            intervention_rate: 1.0,
+            intervention_threshold: 1.0,
             seed: 0,
         }
     }
@@ -176,6 +210,13 @@ impl LearnerConfig {
         non_negative("w_bc", self.w_bc)?;
         non_negative("w_smooth", self.w_smooth)?;
         non_negative("exploration_noise", self.exploration_noise)?;
+        non_negative("intervention_threshold", self.intervention_threshold)?;
+        if !(0.0..=1.0).contains(&self.intervention_rate) {
+            return Err(invalid(
+                "intervention_rate",
+                format!("{} must be in [0, 1]", self.intervention_rate),
+            ));
+        }
         for w in self.w_k {
             non_negative("w_k", w)?;
         }
@@ -349,6 +390,7 @@ mod tests {
             "actor_lr = -1.0",
             "w_bc = nan",
             "batch_size = 0",
+            "intervention_rate = 1.5",
         ] {
             let err = LearnerConfig::from_toml_str(text).expect_err(text);
             let field = text.split(' ').next().unwrap_or_default();
@@ -362,6 +404,7 @@ mod tests {
         let path = dir.path().join("learner.toml");
         let c = LearnerConfig {
             seed: 42,
+            intervention: InterventionChoice::Absolute,
             ..LearnerConfig::default()
         };
         std::fs::write(&path, toml::to_string(&c).expect("serialise")).expect("write");

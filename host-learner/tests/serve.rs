@@ -1,0 +1,216 @@
+//! `smoothrl serve` end to end: the binary serves a trained checkpoint's actor to a real-time
+//! controller (the firmware-core executor with the motor nodes on the in-process bus, so
+//! no vcan is needed) over loopback TCP, and refuses bad input with a clear error.
+
+use hil_sim::protocol::can::CanMode;
+use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
+use hil_sim::realtime::host::LISTENING_LINE;
+use hil_sim::sim_loop::s1_motor_config;
+use host_learner::episode::sim_shapes;
+use host_learner::learner::ReplayStore;
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::AtomicBool;
+
+const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
+                    seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
+
+fn smoothrl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
+}
+
+/// A checkpoint of a tiny run whose actor has taken some steps.
+fn tiny_checkpoint(dir: &Path) -> PathBuf {
+    let config = dir.join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let out = dir.join("run");
+    let output = smoothrl()
+        .args(["train", "--task", "toss", "--seed", "2", "--episodes", "4"])
+        .args(["--eval-at", "4", "--sync-updates", "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("train runs");
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    out.join("checkpoint")
+}
+
+/// Runs `smoothrl serve ARGS` against an in-process real-time controller; returns its
+/// stdout once it has exited successfully.
+fn serve_with_controller(args: &[&str], extra: &[&Path]) -> String {
+    let mut child = smoothrl()
+        .arg("serve")
+        .args(args)
+        .args(extra)
+        .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
+        // No simulated overruns: a late chunk here would be the machine's, not the test's.
+        .args(["--overrun-probability", "0"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("serve starts");
+    let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
+    let mut text = String::new();
+    let addr = loop {
+        let mut line = String::new();
+        if stdout.read_line(&mut line).expect("stdout") == 0 {
+            let mut err = String::new();
+            let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+            panic!("serve ended before listening:\n{text}{err}");
+        }
+        text.push_str(&line);
+        if let Some(addr) = line.strip_prefix(LISTENING_LINE) {
+            break addr.trim().to_owned();
+        }
+    };
+    let config = ControllerConfig {
+        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
+        output: OutputStage::Frame(CanMode::Classic),
+        ..ControllerConfig::s1(&addr, "unused")
+    };
+    let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
+    stdout.read_to_string(&mut text).expect("stdout");
+    let status = child.wait().expect("serve exits");
+    let mut err = String::new();
+    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+    assert!(status.success(), "{text}{err}");
+    let report = controller
+        .join()
+        .expect("controller thread")
+        .expect("controller ran");
+    assert!(
+        report.host_lost,
+        "the host closed the link after its episodes"
+    );
+    text
+}
+
+/// The number of reports on the summary line (no safe stop) of episode `n` (`toss #config`).
+fn reports_of(text: &str, n: u32, config: usize) -> u32 {
+    let prefix = format!("episode {n} (toss #{config})");
+    let line = text
+        .lines()
+        .find(|l| l.starts_with(&prefix))
+        .unwrap_or_else(|| panic!("no line {prefix} in {text}"));
+    assert!(!line.contains("safe stop"), "{line}");
+    line.split("; ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no report count in {line}"))
+}
+
+#[test]
+fn serve_runs_a_real_time_episode_with_the_checkpoint_actor() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let checkpoint = tiny_checkpoint(dir.path());
+    let text = serve_with_controller(
+        &[
+            "--task",
+            "toss",
+            "--configuration",
+            "4",
+            "--max-frames",
+            "60",
+        ],
+        &[Path::new("--checkpoint"), &checkpoint],
+    );
+    assert!(text.contains("actor of"), "{text}");
+    assert!(reports_of(&text, 1, 4) >= 60 / 6 - 3, "{text}");
+    assert!(text.contains("/1 succeeded"), "{text}");
+}
+
+#[test]
+fn serve_learns_from_the_real_time_episodes_into_a_durable_replay() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let out = dir.path().join("rt");
+    let text = serve_with_controller(
+        &["--task", "toss", "--configuration", "2", "--episodes", "3"],
+        &[
+            Path::new("--max-frames"),
+            Path::new("48"),
+            Path::new("--learn"),
+            Path::new("--config"),
+            &config,
+            Path::new("--out"),
+            &out,
+        ],
+    );
+    // Two seed episodes, then one with the actor; G = 2 critic iterations after each
+    // episode from the second on (the replay is seeded by then), the actor every D = 1.
+    assert!(text.contains("learning into"), "{text}");
+    let last = text
+        .lines()
+        .find(|l| l.starts_with("serve: episode 3/3"))
+        .unwrap_or_else(|| panic!("no progress line for episode 3 in {text}"));
+    assert!(last.contains("replay 3 episodes"), "{last}");
+    assert!(last.contains("critic 4 actor 4"), "{last}");
+
+    // The replay holds every episode, with transitions built from the controller's
+    // reports: one per reported window that has its successor's report, at most.
+    let replay =
+        ReplayStore::open_reader(&out.join("replay.sqlite"), &sim_shapes()).expect("replay");
+    let episodes = replay.episodes().expect("episodes");
+    assert_eq!(episodes.len(), 3);
+    for (n, e) in episodes.iter().enumerate() {
+        assert_eq!((e.meta.task.as_str(), e.meta.configuration), ("toss", 2));
+        let reports = u64::from(reports_of(&text, n as u32 + 1, 2));
+        assert!(
+            e.transitions > 0 && e.transitions <= reports,
+            "episode {n}: {} transitions for {reports} reports",
+            e.transitions
+        );
+    }
+    // The learner file is a checkpoint `smoothrl eval` reads.
+    let eval = smoothrl()
+        .args(["eval", "--task", "toss", "--seed", "0", "--checkpoint"])
+        .arg(out.join("learner.pt"))
+        .arg("--out")
+        .arg(dir.path().join("eval"))
+        .output()
+        .expect("eval runs");
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+}
+
+#[test]
+fn serve_refuses_bad_input_with_a_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (args, needle) in [
+        (
+            vec!["--configuration", "18"],
+            "--configuration 18: toss has configurations 0..18",
+        ),
+        (
+            vec!["--checkpoint", "/nonexistent/checkpoint"],
+            "/nonexistent/checkpoint",
+        ),
+        (vec!["--listen", "not-an-address"], "host socket"),
+        (vec!["--overrun-probability", "2"], "must be in [0, 1]"),
+        (vec!["--config", "x.toml"], "--learn"),
+    ] {
+        let output = smoothrl()
+            .args(["serve", "--task", "toss", "--accept-timeout-s", "1"])
+            .args(&args)
+            .current_dir(dir.path())
+            .output()
+            .expect("serve runs");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} succeeded");
+        assert!(
+            stderr.contains("error:") && stderr.contains(needle),
+            "{args:?}: {stderr}"
+        );
+    }
+}
