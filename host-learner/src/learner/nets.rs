@@ -3,8 +3,14 @@
 //! loop over `N` modules.
 
 use super::config::{LearnerConfig, Shapes};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
+
+/// Seed offsets of the actor's and the critics' initial weights (mixed with the run seed).
+const ACTOR_INIT: u64 = 0xAC70_0000_0000_0001;
+const CRITIC_INIT: u64 = 0xC417_0000_0000_0002;
 
 /// LayerNorm's epsilon (PyTorch's default).
 const LAYER_NORM_EPS: f64 = 1e-5;
@@ -17,16 +23,29 @@ struct EnsembleLinear {
 }
 
 impl EnsembleLinear {
-    /// PyTorch's `nn.Linear` initialisation per member, `U(-1/√in, 1/√in)`, times `scale`.
-    fn new(path: &nn::Path, members: i64, input: i64, output: i64, scale: f64) -> Self {
+    /// PyTorch's `nn.Linear` initialisation per member, `U(-1/√in, 1/√in)`, times `scale`,
+    /// drawn from `rng` rather than libtorch's process-wide generator: that one is shared
+    /// by every thread, so a seed would not fix the weights of a learner built while
+    /// anything else draws from it.
+    fn new(
+        path: &nn::Path,
+        members: i64,
+        input: i64,
+        output: i64,
+        scale: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
         let bound = scale / (input as f64).sqrt();
-        let init = Init::Uniform {
-            lo: -bound,
-            up: bound,
+        let mut uniform = |dims: [i64; 3]| {
+            let count = dims.iter().product::<i64>().max(0) as usize;
+            let values: Vec<f32> = (0..count)
+                .map(|_| rng.gen_range(-bound..=bound) as f32)
+                .collect();
+            Tensor::from_slice(&values).reshape(dims)
         };
         Self {
-            weight: path.var("weight", &[members, input, output], init),
-            bias: path.var("bias", &[members, 1, output], init),
+            weight: path.var_copy("weight", &uniform([members, input, output])),
+            bias: path.var_copy("bias", &uniform([members, 1, output])),
         }
     }
 
@@ -92,7 +111,8 @@ pub struct EnsembleMlp {
 
 impl EnsembleMlp {
     /// `members` MLPs `input -> hidden_width × hidden_layers -> output`. The output layer's
-    /// initial range is scaled by `out_scale`.
+    /// initial range is scaled by `out_scale`; `seed` fixes every initial weight.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         path: &nn::Path,
         members: usize,
@@ -101,19 +121,29 @@ impl EnsembleMlp {
         hidden_layers: usize,
         output: usize,
         out_scale: f64,
+        seed: u64,
     ) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let members = members as i64;
         let width = hidden_width as i64;
         let mut fan_in = input as i64;
         let mut hidden = Vec::with_capacity(hidden_layers);
         for layer in 0..hidden_layers {
             let p = path / format!("h{layer}");
-            let linear = EnsembleLinear::new(&(&p / "linear"), members, fan_in, width, 1.0);
+            let linear =
+                EnsembleLinear::new(&(&p / "linear"), members, fan_in, width, 1.0, &mut rng);
             let norm = EnsembleLayerNorm::new(&(&p / "norm"), members, width);
             hidden.push((linear, norm));
             fan_in = width;
         }
-        let out = EnsembleLinear::new(&(path / "out"), members, fan_in, output as i64, out_scale);
+        let out = EnsembleLinear::new(
+            &(path / "out"),
+            members,
+            fan_in,
+            output as i64,
+            out_scale,
+            &mut rng,
+        );
         Self {
             members,
             hidden,
@@ -179,6 +209,7 @@ impl Actor {
                 config.hidden_layers,
                 shapes.actor_output(),
                 1e-3,
+                config.seed ^ ACTOR_INIT,
             ),
             span: shapes.span() as i64,
             trainable: shapes.trainable() as i64,
@@ -218,6 +249,7 @@ impl CriticEnsemble {
                 config.hidden_layers,
                 1,
                 1.0,
+                config.seed ^ CRITIC_INIT,
             ),
         }
     }

@@ -81,9 +81,8 @@ impl Learner {
     pub fn new(config: LearnerConfig, shapes: Shapes, device: Device) -> Result<Self> {
         config.validate()?;
         shapes.validate()?;
-        // libtorch's generator draws the initial weights; the learner's own stream draws the
-        // rest, so a checkpoint can carry it.
-        tch::manual_seed(config.seed as i64);
+        // The initial weights come from streams seeded by `config.seed` (see `nets`); the
+        // learner's own stream draws the rest, so a checkpoint can carry it.
         let actor_vs = nn::VarStore::new(device);
         let actor = Actor::new(&(actor_vs.root() / "actor"), &shapes, &config);
         let mut actor_target_vs = nn::VarStore::new(device);
@@ -374,6 +373,45 @@ mod tests {
 
     fn fingerprints(l: &Learner) -> [f64; 4] {
         l.var_stores().map(weight_fingerprint)
+    }
+
+    #[test]
+    fn the_seed_fixes_the_initial_weights_whatever_else_draws_from_libtorch() {
+        let fingerprints = |l: &Learner| -> Vec<f64> {
+            l.var_stores()
+                .iter()
+                .map(|vs| weight_fingerprint(vs))
+                .collect()
+        };
+        let alone = fingerprints(
+            &Learner::new(tiny_config(), tiny_shapes(), Device::Cpu).expect("learner"),
+        );
+        // Another thread keeps reseeding and drawing from libtorch's global generator
+        // while learners are built.
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let noise = {
+            let stop = std::sync::Arc::clone(&stop);
+            std::thread::spawn(move || {
+                let mut k = 0;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    tch::manual_seed(k);
+                    let _ = Tensor::randn([64, 64], (Kind::Float, Device::Cpu));
+                    k += 1;
+                }
+            })
+        };
+        for _ in 0..5 {
+            let again = Learner::new(tiny_config(), tiny_shapes(), Device::Cpu).expect("learner");
+            assert_eq!(fingerprints(&again), alone);
+        }
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        noise.join().expect("noise thread");
+        let other = LearnerConfig {
+            seed: tiny_config().seed + 1,
+            ..tiny_config()
+        };
+        let other = Learner::new(other, tiny_shapes(), Device::Cpu).expect("learner");
+        assert_ne!(fingerprints(&other), alone, "another seed, other weights");
     }
 
     #[test]
