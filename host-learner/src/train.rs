@@ -774,11 +774,11 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
                 ActorResidual::new(None, None)
             };
             let references = residual.references();
-            // The operator watches online episodes only: seed episodes are the base
-            // policy alone (Algorithm 1's initialisation), evaluations never have one.
+            // Seed episodes run the base policy alone, watched by the operator if
+            // `seed_interventions`; evaluation episodes never have one.
             let operator = operator
-                .filter(|_| online)
-                .map(|config| Operator::new(config, seed));
+                .filter(|_| online || config.seed_interventions)
+                .map(|watching| Operator::new(watching, seed));
             let record = run_episode(episode_config, seed, Some(Box::new(residual)), operator);
             let references = references.borrow().clone();
             let (transitions, interventions) =
@@ -919,12 +919,13 @@ mod tests {
     }
 
     #[test]
-    fn the_operator_steps_in_on_online_episodes_only_and_not_at_all_when_off() {
+    fn the_operator_steps_in_where_configured_and_its_chunks_are_flagged() {
         use crate::learner::config::InterventionChoice;
-        let interventions = |choice| {
+        let interventions = |choice, seed_interventions| {
             let dir = tempfile::tempdir().expect("tempdir");
             let mut options = tiny(dir.path(), 9, vec![9], true);
             options.config.intervention = choice;
+            options.config.seed_interventions = seed_interventions;
             train(&options, &mut Quiet).expect("run");
             let replay =
                 ReplayStore::open_reader(&replay_path(dir.path()), &sim_shapes()).expect("replay");
@@ -939,13 +940,16 @@ mod tests {
                 })
                 .collect::<Vec<_>>()
         };
-        // An untrained actor in toss episodes strays from the motion that succeeds: the
-        // residual operator steps in on every online episode, never on the seed episodes,
-        // and its chunks are flagged in the stored transitions.
-        let auto = interventions(InterventionChoice::Auto);
-        assert!(auto[..3].iter().all(|&e| e == (0, 0)), "{auto:?}");
-        assert!(auto[3..].iter().all(|&(n, f)| n > 0 && f > 0), "{auto:?}");
-        let none = interventions(InterventionChoice::None);
+        // Neither the base policy nor an untrained actor throws as the ideal motion does:
+        // the residual operator steps in on every episode it watches, and its chunks are
+        // flagged in the stored transitions.
+        let watched = |e: &(u32, usize)| e.0 > 0 && e.1 > 0;
+        let all = interventions(InterventionChoice::Auto, true);
+        assert!(all.iter().all(watched), "{all:?}");
+        let online = interventions(InterventionChoice::Auto, false);
+        assert!(online[..3].iter().all(|&e| e == (0, 0)), "{online:?}");
+        assert!(online[3..].iter().all(watched), "{online:?}");
+        let none = interventions(InterventionChoice::None, true);
         assert!(none.iter().all(|&e| e == (0, 0)), "{none:?}");
     }
 

@@ -89,8 +89,17 @@ pub struct LearnerConfig {
     /// precision). 1: it intervenes whenever needed.
     pub intervention_rate: f64,
     /// How far the chunk may stray from the motion that succeeds before the operator
-    /// judges that failure impends, in units of the task's precision.
+    /// judges that failure impends, in units of the task's precision. 0.5: at 1 the
+    /// operator lets the actor hover a whole precision off the motion (its chunks within
+    /// that band keep the reference as BC target), which leaves toss releases 1–2 cm off.
     pub intervention_threshold: f64,
+    /// Whether the operator also watches the seed episodes, as a human does on the robot
+    /// from the first trial. The attached network is inactive in them either way: they
+    /// run the base policy alone (Algorithm 1's initialisation). On: without it the seed
+    /// episodes' reference targets (a fifth of the replay at 250 episodes) hold the BC fit
+    /// at about four fifths of the operator's correction, and within 250 episodes the
+    /// critic does not resolve the remaining few-millimetre differences.
+    pub seed_interventions: bool,
     /// Seed of network initialisation, target noise, subset draws and batch sampling.
     pub seed: u64,
 }
@@ -135,7 +144,8 @@ impl Default for LearnerConfig {
             max_trainer_lag: 1,
             intervention: InterventionChoice::Auto,
             intervention_rate: 1.0,
-            intervention_threshold: 1.0,
+            intervention_threshold: 0.5,
+            seed_interventions: true,
             seed: 0,
         }
     }
