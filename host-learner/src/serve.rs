@@ -16,21 +16,16 @@
 //! policy alone. The learner file is rewritten atomically after every episode.
 
 use crate::episode::{PolicyNet, episode_transitions, sim_shapes};
-use crate::learner::{
-    Batch, Decision, EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore,
-};
+use crate::learner::{Decision, EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore};
 use crate::train::{RunError, load_learner, policy_of};
 use hil_sim::base_policy::LatencyModel;
 use hil_sim::layout::BUDGET;
 use hil_sim::protocol::LoopConfig;
-use hil_sim::realtime::host::{self, BasePolicySource, EpisodeSpec, HostError, HostReport};
+use hil_sim::realtime::host::{self, BasePolicySource, HostConfig, HostError, HostReport};
 use hil_sim::reference_loop::DecisionContext;
 use hil_sim::residual::{Residual, ResidualChunk};
-use hil_sim::rng::episode_seed;
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use protocol::Intervention;
-use std::io::Write;
-use std::net::TcpListener;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -38,40 +33,42 @@ use std::time::Duration;
 
 /// The actor as the real-time host's residual (none: a zero residual, the base policy's
 /// own chunks). It owns its network, so it can move to the thread that serves the
-/// controller, and logs every decision it sees for the transitions.
+/// controller; when learning, it logs every decision it sees for the transitions.
 #[derive(Debug)]
 pub struct ServedActor {
     net: Option<PolicyNet>,
-    log: Arc<Mutex<Vec<Decision>>>,
+    log: Option<DecisionLog>,
 }
+
+/// The decisions an episode's actor saw (request with the scene merged in, token,
+/// reference), in order.
+pub type DecisionLog = Arc<Mutex<Vec<Decision>>>;
 
 impl ServedActor {
     /// The actor of `net` (`None`: the base policy alone).
     pub fn new(net: Option<PolicyNet>) -> Self {
-        Self {
-            net,
-            log: Arc::default(),
-        }
+        Self { net, log: None }
     }
 
-    /// The shared log of decisions (request with the scene merged in, token, reference).
-    pub fn log(&self) -> Arc<Mutex<Vec<Decision>>> {
-        Arc::clone(&self.log)
+    /// Also logs every decision; returns the shared log.
+    pub fn logging(&mut self) -> DecisionLog {
+        Arc::clone(self.log.get_or_insert_with(Arc::default))
     }
 }
 
 impl Residual for ServedActor {
     fn residual(&mut self, ctx: &DecisionContext<'_>) -> ResidualChunk {
         let reference = &ctx.reference.frames[..2 * BUDGET];
-        self.log
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .push(Decision::from_request(
-                ctx.request,
-                &ctx.token.0,
-                reference,
-                Intervention::None,
-            ));
+        if let Some(log) = &self.log {
+            log.lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .push(Decision::from_request(
+                    ctx.request,
+                    &ctx.token.0,
+                    reference,
+                    Intervention::None,
+                ));
+        }
         match &self.net {
             Some(net) => net
                 .residual(&ctx.token.0, &ctx.request.state.0, reference)
@@ -208,18 +205,21 @@ impl Learning {
         self.reader.refresh()?;
         if self.episodes >= config.seed_episodes && self.reader.trainable_len() > 0 {
             let device = self.learner.device();
-            for _ in 0..config.critic_iterations_per_episode {
-                let rows = self
-                    .reader
-                    .sample(self.learner.rng_mut(), config.batch_size)?;
-                let batch = Batch::from_transitions(self.learner.shapes(), &rows, device)?;
-                self.learner.iterate(&batch);
-            }
-            self.learner.counters.episodes += 1;
+            let reader = &self.reader;
+            self.learner
+                .train_on_episode(|rng, count| reader.sample_batch(rng, count, device))?;
         }
         self.learner.save_checkpoint(&self.out.join("learner.pt"))?;
         Ok(())
     }
+}
+
+/// What a served run does with its episodes.
+enum Mode {
+    /// Learns from each; a new actor every episode.
+    Learn(Box<Learning>),
+    /// Serves the same source (base policy, fixed actor or none) to every episode.
+    Serve(Box<BasePolicySource>),
 }
 
 /// Loads the actor (if any), listens, serves one controller for `options.episodes`
@@ -227,22 +227,23 @@ impl Learning {
 /// saw. `shutdown` stops it between episodes.
 pub fn serve(options: &ServeOptions, shutdown: &AtomicBool) -> Result<HostReport, ServeError> {
     let kind = options.task;
-    let tasks = match options.configuration {
-        Some(index) if index < kind.eval_size() => vec![TaskConfig { kind, index }],
-        Some(index) => {
-            return Err(ServeError::NoSuchConfiguration {
-                task: kind.name(),
-                index,
-                size: kind.eval_size(),
-            });
+    let tasks = TaskConfig::selection(kind, options.configuration).map_err(|size| {
+        ServeError::NoSuchConfiguration {
+            task: kind.name(),
+            index: options.configuration.unwrap_or_default(),
+            size,
         }
-        None => TaskConfig::eval_set(kind),
-    };
+    })?;
     let loaded = match &options.checkpoint {
         Some(path) => Some(load_learner(path, tch::Device::Cpu)?.0),
         None => None,
     };
-    let (mut learning, fixed) = match &options.learn {
+    let source = |actor: ServedActor| {
+        BasePolicySource::new()
+            .with_latency(options.latency)
+            .with_residual(Box::new(actor))
+    };
+    let mut mode = match &options.learn {
         Some(learn) => {
             let learner = match loaded {
                 Some(learner) => learner,
@@ -255,65 +256,66 @@ pub fn serve(options: &ServeOptions, shutdown: &AtomicBool) -> Result<HostReport
                     tch::Device::Cpu,
                 )?,
             };
-            (Some(Learning::open(learn, learner)?), None)
+            Mode::Learn(Box::new(Learning::open(learn, learner)?))
         }
-        None => (None, loaded),
+        // Without learning, one source (and one copy of the actor) serves every episode.
+        None => Mode::Serve(Box::new(source(ServedActor::new(
+            loaded.as_ref().map(policy_of).transpose()?,
+        )))),
+    };
+    let config = HostConfig {
+        listen: options.listen.clone(),
+        loop_config: LoopConfig::S1,
+        tasks,
+        episodes: options.episodes,
+        seed: options.seed,
+        max_frames: options.max_frames,
+        reset: options.reset,
+        accept_timeout: options.accept_timeout,
     };
 
-    let listener = TcpListener::bind(&options.listen).map_err(HostError::Io)?;
-    let addr = listener.local_addr().map_err(HostError::Io)?;
-    {
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "{} {addr}", host::LISTENING_LINE);
-        let _ = out.flush();
-    }
-    let mut session = host::accept(&listener, &LoopConfig::S1, options.accept_timeout)?;
+    let listener = host::listen(&config.listen)?;
+    let mut session = host::accept(&listener, &config.loop_config, config.accept_timeout)?;
     let mut episodes = Vec::new();
-    for e in 0..options.episodes {
+    for e in 0..config.episodes {
         if shutdown.load(Ordering::Relaxed) {
             break;
         }
-        let task = tasks[e as usize % tasks.len()];
-        let spec = EpisodeSpec {
-            episode: e + 1,
-            task,
-            seed: episode_seed(options.seed.wrapping_add(u64::from(e)), task),
-            max_frames: options.max_frames,
-            reset: options.reset,
+        let Some(spec) = config.episode_spec(e) else {
+            break;
         };
-        let net = match (&learning, &fixed) {
-            (Some(l), _) => l.actor()?,
-            (None, Some(learner)) => Some(policy_of(learner)?),
-            (None, None) => None,
-        };
-        let actor = ServedActor::new(net);
-        let log = actor.log();
-        let mut source = BasePolicySource::new()
-            .with_latency(options.latency)
-            .with_residual(Box::new(actor));
-        let summary = session.run_episode(&spec, &mut source)?;
-        drop(source);
         let mut line = format!(
-            "serve: episode {}/{} ({} #{}): {:?}",
-            e + 1,
-            options.episodes,
+            "serve: episode {}/{} ({} #{}): ",
+            spec.episode,
+            config.episodes,
             kind.name(),
-            task.index,
-            summary.outcome
+            spec.task.index,
         );
-        if let Some(l) = learning.as_mut() {
-            let decisions =
-                std::mem::take(&mut *log.lock().unwrap_or_else(PoisonError::into_inner));
-            l.append(task, spec.seed, decisions, &summary)?;
-            let c = l.learner.counters();
-            line.push_str(&format!(
-                "; replay {} episodes, {} transitions; critic {} actor {}",
-                l.episodes,
-                l.reader.trainable_len(),
-                c.critic_steps,
-                c.actor_steps
-            ));
-        }
+        let summary = match &mut mode {
+            Mode::Learn(l) => {
+                let mut actor = ServedActor::new(l.actor()?);
+                let log = actor.logging();
+                let summary = session.run_episode(&spec, &mut source(actor))?;
+                let decisions =
+                    std::mem::take(&mut *log.lock().unwrap_or_else(PoisonError::into_inner));
+                l.append(spec.task, spec.seed, decisions, &summary)?;
+                let c = l.learner.counters();
+                line.push_str(&format!(
+                    "{:?}; replay {} episodes, {} transitions; critic {} actor {}",
+                    summary.outcome,
+                    l.episodes,
+                    l.reader.trainable_len(),
+                    c.critic_steps,
+                    c.actor_steps
+                ));
+                summary
+            }
+            Mode::Serve(source) => {
+                let summary = session.run_episode(&spec, source.as_mut())?;
+                line.push_str(&format!("{:?}", summary.outcome));
+                summary
+            }
+        };
         println!("{line}");
         episodes.push(summary);
     }

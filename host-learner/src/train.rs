@@ -337,20 +337,14 @@ impl Trainer {
         if index >= self.seed_episodes {
             let limit = self.replay.trainable_len_through(id);
             let device = self.learner.device();
-            let iterations = self.learner.config().critic_iterations_per_episode;
-            let batch_size = self.learner.config().batch_size;
-            for _ in 0..iterations {
-                let rows = self
-                    .replay
-                    .sample_first(self.learner.rng_mut(), batch_size, limit)?;
-                let batch =
-                    crate::learner::Batch::from_transitions(self.learner.shapes(), &rows, device)?;
-                let stats = self.learner.iterate(&batch);
-                if stats.actor.is_some() {
-                    self.publish_snapshot()?;
-                }
+            let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
+            let stats = self.learner.train_on_episode(|rng, count| {
+                let rows = replay.sample_first(rng, count, limit)?;
+                crate::learner::Batch::from_transitions(&shapes, &rows, device)
+            })?;
+            if stats.iter().any(|s| s.actor.is_some()) {
+                self.publish_snapshot()?;
             }
-            self.learner.counters.episodes += 1;
         }
         self.trained_through = index;
         let _ = self.consumed.send(index);

@@ -53,17 +53,16 @@ fn main() -> ExitCode {
         );
         return ExitCode::FAILURE;
     };
-    let tasks = match args.config {
-        Some(index) if index < kind.eval_size() => vec![TaskConfig { kind, index }],
-        Some(index) => {
+    let tasks = match TaskConfig::selection(kind, args.config) {
+        Ok(tasks) => tasks,
+        Err(size) => {
             eprintln!(
-                "hil-host: --config {index}: {} has configurations 0..{}",
-                kind.name(),
-                kind.eval_size()
+                "hil-host: --config {}: {} has configurations 0..{size}",
+                args.config.unwrap_or_default(),
+                kind.name()
             );
             return ExitCode::FAILURE;
         }
-        None => TaskConfig::eval_set(kind),
     };
     let mut latency = LatencyModel::S1;
     if let Some(p) = args.overrun_probability {

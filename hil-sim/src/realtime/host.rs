@@ -680,6 +680,33 @@ impl fmt::Display for HostReport {
     }
 }
 
+impl HostConfig {
+    /// Episode `e` (0-based) of the run: the configurations in turn, episode number
+    /// `e + 1`, seed `episode_seed(seed + e, configuration)`.
+    pub fn episode_spec(&self, e: u32) -> Option<EpisodeSpec> {
+        let task = *self.tasks.get(e as usize % self.tasks.len().max(1))?;
+        Some(EpisodeSpec {
+            episode: e + 1,
+            task,
+            seed: episode_seed(self.seed.wrapping_add(u64::from(e)), task),
+            max_frames: self.max_frames,
+            reset: self.reset,
+        })
+    }
+}
+
+/// Binds `addr` and prints [`LISTENING_LINE`] and the bound address on stdout (port 0
+/// picks a free one), so a caller that starts the host can find it.
+pub fn listen(addr: &str) -> Result<TcpListener, HostError> {
+    let listener = TcpListener::bind(addr).map_err(HostError::Io)?;
+    let bound = listener.local_addr().map_err(HostError::Io)?;
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{LISTENING_LINE} {bound}");
+    let _ = out.flush();
+    Ok(listener)
+}
+
 /// Listens on `config.listen`, accepts one controller and runs `config.episodes` episodes
 /// with chunks from `source`. Prints [`LISTENING_LINE`] and the address once it listens.
 pub fn serve(
@@ -687,27 +714,15 @@ pub fn serve(
     source: &mut dyn ChunkSource,
     shutdown: &AtomicBool,
 ) -> Result<HostReport, HostError> {
-    let listener = TcpListener::bind(&config.listen).map_err(HostError::Io)?;
-    let addr = listener.local_addr().map_err(HostError::Io)?;
-    {
-        use std::io::Write;
-        let mut out = std::io::stdout().lock();
-        let _ = writeln!(out, "{LISTENING_LINE} {addr}");
-        let _ = out.flush();
-    }
+    let listener = listen(&config.listen)?;
     let mut session = accept(&listener, &config.loop_config, config.accept_timeout)?;
     let mut episodes = Vec::new();
     for e in 0..config.episodes {
-        if shutdown.load(Ordering::Relaxed) || config.tasks.is_empty() {
+        if shutdown.load(Ordering::Relaxed) {
             break;
         }
-        let task = config.tasks[e as usize % config.tasks.len()];
-        let spec = EpisodeSpec {
-            episode: e + 1,
-            task,
-            seed: episode_seed(config.seed.wrapping_add(u64::from(e)), task),
-            max_frames: config.max_frames,
-            reset: config.reset,
+        let Some(spec) = config.episode_spec(e) else {
+            break;
         };
         episodes.push(session.run_episode(&spec, source)?);
     }

@@ -316,10 +316,6 @@ impl Plant for BoxOpen {
         outcome_of(self.status)
     }
 
-    fn hold_action(&self) -> Action {
-        *self.body.issued()
-    }
-
     fn status(&self) -> TaskStatus {
         self.status
     }

@@ -127,6 +127,16 @@ impl TaskConfig {
             .map(|index| Self { kind, index })
             .collect()
     }
+
+    /// Configuration `index` of `kind`'s evaluation set alone, or the whole set for
+    /// `None`; `Err` carries the set's size when `index` is not in it.
+    pub fn selection(kind: TaskKind, index: Option<usize>) -> Result<Vec<Self>, usize> {
+        match index {
+            Some(index) if index < kind.eval_size() => Ok(vec![Self { kind, index }]),
+            Some(_) => Err(kind.eval_size()),
+            None => Ok(Self::eval_set(kind)),
+        }
+    }
 }
 
 /// Which motion a plan describes.
@@ -195,7 +205,9 @@ pub trait Plant {
     /// How the episode ended; call at episode end (a still running task counts as failed).
     fn outcome(&self) -> Outcome;
     /// The action that holds the current target: the last issued one, or the initial pose.
-    fn hold_action(&self) -> Action;
+    fn hold_action(&self) -> Action {
+        *self.body().issued()
+    }
     /// Task status now.
     fn status(&self) -> TaskStatus;
     /// Frames stepped so far.

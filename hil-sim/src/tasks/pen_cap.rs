@@ -362,10 +362,6 @@ impl Plant for PenCap {
         outcome_of(self.status)
     }
 
-    fn hold_action(&self) -> Action {
-        *self.body.issued()
-    }
-
     fn status(&self) -> TaskStatus {
         self.status
     }

@@ -495,10 +495,6 @@ impl Plant for Toss {
         }
     }
 
-    fn hold_action(&self) -> Action {
-        *self.body.issued()
-    }
-
     fn status(&self) -> TaskStatus {
         self.status
     }
