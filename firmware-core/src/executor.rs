@@ -1,4 +1,4 @@
-//! The frame-rate executor: budgeted handover, fallback to the tail, safe stop (DESIGN §3).
+//! The frame-rate executor: budgeted handover, fallback to the tail, safe stop (`docs/timing.md`).
 //!
 //! # Schedule
 //!

@@ -5,7 +5,7 @@
 //! nothing panics on input: bad chunks are refused with a typed [`RejectReason`] and a
 //! counter, and the executor carries on with what it has.
 //!
-//! - [`executor`]: the budgeted handover schedule of DESIGN §3 at the frame rate, the tail
+//! - [`executor`]: the budgeted handover schedule of the timing model (`docs/timing.md`) at the frame rate, the tail
 //!   fallback and the safe stop; [`S1Executor`] for the paper's platform.
 //! - [`limiter`] and [`braking`]: position, velocity, acceleration and jerk limits that
 //!   hold for any command sequence.
@@ -40,7 +40,7 @@ pub use reject::{RejectReason, SetupError};
 pub use servo::{S1ServoExecutor, ServoExecutor, ServoOutput};
 pub use time::{Duration, Instant, Ticker};
 
-/// Episode frame at which decision step `k` requests its chunk: `t_k = k·n` (DESIGN §3).
+/// Episode frame at which decision step `k` requests its chunk: `t_k = k·n` (`docs/timing.md`).
 pub const fn request_frame(config: &LoopConfig, decision: u32) -> u32 {
     decision.saturating_mul(config.budget_frames as u32)
 }

@@ -12,7 +12,8 @@
 //! decisions, included in the time).
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use hil_sim::reference_loop::{ExecutionMode, ReferenceLoop};
+use hil_sim::episode::ExecutionMode;
+use hil_sim::reference_loop::ReferenceLoop;
 use hil_sim::sim_loop::{SimLoop, StackConfig};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use std::hint::black_box;
@@ -24,7 +25,7 @@ fn config(seed: u64) -> TaskConfig {
     }
 }
 
-fn sim_loop(seed: u64, stack: &StackConfig) -> SimLoop {
+fn sim_loop(seed: u64, stack: &StackConfig) -> SimLoop<'static> {
     match SimLoop::with_stack_config(
         config(seed),
         seed,

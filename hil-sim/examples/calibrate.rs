@@ -7,32 +7,33 @@
 //! `cargo run -p hil-sim --release --example calibrate [seeds] [-v] [--servo]`
 //! (`--servo`: the real stack with the servo-rate executor on CAN FD).
 
-use hil_sim::operator::{InterventionMode, Operator, OperatorConfig};
-use hil_sim::reference_loop::{EpisodeRecord, ExecutionMode, ReferenceLoop};
-use hil_sim::residual::{OracleResidual, Residual};
-use hil_sim::rng::episode_seed;
+use hil_sim::episode::{EpisodeRecord, ExecutionMode};
+use hil_sim::host_core::{Actor, Operator};
+use hil_sim::operator::{InterventionMode, OperatorConfig, SimOperator};
+use hil_sim::oracle::OracleActor;
+use hil_sim::reference_loop::ReferenceLoop;
 use hil_sim::sim_loop::{SimLoop, StackConfig};
-use hil_sim::tasks::{Task, TaskConfig, TaskKind};
+use hil_sim::tasks::{Task, TaskConfig, TaskKind, episode_seed};
 use std::time::Instant;
 
 /// What the calibration needs of a loop; both loops have these methods under these names.
 trait Episode: Sized {
     fn make(config: TaskConfig, seed: u64, mode: ExecutionMode, servo: bool) -> Self;
-    fn residual(self, r: Box<dyn Residual>) -> Self;
-    fn operator(self, op: Operator) -> Self;
+    fn actor(self, actor: impl Actor + 'static) -> Self;
+    fn operator(self, op: impl Operator + 'static) -> Self;
     fn step(&mut self) -> bool;
     fn task(&self) -> &Task;
     fn finish(self) -> EpisodeRecord;
 }
 
-impl Episode for ReferenceLoop {
+impl Episode for ReferenceLoop<'static> {
     fn make(config: TaskConfig, seed: u64, mode: ExecutionMode, _servo: bool) -> Self {
         ReferenceLoop::new(config, seed, mode)
     }
-    fn residual(self, r: Box<dyn Residual>) -> Self {
-        self.with_residual(r)
+    fn actor(self, actor: impl Actor + 'static) -> Self {
+        self.with_actor(actor)
     }
-    fn operator(self, op: Operator) -> Self {
+    fn operator(self, op: impl Operator + 'static) -> Self {
         self.with_operator(op)
     }
     fn step(&mut self) -> bool {
@@ -46,7 +47,7 @@ impl Episode for ReferenceLoop {
     }
 }
 
-impl Episode for SimLoop {
+impl Episode for SimLoop<'static> {
     fn make(config: TaskConfig, seed: u64, mode: ExecutionMode, servo: bool) -> Self {
         let stack = if servo {
             StackConfig::s1_servo(20)
@@ -58,10 +59,10 @@ impl Episode for SimLoop {
             Err(e) => panic!("S1 stack: {e}"),
         }
     }
-    fn residual(self, r: Box<dyn Residual>) -> Self {
-        self.with_residual(r)
+    fn actor(self, actor: impl Actor + 'static) -> Self {
+        self.with_actor(actor)
     }
-    fn operator(self, op: Operator) -> Self {
+    fn operator(self, op: impl Operator + 'static) -> Self {
         self.with_operator(op)
     }
     fn step(&mut self) -> bool {
@@ -118,10 +119,10 @@ fn calibrate<L: Episode>(name: &str, seeds: u64, verbose: bool, servo: bool) {
                     let episode = episode_seed(seed, config);
                     let mut lp = L::make(config, episode, mode, servo);
                     if oracle {
-                        lp = lp.residual(Box::new(OracleResidual));
+                        lp = lp.actor(OracleActor::new(kind));
                     }
                     if let Some(m) = operator {
-                        lp = lp.operator(Operator::new(OperatorConfig::new(m), episode));
+                        lp = lp.operator(SimOperator::new(kind, OperatorConfig::new(m)));
                     }
                     while lp.step() {}
                     let d = diagnose(lp.task());

@@ -17,7 +17,7 @@
 //!   policy perceives: the task, its perceived scene, the phase of the episode and the
 //!   measured arm positions, plus a little noise. The systematic errors are smooth
 //!   functions of the perceived scene and the phase, so a residual actor reading the token
-//!   can learn the correction ([`BasePolicy::oracle_correction`] is that correction, and it
+//!   can learn the correction ([`SimBasePolicy::oracle_correction`] is that correction, and it
 //!   fits in the ±0.05 bound).
 
 use crate::clock::{FrameClock, SimDuration};
@@ -116,7 +116,7 @@ struct EpisodeView {
 
 /// The simulated frozen base policy for one task.
 #[derive(Debug, Clone)]
-pub struct BasePolicy {
+pub struct SimBasePolicy {
     kind: TaskKind,
     latency: LatencyModel,
     noise: SimRng,
@@ -150,7 +150,7 @@ fn projection() -> &'static Projection {
     })
 }
 
-impl BasePolicy {
+impl SimBasePolicy {
     /// The policy for `kind`, its noise and latency drawn from episode seed `seed`.
     pub fn new(kind: TaskKind, seed: u64) -> Self {
         Self {
@@ -328,6 +328,28 @@ pub fn join_committed(request: &S1ChunkRequest, plan: &Plan) -> [Action; HORIZON
 /// The budget as a span at the S1 rate: an inference longer than this is late.
 pub fn budget_span() -> SimDuration {
     FrameClock::S1.span(BUDGET as u32)
+}
+
+/// The simulated policy on the seam: its inference, the latency drawn in simulated time and
+/// the 256-dim RL token. The host's sensors add nothing in process: the in-process
+/// controller's state already carries what the cameras see.
+impl host_core::BasePolicy for SimBasePolicy {
+    fn begin(&mut self, episode: &host_core::EpisodeInfo) {
+        let latency = self.latency;
+        *self = SimBasePolicy::new(self.kind, episode.seed).with_latency(latency);
+    }
+
+    fn infer(
+        &mut self,
+        request: &S1ChunkRequest,
+    ) -> Result<host_core::Inference, host_core::PolicyError> {
+        let inference = SimBasePolicy::infer(self, request);
+        Ok(host_core::Inference {
+            reference: inference.chunk,
+            token: inference.token.0.to_vec(),
+            latency: core::time::Duration::from_micros(inference.latency.micros),
+        })
+    }
 }
 
 #[cfg(test)]

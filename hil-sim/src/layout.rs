@@ -28,16 +28,10 @@
 //! | `60..63` | task one-hot: toss, pen-cap, box-open |
 //! | `63` | episode progress, frame / episode length |
 
-/// Action dimensions (S1).
-pub const ACTION_DIMS: usize = protocol::S1_ACTION_DIMS;
-/// State dimensions (S1).
-pub const STATE_DIMS: usize = protocol::S1_STATE_DIMS;
-/// Latency budget `n` in frames (S1).
-pub const BUDGET: usize = protocol::S1_BUDGET;
-/// Chunk horizon `H` in frames (S1).
-pub const HORIZON: usize = protocol::S1_HORIZON;
-/// Control rate (S1), Hz.
-pub const FRAME_RATE_HZ: u32 = 30;
+pub use protocol::s1::{
+    ACTION_DIMS, BUDGET, FRAME_RATE_HZ, HEAD_PAN, HEAD_TILT, HORIZON, LEFT_GRIPPER, RESIDUAL_BOUND,
+    RIGHT_GRIPPER, STATE_DIMS, TRAINABLE, TRAINABLE_DIMS,
+};
 
 /// One S1 action frame.
 pub type Action = protocol::Action<ACTION_DIMS>;
@@ -69,42 +63,6 @@ impl Effector {
         31 + 3 * self as usize
     }
 }
-
-/// Action dim of the left gripper.
-pub const LEFT_GRIPPER: usize = 27;
-/// Action dim of the right gripper.
-pub const RIGHT_GRIPPER: usize = 28;
-/// Action dim of the head pan joint.
-pub const HEAD_PAN: usize = 29;
-/// Action dim of the head tilt joint.
-pub const HEAD_TILT: usize = 30;
-
-/// Number of trainable action dims.
-pub const TRAINABLE: usize = 20;
-
-/// The action dims a residual actor may change: left arm, right arm, both grippers.
-pub const TRAINABLE_DIMS: [usize; TRAINABLE] = [
-    0,
-    1,
-    2,
-    3,
-    4,
-    5,
-    6,
-    7,
-    8, // left arm
-    9,
-    10,
-    11,
-    12,
-    13,
-    14,
-    15,
-    16,
-    17, // right arm
-    LEFT_GRIPPER,
-    RIGHT_GRIPPER,
-];
 
 /// First state dim of the task observation.
 pub const OBS_BASE: usize = 40;

@@ -1,13 +1,21 @@
 //! Hardware-in-the-loop simulator: the robot, its tasks and the frozen base policy.
 //!
-//! The simulated robot of DESIGN §5, from its physics up to its CAN bus:
+//! The simulated robot, from its physics up to its CAN bus, implementing the host's seam
+//! (`host-core`): [`SimBasePolicy`](base_policy::SimBasePolicy) is a
+//! [`host_core::BasePolicy`], [`operator::SimOperator`] a [`host_core::Operator`],
+//! [`oracle::OracleActor`] a [`host_core::Actor`], and [`environment::SimEnvironment`] (in
+//! process) and the real-time mode ([`realtime`]) are where episodes run:
 //!
 //! * [`rng`], [`clock`]: deterministic randomness from a `u64` seed, simulated time.
 //! * [`layout`]: the S1 action / state layout and the 20 trainable dims.
 //! * [`body`], [`trajectory`]: how the end effectors follow issued frames; keyframed motion.
 //! * [`tasks`]: `toss`, `pen-cap`, `box-open` — plants, evaluation sets, success rules.
 //! * [`base_policy`]: chunks with the paper's systematic errors, latency, the RL token.
-//! * [`residual`], [`operator`]: bounded corrections and simulated human interventions.
+//! * [`operator`]: simulated human interventions and their settings; [`oracle`]: the ideal
+//!   bounded correction, as an actor.
+//! * [`episode`]: what an episode produced ([`episode::EpisodeRecord`], its seam log) and
+//!   success over an evaluation set.
+//! * [`environment`]: a task as the learner's environment.
 //! * [`metrics`]: smoothness per chunk window.
 //! * [`bus`], [`motors`]: the CAN bus (in-process, SocketCAN, fault injection) and the
 //!   simulated motor nodes on it; the `hil-motors` binary runs the nodes on SocketCAN.
@@ -24,13 +32,15 @@ pub mod base_policy;
 pub mod body;
 pub mod bus;
 pub mod clock;
+pub mod environment;
+pub mod episode;
 pub mod layout;
 pub mod metrics;
 pub mod motors;
 pub mod operator;
+pub mod oracle;
 pub mod realtime;
 pub mod reference_loop;
-pub mod residual;
 pub mod rng;
 pub mod sim_loop;
 mod stage;
@@ -38,4 +48,5 @@ pub mod tasks;
 pub mod trajectory;
 
 pub use firmware_core;
+pub use host_core;
 pub use protocol;

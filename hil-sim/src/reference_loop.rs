@@ -1,6 +1,6 @@
-//! A reference scheduler: the idealised loop of DESIGN §3, in process, without CAN, limits
-//! or the real executor. It exists to calibrate and test the simulator until
-//! `firmware-core`'s executor is wired in; it is not the executor.
+//! A reference scheduler: the idealised loop of the timing model (`docs/timing.md`), in
+//! process, without CAN, limits or the real executor. It is the yardstick the real stack
+//! ([`crate::sim_loop::SimLoop`]) is compared against, and the fast loop of calibration.
 //!
 //! **Asynchronous mode** (the deployed schedule). At decision `k` (action frame
 //! `t_k = k·n`) it sends `ChunkRequest{seq k, frame t_k, state, committed}` where
@@ -21,110 +21,15 @@
 //! Episode length is counted in action frames ([`crate::tasks::TaskKind::episode_frames`]);
 //! pause frames come on top. An episode also ends as soon as its task is decided.
 
-use crate::base_policy::{BasePolicy, LatencyModel, RlToken, budget_span};
-use crate::clock::{FrameClock, SimDuration};
+use crate::base_policy::{LatencyModel, SimBasePolicy, budget_span};
+use crate::clock::FrameClock;
+use crate::episode::{DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord};
 use crate::layout::{Action, BUDGET, HORIZON, State};
-use crate::metrics::{Smoothness, smoothness};
-use crate::operator::Operator;
-use crate::residual::{Residual, apply_residual};
-use crate::rng::{SimRng, Stream, episode_seed};
-use crate::tasks::{Plant, Task, TaskConfig, TaskKind, TaskStatus};
-use protocol::{
-    ClampCounts, ExecReport, Intervention, Outcome, ReportFlags, S1Chunk, S1ChunkRequest,
-    S1ExecReport,
-};
-
-/// Whether the robot keeps moving while the policy infers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum ExecutionMode {
-    /// The robot executes the committed region while the next chunk is inferred.
-    Asynchronous,
-    /// The robot stops at every chunk boundary for the inference latency.
-    Synchronous,
-}
-
-/// Everything a residual actor or an operator may look at when a chunk comes in.
-#[derive(Clone, Copy)]
-pub struct DecisionContext<'a> {
-    /// The request the chunk answers.
-    pub request: &'a S1ChunkRequest,
-    /// The RL token of the inference.
-    pub token: &'a RlToken,
-    /// The base policy's chunk `ā`, before any correction.
-    pub reference: &'a S1Chunk,
-    /// The base policy (an oracle may ask it for its systematic error).
-    pub policy: &'a BasePolicy,
-    /// The task (an operator sees the true scene).
-    pub task: &'a Task,
-}
-
-/// One issued frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FrameRecord {
-    /// Frame index since the episode began, pauses included.
-    pub wall_frame: u32,
-    /// Action frame (the chunk timeline), which pauses do not advance.
-    pub action_frame: u32,
-    /// What was issued.
-    pub issued: Action,
-    /// The state after the frame.
-    pub state: State,
-    /// Whether the robot stood waiting (holding) in this frame.
-    pub paused: bool,
-}
-
-/// One decision step.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DecisionRecord {
-    /// Decision `k`.
-    pub seq: u32,
-    /// Action frame `t_k`.
-    pub frame: u32,
-    /// Inference latency.
-    pub latency: SimDuration,
-    /// Whether the chunk missed its handover (asynchronous mode).
-    pub late: bool,
-    /// How the chunk's execution region was produced.
-    pub intervention: Intervention,
-    /// Pause frames before the committed region (synchronous mode).
-    pub pause_frames: u32,
-}
-
-/// Everything an episode produced.
-#[derive(Debug, Clone, PartialEq)]
-pub struct EpisodeRecord {
-    /// The configuration.
-    pub config: TaskConfig,
-    /// The episode seed.
-    pub seed: u64,
-    /// How it ended.
-    pub outcome: Outcome,
-    /// The task's final status.
-    pub status: TaskStatus,
-    /// The state before the first frame.
-    pub initial_state: State,
-    /// Every issued frame.
-    pub frames: Vec<FrameRecord>,
-    /// Every decision.
-    pub decisions: Vec<DecisionRecord>,
-    /// Every request sent.
-    pub requests: Vec<S1ChunkRequest>,
-    /// Every chunk received (after residual and operator).
-    pub chunks: Vec<S1Chunk>,
-    /// Every RL token.
-    pub tokens: Vec<RlToken>,
-    /// One report per executed window.
-    pub reports: Vec<S1ExecReport>,
-    /// Smoothness of the executed motion.
-    pub smoothness: Smoothness,
-}
-
-impl EpisodeRecord {
-    /// Whether the task succeeded.
-    pub fn succeeded(&self) -> bool {
-        self.outcome == Outcome::Success
-    }
-}
+use crate::metrics::smoothness;
+use crate::rng::{SimRng, Stream};
+use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
+use host_core::{Actor, EpisodeInfo, EpisodePhase, NoOperator, Operator, ZeroActor, decide};
+use protocol::{ClampCounts, ExecReport, Outcome, ReportFlags, S1ChunkRequest};
 
 /// The chunk in force: its frames and the action frame of its frame 0.
 #[derive(Debug, Clone, Copy)]
@@ -135,14 +40,15 @@ struct Source {
 }
 
 /// The in-process loop for one episode.
-pub struct ReferenceLoop {
+pub struct ReferenceLoop<'a> {
     mode: ExecutionMode,
-    episode: u32,
+    info: EpisodeInfo,
+    begun: bool,
     clock: FrameClock,
     task: Task,
-    policy: BasePolicy,
-    residual: Option<Box<dyn Residual>>,
-    operator: Option<Operator>,
+    policy: SimBasePolicy,
+    actor: Box<dyn Actor + 'a>,
+    operator: Box<dyn Operator + 'a>,
     source: Source,
     k: u32,
     action_frame: u32,
@@ -153,22 +59,28 @@ pub struct ReferenceLoop {
     record: EpisodeRecord,
 }
 
-impl ReferenceLoop {
+impl<'a> ReferenceLoop<'a> {
     /// An episode of `config`, all randomness from `seed` (the episode number is the
     /// seed's low 32 bits).
     pub fn new(config: TaskConfig, seed: u64, mode: ExecutionMode) -> Self {
         let mut task_rng = SimRng::new(seed, Stream::Task);
         let task = Task::new(config, &mut task_rng);
-        let policy = BasePolicy::new(config.kind, seed);
+        let policy = SimBasePolicy::new(config.kind, seed);
         let hold = task.hold_action();
         let initial_state = task.observe();
         Self {
             mode,
-            episode: (seed & 0xFFFF_FFFF) as u32,
+            info: EpisodeInfo {
+                episode: (seed & 0xFFFF_FFFF) as u32,
+                configuration: config.index as u32,
+                seed,
+                phase: EpisodePhase::Online,
+            },
+            begun: false,
             clock: FrameClock::S1,
             policy,
-            residual: None,
-            operator: None,
+            actor: Box::new(ZeroActor),
+            operator: Box::new(NoOperator),
             source: Source {
                 frames: [hold; HORIZON],
                 first_frame: 0,
@@ -180,22 +92,15 @@ impl ReferenceLoop {
             aborted: false,
             pauses: 0,
             windows: Vec::new(),
-            record: EpisodeRecord {
-                config,
-                seed,
-                outcome: Outcome::Failure,
-                status: TaskStatus::Running,
-                initial_state,
-                frames: Vec::new(),
-                decisions: Vec::new(),
-                requests: Vec::new(),
-                chunks: Vec::new(),
-                tokens: Vec::new(),
-                reports: Vec::new(),
-                smoothness: Smoothness::default(),
-            },
+            record: EpisodeRecord::new(config, seed, initial_state),
             task,
         }
+    }
+
+    /// Runs the episode as `phase` (who takes part depends on it; default: online).
+    pub fn with_phase(mut self, phase: EpisodePhase) -> Self {
+        self.info.phase = phase;
+        self
     }
 
     /// Uses `latency` for the base policy's inference times.
@@ -204,15 +109,15 @@ impl ReferenceLoop {
         self
     }
 
-    /// Adds a residual actor to every chunk.
-    pub fn with_residual(mut self, residual: Box<dyn Residual>) -> Self {
-        self.residual = Some(residual);
+    /// Puts `actor` in the loop: its residual corrects every chunk.
+    pub fn with_actor(mut self, actor: impl Actor + 'a) -> Self {
+        self.actor = Box::new(actor);
         self
     }
 
     /// Adds an operator who may intervene on any chunk.
-    pub fn with_operator(mut self, operator: Operator) -> Self {
-        self.operator = Some(operator);
+    pub fn with_operator(mut self, operator: impl Operator + 'a) -> Self {
+        self.operator = Box::new(operator);
         self
     }
 
@@ -224,11 +129,6 @@ impl ReferenceLoop {
     /// The task.
     pub fn task(&self) -> &Task {
         &self.task
-    }
-
-    /// The operator, if any.
-    pub fn operator(&self) -> Option<&Operator> {
-        self.operator.as_ref()
     }
 
     /// Runs one decision step (request, inference, correction, the `n` committed frames,
@@ -249,32 +149,37 @@ impl ReferenceLoop {
         let mut committed = [Action::ZERO; BUDGET];
         committed.copy_from_slice(&self.source.frames[offset..offset + BUDGET]);
         let request = S1ChunkRequest {
-            episode: self.episode,
+            episode: self.info.episode,
             seq: self.k,
             frame: t_k,
             state: self.task.observe(),
             committed,
         };
-        let inference = self.policy.infer(&request);
-        let mut chunk = inference.chunk;
-        let ctx = DecisionContext {
-            request: &request,
-            token: &inference.token,
-            reference: &inference.chunk,
-            policy: &self.policy,
-            task: &self.task,
+        if !self.begun {
+            self.begun = true;
+            self.actor.begin(&self.info);
+            self.operator.begin(&self.info);
+        }
+        // The simulated policy always answers.
+        let Ok(decided) = decide(
+            &mut self.policy,
+            &mut *self.actor,
+            &mut *self.operator,
+            &request,
+        ) else {
+            self.aborted = true;
+            self.finish_episode();
+            return false;
         };
-        if let Some(residual) = self.residual.as_mut() {
-            let r = residual.residual(&ctx);
-            apply_residual(&mut chunk, &r);
-        }
-        if let Some(operator) = self.operator.as_mut() {
-            operator.intervene(&ctx, &mut chunk);
-        }
-        let late = self.mode == ExecutionMode::Asynchronous && inference.latency > budget_span();
+        let entry = decided.entry;
+        let chunk = entry.chunk;
+        let latency = crate::clock::SimDuration::from_micros(
+            u64::try_from(entry.latency.as_micros()).unwrap_or(u64::MAX),
+        );
+        let late = self.mode == ExecutionMode::Asynchronous && latency > budget_span();
         let pause_frames = match self.mode {
             ExecutionMode::Asynchronous => 0,
-            ExecutionMode::Synchronous => self.clock.frames_ceil(inference.latency),
+            ExecutionMode::Synchronous => self.clock.frames_ceil(latency),
         };
 
         let window_start = self.record.frames.len() + 1;
@@ -301,7 +206,7 @@ impl ReferenceLoop {
             // was late, the tail of the chunk still in force.
             let on_time = self.source.seq == Some(self.k - 1);
             self.record.reports.push(ExecReport {
-                episode: self.episode,
+                episode: self.info.episode,
                 seq: self.k - 1,
                 issued: committed,
                 clamps: ClampCounts::default(),
@@ -321,17 +226,15 @@ impl ReferenceLoop {
                 seq: Some(self.k),
             };
         }
-        self.record.decisions.push(DecisionRecord {
+        let record = DecisionRecord {
             seq: self.k,
             frame: t_k,
-            latency: inference.latency,
+            latency,
             late,
             intervention: chunk.intervention,
             pause_frames,
-        });
-        self.record.requests.push(request);
-        self.record.chunks.push(chunk);
-        self.record.tokens.push(inference.token);
+        };
+        self.record.push_decision(entry, record);
         self.k += 1;
         if ended || self.action_frame >= self.task.episode_frames() {
             self.finish_episode();
@@ -395,57 +298,13 @@ pub fn run_episode(config: TaskConfig, seed: u64, mode: ExecutionMode) -> Episod
     ReferenceLoop::new(config, seed, mode).run()
 }
 
-/// Success over an evaluation set (one episode per configuration).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Evaluation {
-    /// The task.
-    pub kind: TaskKind,
-    /// The seed the episode seeds were derived from.
-    pub seed: u64,
-    /// Outcome per configuration, in evaluation-set order.
-    pub outcomes: Vec<Outcome>,
-}
-
-impl Evaluation {
-    /// Successful episodes.
-    pub fn successes(&self) -> usize {
-        self.outcomes
-            .iter()
-            .filter(|o| **o == Outcome::Success)
-            .count()
-    }
-
-    /// Success rate.
-    pub fn rate(&self) -> f64 {
-        self.successes() as f64 / self.outcomes.len().max(1) as f64
-    }
-
-    /// Runs `episode(config, episode seed)` once per configuration of `kind`'s evaluation
-    /// set, the episode seeds derived from `seed`; any loop can evaluate through this.
-    pub fn over_set(
-        kind: TaskKind,
-        seed: u64,
-        mut episode: impl FnMut(TaskConfig, u64) -> Outcome,
-    ) -> Self {
-        let outcomes = TaskConfig::eval_set(kind)
-            .into_iter()
-            .map(|config| episode(config, episode_seed(seed, config)))
-            .collect();
-        Self {
-            kind,
-            seed,
-            outcomes,
-        }
-    }
-}
-
-/// Evaluates `kind`'s evaluation set once from `seed`; `build` may add a residual or an
+/// Evaluates `kind`'s evaluation set once from `seed`; `build` may add an actor or an
 /// operator to each episode's loop.
 pub fn evaluate_with(
     kind: TaskKind,
     seed: u64,
     mode: ExecutionMode,
-    mut build: impl FnMut(ReferenceLoop) -> ReferenceLoop,
+    mut build: impl for<'a> FnMut(ReferenceLoop<'a>) -> ReferenceLoop<'a>,
 ) -> Evaluation {
     Evaluation::over_set(kind, seed, |config, episode_seed| {
         build(ReferenceLoop::new(config, episode_seed, mode))

@@ -80,17 +80,6 @@ impl SimRng {
     }
 }
 
-/// The episode seed of configuration `config` in an evaluation run seeded `seed`
-/// (SplitMix64 of both, so neighbouring seeds and configurations are unrelated).
-pub fn episode_seed(seed: u64, config: crate::tasks::TaskConfig) -> u64 {
-    let mut z = seed
-        ^ ((config.kind.index() as u64) << 56)
-        ^ (config.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -9,7 +9,8 @@
 //!    poses and velocities from the feedback, the scene, progress flags and task id from the
 //!    task's cameras), and ticks the executor, which hands over, falls back onto a tail or
 //!    safe-stops exactly as on the robot. Its events become the record: each `ChunkRequest` goes
-//!    to the simulated base policy (then the [`Residual`] and the [`Operator`]), each
+//!    through the seam's decision pipeline ([`host_core::decide`]: the simulated base
+//!    policy, then the [`Actor`] and the [`Operator`]), each
 //!    `ExecReport` is kept as what was really issued, `Fault` / `EpisodeEnd` abort the episode.
 //! 3. **Bus.** The issued setpoints are packed with the protocol's CAN layout and sent on an
 //!    [`InProcessBus`], optionally through a [`FaultyBus`] on the controller's side.
@@ -46,28 +47,25 @@
 //! Everything is simulated time and seeded randomness, so a seed reproduces an episode,
 //! bus traffic included, bit for bit.
 
-use crate::base_policy::{BasePolicy, LatencyModel, budget_span};
+use crate::base_policy::{LatencyModel, SimBasePolicy, budget_span};
 use crate::bus::{
     BusConfig, BusEndpoint, BusError, CanBus, FaultPlan, FaultPlanError, FaultStats, FaultyBus,
     InProcessBus, Micros,
 };
 use crate::clock::{FrameClock, SimDuration};
+use crate::episode::{DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord};
 use crate::layout::{
     ACTION_DIMS, Action, BUDGET, Effector, HORIZON, LEFT_GRIPPER, STATE_DIMS, State,
 };
-use crate::metrics::{Smoothness, smoothness};
+use crate::metrics::smoothness;
 use crate::motors::{BankCounters, ChannelDynamics, MotorConfig, MotorError, MotorNodes};
 use crate::motors::{NodeCounters, S1_SERVO_RATE_HZ};
-use crate::operator::Operator;
-use crate::reference_loop::{
-    DecisionContext, DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord,
-};
-use crate::residual::{Residual, apply_residual};
 use crate::rng::{SimRng, Stream};
 use crate::stage::StageExecutor;
-use crate::tasks::{Plant, Task, TaskConfig, TaskKind, TaskStatus};
+use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
 use core::fmt;
 use firmware_core::{Counters, Event, Instant, RejectReason, S1Executor, SetupError, Source};
+use host_core::{Actor, EpisodeInfo, EpisodePhase, NoOperator, Operator, ZeroActor, decide};
 use protocol::can::{CanFrame, CanLayout, CanMode, NodeStatus, SeqClass, SequenceTracker};
 use protocol::{
     EpisodeEnd, EpisodeStart, Fault, Limits, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
@@ -501,14 +499,14 @@ struct InFlight {
 /// truth, for metrics); the requests carry the controller's state, built from feedback.
 /// `frames[].issued` is the executor's frame-rate setpoint of that frame (the last one
 /// during a synchronous hold), `reports` are the executor's own `ExecReport`s.
-pub struct SimLoop {
+pub struct SimLoop<'a> {
     mode: ExecutionMode,
-    episode: u32,
+    info: EpisodeInfo,
     clock: FrameClock,
     task: Task,
-    policy: BasePolicy,
-    residual: Option<Box<dyn Residual>>,
-    operator: Option<Operator>,
+    policy: SimBasePolicy,
+    actor: Box<dyn Actor + 'a>,
+    operator: Box<dyn Operator + 'a>,
     latency_override: Option<LatencyOverride>,
     config: StackConfig,
     stack: Stack,
@@ -539,7 +537,7 @@ pub struct SimLoop {
     record: EpisodeRecord,
 }
 
-impl SimLoop {
+impl<'a> SimLoop<'a> {
     /// An episode of `config` from `seed` (the episode number is its low 32 bits) on the S1
     /// stack ([`StackConfig::s1`]).
     pub fn new(config: TaskConfig, seed: u64, mode: ExecutionMode) -> Self {
@@ -559,17 +557,22 @@ impl SimLoop {
     ) -> Result<Self, StackError> {
         let mut task_rng = SimRng::new(seed, Stream::Task);
         let task = Task::new(config, &mut task_rng);
-        let policy = BasePolicy::new(config.kind, seed);
+        let policy = SimBasePolicy::new(config.kind, seed);
         let hold = task.hold_action();
         let initial_state = task.observe();
         let built = Stack::new(&stack, &hold)?;
         Ok(Self {
             mode,
-            episode: (seed & 0xFFFF_FFFF) as u32,
+            info: EpisodeInfo {
+                episode: (seed & 0xFFFF_FFFF) as u32,
+                configuration: config.index as u32,
+                seed,
+                phase: EpisodePhase::Online,
+            },
             clock: FrameClock::S1,
             policy,
-            residual: None,
-            operator: None,
+            actor: Box::new(ZeroActor),
+            operator: Box::new(NoOperator),
             latency_override: None,
             config: stack,
             stack: built,
@@ -593,20 +596,7 @@ impl SimLoop {
             faults: Vec::new(),
             executor_end: None,
             rejected: Vec::new(),
-            record: EpisodeRecord {
-                config,
-                seed,
-                outcome: Outcome::Failure,
-                status: TaskStatus::Running,
-                initial_state,
-                frames: Vec::new(),
-                decisions: Vec::new(),
-                requests: Vec::new(),
-                chunks: Vec::new(),
-                tokens: Vec::new(),
-                reports: Vec::new(),
-                smoothness: Smoothness::default(),
-            },
+            record: EpisodeRecord::new(config, seed, initial_state),
             task,
         })
     }
@@ -655,15 +645,21 @@ impl SimLoop {
         self
     }
 
-    /// Adds a residual actor to every chunk.
-    pub fn with_residual(mut self, residual: Box<dyn Residual>) -> Self {
-        self.residual = Some(residual);
+    /// Runs the episode as `phase` (who takes part depends on it; default: online).
+    pub fn with_phase(mut self, phase: EpisodePhase) -> Self {
+        self.info.phase = phase;
+        self
+    }
+
+    /// Puts `actor` in the loop: its residual corrects every chunk.
+    pub fn with_actor(mut self, actor: impl Actor + 'a) -> Self {
+        self.actor = Box::new(actor);
         self
     }
 
     /// Adds an operator who may intervene on any chunk.
-    pub fn with_operator(mut self, operator: Operator) -> Self {
-        self.operator = Some(operator);
+    pub fn with_operator(mut self, operator: impl Operator + 'a) -> Self {
+        self.operator = Box::new(operator);
         self
     }
 
@@ -675,11 +671,6 @@ impl SimLoop {
     /// The task.
     pub fn task(&self) -> &Task {
         &self.task
-    }
-
-    /// The operator, if any.
-    pub fn operator(&self) -> Option<&Operator> {
-        self.operator.as_ref()
     }
 
     /// The stack's configuration.
@@ -730,8 +721,10 @@ impl SimLoop {
         }
         if !self.started {
             self.started = true;
+            self.actor.begin(&self.info);
+            self.operator.begin(&self.info);
             let start = EpisodeStart {
-                episode: self.episode,
+                episode: self.info.episode,
             };
             // A fresh executor is idle, so it accepts any episode.
             let _ = self.stack.controller.frames_mut().start_episode(&start);
@@ -928,25 +921,22 @@ impl SimLoop {
         // The window this request commits starts with the next state.
         self.windows
             .push(self.record.frames.len() + 1..self.record.frames.len() + 1);
-        let inference = self.policy.infer(request);
-        let mut chunk = inference.chunk;
-        let ctx = DecisionContext {
+        // The simulated policy always answers.
+        let Ok(decided) = decide(
+            &mut self.policy,
+            &mut *self.actor,
+            &mut *self.operator,
             request,
-            token: &inference.token,
-            reference: &inference.chunk,
-            policy: &self.policy,
-            task: &self.task,
+        ) else {
+            return;
         };
-        if let Some(residual) = self.residual.as_mut() {
-            let r = residual.residual(&ctx);
-            apply_residual(&mut chunk, &r);
-        }
-        if let Some(operator) = self.operator.as_mut() {
-            operator.intervene(&ctx, &mut chunk);
-        }
+        let entry = decided.entry;
+        let chunk = entry.chunk;
+        let drawn =
+            SimDuration::from_micros(u64::try_from(entry.latency.as_micros()).unwrap_or(u64::MAX));
         let latency = match self.latency_override.as_mut() {
-            Some(f) => f(request.seq, inference.latency),
-            None => Some(inference.latency),
+            Some(f) => f(request.seq, drawn),
+            None => Some(drawn),
         };
         let pause_frames = match self.mode {
             ExecutionMode::Asynchronous => 0,
@@ -970,17 +960,15 @@ impl SimLoop {
             (ExecutionMode::Asynchronous, Some(l)) => l > budget_span(),
             (ExecutionMode::Synchronous, Some(_)) => false,
         };
-        self.record.decisions.push(DecisionRecord {
+        let record = DecisionRecord {
             seq: request.seq,
             frame: request.frame,
             latency: latency.unwrap_or(SimDuration::from_micros(u64::MAX)),
             late,
             intervention: chunk.intervention,
             pause_frames,
-        });
-        self.record.requests.push(*request);
-        self.record.chunks.push(chunk);
-        self.record.tokens.push(inference.token);
+        };
+        self.record.push_decision(entry, record);
     }
 
     /// Steps the plant through the wall frame just run, with the drives' true positions.
@@ -1031,7 +1019,7 @@ impl SimLoop {
         };
         if !self.aborted && self.started {
             let end = EpisodeEnd {
-                episode: self.episode,
+                episode: self.info.episode,
                 frame: self.action_frame,
                 outcome: self.record.outcome,
             };
@@ -1058,13 +1046,13 @@ pub fn run_episode(config: TaskConfig, seed: u64, mode: ExecutionMode) -> Episod
     SimLoop::new(config, seed, mode).run()
 }
 
-/// Evaluates `kind`'s evaluation set once from `seed` on the S1 stack; `build` may add a
-/// residual, an operator or another stack to each episode's loop.
+/// Evaluates `kind`'s evaluation set once from `seed` on the S1 stack; `build` may add an
+/// actor, an operator or another stack to each episode's loop.
 pub fn evaluate_with(
     kind: TaskKind,
     seed: u64,
     mode: ExecutionMode,
-    mut build: impl FnMut(SimLoop) -> SimLoop,
+    mut build: impl for<'a> FnMut(SimLoop<'a>) -> SimLoop<'a>,
 ) -> Evaluation {
     Evaluation::over_set(kind, seed, |config, episode_seed| {
         build(SimLoop::new(config, episode_seed, mode))

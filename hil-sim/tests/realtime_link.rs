@@ -6,6 +6,9 @@
 #![allow(clippy::unwrap_used)]
 
 use hil_sim::base_policy::LatencyModel;
+use hil_sim::host_core::session::link::Link;
+use hil_sim::host_core::session::{self as host, EpisodeSpec, HostError};
+use hil_sim::host_core::{EpisodeInfo, EpisodePhase, ZeroActor};
 use hil_sim::layout::BUDGET;
 use hil_sim::protocol::can::CanMode;
 use hil_sim::protocol::framing::S1_HOST_FRAME_MAX;
@@ -16,10 +19,10 @@ use hil_sim::protocol::{
 use hil_sim::realtime::controller::{
     self, BusBackend, ControllerConfig, ControllerError, ControllerReport, OutputStage,
 };
-use hil_sim::realtime::host::{self, BasePolicySource, EpisodeSpec, HostError};
-use hil_sim::realtime::link::Link;
+use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld};
+use hil_sim::rng::{SimRng, Stream};
 use hil_sim::sim_loop::{s1_limits, s1_motor_config};
-use hil_sim::tasks::{TaskConfig, TaskKind};
+use hil_sim::tasks::{Plant, Task, TaskConfig, TaskKind};
 use std::net::{TcpListener, TcpStream};
 use std::sync::atomic::AtomicBool;
 use std::thread::JoinHandle;
@@ -149,21 +152,31 @@ fn short_episode(output: OutputStage, garbage: bool) {
         session.link().send_raw(&[0x05, 0xaa, 0xbb, 0x00]).unwrap();
         session.link().send_raw(&[0x02, 0x00]).unwrap();
     }
-    let mut source = BasePolicySource::new().with_latency(LatencyModel {
+    let config = TaskConfig {
+        kind: TaskKind::Toss,
+        index: 0,
+    };
+    let world = SimWorld::new(config.kind);
+    let mut policy = PlantPolicy::new(world.clone()).with_latency(LatencyModel {
         overrun_probability: 0.0,
         ..LatencyModel::S1
     });
+    let mut watcher = PlantWatcher::new(world);
+    // Episode 1 of toss #0 from seed 11, at most 48 frames, reset to its start pose first.
+    let task = Task::new(config, &mut SimRng::new(11, Stream::Task));
     let spec = EpisodeSpec {
-        episode: 1,
-        task: TaskConfig {
-            kind: TaskKind::Toss,
-            index: 0,
+        info: EpisodeInfo {
+            episode: 1,
+            configuration: config.index as u32,
+            seed: 11,
+            phase: EpisodePhase::Online,
         },
-        seed: 11,
-        max_frames: Some(48),
-        reset: true,
+        max_frames: 48.min(task.episode_frames()),
+        start_pose: Some(task.hold_action()),
     };
-    let s = session.run_episode(&spec, &mut source).unwrap();
+    let s = session
+        .run_episode(&spec, &mut policy, &mut ZeroActor, &mut watcher)
+        .unwrap();
     drop(session);
     let report = c.join().unwrap().unwrap();
     eprintln!("{report}");

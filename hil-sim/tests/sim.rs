@@ -3,14 +3,13 @@
 //! chunks and smoothness.
 
 use hil_sim::base_policy::LatencyModel;
+use hil_sim::episode::{EpisodeRecord, ExecutionMode, FrameRecord};
+use hil_sim::layout::RESIDUAL_BOUND;
 use hil_sim::layout::{BUDGET, Effector, HORIZON, TRAINABLE_DIMS};
-use hil_sim::operator::{InterventionMode, Operator, OperatorConfig};
-use hil_sim::reference_loop::{
-    EpisodeRecord, ExecutionMode, ReferenceLoop, evaluate, evaluate_with, run_episode,
-};
-use hil_sim::residual::{OracleResidual, RESIDUAL_BOUND};
-use hil_sim::rng::episode_seed;
-use hil_sim::tasks::{TaskConfig, TaskKind};
+use hil_sim::operator::{InterventionMode, OperatorConfig, SimOperator};
+use hil_sim::oracle::OracleActor;
+use hil_sim::reference_loop::{ReferenceLoop, evaluate, evaluate_with, run_episode};
+use hil_sim::tasks::{TaskConfig, TaskKind, episode_seed};
 use protocol::{Intervention, Outcome};
 
 const SEEDS: u64 = 5;
@@ -57,7 +56,7 @@ fn an_oracle_residual_within_the_bound_fixes_toss() {
     let total: usize = (0..seeds)
         .map(|s| {
             evaluate_with(TaskKind::Toss, s, ExecutionMode::Asynchronous, |lp| {
-                lp.with_residual(Box::new(OracleResidual))
+                lp.with_actor(OracleActor::new(TaskKind::Toss))
             })
             .successes()
         })
@@ -74,9 +73,9 @@ fn the_oracle_correction_fits_the_residual_bound() {
         for config in TaskConfig::eval_set(kind) {
             let seed = episode_seed(0, config);
             let mut lp = ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous)
-                .with_residual(Box::new(OracleResidual));
+                .with_actor(OracleActor::new(kind));
             while lp.decision_step() {}
-            let policy = hil_sim::base_policy::BasePolicy::new(kind, seed);
+            let policy = hil_sim::base_policy::SimBasePolicy::new(kind, seed);
             let record = lp.into_record();
             for request in &record.requests {
                 let c = policy.oracle_correction(request);
@@ -100,7 +99,7 @@ fn assert_same(a: &EpisodeRecord, b: &EpisodeRecord) {
     assert_eq!(a.frames.len(), b.frames.len());
     for (x, y) in a.frames.iter().zip(b.frames.iter()) {
         // Bit for bit, not approximately.
-        let bits = |f: &hil_sim::reference_loop::FrameRecord| {
+        let bits = |f: &FrameRecord| {
             (
                 f.issued.0.map(f32::to_bits),
                 f.state.0.map(f32::to_bits),
@@ -129,7 +128,7 @@ fn a_seed_reproduces_an_episode_bit_for_bit() {
             kind: TaskKind::Toss,
             index: 4,
         };
-        let op = Operator::new(OperatorConfig::new(InterventionMode::Residual), seed);
+        let op = SimOperator::new(config.kind, OperatorConfig::new(InterventionMode::Residual));
         ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous)
             .with_operator(op)
             .run()
@@ -186,12 +185,12 @@ fn operator_interventions_set_flags_and_change_the_issued_actions() {
         (InterventionMode::Absolute, Intervention::Absolute),
         (InterventionMode::Residual, Intervention::Residual),
     ] {
-        let op = Operator::new(OperatorConfig::new(mode), seed);
+        let mut op = SimOperator::new(config.kind, OperatorConfig::new(mode));
         let mut lp =
-            ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous).with_operator(op);
+            ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous).with_operator(&mut op);
         while lp.decision_step() {}
-        let count = lp.operator().map_or(0, Operator::interventions);
         let record = lp.into_record();
+        let count = op.interventions();
         let flagged: Vec<u32> = record
             .chunks
             .iter()
@@ -226,9 +225,9 @@ fn operator_interventions_set_flags_and_change_the_issued_actions() {
         assert!(differs, "{mode:?}: the issued actions did not change");
     }
     // An operator who never steps in changes nothing (its randomness is its own stream).
-    let idle = Operator::new(
+    let idle = SimOperator::new(
+        config.kind,
         OperatorConfig::new(InterventionMode::Residual).with_rate(0.0),
-        seed,
     );
     let same = ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous)
         .with_operator(idle)

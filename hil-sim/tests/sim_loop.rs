@@ -5,10 +5,10 @@
 use hil_sim::base_policy::LatencyModel;
 use hil_sim::bus::{BusConfig, BusEndpoint, CanBus, FaultPlan, FaultRates};
 use hil_sim::clock::SimDuration;
+use hil_sim::episode::ExecutionMode;
 use hil_sim::layout::{ACTION_DIMS, BUDGET, Effector, HORIZON};
-use hil_sim::operator::{InterventionMode, Operator, OperatorConfig};
-use hil_sim::reference_loop::ExecutionMode;
-use hil_sim::residual::OracleResidual;
+use hil_sim::operator::{InterventionMode, OperatorConfig, SimOperator};
+use hil_sim::oracle::OracleActor;
 use hil_sim::sim_loop::{SimEpisode, SimLoop, StackConfig, evaluate, evaluate_with};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use protocol::can::{CanFrame, CanLayout, CanMode};
@@ -137,7 +137,7 @@ fn an_oracle_residual_within_the_bound_still_fixes_toss_on_the_real_stack() {
     let total: usize = (0..SEEDS)
         .map(|s| {
             evaluate_with(TaskKind::Toss, s, ExecutionMode::Asynchronous, |lp| {
-                lp.with_residual(Box::new(OracleResidual))
+                lp.with_actor(OracleActor::new(TaskKind::Toss))
             })
             .successes()
         })
@@ -176,7 +176,8 @@ fn a_seed_reproduces_an_episode_and_its_bus_traffic_bit_for_bit() {
                 let run = |seed| {
                     let lp = SimLoop::with_stack_config(config, seed, mode, stack.clone())
                         .expect("valid stack");
-                    let op = Operator::new(OperatorConfig::new(InterventionMode::Residual), seed);
+                    let op =
+                        SimOperator::new(kind, OperatorConfig::new(InterventionMode::Residual));
                     run_watched(lp.with_operator(op))
                 };
                 let (a, bus_a) = run(42);

@@ -11,13 +11,16 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use hil_sim::base_policy::LatencyModel;
+use hil_sim::host_core::session::{self as host, EpisodeSpec, EpisodeSummary, issued_frames};
+use hil_sim::host_core::{EpisodeInfo, EpisodePhase, ZeroActor};
 use hil_sim::layout::{ACTION_DIMS, BUDGET};
 use hil_sim::motors::process::READY_LINE as MOTORS_READY;
 use hil_sim::protocol::{FaultKind, LoopConfig, Outcome};
 use hil_sim::realtime::controller::READY_LINE as CONTROLLER_READY;
-use hil_sim::realtime::host::{self, BasePolicySource, EpisodeSpec, EpisodeSummary, issued_frames};
+use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld};
+use hil_sim::rng::{SimRng, Stream};
 use hil_sim::sim_loop::s1_limits;
-use hil_sim::tasks::{TaskConfig, TaskKind};
+use hil_sim::tasks::{Plant, Task, TaskConfig, TaskKind};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
@@ -148,7 +151,8 @@ impl Candump {
 /// The controller process, connected and handshaken by `host::accept` in this test.
 fn run_episode(
     controller_args: &[&str],
-    source: &mut BasePolicySource,
+    source: &mut PlantPolicy,
+    watcher: &mut PlantWatcher,
     spec: &EpisodeSpec,
 ) -> EpisodeSummary {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
@@ -163,7 +167,9 @@ fn run_episode(
     let line = rx.recv_timeout(Duration::from_secs(30)).expect("ready");
     assert!(line.starts_with(CONTROLLER_READY), "{line}");
     session.silence_timeout = Duration::from_secs(15);
-    let summary = session.run_episode(spec, source).expect("episode");
+    let summary = session
+        .run_episode(spec, source, &mut ZeroActor, watcher)
+        .expect("episode");
     drop(session);
     // Without its host the controller brakes to a hold and exits.
     let deadline = Instant::now() + Duration::from_secs(20);
@@ -180,24 +186,36 @@ fn run_episode(
     summary
 }
 
+const TOSS: TaskConfig = TaskConfig {
+    kind: TaskKind::Toss,
+    index: 0,
+};
+
+/// Episode 1 of toss #0 from seed 5, at most `max_frames` frames, reset to its start pose
+/// first.
 fn toss(max_frames: u32) -> EpisodeSpec {
+    let seed = 5;
+    let task = Task::new(TOSS, &mut SimRng::new(seed, Stream::Task));
     EpisodeSpec {
-        episode: 1,
-        task: TaskConfig {
-            kind: TaskKind::Toss,
-            index: 0,
+        info: EpisodeInfo {
+            episode: 1,
+            configuration: TOSS.index as u32,
+            seed,
+            phase: EpisodePhase::Online,
         },
-        seed: 5,
-        max_frames: Some(max_frames),
-        reset: true,
+        max_frames: max_frames.min(task.episode_frames()),
+        start_pose: Some(task.hold_action()),
     }
 }
 
-fn on_time() -> BasePolicySource {
-    BasePolicySource::new().with_latency(LatencyModel {
+/// The simulated base policy and the watching operator of one world of [`TOSS`].
+fn on_time() -> (PlantPolicy, PlantWatcher) {
+    let world = SimWorld::new(TOSS.kind);
+    let policy = PlantPolicy::new(world.clone()).with_latency(LatencyModel {
         overrun_probability: 0.0,
         ..LatencyModel::S1
-    })
+    });
+    (policy, PlantWatcher::new(world))
 }
 
 /// One frame of the log, as cantools decoded it.
@@ -406,9 +424,11 @@ fn a_whole_episode_over_vcan_with_separate_processes() {
     let motors = start_motors(true);
     let candump = start_candump();
     let frames = 48;
+    let (mut policy, mut watcher) = on_time();
     let s = run_episode(
         &["--output", "servo", "--ratio", "20"],
-        &mut on_time(),
+        &mut policy,
+        &mut watcher,
         &toss(frames),
     );
     drop(motors);
@@ -460,8 +480,14 @@ fn a_whole_episode_over_vcan_with_separate_processes() {
 fn late_chunks_fall_back_then_safe_stop_and_reports_match_the_bus() {
     let motors = start_motors(false);
     let candump = start_setpoint_candump();
-    let mut source = on_time().with_delay(|seq, latency| (seq < 3).then_some(latency));
-    let s = run_episode(&["--output", "frame", "--classic"], &mut source, &toss(120));
+    let (policy, mut watcher) = on_time();
+    let mut policy = policy.with_delay(|seq, latency| (seq < 3).then_some(latency));
+    let s = run_episode(
+        &["--output", "frame", "--classic"],
+        &mut policy,
+        &mut watcher,
+        &toss(120),
+    );
     let log = candump.stop();
     drop(motors);
     eprintln!(

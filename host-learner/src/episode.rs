@@ -1,75 +1,26 @@
-//! One simulated episode with the current actor in the loop, and the transitions it yields.
+//! The actor in an episode, and the transitions an episode's log yields.
 //!
-//! [`run_episode`] is the one seam between the learner and the simulator's loop: every
-//! training, seed and evaluation episode goes through it, so moving from the reference
-//! scheduler to the full stack (executor, CAN, motor nodes) is the one `use` line below.
+//! The actor enters any [`host_core::Environment`] as a [`host_core::Actor`]
+//! ([`NetActor`]): per decision it reads `z`, `s` and the base chunk `ā[0,2n)` and returns
+//! a bounded residual on the trainable dims; the loop adds only `[n, 2n)` (the committed
+//! region `[0, n)` was issued by the previous chunk).
 //!
-//! The actor enters the loop as a [`Residual`] ([`ActorResidual`]): per decision it reads
-//! `z`, `s` and the base chunk `ā[0,2n)` and returns a bounded residual on the trainable
-//! dims; the loop adds only `[n, 2n)` (the committed region `[0, n)` was issued by the
-//! previous chunk). The residual also logs each decision's reference `ā`, which the episode
-//! record does not keep (its chunks are the corrected ones) and the transitions need.
-//!
-//! Transitions come from the record's [`protocol::ExecReport`]s, i.e. what the controller
+//! Transitions come from the log's [`protocol::ExecReport`]s, i.e. what the controller
 //! issued, never from the chunks the host sent; windows reported late, as a fallback or
 //! rejected are marked excluded by the [`TransitionBuilder`].
 
-use crate::learner::config::{InterventionChoice, LearnerConfig};
+use crate::learner::config::LearnerConfig;
 use crate::learner::nets::{Actor, sorted_variables};
 use crate::learner::{
     Decision, LearnerError, LearnerRng, Result, Shapes, Transition, TransitionBuilder, WindowReport,
 };
-use hil_sim::base_policy::TOKEN_DIMS;
-use hil_sim::layout::{Action, BUDGET, TRAINABLE, TRAINABLE_DIMS};
-use hil_sim::operator::{InterventionMode, Operator};
-use hil_sim::reference_loop::{DecisionContext, EpisodeRecord, ExecutionMode};
-use hil_sim::residual::{Residual, ResidualChunk};
-use hil_sim::tasks::{TaskConfig, TaskKind};
+use host_core::{ActorError, DecisionInput, EpisodeLog, ResidualChunk};
+use protocol::s1::{BUDGET, TRAINABLE, TRAINABLE_DIMS};
 use protocol::{Outcome, S1ExecReport};
-use std::cell::RefCell;
 use std::rc::Rc;
 use tch::{Device, Tensor, nn};
 
-// The loop every episode runs in: the full stack (firmware-core executor, CAN frames, motor
-// nodes, plant), so the learner trains on the timing it is deployed with.
-// `hil_sim::reference_loop::ReferenceLoop` has the same builder API and record.
-use hil_sim::sim_loop::SimLoop as EpisodeLoop;
-
-/// The S1 shapes the learner runs on in the simulator (`z` is the RL token).
-pub fn sim_shapes() -> Shapes {
-    Shapes::s1(TOKEN_DIMS)
-}
-
-/// Runs one asynchronous episode of `config` from `seed`; `residual` is the actor in the
-/// loop (none: the base policy alone, as at the paper's zero evaluation point).
-pub fn run_episode(
-    config: TaskConfig,
-    seed: u64,
-    residual: Option<Box<dyn Residual>>,
-    operator: Option<Operator>,
-) -> EpisodeRecord {
-    let mut episode = EpisodeLoop::new(config, seed, ExecutionMode::Asynchronous);
-    if let Some(r) = residual {
-        episode = episode.with_residual(r);
-    }
-    if let Some(op) = operator {
-        episode = episode.with_operator(op);
-    }
-    episode.run()
-}
-
-/// The intervention mode `choice` gives on `task` (`None`: no operator).
-pub fn intervention_mode(choice: InterventionChoice, task: TaskKind) -> Option<InterventionMode> {
-    match choice {
-        InterventionChoice::Auto => Some(match task {
-            TaskKind::Toss => InterventionMode::Residual,
-            TaskKind::PenCap | TaskKind::BoxOpen => InterventionMode::Absolute,
-        }),
-        InterventionChoice::Residual => Some(InterventionMode::Residual),
-        InterventionChoice::Absolute => Some(InterventionMode::Absolute),
-        InterventionChoice::None => None,
-    }
-}
+type Action = host_core::Action;
 
 /// The actor's weights as plain values, so they can cross threads and be loaded into the
 /// rollout's own copy of the network.
@@ -99,6 +50,8 @@ pub struct PolicyNet {
     vs: nn::VarStore,
     actor: Actor,
     actor_steps: u64,
+    z_dim: usize,
+    state_dim: usize,
 }
 
 impl PolicyNet {
@@ -110,6 +63,8 @@ impl PolicyNet {
             vs,
             actor,
             actor_steps: 0,
+            z_dim: shapes.z_dim,
+            state_dim: shapes.state_dim,
         }
     }
 
@@ -149,8 +104,32 @@ impl PolicyNet {
     }
 
     /// The residual for one decision: `π(z, s, ā) − ā` on the trainable dims of `[0, 2n)`.
-    pub fn residual(&self, z: &[f32], state: &[f32], reference: &[Action]) -> ResidualChunk {
+    pub fn residual(
+        &self,
+        z: &[f32],
+        state: &[f32],
+        reference: &[Action],
+    ) -> Result<ResidualChunk> {
         let span = 2 * BUDGET;
+        for (what, expected, actual) in [
+            ("RL token", self.z_dim, z.len()),
+            ("state", self.state_dim, state.len()),
+        ] {
+            if expected != actual {
+                return Err(LearnerError::Shape {
+                    what: what.to_owned(),
+                    expected,
+                    actual,
+                });
+            }
+        }
+        if reference.len() < span {
+            return Err(LearnerError::Shape {
+                what: "reference chunk frames".to_owned(),
+                expected: span,
+                actual: reference.len(),
+            });
+        }
         let picked: Vec<f32> = reference[..span]
             .iter()
             .flat_map(|a| TRAINABLE_DIMS.iter().map(move |&d| a.0[d]))
@@ -162,56 +141,52 @@ impl PolicyNet {
                 &Tensor::from_slice(&picked).reshape([1, span as i64, TRAINABLE as i64]),
             )
         });
-        let values = Vec::<f32>::try_from(chunk.reshape([-1])).unwrap_or_default();
+        let values = Vec::<f32>::try_from(chunk.reshape([-1]))?;
+        if values.len() != picked.len() {
+            return Err(LearnerError::Shape {
+                what: "actor output".to_owned(),
+                expected: picked.len(),
+                actual: values.len(),
+            });
+        }
         let mut out = ResidualChunk::ZERO;
-        if values.len() == picked.len() {
-            for (i, row) in out.0.iter_mut().enumerate() {
-                for (j, x) in row.iter_mut().enumerate() {
-                    let k = i * TRAINABLE + j;
-                    *x = values[k] - picked[k];
-                }
+        for (i, row) in out.0.iter_mut().enumerate() {
+            for (j, x) in row.iter_mut().enumerate() {
+                let k = i * TRAINABLE + j;
+                *x = values[k] - picked[k];
             }
         }
-        out
+        Ok(out)
     }
 }
 
-/// The reference chunks `ā[0,2n)` an episode's decisions saw, in decision order.
-pub type ReferenceLog = Rc<RefCell<Vec<Vec<Action>>>>;
-
-/// The actor as the loop's [`Residual`]: zero for base-only (seed) episodes, optional
-/// Gaussian exploration noise for training episodes, and a log of the references.
-pub struct ActorResidual {
+/// The actor as the seam's [`host_core::Actor`]: the network (none: a zero residual, the
+/// base policy's own chunks) plus optional Gaussian exploration noise.
+pub struct NetActor {
     net: Option<Rc<PolicyNet>>,
     noise: Option<(LearnerRng, f32)>,
-    references: ReferenceLog,
 }
 
-impl ActorResidual {
-    /// `net` in the loop (`None`: a zero residual, the base policy's own chunks); `noise`
-    /// adds `N(0, std²)` per entry (clamped to the bound by the loop).
+impl NetActor {
+    /// `net` in the loop (`None`: a zero residual); `noise` adds `N(0, std²)` per entry
+    /// (clamped to the bound by the loop).
     pub fn new(net: Option<Rc<PolicyNet>>, noise: Option<(LearnerRng, f32)>) -> Self {
-        Self {
-            net,
-            noise,
-            references: Rc::default(),
-        }
-    }
-
-    /// The shared log of references this residual will fill.
-    pub fn references(&self) -> ReferenceLog {
-        Rc::clone(&self.references)
+        Self { net, noise }
     }
 }
 
-impl Residual for ActorResidual {
-    fn residual(&mut self, ctx: &DecisionContext<'_>) -> ResidualChunk {
-        let reference = ctx.reference.frames[..2 * BUDGET].to_vec();
+impl host_core::Actor for NetActor {
+    fn residual(
+        &mut self,
+        input: &DecisionInput<'_>,
+    ) -> std::result::Result<ResidualChunk, ActorError> {
+        let reference = &input.reference.frames[..2 * BUDGET];
         let mut out = match &self.net {
-            Some(net) => net.residual(&ctx.token.0, &ctx.request.state.0, &reference),
+            Some(net) => net
+                .residual(input.token, &input.request.state.0, reference)
+                .map_err(|e| ActorError(e.to_string()))?,
             None => ResidualChunk::ZERO,
         };
-        self.references.borrow_mut().push(reference);
         if let Some((rng, std)) = self.noise.as_mut() {
             let mut eps = [0.0f32; 2 * BUDGET * TRAINABLE];
             rng.fill_normal(&mut eps);
@@ -219,7 +194,7 @@ impl Residual for ActorResidual {
                 *x += *std * e;
             }
         }
-        out.clamped()
+        Ok(out.clamped())
     }
 }
 
@@ -232,42 +207,26 @@ pub fn terminal_reward(outcome: Outcome) -> f64 {
     }
 }
 
-/// Builds an episode's transitions from its requests, tokens, the logged references and the
-/// controller's execution reports. Returns them with the number of intervened chunks.
-pub fn transitions_from_record(
-    record: &EpisodeRecord,
-    references: &[Vec<Action>],
+/// Builds an episode's transitions from its log: each decision's request, token and
+/// reference, and the controller's execution reports. Returns them with the number of
+/// intervened chunks. A log whose actor failed is refused.
+pub fn transitions_from_log(
+    log: &EpisodeLog,
     shapes: &Shapes,
     gamma: f64,
 ) -> Result<(Vec<Transition>, u32)> {
-    let decisions = record.requests.len();
-    if record.tokens.len() != decisions
-        || record.decisions.len() != decisions
-        || references.len() != decisions
-    {
-        return Err(LearnerError::Record(format!(
-            "episode record has {decisions} requests, {} tokens, {} decisions and {} references",
-            record.tokens.len(),
-            record.decisions.len(),
-            references.len()
-        )));
-    }
-    let per_decision = record
-        .requests
+    log.check()
+        .map_err(|e| LearnerError::Record(e.to_string()))?;
+    let decisions = log
+        .decisions
         .iter()
-        .zip(&record.tokens)
-        .zip(&record.decisions)
-        .zip(references)
-        .map(|(((request, token), decision), reference)| {
-            Decision::from_request(request, &token.0, reference, decision.intervention)
-        })
+        .map(|d| Decision::from_request(&d.request, &d.token, &d.reference.frames, d.intervention))
         .collect();
-    let end_frame = record.frames.last().map_or(0, |f| f.action_frame);
     episode_transitions(
-        per_decision,
-        &record.reports,
-        end_frame,
-        record.outcome,
+        decisions,
+        &log.reports,
+        log.end_frame,
+        log.outcome,
         shapes,
         gamma,
     )
@@ -306,36 +265,27 @@ pub fn episode_transitions(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use host_core::scripted::ScriptedEnvironment;
+    use host_core::{Environment, NoOperator};
 
-    fn episode() -> (EpisodeRecord, Vec<Vec<Action>>) {
-        let residual = ActorResidual::new(None, None);
-        let log = residual.references();
-        let config = TaskConfig {
-            kind: TaskKind::Toss,
-            index: 4,
-        };
-        let record = run_episode(config, 11, Some(Box::new(residual)), None);
-        let references = log.borrow().clone();
-        (record, references)
+    fn shapes() -> Shapes {
+        Shapes::s1(ScriptedEnvironment::default().token_dims())
     }
 
-    #[test]
-    fn the_simulator_and_the_learner_agree_on_the_trainable_dims() {
-        assert_eq!(
-            sim_shapes().trainable_dims,
-            TRAINABLE_DIMS.to_vec(),
-            "learner and simulator"
-        );
+    fn episode(actor: &mut dyn host_core::Actor) -> EpisodeLog {
+        let mut env = ScriptedEnvironment::default();
+        let info = env.training_episode(11, 4);
+        env.run_episode(&info, actor, &mut NoOperator)
+            .expect("episode")
     }
 
     #[test]
     fn transitions_take_executed_actions_from_the_exec_reports() {
-        let (mut record, references) = episode();
-        assert_eq!(references.len(), record.requests.len());
+        let mut log = episode(&mut NetActor::new(None, None));
         // Mark what the controller reports it issued for window 3; the transitions must
         // show the mark (as decision 3's `a[n,2n)` and decision 4's `ã[0,n)`), whatever
         // the chunks said.
-        let marked = record
+        let marked = log
             .reports
             .iter_mut()
             .find(|r| r.seq == 3)
@@ -344,16 +294,22 @@ mod tests {
             a.0[0] = 123.0;
         }
         let (transitions, interventions) =
-            transitions_from_record(&record, &references, &sim_shapes(), 0.99).expect("build");
+            transitions_from_log(&log, &shapes(), 0.99).expect("build");
         assert_eq!(interventions, 0);
-        let d = hil_sim::layout::ACTION_DIMS;
+        let d = protocol::s1::ACTION_DIMS;
         let t3 = transitions.iter().find(|t| t.seq == 3).expect("t3");
         let t4 = transitions.iter().find(|t| t.seq == 4).expect("t4");
         assert!(t3.executed.chunks(d).all(|a| a[0] == 123.0));
         assert!(t4.committed.chunks(d).all(|a| a[0] == 123.0));
-        assert!(record.chunks[3].frames.iter().all(|a| a.0[0] != 123.0));
-        // The reference is the base chunk the residual saw.
-        assert_eq!(t3.reference[0], references[3][0].0[0]);
+        assert!(
+            log.decisions[3]
+                .chunk
+                .frames
+                .iter()
+                .all(|a| a.0[0] != 123.0)
+        );
+        // The reference is the base chunk the actor saw, from the log.
+        assert_eq!(t3.reference[0], log.decisions[3].reference.frames[0].0[0]);
         assert!(transitions.iter().all(|t| !t.excluded));
         assert!(
             transitions.iter().any(|t| t.done),
@@ -363,12 +319,11 @@ mod tests {
 
     #[test]
     fn windows_reported_off_schedule_are_excluded() {
-        let (mut record, references) = episode();
-        if let Some(r) = record.reports.iter_mut().find(|r| r.seq == 5) {
+        let mut log = episode(&mut NetActor::new(None, None));
+        if let Some(r) = log.reports.iter_mut().find(|r| r.seq == 5) {
             r.flags.late = true;
         }
-        let (transitions, _) =
-            transitions_from_record(&record, &references, &sim_shapes(), 0.99).expect("build");
+        let (transitions, _) = transitions_from_log(&log, &shapes(), 0.99).expect("build");
         let excluded: Vec<u32> = transitions
             .iter()
             .filter(|t| t.excluded)
@@ -378,15 +333,29 @@ mod tests {
     }
 
     #[test]
-    fn a_fresh_actor_barely_changes_the_base_chunk() {
-        let shapes = sim_shapes();
-        let net = PolicyNet::new(&shapes, &LearnerConfig::default());
-        let (record, references) = episode();
-        let r = net.residual(
-            &record.tokens[0].0,
-            &record.requests[0].state.0,
-            &references[0],
-        );
+    fn a_fresh_actor_barely_changes_the_base_chunk_and_a_wrong_token_is_an_error() {
+        let shapes = shapes();
+        let net = Rc::new(PolicyNet::new(&shapes, &LearnerConfig::default()));
+        let log = episode(&mut NetActor::new(Some(Rc::clone(&net)), None));
+        log.check().expect("the actor ran");
+        let d = &log.decisions[0];
+        let r = net
+            .residual(&d.token, &d.request.state.0, &d.reference.frames)
+            .expect("residual");
         assert!(r.0.iter().flatten().all(|x| x.abs() < 0.01));
+        // A token of the wrong width is refused, not turned into a zero residual.
+        assert!(
+            net.residual(&[0.0; 3], &d.request.state.0, &d.reference.frames)
+                .is_err()
+        );
+        let broken = episode(&mut NetActor::new(
+            Some(Rc::new(PolicyNet::new(
+                &Shapes::s1(7),
+                &LearnerConfig::default(),
+            ))),
+            None,
+        ));
+        assert!(broken.check().is_err());
+        assert!(transitions_from_log(&broken, &shapes, 0.99).is_err());
     }
 }

@@ -1,8 +1,8 @@
-//! The SmoothRL host learner: base-policy clients, actor–critic ensemble, replay, training.
+//! The SmoothRL host learner: actor–critic ensemble, replay, training and serving, written
+//! against the host seam (`host-core`), never against a particular robot or simulator.
 //!
-//! The `smoothrl` binary only parses arguments and calls into this library.
+//! The `smoothrl` binary (its own crate) chooses the environment and calls this library.
 
-pub mod cli;
 pub mod device;
 pub mod episode;
 pub mod learner;

@@ -1,12 +1,12 @@
-//! `smoothrl serve`: the host side of the simulator's real-time mode with the learner's
-//! actor in the loop.
+//! `smoothrl serve`: the real-time host session with the learner's actor in the loop.
 //!
-//! A separate controller process (`hil-controller`: the firmware-core executor at the
-//! frame or servo rate, CAN to the motor nodes) connects over TCP and runs episodes in
-//! real time; this side answers its chunk requests with the base policy's chunks plus the
-//! trained actor's bounded residual ([`ServedActor`]), steps the task's plant with what the
-//! controller reports as issued, and decides each episode's outcome. Without a checkpoint
-//! it serves the base policy alone, which is the zero-episode point of an evaluation.
+//! A controller process (on a robot, or `hil-controller` of the simulator: the
+//! firmware-core executor at the frame or servo rate, CAN to the motor nodes) connects over
+//! TCP and runs episodes in real time; this side answers its chunk requests through the
+//! seam's decision pipeline: the given base policy, the trained actor's bounded residual
+//! ([`NetActor`]), and the given operator, who watches what the controller reports as
+//! issued and labels each episode's outcome. Without a checkpoint it serves the base
+//! policy alone, which is the zero-episode point of an evaluation.
 //!
 //! With [`LearnOptions`] it is also the learner for that controller, as on a robot: each
 //! episode's transitions are built from the controller's execution reports (what it
@@ -15,68 +15,16 @@
 //! the next episode starts with the new weights; the first `seed_episodes` run the base
 //! policy alone. The learner file is rewritten atomically after every episode.
 
-use crate::episode::{PolicyNet, episode_transitions, sim_shapes};
-use crate::learner::{Decision, EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore};
+use crate::episode::{NetActor, PolicyNet, transitions_from_log};
+use crate::learner::{EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore, Shapes};
 use crate::train::{RunError, load_learner, policy_of};
-use hil_sim::base_policy::LatencyModel;
-use hil_sim::layout::BUDGET;
-use hil_sim::protocol::LoopConfig;
-use hil_sim::realtime::host::{self, BasePolicySource, HostConfig, HostError, HostReport};
-use hil_sim::reference_loop::DecisionContext;
-use hil_sim::residual::{Residual, ResidualChunk};
-use hil_sim::tasks::{TaskConfig, TaskKind};
-use protocol::Intervention;
+use host_core::session::{self, EpisodeSpec, EpisodeSummary, HostError, HostReport};
+use host_core::{BasePolicy, Operator};
+use protocol::LoopConfig;
 use std::path::PathBuf;
+use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
-
-/// The actor as the real-time host's residual (none: a zero residual, the base policy's
-/// own chunks). It owns its network, so it can move to the thread that serves the
-/// controller; when learning, it logs every decision it sees for the transitions.
-#[derive(Debug)]
-pub struct ServedActor {
-    net: Option<PolicyNet>,
-    log: Option<DecisionLog>,
-}
-
-/// The decisions an episode's actor saw (request with the scene merged in, token,
-/// reference), in order.
-pub type DecisionLog = Arc<Mutex<Vec<Decision>>>;
-
-impl ServedActor {
-    /// The actor of `net` (`None`: the base policy alone).
-    pub fn new(net: Option<PolicyNet>) -> Self {
-        Self { net, log: None }
-    }
-
-    /// Also logs every decision; returns the shared log.
-    pub fn logging(&mut self) -> DecisionLog {
-        Arc::clone(self.log.get_or_insert_with(Arc::default))
-    }
-}
-
-impl Residual for ServedActor {
-    fn residual(&mut self, ctx: &DecisionContext<'_>) -> ResidualChunk {
-        let reference = &ctx.reference.frames[..2 * BUDGET];
-        if let Some(log) = &self.log {
-            log.lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .push(Decision::from_request(
-                    ctx.request,
-                    &ctx.token.0,
-                    reference,
-                    Intervention::None,
-                ));
-        }
-        match &self.net {
-            Some(net) => net
-                .residual(&ctx.token.0, &ctx.request.state.0, reference)
-                .clamped(),
-            None => ResidualChunk::ZERO,
-        }
-    }
-}
 
 /// Learning from the real-time episodes.
 #[derive(Debug, Clone, PartialEq)]
@@ -92,24 +40,20 @@ pub struct LearnOptions {
 pub struct ServeOptions {
     /// Address to listen on (port 0: any free port; the chosen one is printed).
     pub listen: String,
-    /// The task.
-    pub task: TaskKind,
-    /// One configuration of the task's evaluation set (`None`: all of them in turn).
-    pub configuration: Option<usize>,
-    /// Episodes to run.
-    pub episodes: u32,
-    /// Base seed of the episodes.
+    /// The loop configuration the controller must run.
+    pub loop_config: LoopConfig,
+    /// The task's name (it labels the replay).
+    pub task: String,
+    /// Width of the base policy's RL token.
+    pub token_dims: usize,
+    /// The episodes, in order.
+    pub episodes: Vec<EpisodeSpec>,
+    /// Seed of a new learner.
     pub seed: u64,
-    /// End each episode after this many frames at most.
-    pub max_frames: Option<u32>,
-    /// Move the robot to each task's start pose before its episode.
-    pub reset: bool,
     /// How long to wait for the controller.
     pub accept_timeout: Duration,
     /// A checkpoint folder or learner file whose actor is served (`None`: base policy).
     pub checkpoint: Option<PathBuf>,
-    /// The simulated base policy's inference times (S1: 2 % of them overrun the budget).
-    pub latency: LatencyModel,
     /// Learn from the episodes (`None`: serve the actor as it is).
     pub learn: Option<LearnOptions>,
 }
@@ -117,16 +61,6 @@ pub struct ServeOptions {
 /// Why serving failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
-    /// The configuration index is not in the task's evaluation set.
-    #[error("--configuration {index}: {task} has configurations 0..{size}")]
-    NoSuchConfiguration {
-        /// Task name.
-        task: &'static str,
-        /// The index asked for.
-        index: usize,
-        /// The evaluation set's size.
-        size: usize,
-    },
     /// The checkpoint could not be loaded.
     #[error(transparent)]
     Checkpoint(#[from] RunError),
@@ -180,24 +114,18 @@ impl Learning {
     /// the learner file.
     fn append(
         &mut self,
-        task: TaskConfig,
-        seed: u64,
-        decisions: Vec<Decision>,
-        summary: &host::EpisodeSummary,
+        task: &str,
+        spec: &EpisodeSpec,
+        summary: &EpisodeSummary,
     ) -> Result<(), ServeError> {
         let config = self.learner.config().clone();
-        let (transitions, interventions) = episode_transitions(
-            decisions,
-            &summary.reports,
-            summary.frames,
-            summary.outcome,
-            self.learner.shapes(),
-            config.gamma,
-        )?;
+        let log = summary.log(spec.info);
+        let (transitions, interventions) =
+            transitions_from_log(&log, self.learner.shapes(), config.gamma)?;
         let id = self.replay.begin_episode(&EpisodeMeta {
-            task: task.kind.name().to_owned(),
-            configuration: task.index as u32,
-            seed,
+            task: task.to_owned(),
+            configuration: spec.info.configuration,
+            seed: spec.info.seed,
         })?;
         self.replay
             .finish_episode(id, summary.outcome, interventions, &transitions)?;
@@ -214,91 +142,60 @@ impl Learning {
     }
 }
 
-/// What a served run does with its episodes.
-enum Mode {
-    /// Learns from each; a new actor every episode.
-    Learn(Box<Learning>),
-    /// Serves the same source (base policy, fixed actor or none) to every episode.
-    Serve(Box<BasePolicySource>),
-}
-
 /// Loads the actor (if any), listens, serves one controller for `options.episodes`
-/// episodes (learning from them with [`ServeOptions::learn`]) and returns what the host
-/// saw. `shutdown` stops it between episodes.
-pub fn serve(options: &ServeOptions, shutdown: &AtomicBool) -> Result<HostReport, ServeError> {
-    let kind = options.task;
-    let tasks = TaskConfig::selection(kind, options.configuration).map_err(|size| {
-        ServeError::NoSuchConfiguration {
-            task: kind.name(),
-            index: options.configuration.unwrap_or_default(),
-            size,
-        }
-    })?;
-    let loaded = match &options.checkpoint {
+/// (learning from them with [`ServeOptions::learn`]) with chunks from `policy` and
+/// `operator` watching, and returns what the host saw. `shutdown` stops it between
+/// episodes.
+pub fn serve(
+    options: &ServeOptions,
+    policy: &mut dyn BasePolicy,
+    operator: &mut dyn Operator,
+    shutdown: &AtomicBool,
+) -> Result<HostReport, ServeError> {
+    let mut loaded = match &options.checkpoint {
         Some(path) => Some(load_learner(path, tch::Device::Cpu)?.0),
         None => None,
     };
-    let source = |actor: ServedActor| {
-        BasePolicySource::new()
-            .with_latency(options.latency)
-            .with_residual(Box::new(actor))
+    // Without learning, one copy of the actor serves every episode.
+    let fixed = match (&options.learn, &loaded) {
+        (None, Some(learner)) => Some(Rc::new(policy_of(learner)?)),
+        _ => None,
     };
-    let mut mode = match &options.learn {
+    let mut learning = match &options.learn {
         Some(learn) => {
-            let learner = match loaded {
+            let learner = match loaded.take() {
                 Some(learner) => learner,
                 None => Learner::new(
                     LearnerConfig {
                         seed: options.seed,
                         ..learn.config.clone()
                     },
-                    sim_shapes(),
+                    Shapes::s1(options.token_dims),
                     tch::Device::Cpu,
                 )?,
             };
-            Mode::Learn(Box::new(Learning::open(learn, learner)?))
+            Some(Learning::open(learn, learner)?)
         }
-        // Without learning, one source (and one copy of the actor) serves every episode.
-        None => Mode::Serve(Box::new(source(ServedActor::new(
-            loaded.as_ref().map(policy_of).transpose()?,
-        )))),
+        None => None,
     };
-    let config = HostConfig {
-        listen: options.listen.clone(),
-        loop_config: LoopConfig::S1,
-        tasks,
-        episodes: options.episodes,
-        seed: options.seed,
-        max_frames: options.max_frames,
-        reset: options.reset,
-        accept_timeout: options.accept_timeout,
-    };
-
-    let listener = host::listen(&config.listen)?;
-    let mut session = host::accept(&listener, &config.loop_config, config.accept_timeout)?;
+    let listener = session::listen(&options.listen)?;
+    let mut session = session::accept(&listener, &options.loop_config, options.accept_timeout)?;
+    let total = options.episodes.len();
     let mut episodes = Vec::new();
-    for e in 0..config.episodes {
+    for spec in &options.episodes {
         if shutdown.load(Ordering::Relaxed) {
             break;
         }
-        let Some(spec) = config.episode_spec(e) else {
-            break;
-        };
         let mut line = format!(
-            "serve: episode {}/{} ({} #{}): ",
-            spec.episode,
-            config.episodes,
-            kind.name(),
-            spec.task.index,
+            "serve: episode {}/{total} ({} #{}): ",
+            spec.info.episode, options.task, spec.info.configuration,
         );
-        let summary = match &mut mode {
-            Mode::Learn(l) => {
-                let mut actor = ServedActor::new(l.actor()?);
-                let log = actor.logging();
-                let summary = session.run_episode(&spec, &mut source(actor))?;
-                let decisions =
-                    std::mem::take(&mut *log.lock().unwrap_or_else(PoisonError::into_inner));
-                l.append(spec.task, spec.seed, decisions, &summary)?;
+        let summary = match learning.as_mut() {
+            Some(l) => {
+                let net: Option<PolicyNet> = l.actor()?;
+                let mut actor = NetActor::new(net.map(Rc::new), None);
+                let summary = session.run_episode(spec, policy, &mut actor, operator)?;
+                l.append(&options.task, spec, &summary)?;
                 let c = l.learner.counters();
                 line.push_str(&format!(
                     "{:?}; replay {} episodes, {} transitions; critic {} actor {}",
@@ -310,8 +207,9 @@ pub fn serve(options: &ServeOptions, shutdown: &AtomicBool) -> Result<HostReport
                 ));
                 summary
             }
-            Mode::Serve(source) => {
-                let summary = session.run_episode(&spec, source.as_mut())?;
+            None => {
+                let mut actor = NetActor::new(fixed.clone(), None);
+                let summary = session.run_episode(spec, policy, &mut actor, operator)?;
                 line.push_str(&format!("{:?}", summary.outcome));
                 summary
             }

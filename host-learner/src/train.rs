@@ -1,10 +1,12 @@
 //! A training run: Algorithm 1's two processes, evaluation points, checkpoints and resume.
 //!
 //! * **Rollout** (process 1) is a task on a single-threaded tokio runtime. Before each
-//!   episode it loads the newest actor weights the trainer published, runs the episode
-//!   through [`crate::episode::run_episode`], turns the controller's execution reports into
-//!   transitions and appends the episode to the replay store in one transaction. The first
-//!   `seed_episodes` episodes run the base policy alone.
+//!   episode it loads the newest actor weights the trainer published, runs the episode in
+//!   the [`Environment`] (the simulator, or a robot), turns the controller's execution
+//!   reports into transitions and appends the episode to the replay store in one
+//!   transaction. The first `seed_episodes` episodes run the base policy alone. The
+//!   [`Operator`] watches every training episode (it decides itself whether it takes part
+//!   in seed episodes) and never an evaluation.
 //! * **Training** (process 2) runs on its own thread with its own read connection to the
 //!   store. For each appended episode (from the replay's `seed_episodes`-th on) it runs `G`
 //!   critic iterations, the actor step and the soft target update every `D`-th, and
@@ -15,8 +17,9 @@
 //!   the trainer has consumed every appended episode, evaluates the snapshot on the task's
 //!   evaluation set without exploration noise, then has the trainer write a checkpoint.
 //!
-//! **Reproducibility.** Episode seeds, configurations and exploration noise derive from the
-//! run seed and the episode's index; the trainer samples each episode's batches from the
+//! **Reproducibility.** Episode seeds and configurations come from the environment
+//! ([`Environment::training_episode`]); they and the exploration noise derive from the run
+//! seed and the episode's index; the trainer samples each episode's batches from the
 //! replay as it stood when that episode was appended ([`ReplayStore::sample_first`]), with
 //! its own checkpointed random stream. What thread timing still decides is which snapshot an
 //! online episode runs with (the trainer may be up to `max_trainer_lag` episodes behind,
@@ -30,19 +33,13 @@
 //! replay holds beyond the checkpoint (evaluating any evaluation point among them), and goes
 //! on rolling out from there.
 
-use crate::episode::{
-    ActorResidual, ActorSnapshot, PolicyNet, intervention_mode, run_episode, sim_shapes,
-    transitions_from_record,
-};
+use crate::episode::{ActorSnapshot, NetActor, PolicyNet, transitions_from_log};
 use crate::learner::{
     Counters, EpisodeId, EpisodeMeta, Learner, LearnerConfig, LearnerError, LearnerRng,
     ReplayStore, Shapes,
 };
 use crate::report::{CheckpointResult, Report, Smoothness};
-use hil_sim::operator::{Operator, OperatorConfig};
-use hil_sim::reference_loop::EpisodeRecord;
-use hil_sim::rng::episode_seed;
-use hil_sim::tasks::{TaskConfig, TaskKind};
+use host_core::{EnvError, Environment, EpisodePhase, NoOperator, Operator};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -108,16 +105,17 @@ pub enum RunError {
     /// Writing the report failed.
     #[error("writing the report: {0:#}")]
     Report(anyhow::Error),
+    /// The environment could not run an episode.
+    #[error(transparent)]
+    Environment(#[from] EnvError),
 }
 
 /// Shorthand for run results.
 pub type RunResult<T> = std::result::Result<T, RunError>;
 
-/// Everything a training run needs.
+/// Everything a training run needs besides its environment and operator.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
-    /// The task.
-    pub task: TaskKind,
     /// The run seed (episodes, evaluation, learner).
     pub seed: u64,
     /// Cumulative episodes, the seed episodes included.
@@ -212,76 +210,44 @@ pub fn replay_path(out: &Path) -> PathBuf {
     out.join("replay.sqlite")
 }
 
-fn splitmix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// The seed the evaluation episodes of run `seed` derive from (the same at every point,
-/// so the points differ only by training; unrelated to the training episodes' seeds).
-pub fn eval_seed(seed: u64) -> u64 {
-    splitmix(seed ^ 0x4556_414C_5345_4544)
-}
-
-/// Training episode `index` (1-based): its configuration (cycling through the task's
-/// configurations, which are the evaluation set's, as in the paper) and seed.
-pub fn training_episode(task: TaskKind, seed: u64, index: u32) -> (TaskConfig, u64) {
-    let configs = TaskConfig::eval_set(task);
-    let config = configs[(index as usize - 1) % configs.len()];
-    (config, splitmix(splitmix(seed) ^ u64::from(index)))
-}
-
-/// Runs the task's evaluation set once with `net` in the loop (`None`: the base policy
-/// alone), no exploration noise.
+/// Runs the environment's evaluation set once with `net` in the loop (`None`: the base
+/// policy alone), no exploration noise, no operator.
 pub fn evaluate(
-    task: TaskKind,
+    env: &mut dyn Environment,
     seed: u64,
     episodes: u32,
     net: Option<&Rc<PolicyNet>>,
     observer: &mut dyn Observer,
-) -> EvalPoint {
-    let configs = TaskConfig::eval_set(task);
+) -> RunResult<EvalPoint> {
+    let set = env.evaluation_set(seed);
     let mut successes = 0;
     let (mut acc, mut jerk) = (0.0, 0.0);
-    let es = eval_seed(seed);
-    for (i, config) in configs.iter().enumerate() {
-        observer.evaluating(episodes, i, configs.len());
-        let residual = net.map(|n| {
-            Box::new(ActorResidual::new(Some(Rc::clone(n)), None))
-                as Box<dyn hil_sim::residual::Residual>
-        });
-        let record = run_episode(*config, episode_seed(es, *config), residual, None);
-        successes += u32::from(record.succeeded());
-        let (a, j) = arm_smoothness(&record);
-        acc += a * a;
-        jerk += j * j;
+    for (i, info) in set.iter().enumerate() {
+        observer.evaluating(episodes, i, set.len());
+        let mut actor = NetActor::new(net.map(Rc::clone), None);
+        let log = env.run_episode(info, &mut actor, &mut NoOperator)?;
+        log.check()
+            .map_err(|e| RunError::Learner(LearnerError::Record(e.to_string())))?;
+        successes += u32::from(log.succeeded());
+        let s = log.smoothness.unwrap_or_default();
+        acc += s.rms_acc * s.rms_acc;
+        jerk += s.rms_jerk * s.rms_jerk;
     }
-    let n = configs.len().max(1) as f64;
-    EvalPoint {
+    let n = set.len().max(1) as f64;
+    Ok(EvalPoint {
         episodes,
         successes,
-        trials: configs.len() as u32,
+        trials: set.len() as u32,
         rms_acc: (acc / n).sqrt(),
         rms_jerk: (jerk / n).sqrt(),
-    }
-}
-
-/// RMS acceleration and jerk of an episode over both arms' end effectors.
-fn arm_smoothness(record: &EpisodeRecord) -> (f64, f64) {
-    let arms = &record.smoothness.effectors[..2];
-    let mean_sq = |f: fn(&hil_sim::metrics::WindowStats) -> f64| {
-        (arms.iter().map(|e| f(&e.episode).powi(2)).sum::<f64>() / arms.len() as f64).sqrt()
-    };
-    (mean_sq(|w| w.rms_accel), mean_sq(|w| w.rms_jerk))
+    })
 }
 
 /// The report of `points`.
-pub fn report_of(task: TaskKind, seed: u64, points: &[EvalPoint]) -> Report {
+pub fn report_of(task: &str, seed: u64, points: &[EvalPoint]) -> Report {
     let last = points.last();
     Report {
-        task: task.name().to_owned(),
+        task: task.to_owned(),
         seed,
         checkpoints: points
             .iter()
@@ -622,16 +588,28 @@ impl TrainerLink {
     }
 }
 
-/// Runs (or resumes) a training run and writes its report into `options.out`.
-pub fn train(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<RunSummary> {
+/// Runs (or resumes) a training run in `env`, `operator` watching the training episodes,
+/// and writes its report into `options.out`.
+pub fn train(
+    options: &RunOptions,
+    env: &mut dyn Environment,
+    operator: &mut dyn Operator,
+    observer: &mut dyn Observer,
+) -> RunResult<RunSummary> {
     validate(options)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .build()
         .map_err(|e| RunError::Trainer(format!("tokio runtime: {e}")))?;
-    runtime.block_on(run(options, observer))
+    runtime.block_on(run(options, env, operator, observer))
 }
 
-async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<RunSummary> {
+async fn run(
+    options: &RunOptions,
+    env: &mut dyn Environment,
+    operator: &mut dyn Operator,
+    observer: &mut dyn Observer,
+) -> RunResult<RunSummary> {
+    let task = env.task().to_owned();
     let started = Instant::now();
     let out = &options.out;
     std::fs::create_dir_all(out).map_err(|source| RunError::OutDir {
@@ -643,19 +621,16 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
     let _ = std::fs::remove_file(out.join(".writable"));
     let ckpt = checkpoint_dir(out);
     let replay_file = replay_path(out);
-    let shapes: Shapes = sim_shapes();
+    let shapes = Shapes::s1(env.token_dims());
 
     let (learner, state) = if options.resume {
         let state = read_run_state(&ckpt)?;
-        if state.task != options.task.name() || state.seed != options.seed {
+        if state.task != task || state.seed != options.seed {
             return Err(RunError::Checkpoint {
                 path: ckpt,
                 reason: format!(
-                    "it belongs to task {} seed {}, not task {} seed {}",
-                    state.task,
-                    state.seed,
-                    options.task.name(),
-                    options.seed
+                    "it belongs to task {} seed {}, not task {task} seed {}",
+                    state.task, state.seed, options.seed
                 ),
             });
         }
@@ -722,7 +697,7 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
     };
     let run_state = |evaluations: &Vec<EvalPoint>| RunState {
         format: RUN_STATE_FORMAT,
-        task: options.task.name().to_owned(),
+        task: task.clone(),
         seed: options.seed,
         trained_through: 0,
         learner_file: String::new(),
@@ -733,28 +708,29 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
 
     let mut net = Rc::new(PolicyNet::new(&shapes, &config));
     if evaluations.is_empty() {
-        let point = evaluate(options.task, options.seed, 0, None, observer);
+        let point = evaluate(env, options.seed, 0, None, observer)?;
         observer.evaluated(&point);
         evaluations.push(point);
         link.checkpoint(ckpt.clone(), run_state(&evaluations))
             .await?;
-        write_report(options, &evaluations)?;
+        write_report(options, &task, &evaluations)?;
     }
 
     observer.start(trained_through, options.episodes);
     let noise_std = (config.exploration_noise * config.correction_bound) as f32;
-    let operator =
-        intervention_mode(config.intervention, options.task).map(|mode| OperatorConfig {
-            threshold: config.intervention_threshold,
-            ..OperatorConfig::new(mode).with_rate(config.intervention_rate)
-        });
     for index in trained_through + 1..=options.episodes {
         let (id, success) = if let Some(&id) = stored.get(index as usize - 1) {
             (id, None)
         } else {
-            let (episode_config, seed) = training_episode(options.task, options.seed, index);
             let online = index > config.seed_episodes;
-            let residual = if online {
+            let mut info = env.training_episode(options.seed, index);
+            info.phase = if online {
+                EpisodePhase::Online
+            } else {
+                EpisodePhase::Seed
+            };
+            // Seed episodes run the base policy alone.
+            let mut actor = if online {
                 link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
                     .await?;
                 let newest = link.newest();
@@ -762,28 +738,21 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
                     load_into(&mut net, &newest, &shapes, &config)?;
                 }
                 let noise = (noise_std > 0.0)
-                    .then(|| (LearnerRng::from_seed(seed ^ 0xE8B1_0E00), noise_std));
-                ActorResidual::new(Some(Rc::clone(&net)), noise)
+                    .then(|| (LearnerRng::from_seed(info.seed ^ 0xE8B1_0E00), noise_std));
+                NetActor::new(Some(Rc::clone(&net)), noise)
             } else {
-                ActorResidual::new(None, None)
+                NetActor::new(None, None)
             };
-            let references = residual.references();
-            // Seed episodes run the base policy alone, watched by the operator if
-            // `seed_interventions`; evaluation episodes never have one.
-            let operator = operator
-                .filter(|_| online || config.seed_interventions)
-                .map(|watching| Operator::new(watching, seed));
-            let record = run_episode(episode_config, seed, Some(Box::new(residual)), operator);
-            let references = references.borrow().clone();
-            let (transitions, interventions) =
-                transitions_from_record(&record, &references, &shapes, config.gamma)?;
+            let log = env.run_episode(&info, &mut actor, operator)?;
+            drop(actor);
+            let (transitions, interventions) = transitions_from_log(&log, &shapes, config.gamma)?;
             let id = replay.begin_episode(&EpisodeMeta {
-                task: options.task.name().to_owned(),
-                configuration: episode_config.index as u32,
-                seed,
+                task: task.clone(),
+                configuration: info.configuration,
+                seed: info.seed,
             })?;
-            replay.finish_episode(id, record.outcome, interventions, &transitions)?;
-            (id, Some(record.succeeded()))
+            replay.finish_episode(id, log.outcome, interventions, &transitions)?;
+            (id, Some(log.succeeded()))
         };
         link.appended(index, id)?;
         if sync_updates {
@@ -793,12 +762,12 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
         if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
             let snapshot = link.barrier().await?;
             load_into(&mut net, &snapshot, &shapes, &config)?;
-            let point = evaluate(options.task, options.seed, index, Some(&net), observer);
+            let point = evaluate(env, options.seed, index, Some(&net), observer)?;
             observer.evaluated(&point);
             evaluations.push(point);
             link.checkpoint(ckpt.clone(), run_state(&evaluations))
                 .await?;
-            write_report(options, &evaluations)?;
+            write_report(options, &task, &evaluations)?;
         }
         tokio::task::yield_now().await;
     }
@@ -810,7 +779,7 @@ async fn run(options: &RunOptions, observer: &mut dyn Observer) -> RunResult<Run
         }
     };
     link.finish()?;
-    let report = write_report(options, &evaluations)?;
+    let report = write_report(options, &task, &evaluations)?;
     Ok(RunSummary {
         report,
         counters,
@@ -834,10 +803,10 @@ fn load_into(
     Ok(())
 }
 
-fn write_report(options: &RunOptions, points: &[EvalPoint]) -> RunResult<Report> {
+fn write_report(options: &RunOptions, task: &str, points: &[EvalPoint]) -> RunResult<Report> {
     let mut points = points.to_vec();
     points.sort_by_key(|p| p.episodes);
-    let report = report_of(options.task, options.seed, &points);
+    let report = report_of(task, options.seed, &points);
     report.write(&options.out).map_err(RunError::Report)?;
     Ok(report)
 }
@@ -845,11 +814,13 @@ fn write_report(options: &RunOptions, points: &[EvalPoint]) -> RunResult<Report>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use host_core::scripted::ScriptedEnvironment;
+    use host_core::{DecisionInput, EpisodeInfo};
+    use protocol::{Intervention, S1Chunk};
 
     /// Tiny networks, 3 seed episodes, G = 2, D = 2.
     fn tiny(out: &Path, episodes: u32, eval_at: Vec<u32>, sync_updates: bool) -> RunOptions {
         RunOptions {
-            task: TaskKind::Toss,
             seed: 7,
             episodes,
             eval_at,
@@ -871,6 +842,19 @@ mod tests {
         }
     }
 
+    fn scripted_shapes() -> Shapes {
+        Shapes::s1(ScriptedEnvironment::default().token_dims())
+    }
+
+    fn run_scripted(options: &RunOptions, operator: &mut dyn Operator) -> RunResult<RunSummary> {
+        train(
+            options,
+            &mut ScriptedEnvironment::default(),
+            operator,
+            &mut Quiet,
+        )
+    }
+
     fn counters_after(episodes: u64, seed: u64, g: u64, d: u64) -> Counters {
         let trained = episodes + 1 - seed;
         Counters {
@@ -880,23 +864,47 @@ mod tests {
         }
     }
 
+    /// Steps in on the first chunk of every episode it watches; records the phases.
+    #[derive(Default)]
+    struct Watcher {
+        phases: Vec<EpisodePhase>,
+        first: bool,
+    }
+
+    impl Operator for Watcher {
+        fn begin(&mut self, episode: &EpisodeInfo) {
+            self.phases.push(episode.phase);
+            self.first = true;
+        }
+
+        fn intervene(&mut self, _: &DecisionInput<'_>, _: &mut S1Chunk) -> Intervention {
+            if std::mem::replace(&mut self.first, false) {
+                Intervention::Residual
+            } else {
+                Intervention::None
+            }
+        }
+    }
+
     #[test]
     fn both_schedules_run_g_critic_iterations_per_episode_and_the_actor_every_d() {
         for sync in [true, false] {
             let dir = tempfile::tempdir().expect("tempdir");
             let options = tiny(dir.path(), 6, vec![6], sync);
-            let summary = train(&options, &mut Quiet).expect("run");
+            let summary = run_scripted(&options, &mut NoOperator).expect("run");
             assert_eq!(summary.counters, counters_after(6, 3, 2, 2), "sync {sync}");
-            let replay =
-                ReplayStore::open_reader(&replay_path(dir.path()), &sim_shapes()).expect("replay");
+            let replay = ReplayStore::open_reader(&replay_path(dir.path()), &scripted_shapes())
+                .expect("replay");
             let episodes = replay.episodes().expect("episodes");
             assert_eq!(episodes.len(), 6);
+            let env = ScriptedEnvironment::default();
             for (i, e) in episodes.iter().enumerate() {
-                let (config, seed) = training_episode(TaskKind::Toss, 7, i as u32 + 1);
+                let info = env.training_episode(7, i as u32 + 1);
                 assert_eq!(
                     (e.meta.configuration, e.meta.seed),
-                    (config.index as u32, seed)
+                    (info.configuration, info.seed)
                 );
+                assert_eq!(e.meta.task, "scripted");
                 assert!(e.transitions > 0);
             }
             let points: Vec<u32> = summary
@@ -913,55 +921,44 @@ mod tests {
     }
 
     #[test]
-    fn the_operator_steps_in_where_configured_and_its_chunks_are_flagged() {
-        use crate::learner::config::InterventionChoice;
-        let interventions = |choice, seed_interventions| {
-            let dir = tempfile::tempdir().expect("tempdir");
-            let mut options = tiny(dir.path(), 9, vec![9], true);
-            options.config.intervention = choice;
-            options.config.seed_interventions = seed_interventions;
-            train(&options, &mut Quiet).expect("run");
-            let replay =
-                ReplayStore::open_reader(&replay_path(dir.path()), &sim_shapes()).expect("replay");
-            replay
-                .episodes()
-                .expect("episodes")
+    fn the_operator_watches_training_episodes_only_and_its_chunks_are_flagged() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut operator = Watcher::default();
+        run_scripted(&tiny(dir.path(), 5, vec![5], true), &mut operator).expect("run");
+        // Three seed episodes, two online ones; the evaluations (base and at 5) have none.
+        use EpisodePhase::{Online, Seed};
+        assert_eq!(operator.phases, [Seed, Seed, Seed, Online, Online]);
+        let replay =
+            ReplayStore::open_reader(&replay_path(dir.path()), &scripted_shapes()).expect("replay");
+        for e in replay.episodes().expect("episodes") {
+            assert_eq!(e.interventions, 1);
+            let stored = replay.episode_transitions(e.id).expect("transitions");
+            let flagged: Vec<u32> = stored
                 .iter()
-                .map(|e| {
-                    let stored = replay.episode_transitions(e.id).expect("transitions");
-                    let flagged = stored.iter().filter(|t| t.intervened).count();
-                    (e.interventions, flagged)
-                })
-                .collect::<Vec<_>>()
-        };
-        // Neither the base policy nor an untrained actor throws as the ideal motion does:
-        // the residual operator steps in on every episode it watches, and its chunks are
-        // flagged in the stored transitions.
-        let watched = |e: &(u32, usize)| e.0 > 0 && e.1 > 0;
-        let all = interventions(InterventionChoice::Auto, true);
-        assert!(all.iter().all(watched), "{all:?}");
-        let online = interventions(InterventionChoice::Auto, false);
-        assert!(online[..3].iter().all(|&e| e == (0, 0)), "{online:?}");
-        assert!(online[3..].iter().all(watched), "{online:?}");
-        let none = interventions(InterventionChoice::None, true);
-        assert!(none.iter().all(|&e| e == (0, 0)), "{none:?}");
+                .filter(|t| t.intervened)
+                .map(|t| t.seq)
+                .collect();
+            assert_eq!(flagged, [0]);
+        }
     }
 
     #[test]
     fn resume_continues_the_counters_and_reproduces_the_uninterrupted_run() {
         let whole = tempfile::tempdir().expect("tempdir");
-        let reference = train(&tiny(whole.path(), 7, vec![4, 7], true), &mut Quiet).expect("run");
+        let reference =
+            run_scripted(&tiny(whole.path(), 7, vec![4, 7], true), &mut NoOperator).expect("run");
 
         let split = tempfile::tempdir().expect("tempdir");
-        let first = train(&tiny(split.path(), 4, vec![4], true), &mut Quiet).expect("first");
+        let first =
+            run_scripted(&tiny(split.path(), 4, vec![4], true), &mut NoOperator).expect("first");
         assert_eq!(first.counters, counters_after(4, 3, 2, 2));
         let mut options = tiny(split.path(), 7, vec![4, 7], true);
         assert!(matches!(
-            train(&options, &mut Quiet),
+            run_scripted(&options, &mut NoOperator),
             Err(RunError::RunExists { .. })
         ));
         options.resume = true;
-        let resumed = train(&options, &mut Quiet).expect("resumed");
+        let resumed = run_scripted(&options, &mut NoOperator).expect("resumed");
         assert_eq!(resumed.counters, counters_after(7, 3, 2, 2));
         assert_eq!(resumed.counters, reference.counters);
         assert_eq!(resumed.report, reference.report);
@@ -973,12 +970,12 @@ mod tests {
         let mut options = tiny(dir.path(), 5, vec![5], true);
         options.resume = true;
         assert!(matches!(
-            train(&options, &mut Quiet),
+            run_scripted(&options, &mut NoOperator),
             Err(RunError::NoCheckpoint { .. })
         ));
         let options = tiny(dir.path(), 5, vec![6], true);
         assert!(matches!(
-            train(&options, &mut Quiet),
+            run_scripted(&options, &mut NoOperator),
             Err(RunError::EvalBeyondEpisodes {
                 eval: 6,
                 episodes: 5

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Timing and shape of the asynchronous chunked loop (DESIGN §3).
+/// Timing and shape of the asynchronous chunked loop (the timing model, `docs/timing.md`).
 ///
 /// The defaults are the Astribot S1 reference platform of the method paper: a 31-dim action
 /// at 30 Hz, a latency budget of `n = 6` frames (200 ms) and a base chunk horizon `H = 32`.
@@ -21,12 +21,7 @@ pub struct LoopConfig {
 
 impl LoopConfig {
     /// The paper's S1 configuration.
-    pub const S1: Self = Self {
-        action_dims: 31,
-        frame_rate_hz: 30,
-        budget_frames: 6,
-        horizon_frames: 32,
-    };
+    pub const S1: Self = crate::s1::LOOP;
 
     /// Checks the invariants the executor relies on, once, so nothing later has to.
     pub fn validate(&self) -> Result<(), ConfigError> {

@@ -11,6 +11,7 @@ pub mod config;
 pub mod framing;
 pub mod handshake;
 pub mod messages;
+pub mod s1;
 
 pub use can::{CanFrame, CanLayout, CanMode, SequenceTracker};
 pub use config::{ConfigError, LoopConfig};

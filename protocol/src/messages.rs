@@ -11,15 +11,14 @@ use serde_big_array::BigArray;
 /// Wire protocol version, checked in the handshake.
 pub const PROTOCOL_VERSION: u16 = 1;
 
-/// S1 action dimensions (9-dim Cartesian deltas for left arm, right arm, torso; 2 gripper;
-/// 2 head).
-pub const S1_ACTION_DIMS: usize = 31;
-/// S1 proprioceptive state dimensions sent with each chunk request.
-pub const S1_STATE_DIMS: usize = 64;
-/// S1 latency budget `n` in frames (200 ms at 30 Hz).
-pub const S1_BUDGET: usize = 6;
-/// S1 base chunk horizon `H` in frames.
-pub const S1_HORIZON: usize = 32;
+/// S1 action dimensions ([`crate::s1::ACTION_DIMS`]).
+pub const S1_ACTION_DIMS: usize = crate::s1::ACTION_DIMS;
+/// S1 state dimensions sent with each chunk request ([`crate::s1::STATE_DIMS`]).
+pub const S1_STATE_DIMS: usize = crate::s1::STATE_DIMS;
+/// S1 latency budget `n` in frames ([`crate::s1::BUDGET`]).
+pub const S1_BUDGET: usize = crate::s1::BUDGET;
+/// S1 base chunk horizon `H` in frames ([`crate::s1::HORIZON`]).
+pub const S1_HORIZON: usize = crate::s1::HORIZON;
 
 /// One frame's action: a target for every action dimension.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -35,7 +35,7 @@ pub fn train(root: &Path, extra: &[String]) -> Result<()> {
         "run",
         "--release",
         "--package",
-        "host-learner",
+        "smoothrl",
         "--bin",
         "smoothrl",
         "--",

@@ -1,11 +1,12 @@
 //! `hil-host`: serves the simulated base policy to one `hil-controller` for N episodes of a
 //! task and prints the success rate and the late / fallback / safe-stop counts. Parses
-//! arguments and calls `hil_sim::realtime::host::serve`.
+//! arguments and calls `host_core::session::serve` with the simulated world.
 
 use clap::Parser;
 use hil_sim::base_policy::LatencyModel;
-use hil_sim::protocol::LoopConfig;
-use hil_sim::realtime::host::{self, BasePolicySource, HostConfig};
+use hil_sim::host_core::ZeroActor;
+use hil_sim::host_core::session::{self, ServeConfig};
+use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
@@ -68,19 +69,30 @@ fn main() -> ExitCode {
     if let Some(p) = args.overrun_probability {
         latency.overrun_probability = p;
     }
-    let config = HostConfig {
+    let config = ServeConfig {
         listen: args.listen,
-        loop_config: LoopConfig::S1,
-        tasks,
-        episodes: args.episodes,
-        seed: args.seed,
-        max_frames: args.max_frames,
-        reset: !args.no_reset,
+        loop_config: hil_sim::protocol::s1::LOOP,
+        episodes: episode_specs(
+            &tasks,
+            args.episodes,
+            args.seed,
+            args.max_frames,
+            !args.no_reset,
+        ),
         accept_timeout: Duration::from_secs_f64(args.accept_timeout_s.max(0.0)),
     };
-    let mut source = BasePolicySource::new().with_latency(latency);
+    let world = SimWorld::new(kind);
+    let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);
+    let mut watcher = PlantWatcher::new(world);
     let shutdown = AtomicBool::new(false);
-    match host::serve(&config, &mut source, &shutdown) {
+    let served = session::serve(
+        &config,
+        &mut policy,
+        &mut ZeroActor,
+        &mut watcher,
+        &shutdown,
+    );
+    match served {
         Ok(report) => {
             print!("{report}");
             ExitCode::SUCCESS

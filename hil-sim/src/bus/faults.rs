@@ -8,8 +8,8 @@
 //! one stream per direction and a fixed number of draws per frame, so a frame's fate
 //! depends only on the seed, its direction and its place in that direction's stream.
 //!
-//! `vcan` has no error counters or bus-off, so this layer is how bus faults are tested
-//! (see PLATFORM.md).
+//! `vcan` has no error counters or bus-off (it is a software loopback), so this layer is
+//! how bus faults are tested.
 
 use super::{BusError, CanBus, Micros};
 use core::fmt;

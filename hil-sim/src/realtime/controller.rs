@@ -16,7 +16,6 @@
 //! If the host goes away the executor carries on with what it has (its tail, then a safe
 //! stop), and the run ends once it holds still.
 
-use super::link::{Link, LinkCounters, LinkError};
 use super::proprio_state;
 use crate::bus::{
     BusConfig, BusEndpoint, BusError, CanBus, FaultPlan, FaultPlanError, FaultStats, FaultyBus,
@@ -29,6 +28,7 @@ use crate::stage::StageExecutor;
 use core::fmt;
 use firmware_core::{Counters, Event, Instant as ExecInstant, Phase};
 use firmware_core::{RejectReason, SetupError};
+use host_core::session::link::{Link, LinkCounters, LinkError};
 use protocol::can::{CanFrame, CanLayout, CanMode, SequenceTracker};
 use protocol::framing::S1_HOST_FRAME_MAX;
 use protocol::{

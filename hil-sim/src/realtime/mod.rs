@@ -1,12 +1,12 @@
 //! Real-time mode: the controller, the motor nodes and the host as three processes.
 //!
 //! ```text
-//!  hil-host (host::serve)         hil-controller (controller::run)          hil-motors
-//!  task plant, base policy  <-TCP->  firmware-core executor at 30 Hz  <-CAN->  5 motor nodes
-//!  (+ residual hook)         framing  or servo executor at 600 Hz     vcan0   at 600 Hz
+//!  hil-host / smoothrl serve     hil-controller (controller::run)          hil-motors
+//!  host_core::session       <-TCP->  firmware-core executor at 30 Hz  <-CAN->  5 motor nodes
+//!  + the simulated world     framing  or servo executor at 600 Hz     vcan0   at 600 Hz
 //! ```
 //!
-//! * **Link.** TCP with the `protocol` framing ([`link`]). The controller connects and sends
+//! * **Link.** TCP with the `protocol` framing ([`host_core::session::link`]). The controller connects and sends
 //!   `Hello`; the host answers with `protocol::answer_hello`; anything but `Accepted` ends
 //!   the connection with a typed error on both sides. Then the host sends `EpisodeStart`,
 //!   `Chunk` and `EpisodeEnd`; the controller sends `ChunkRequest`, `ExecReport`, `Fault`,
@@ -21,9 +21,11 @@
 //!   frames, end-effector velocities from their differences over a frame) and the rest zero.
 //!   The scene (what the cameras see), the task's progress flags, the task one-hot and the
 //!   episode progress are the host's: it merges them into the state from its plant
-//!   ([`merge_scene`]) before the chunk source sees the request, as a host that runs the
-//!   cameras next to the policy would.
-//! * **Plant** ([`host`]): the task's physics runs host-side. It is stepped frame by frame
+//!   ([`merge_scene`], in [`world::PlantPolicy::observe`]) before the pipeline sees the
+//!   request, as a host that runs the cameras next to the policy would.
+//! * **Plant** ([`world`]): the task's physics runs host-side, in a world the simulated
+//!   base policy (its cameras) and the simulated operator (who watches and labels the
+//!   outcome, [`world::PlantWatcher`]) share; the host itself is `host_core::session`. It is stepped frame by frame
 //!   with the actions the controller reports as issued: the hold window `[0, n)` from the
 //!   first request's committed region (confirmed by the next request), then every
 //!   `ExecReport`'s window. It therefore trails the robot by up to two budgets, which
@@ -35,16 +37,13 @@
 //!   episode starts where its plant does whatever the previous one left.
 
 pub mod controller;
-pub mod host;
-pub mod link;
+pub mod world;
 
 use crate::layout::{ACTION_DIMS, Effector, OBS_BASE, STATE_DIMS, State};
+pub use host_core::session::RESET_EPISODE_BASE;
 
 /// State dims the controller fills in from its own measurements: poses and velocities.
 pub const PROPRIO_DIMS: core::ops::Range<usize> = 0..OBS_BASE;
-
-/// Episode numbers from this one up are the host's reset moves, not task episodes.
-pub const RESET_EPISODE_BASE: u32 = 0x8000_0000;
 
 /// The controller's state: measured poses (`0..31`) and effector velocities (`31..40`);
 /// everything the controller cannot measure is zero.

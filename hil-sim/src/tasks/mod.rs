@@ -1,4 +1,4 @@
-//! The three tasks of DESIGN §5: plant, evaluation set, success rule and the motion plans
+//! The three tasks (`hil-sim/README.md`): plant, evaluation set, success rule and the motion plans
 //! the simulated policy follows.
 //!
 //! A task is a frame-based plant: [`Plant::step`] issues one action frame (1/30 s, integrated
@@ -491,4 +491,15 @@ pub fn step_body(body: &mut Body, issued: &Action, mut check: impl FnMut(&Body, 
         body.substep(j);
         check(body, j);
     }
+}
+
+/// The episode seed of configuration `config` in an evaluation run seeded `seed`
+/// (SplitMix64 of both, so neighbouring seeds and configurations are unrelated).
+pub fn episode_seed(seed: u64, config: TaskConfig) -> u64 {
+    let mut z = seed
+        ^ ((config.kind.index() as u64) << 56)
+        ^ (config.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }

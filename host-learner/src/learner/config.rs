@@ -11,12 +11,9 @@ use protocol::messages::{S1_ACTION_DIMS, S1_BUDGET, S1_STATE_DIMS};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// The trainable action dimensions on S1: both arms (9 each) and the two grippers, in
-/// the protocol's order (left arm 0..9, right arm 9..18, torso 18..27, grippers 27..29,
-/// head 29..31). Torso and head keep the base policy's actions.
-pub const S1_TRAINABLE_DIMS: [usize; 20] = [
-    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 27, 28,
-];
+/// The trainable action dimensions on S1 ([`protocol::s1::TRAINABLE_DIMS`]): both arms
+/// and both grippers. Torso and head keep the base policy's actions.
+pub const S1_TRAINABLE_DIMS: [usize; protocol::s1::TRAINABLE] = protocol::s1::TRAINABLE_DIMS;
 
 /// Hyper-parameters of the actor–critic update (paper §3.3–3.4, §4.3, Algorithm 1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -81,42 +78,8 @@ pub struct LearnerConfig {
     /// time and, unthrottled, would roll out most online episodes with the initial actor.
     /// 1: the trainer trains on episode `e − 1` while episode `e` runs.
     pub max_trainer_lag: u32,
-    /// How the simulated operator intervenes in online training episodes (paper §3.4,
-    /// §4.3). Evaluation episodes never have an operator.
-    pub intervention: InterventionChoice,
-    /// Probability that the operator steps in at a decision where failure impends (its
-    /// judgement: the chunk strays from the motion that succeeds by more than the task's
-    /// precision). 1: it intervenes whenever needed.
-    pub intervention_rate: f64,
-    /// How far the chunk may stray from the motion that succeeds before the operator
-    /// judges that failure impends, in units of the task's precision. 0.5: at 1 the
-    /// operator lets the actor hover a whole precision off the motion (its chunks within
-    /// that band keep the reference as BC target), which leaves toss releases 1–2 cm off.
-    pub intervention_threshold: f64,
-    /// Whether the operator also watches the seed episodes, as a human does on the robot
-    /// from the first trial. The attached network is inactive in them either way: they
-    /// run the base policy alone (Algorithm 1's initialisation). On: without it the seed
-    /// episodes' reference targets (a fifth of the replay at 250 episodes) hold the BC fit
-    /// at about four fifths of the operator's correction, and within 250 episodes the
-    /// critic does not resolve the remaining few-millimetre differences.
-    pub seed_interventions: bool,
     /// Seed of network initialisation, target noise, subset draws and batch sampling.
     pub seed: u64,
-}
-
-/// Which operator steps in during online training episodes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum InterventionChoice {
-    /// The paper's choice per task: residual correction for the dynamic toss, absolute
-    /// teleoperation for the precise pen-cap and box-open.
-    Auto,
-    /// Hand-controller corrections added to the policy's chunk.
-    Residual,
-    /// VR teleoperation that replaces the policy's chunk.
-    Absolute,
-    /// No operator: the policy learns from its own episodes alone.
-    None,
 }
 
 impl Default for LearnerConfig {
@@ -142,10 +105,6 @@ impl Default for LearnerConfig {
             seed_episodes: 50,
             exploration_noise: 0.0,
             max_trainer_lag: 1,
-            intervention: InterventionChoice::Auto,
-            intervention_rate: 1.0,
-            intervention_threshold: 0.5,
-            seed_interventions: true,
             seed: 0,
         }
     }
@@ -220,13 +179,6 @@ impl LearnerConfig {
         non_negative("w_bc", self.w_bc)?;
         non_negative("w_smooth", self.w_smooth)?;
         non_negative("exploration_noise", self.exploration_noise)?;
-        non_negative("intervention_threshold", self.intervention_threshold)?;
-        if !(0.0..=1.0).contains(&self.intervention_rate) {
-            return Err(invalid(
-                "intervention_rate",
-                format!("{} must be in [0, 1]", self.intervention_rate),
-            ));
-        }
         for w in self.w_k {
             non_negative("w_k", w)?;
         }
@@ -400,7 +352,6 @@ mod tests {
             "actor_lr = -1.0",
             "w_bc = nan",
             "batch_size = 0",
-            "intervention_rate = 1.5",
         ] {
             let err = LearnerConfig::from_toml_str(text).expect_err(text);
             let field = text.split(' ').next().unwrap_or_default();
@@ -414,7 +365,7 @@ mod tests {
         let path = dir.path().join("learner.toml");
         let c = LearnerConfig {
             seed: 42,
-            intervention: InterventionChoice::Absolute,
+            w_bc: 3.0,
             ..LearnerConfig::default()
         };
         std::fs::write(&path, toml::to_string(&c).expect("serialise")).expect("write");

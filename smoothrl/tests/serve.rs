@@ -2,12 +2,12 @@
 //! controller (the firmware-core executor with the motor nodes on the in-process bus, so
 //! no vcan is needed) over loopback TCP, and refuses bad input with a clear error.
 
+use hil_sim::host_core::session::LISTENING_LINE;
 use hil_sim::protocol::can::CanMode;
 use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
-use hil_sim::realtime::host::LISTENING_LINE;
 use hil_sim::sim_loop::s1_motor_config;
-use host_learner::episode::sim_shapes;
 use host_learner::learner::ReplayStore;
+use host_learner::learner::Shapes;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -156,8 +156,11 @@ fn serve_learns_from_the_real_time_episodes_into_a_durable_replay() {
 
     // The replay holds every episode, with transitions built from the controller's
     // reports: one per reported window that has its successor's report, at most.
-    let replay =
-        ReplayStore::open_reader(&out.join("replay.sqlite"), &sim_shapes()).expect("replay");
+    let replay = ReplayStore::open_reader(
+        &out.join("replay.sqlite"),
+        &Shapes::s1(hil_sim::base_policy::TOKEN_DIMS),
+    )
+    .expect("replay");
     let episodes = replay.episodes().expect("episodes");
     assert_eq!(episodes.len(), 3);
     for (n, e) in episodes.iter().enumerate() {

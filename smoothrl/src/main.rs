@@ -1,7 +1,9 @@
 //! `smoothrl`: the SmoothRL command-line tool. It parses arguments and calls the library.
 
 use clap::{Parser, Subcommand};
-use host_learner::cli::{EvalArgs, ServeArgs, TrainArgs, eval, serve, train};
+mod cli;
+
+use cli::{EvalArgs, ServeArgs, TrainArgs, eval, serve, train};
 use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.

@@ -1,42 +1,42 @@
-//! The host's side of the real-time link (`hil-host`): accept a controller, check its
-//! handshake, run episodes.
+//! The host's side of a real-time episode: accept a controller, check its handshake, run
+//! episodes through the decision pipeline.
 //!
 //! Per episode ([`HostSession::run_episode`]):
 //!
 //! 1. **Reset** (optional): a short episode of its own (number [`RESET_EPISODE_BASE`] `+ e`)
-//!    whose chunks are a minimum-jerk move from the measured pose to the task's start pose,
-//!    ended by the host once the reported issued pose is there.
-//! 2. `EpisodeStart`; then each `ChunkRequest` gets the scene merged into its state from the
-//!    plant ([`super::merge_scene`]) and goes to the [`ChunkSource`]; its answer is sent after
-//!    the source's latency has passed in real time (the loop keeps reading meanwhile), or
-//!    never, if the source says so.
-//! 3. The plant is stepped with every issued frame as it is confirmed (the first request's
-//!    committed hold window, then each `ExecReport`); when the task is decided or its
-//!    episode length (or [`EpisodeSpec::max_frames`]) is reached, the host sends
-//!    `EpisodeEnd` with the plant's outcome. A safe stop ends the episode from the
-//!    controller's side (`Fault{TailExhausted}`, `EpisodeEnd{Aborted}`).
+//!    whose chunks are a minimum-jerk move from the measured pose to the episode's start
+//!    pose, ended by the host once the reported issued pose is there.
+//! 2. `EpisodeStart`; then each `ChunkRequest` goes through [`decide`] (base policy, actor,
+//!    operator); the chunk is sent once the inference latency has passed in real time (the
+//!    loop keeps reading meanwhile), or never, if the base policy gave none.
+//! 3. The operator watches every issued frame as it is confirmed (the first request's
+//!    committed hold window, then each `ExecReport`); when it labels the outcome, or the
+//!    episode's frame limit is reached, the host sends `EpisodeEnd`. A safe stop ends the
+//!    episode from the controller's side (`Fault{TailExhausted}`, `EpisodeEnd{Aborted}`).
+//!
+//! What the host saw becomes an [`EpisodeSummary`], and its [`EpisodeSummary::log`] is the
+//! learner's [`EpisodeLog`].
 
 use super::link::{Link, LinkCounters, LinkError};
-use super::{RESET_EPISODE_BASE, merge_scene};
-use crate::base_policy::{BasePolicy, LatencyModel};
-use crate::layout::{ACTION_DIMS, Action, BUDGET, HORIZON};
-use crate::reference_loop::DecisionContext;
-use crate::residual::{Residual, apply_residual};
-use crate::rng::{SimRng, Stream, episode_seed};
-use crate::tasks::{Plant, Task, TaskConfig};
-use crate::trajectory::min_jerk;
+use super::{RESET_EPISODE_BASE, min_jerk};
+use crate::Action;
+use crate::actor::Actor;
+use crate::decision::decide;
+use crate::episode::{DecisionEntry, EpisodeInfo, EpisodeLog};
+use crate::operator::Operator;
+use crate::policy::BasePolicy;
 use core::fmt;
 use protocol::framing::S1_CONTROLLER_FRAME_MAX;
+use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
 use protocol::{
     Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, Fault, FaultKind, HandshakeError, Hello,
     HelloReply, HostMessage, Intervention, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
     S1ControllerMessage, S1ExecReport, S1HostMessage, Telemetry, answer_hello,
 };
 use std::net::{SocketAddr, TcpListener};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// The line [`serve`] prints on stdout once it listens (followed by the address).
+/// The line [`listen`] prints on stdout once it listens (followed by the address).
 pub const LISTENING_LINE: &str = "hil-host: listening on";
 
 /// Frames of the reset move (one second at 30 Hz).
@@ -83,119 +83,15 @@ impl From<LinkError> for HostError {
     }
 }
 
-/// A source's answer to one request.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Answer {
-    /// The chunk.
-    pub chunk: S1Chunk,
-    /// How long after the request it is sent; `None`: never (a host that stops answering).
-    pub delay: Option<Duration>,
-}
-
-/// Where chunks come from: the simulated base policy, or a learner's actor.
-pub trait ChunkSource {
-    /// A task episode starts (its plant is `task`, its seed `seed`).
-    fn begin(&mut self, task: &Task, seed: u64);
-    /// The answer to `request` (its state already has the scene merged in).
-    fn answer(&mut self, request: &S1ChunkRequest, task: &Task) -> Answer;
-}
-
-/// Rewrites a chunk's delay: gets the decision and the drawn latency, returns the delay to
-/// use, or `None` for an answer that never comes.
-pub type DelayOverride = Box<dyn FnMut(u32, Duration) -> Option<Duration> + Send>;
-
-/// The simulated frozen base policy as a chunk source, with its latency realised in real
-/// time, and an optional [`Residual`] (a learner's actor) added to every chunk.
-pub struct BasePolicySource {
-    latency: LatencyModel,
-    policy: Option<BasePolicy>,
-    residual: Option<Box<dyn Residual + Send>>,
-    delay: Option<DelayOverride>,
-}
-
-impl Default for BasePolicySource {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl BasePolicySource {
-    /// The base policy with the S1 latency model.
-    pub fn new() -> Self {
-        Self {
-            latency: LatencyModel::S1,
-            policy: None,
-            residual: None,
-            delay: None,
-        }
-    }
-
-    /// Uses `latency` for the inference times.
-    pub fn with_latency(mut self, latency: LatencyModel) -> Self {
-        self.latency = latency;
-        self
-    }
-
-    /// Adds `residual` to every chunk's execution region (and tail).
-    pub fn with_residual(mut self, residual: Box<dyn Residual + Send>) -> Self {
-        self.residual = Some(residual);
-        self
-    }
-
-    /// Rewrites every chunk's delay (forced overruns, a host that stops answering).
-    pub fn with_delay(
-        mut self,
-        f: impl FnMut(u32, Duration) -> Option<Duration> + Send + 'static,
-    ) -> Self {
-        self.delay = Some(Box::new(f));
-        self
-    }
-}
-
-impl ChunkSource for BasePolicySource {
-    fn begin(&mut self, task: &Task, seed: u64) {
-        self.policy = Some(BasePolicy::new(task.kind(), seed).with_latency(self.latency));
-    }
-
-    fn answer(&mut self, request: &S1ChunkRequest, task: &Task) -> Answer {
-        let policy = self
-            .policy
-            .get_or_insert_with(|| BasePolicy::new(task.kind(), 0).with_latency(self.latency));
-        let inference = policy.infer(request);
-        let mut chunk = inference.chunk;
-        if let Some(residual) = self.residual.as_mut() {
-            let ctx = DecisionContext {
-                request,
-                token: &inference.token,
-                reference: &inference.chunk,
-                policy,
-                task,
-            };
-            let r = residual.residual(&ctx);
-            apply_residual(&mut chunk, &r);
-        }
-        let latency = Duration::from_micros(inference.latency.micros);
-        let delay = match self.delay.as_mut() {
-            Some(f) => f(request.seq, latency),
-            None => Some(latency),
-        };
-        Answer { chunk, delay }
-    }
-}
-
 /// One episode to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EpisodeSpec {
-    /// Episode number (below [`RESET_EPISODE_BASE`]).
-    pub episode: u32,
-    /// Task configuration.
-    pub task: TaskConfig,
-    /// Seed of the task's reset and of the source's policy.
-    pub seed: u64,
-    /// End the episode after this many frames at most (short test episodes).
-    pub max_frames: Option<u32>,
-    /// Move the robot to the task's start pose first.
-    pub reset: bool,
+    /// Which episode (its number must lie below [`RESET_EPISODE_BASE`]).
+    pub info: EpisodeInfo,
+    /// End the episode after this many frames at most.
+    pub max_frames: u32,
+    /// Move the robot to this pose first (`None`: start where it is).
+    pub start_pose: Option<Action>,
 }
 
 /// What one episode did, as the host saw it.
@@ -203,14 +99,14 @@ pub struct EpisodeSpec {
 pub struct EpisodeSummary {
     /// Episode number.
     pub episode: u32,
-    /// Task configuration.
-    pub task: TaskConfig,
     /// How it ended.
     pub outcome: Outcome,
     /// Plant frames stepped (issued frames confirmed).
     pub frames: u32,
-    /// Every request, in order.
+    /// Every request, in order, as the controller sent it.
     pub requests: Vec<S1ChunkRequest>,
+    /// Every decision the pipeline made, in order.
+    pub decisions: Vec<DecisionEntry>,
     /// Every report, in order.
     pub reports: Vec<S1ExecReport>,
     /// Chunks sent: decision and the delay it was sent after.
@@ -241,6 +137,26 @@ pub struct EpisodeSummary {
 }
 
 impl EpisodeSummary {
+    /// The learner's log of the episode `info` (its decisions, the controller's reports);
+    /// a decision is late if its window was reported late or as a fallback.
+    pub fn log(&self, info: EpisodeInfo) -> EpisodeLog {
+        let mut decisions = self.decisions.clone();
+        for d in &mut decisions {
+            d.late = self
+                .reports
+                .iter()
+                .any(|r| r.seq == d.request.seq && (r.flags.late || r.flags.fallback));
+        }
+        EpisodeLog {
+            info,
+            outcome: self.outcome,
+            decisions,
+            reports: self.reports.clone(),
+            end_frame: self.frames,
+            smoothness: None,
+        }
+    }
+
     /// Whether the controller safe-stopped.
     pub fn safe_stopped(&self) -> bool {
         self.faults
@@ -306,33 +222,50 @@ pub fn accept(
 
 /// What drives one episode's chunks and decides its end.
 trait Driver {
-    fn answer(&mut self, request: &S1ChunkRequest) -> Answer;
+    /// The chunk for `request` and the delay to send it after (`None`: no chunk).
+    fn answer(&mut self, request: &S1ChunkRequest) -> Option<(S1Chunk, Duration)>;
+    /// The decisions made so far (empty for a reset move).
+    fn take_decisions(&mut self) -> Vec<DecisionEntry>;
     /// Issued frames `[first, first + frames.len())`, confirmed; `Some` ends the episode.
     fn on_frames(&mut self, first: u32, frames: &[Action]) -> Option<Outcome>;
     /// Called once per report (the reset checks where the robot got to).
     fn frames_stepped(&self) -> u32;
 }
 
+/// A task episode: every request through the decision pipeline, the operator watching.
 struct TaskDriver<'a> {
-    task: Task,
-    source: &'a mut dyn ChunkSource,
+    policy: &'a mut dyn BasePolicy,
+    actor: &'a mut dyn Actor,
+    operator: &'a mut dyn Operator,
+    decisions: Vec<DecisionEntry>,
     limit: u32,
     stepped: u32,
 }
 
 impl Driver for TaskDriver<'_> {
-    fn answer(&mut self, request: &S1ChunkRequest) -> Answer {
-        let mut request = *request;
-        merge_scene(&mut request.state, &self.task.observe());
-        self.source.answer(&request, &self.task)
+    fn answer(&mut self, request: &S1ChunkRequest) -> Option<(S1Chunk, Duration)> {
+        let decided = decide(self.policy, self.actor, self.operator, request).ok()?;
+        let entry = decided.entry;
+        let answer = (entry.chunk, entry.latency);
+        self.decisions.push(entry);
+        Some(answer)
     }
 
-    fn on_frames(&mut self, _first: u32, frames: &[Action]) -> Option<Outcome> {
-        for f in frames {
-            let out = self.task.step(f);
+    fn take_decisions(&mut self) -> Vec<DecisionEntry> {
+        std::mem::take(&mut self.decisions)
+    }
+
+    fn on_frames(&mut self, first: u32, frames: &[Action]) -> Option<Outcome> {
+        // Frame by frame, so the episode ends on the frame that decides it.
+        for (i, frame) in frames.iter().enumerate() {
             self.stepped += 1;
-            if out.status.is_terminal() || self.stepped >= self.limit {
-                return Some(self.task.outcome());
+            let at = first.saturating_add(i as u32);
+            if let Some(verdict) = self.operator.watch(at, core::slice::from_ref(frame)) {
+                return Some(verdict);
+            }
+            // The frame limit ends an undecided episode as a failure.
+            if self.stepped >= self.limit {
+                return Some(Outcome::Failure);
             }
         }
         None
@@ -363,7 +296,11 @@ impl ResetDriver {
 }
 
 impl Driver for ResetDriver {
-    fn answer(&mut self, request: &S1ChunkRequest) -> Answer {
+    fn take_decisions(&mut self) -> Vec<DecisionEntry> {
+        Vec::new()
+    }
+
+    fn answer(&mut self, request: &S1ChunkRequest) -> Option<(S1Chunk, Duration)> {
         if self.start.is_none() {
             self.start = Some(request.committed[0]);
         }
@@ -374,17 +311,15 @@ impl Driver for ResetDriver {
                 None => self.plan(request.frame + i as u32),
             };
         }
-        Answer {
-            chunk: Chunk {
-                episode: self.episode,
-                seq: request.seq,
-                first_frame: request.frame,
-                frames,
-                intervention: Intervention::None,
-            },
-            // Answered at once: the move is planned, not inferred.
-            delay: Some(Duration::ZERO),
-        }
+        let chunk = Chunk {
+            episode: self.episode,
+            seq: request.seq,
+            first_frame: request.frame,
+            frames,
+            intervention: Intervention::None,
+        };
+        // Answered at once: the move is planned, not inferred.
+        Some((chunk, Duration::ZERO))
     }
 
     fn on_frames(&mut self, _first: u32, frames: &[Action]) -> Option<Outcome> {
@@ -432,36 +367,40 @@ impl HostSession {
         self.link.counters()
     }
 
-    /// Runs one episode of `spec` with chunks from `source`.
+    /// Runs one episode of `spec`: chunks from `policy` corrected by `actor`, `operator`
+    /// watching.
     pub fn run_episode(
         &mut self,
         spec: &EpisodeSpec,
-        source: &mut dyn ChunkSource,
+        policy: &mut dyn BasePolicy,
+        actor: &mut dyn Actor,
+        operator: &mut dyn Operator,
     ) -> Result<EpisodeSummary, HostError> {
-        let mut rng = SimRng::new(spec.seed, Stream::Task);
-        let task = Task::new(spec.task, &mut rng);
-        let reset_frames = if spec.reset {
-            let mut reset = ResetDriver {
-                episode: RESET_EPISODE_BASE.wrapping_add(spec.episode),
-                target: task.hold_action(),
-                start: None,
-                stepped: 0,
-            };
-            self.drive(reset.episode, spec.task, &mut reset)?.frames
-        } else {
-            0
+        let episode = spec.info.episode;
+        let reset_frames = match spec.start_pose {
+            Some(target) => {
+                let mut reset = ResetDriver {
+                    episode: RESET_EPISODE_BASE.wrapping_add(episode),
+                    target,
+                    start: None,
+                    stepped: 0,
+                };
+                self.drive(reset.episode, &mut reset)?.frames
+            }
+            None => 0,
         };
-        source.begin(&task, spec.seed);
-        let limit = spec
-            .max_frames
-            .map_or(task.episode_frames(), |m| m.min(task.episode_frames()));
+        policy.begin(&spec.info);
+        actor.begin(&spec.info);
+        operator.begin(&spec.info);
         let mut driver = TaskDriver {
-            task,
-            source,
-            limit,
+            policy,
+            actor,
+            operator,
+            decisions: Vec::new(),
+            limit: spec.max_frames,
             stepped: 0,
         };
-        let mut summary = self.drive(spec.episode, spec.task, &mut driver)?;
+        let mut summary = self.drive(episode, &mut driver)?;
         summary.reset_frames = reset_frames;
         Ok(summary)
     }
@@ -469,7 +408,6 @@ impl HostSession {
     fn drive(
         &mut self,
         episode: u32,
-        task: TaskConfig,
         driver: &mut dyn Driver,
     ) -> Result<EpisodeSummary, HostError> {
         let n = BUDGET as u32;
@@ -478,10 +416,10 @@ impl HostSession {
         self.link.send(&start)?;
         let mut s = EpisodeSummary {
             episode,
-            task,
             outcome: Outcome::Failure,
             frames: 0,
             requests: Vec::new(),
+            decisions: Vec::new(),
             reports: Vec::new(),
             sent: Vec::new(),
             withheld: 0,
@@ -543,9 +481,8 @@ impl HostSession {
                         s.committed_mismatches += 1;
                     }
                     s.requests.push(r);
-                    let answer = driver.answer(&r);
-                    match answer.delay {
-                        Some(d) => queue.push((Instant::now() + d, answer.chunk, d)),
+                    match driver.answer(&r) {
+                        Some((chunk, d)) => queue.push((Instant::now() + d, chunk, d)),
                         None => s.withheld += 1,
                     }
                 }
@@ -553,8 +490,9 @@ impl HostSession {
                     s.late += u32::from(rep.flags.late);
                     s.fallback += u32::from(rep.flags.fallback);
                     s.rejected += u32::from(rep.flags.rejected);
-                    let first = (rep.seq + 1) * n;
-                    if decided.is_none() {
+                    // A window beyond the frame counter's range cannot be one of ours.
+                    let first = rep.seq.checked_add(1).and_then(|k| k.checked_mul(n));
+                    if let (None, Some(first)) = (decided, first) {
                         if first > next_frame {
                             s.report_gaps += (first - next_frame) / n;
                         }
@@ -577,6 +515,7 @@ impl HostSession {
         }
         s.outcome = decided.unwrap_or(Outcome::Failure);
         s.frames = driver.frames_stepped();
+        s.decisions = driver.take_decisions();
         if s.controller_end.is_none() {
             let end: S1HostMessage = HostMessage::EpisodeEnd(EpisodeEnd {
                 episode,
@@ -607,28 +546,7 @@ impl HostSession {
     }
 }
 
-/// What [`serve`] runs.
-#[derive(Debug, Clone, PartialEq)]
-pub struct HostConfig {
-    /// Address to listen on, e.g. `127.0.0.1:7878` (port 0: any free port).
-    pub listen: String,
-    /// The loop configuration the controller must run.
-    pub loop_config: LoopConfig,
-    /// The task configurations, run in turn.
-    pub tasks: Vec<TaskConfig>,
-    /// Number of episodes.
-    pub episodes: u32,
-    /// Base seed: episode `e` of configuration `c` uses `episode_seed(seed + e, c)`.
-    pub seed: u64,
-    /// Cap on each episode's frames.
-    pub max_frames: Option<u32>,
-    /// Move to each task's start pose before its episode.
-    pub reset: bool,
-    /// How long to wait for a controller.
-    pub accept_timeout: Duration,
-}
-
-/// What a finished [`serve`] did.
+/// What a series of episodes on one session did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HostReport {
     /// Every episode, in order.
@@ -652,11 +570,9 @@ impl fmt::Display for HostReport {
         for e in &self.episodes {
             writeln!(
                 f,
-                "episode {} ({} #{}): {:?} after {} frames; {} reports, {} late, {} fallback, \
+                "episode {}: {:?} after {} frames; {} reports, {} late, {} fallback, \
                  {} rejected{}",
                 e.episode,
-                e.task.kind.name(),
-                e.task.index,
                 e.outcome,
                 e.frames,
                 e.reports.len(),
@@ -669,7 +585,7 @@ impl fmt::Display for HostReport {
         let sum = |g: fn(&EpisodeSummary) -> u32| -> u32 { self.episodes.iter().map(g).sum() };
         writeln!(
             f,
-            "hil-host: {}/{} succeeded; late {}, fallback {}, safe stops {}; link: {} bad frames",
+            "host: {}/{} succeeded; late {}, fallback {}, safe stops {}; link: {} bad frames",
             self.successes(),
             self.episodes.len(),
             sum(|e| e.late),
@@ -677,21 +593,6 @@ impl fmt::Display for HostReport {
             sum(|e| u32::from(e.safe_stopped())),
             self.link.bad_frames
         )
-    }
-}
-
-impl HostConfig {
-    /// Episode `e` (0-based) of the run: the configurations in turn, episode number
-    /// `e + 1`, seed `episode_seed(seed + e, configuration)`.
-    pub fn episode_spec(&self, e: u32) -> Option<EpisodeSpec> {
-        let task = *self.tasks.get(e as usize % self.tasks.len().max(1))?;
-        Some(EpisodeSpec {
-            episode: e + 1,
-            task,
-            seed: episode_seed(self.seed.wrapping_add(u64::from(e)), task),
-            max_frames: self.max_frames,
-            reset: self.reset,
-        })
     }
 }
 
@@ -707,31 +608,6 @@ pub fn listen(addr: &str) -> Result<TcpListener, HostError> {
     Ok(listener)
 }
 
-/// Listens on `config.listen`, accepts one controller and runs `config.episodes` episodes
-/// with chunks from `source`. Prints [`LISTENING_LINE`] and the address once it listens.
-pub fn serve(
-    config: &HostConfig,
-    source: &mut dyn ChunkSource,
-    shutdown: &AtomicBool,
-) -> Result<HostReport, HostError> {
-    let listener = listen(&config.listen)?;
-    let mut session = accept(&listener, &config.loop_config, config.accept_timeout)?;
-    let mut episodes = Vec::new();
-    for e in 0..config.episodes {
-        if shutdown.load(Ordering::Relaxed) {
-            break;
-        }
-        let Some(spec) = config.episode_spec(e) else {
-            break;
-        };
-        episodes.push(session.run_episode(&spec, source)?);
-    }
-    Ok(HostReport {
-        episodes,
-        link: session.link_counters().clone(),
-    })
-}
-
 /// The frame-by-frame issued actions of `summary`'s reports, keyed by episode frame.
 pub fn issued_frames(summary: &EpisodeSummary) -> Vec<(u32, [f32; ACTION_DIMS])> {
     let n = BUDGET as u32;
@@ -739,10 +615,10 @@ pub fn issued_frames(summary: &EpisodeSummary) -> Vec<(u32, [f32; ACTION_DIMS])>
         .reports
         .iter()
         .flat_map(|r| {
-            r.issued
-                .iter()
-                .enumerate()
-                .map(move |(i, a)| ((r.seq + 1) * n + i as u32, a.0))
+            r.issued.iter().enumerate().map(move |(i, a)| {
+                let first = r.seq.saturating_add(1).saturating_mul(n);
+                (first.saturating_add(i as u32), a.0)
+            })
         })
         .collect()
 }

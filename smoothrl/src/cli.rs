@@ -1,16 +1,21 @@
-//! The `smoothrl` subcommands, as library functions the thin binary calls.
+//! The `smoothrl` subcommands: each parses its arguments, chooses the environment (the
+//! simulator's task) and calls the learner's library.
 
-use crate::device::DeviceChoice;
-use crate::learner::LearnerConfig;
-use crate::report::Report;
-use crate::serve::{LearnOptions, ServeOptions};
-use crate::train::{
-    self, EvalPoint, Observer, RunError, RunOptions, load_learner, policy_of, report_of,
-};
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use hil_sim::base_policy::LatencyModel;
-use hil_sim::tasks::TaskKind;
+use hil_sim::base_policy::{LatencyModel, TOKEN_DIMS};
+use hil_sim::environment::SimEnvironment;
+use hil_sim::host_core::{NoOperator, Operator};
+use hil_sim::operator::OperatorSettings;
+use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
+use hil_sim::tasks::{TaskConfig, TaskKind};
+use host_learner::device::DeviceChoice;
+use host_learner::learner::LearnerConfig;
+use host_learner::report::Report;
+use host_learner::serve::{LearnOptions, ServeOptions};
+use host_learner::train::{
+    self, EvalPoint, Observer, RunError, RunOptions, load_learner, policy_of, report_of,
+};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -18,7 +23,7 @@ use std::rc::Rc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-/// The simulator's tasks (DESIGN §5).
+/// The simulator's tasks (`hil-sim/README.md`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Task {
     /// Toss an object into a bin: release velocity built over a continuous swing.
@@ -186,7 +191,7 @@ impl Observer for Progress {
         }
     }
 
-    fn episode(&mut self, index: u32, _success: bool, counters: crate::learner::Counters) {
+    fn episode(&mut self, index: u32, _success: bool, counters: host_learner::learner::Counters) {
         if let Some(bar) = &self.bar {
             bar.set_prefix("episodes");
             bar.set_position(u64::from(index));
@@ -215,7 +220,7 @@ impl Observer for Progress {
     }
 }
 
-fn fmt_counters(c: crate::learner::Counters) -> String {
+fn fmt_counters(c: host_learner::learner::Counters) -> String {
     format!("critic {} actor {}", c.critic_steps, c.actor_steps)
 }
 
@@ -242,9 +247,9 @@ fn writable_out(dir: &Path) -> Result<(), RunError> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     set_threads(args.threads);
     let device = args.device.resolve()?;
-    let config = match &args.config {
-        Some(path) => LearnerConfig::load(path)?,
-        None => LearnerConfig::default(),
+    let (config, operator) = match &args.config {
+        Some(path) => load_run_config(path)?,
+        None => (LearnerConfig::default(), OperatorSettings::default()),
     };
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from(format!("runs/{}-seed{}", task_name(args.task), args.seed))
@@ -253,7 +258,6 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     eval_at.sort_unstable();
     eval_at.dedup();
     let options = RunOptions {
-        task: args.task.kind(),
         seed: args.seed,
         episodes: args.episodes,
         eval_at,
@@ -284,8 +288,14 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         },
         out.display()
     );
+    let mut env = SimEnvironment::new(args.task.kind());
+    let mut sim_operator = operator.operator(args.task.kind());
+    let operator: &mut dyn Operator = match sim_operator.as_mut() {
+        Some(op) => op,
+        None => &mut NoOperator,
+    };
     let mut progress = Progress::new();
-    let summary = train::train(&options, &mut progress);
+    let summary = train::train(&options, &mut env, operator, &mut progress);
     progress.done();
     let summary = summary?;
     println!("{}", summary.report.table());
@@ -313,9 +323,16 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             args.accept_timeout_s
         )
     })?;
+    let tasks = TaskConfig::selection(kind, args.configuration).map_err(|size| {
+        anyhow::anyhow!(
+            "--configuration {}: {} has configurations 0..{size}",
+            args.configuration.unwrap_or_default(),
+            kind.name()
+        )
+    })?;
     let learn = if args.learn {
         let config = match &args.config {
-            Some(path) => LearnerConfig::load(path)?,
+            Some(path) => load_run_config(path)?.0,
             None => LearnerConfig::default(),
         };
         let out = args.out.clone().unwrap_or_else(|| {
@@ -333,15 +350,13 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         latency.overrun_probability = p;
     }
     let options = ServeOptions {
-        latency,
         learn,
         listen: args.listen.clone(),
-        task: kind,
-        configuration: args.configuration,
-        episodes,
+        loop_config: hil_sim::protocol::s1::LOOP,
+        task: kind.name().to_owned(),
+        token_dims: TOKEN_DIMS,
+        episodes: episode_specs(&tasks, episodes, args.seed, args.max_frames, !args.no_reset),
         seed: args.seed,
-        max_frames: args.max_frames,
-        reset: !args.no_reset,
         accept_timeout,
         checkpoint: args.checkpoint.clone(),
     };
@@ -358,7 +373,12 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             None => String::new(),
         }
     );
-    let report = crate::serve::serve(&options, &AtomicBool::new(false))?;
+    // The simulated world: its plant behind the policy's cameras and the watcher's eyes.
+    let world = SimWorld::new(kind);
+    let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);
+    let mut watcher = PlantWatcher::new(world);
+    let report =
+        host_learner::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
     print!("{report}");
     Ok(())
 }
@@ -383,19 +403,38 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     writable_out(&out)?;
     let mut progress = Progress::new();
     progress.start(0, 0);
-    let point = train::evaluate(
-        args.task.kind(),
-        args.seed,
-        episodes,
-        net.as_ref(),
-        &mut progress,
-    );
+    let mut env = SimEnvironment::new(args.task.kind());
+    let point = train::evaluate(&mut env, args.seed, episodes, net.as_ref(), &mut progress);
     progress.done();
+    let point = point?;
     progress.evaluated(&point);
-    let report: Report = report_of(args.task.kind(), args.seed, &[point]);
+    let report: Report = report_of(args.task.kind().name(), args.seed, &[point]);
     report
         .write(&out)
         .with_context(|| format!("writing the report into {}", out.display()))?;
     println!("{}", report.table());
     Ok(())
+}
+
+/// Reads a run's TOML file: learner keys at the top level, the simulated operator's in an
+/// `[operator]` table (both optional; unknown keys are an error).
+pub fn load_run_config(path: &Path) -> anyhow::Result<(LearnerConfig, OperatorSettings)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let operator = match table.remove("operator") {
+        Some(value) => {
+            let settings: OperatorSettings = value
+                .try_into()
+                .with_context(|| format!("{}: [operator]", path.display()))?;
+            settings.validate()?;
+            settings
+        }
+        None => OperatorSettings::default(),
+    };
+    let learner = LearnerConfig::from_toml_str(&toml::to_string(&table)?)
+        .with_context(|| format!("{}", path.display()))?;
+    learner.validate()?;
+    Ok((learner, operator))
 }

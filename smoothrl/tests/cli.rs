@@ -1,10 +1,10 @@
 //! The `smoothrl` binary end to end: a tiny training run's report, clear errors for bad
 //! input, and a `kill -9` in the middle of a run followed by `--resume`.
 
+use hil_sim::environment::training_episode;
 use hil_sim::tasks::TaskKind;
-use host_learner::episode::sim_shapes;
 use host_learner::learner::ReplayStore;
-use host_learner::train::training_episode;
+use host_learner::learner::Shapes;
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -165,9 +165,12 @@ fn complete_episodes(out: &Path) -> u64 {
     if !out.join("replay.sqlite").exists() {
         return 0;
     }
-    ReplayStore::open_reader(&out.join("replay.sqlite"), &sim_shapes())
-        .and_then(|r| r.complete_episodes())
-        .unwrap_or(0)
+    ReplayStore::open_reader(
+        &out.join("replay.sqlite"),
+        &Shapes::s1(hil_sim::base_policy::TOKEN_DIMS),
+    )
+    .and_then(|r| r.complete_episodes())
+    .unwrap_or(0)
 }
 
 #[test]
@@ -224,8 +227,11 @@ fn a_kill_9_mid_run_then_resume_completes_and_loses_at_most_the_episode_in_fligh
     args(&mut resumed);
     let status = resumed.arg("--resume").status().expect("resume");
     assert!(status.success());
-    let replay =
-        ReplayStore::open_reader(&out.join("replay.sqlite"), &sim_shapes()).expect("replay");
+    let replay = ReplayStore::open_reader(
+        &out.join("replay.sqlite"),
+        &Shapes::s1(hil_sim::base_policy::TOKEN_DIMS),
+    )
+    .expect("replay");
     let episodes = replay.episodes().expect("episodes");
     assert_eq!(episodes.len(), EPISODES as usize);
     for (i, e) in episodes.iter().enumerate() {

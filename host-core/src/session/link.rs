@@ -4,7 +4,7 @@
 //! 00`); receiving feeds whatever bytes the socket has to a [`FrameDecoder`]. A damaged frame
 //! (bad COBS, bad CRC, undecodable message, overlong) is counted in
 //! [`LinkCounters::bad_frames`] and skipped: the decoder resynchronises at the next `00`, so
-//! the frame after it is decoded as usual (WIRE.md §2).
+//! the frame after it is decoded as usual (`protocol/WIRE.md` §2).
 
 use core::fmt;
 use protocol::framing::FrameError;

@@ -1,0 +1,118 @@
+//! The simulated robot as the learner's [`Environment`]: each episode on the real stack
+//! ([`SimLoop`]: executor, CAN frames, motor nodes, plant) in simulated time.
+//!
+//! Training episodes cycle through the task's configurations (the evaluation set's, as in
+//! the paper); their seeds and the evaluation seed derive from the run seed with
+//! SplitMix64, so a run seed reproduces every episode.
+
+use crate::base_policy::TOKEN_DIMS;
+use crate::episode::ExecutionMode;
+use crate::sim_loop::SimLoop;
+use crate::tasks::{TaskConfig, TaskKind, episode_seed};
+use host_core::{Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator};
+
+/// One task of the simulator, run in process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SimEnvironment {
+    kind: TaskKind,
+    mode: ExecutionMode,
+}
+
+impl SimEnvironment {
+    /// `kind`'s episodes in the asynchronous loop, as deployed.
+    pub fn new(kind: TaskKind) -> Self {
+        Self {
+            kind,
+            mode: ExecutionMode::Asynchronous,
+        }
+    }
+
+    /// The same episodes in `mode` (the synchronous baseline).
+    pub fn with_mode(mut self, mode: ExecutionMode) -> Self {
+        self.mode = mode;
+        self
+    }
+
+    /// The task.
+    pub fn kind(&self) -> TaskKind {
+        self.kind
+    }
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The seed the evaluation episodes of run `seed` derive from (the same at every point,
+/// so the points differ only by training; unrelated to the training episodes' seeds).
+pub fn eval_seed(seed: u64) -> u64 {
+    splitmix(seed ^ 0x4556_414C_5345_4544)
+}
+
+/// Training episode `index` (1-based) of run `seed`: its configuration and episode seed.
+pub fn training_episode(task: TaskKind, seed: u64, index: u32) -> (TaskConfig, u64) {
+    let configs = TaskConfig::eval_set(task);
+    let config = configs[(index as usize).saturating_sub(1) % configs.len()];
+    (config, splitmix(splitmix(seed) ^ u64::from(index)))
+}
+
+impl Environment for SimEnvironment {
+    fn task(&self) -> &str {
+        self.kind.name()
+    }
+
+    fn token_dims(&self) -> usize {
+        TOKEN_DIMS
+    }
+
+    fn training_episode(&self, run_seed: u64, index: u32) -> EpisodeInfo {
+        let (config, seed) = training_episode(self.kind, run_seed, index);
+        EpisodeInfo {
+            episode: (seed & 0xFFFF_FFFF) as u32,
+            configuration: config.index as u32,
+            seed,
+            phase: EpisodePhase::Online,
+        }
+    }
+
+    fn evaluation_set(&self, run_seed: u64) -> Vec<EpisodeInfo> {
+        let es = eval_seed(run_seed);
+        TaskConfig::eval_set(self.kind)
+            .into_iter()
+            .map(|config| {
+                let seed = episode_seed(es, config);
+                EpisodeInfo {
+                    episode: (seed & 0xFFFF_FFFF) as u32,
+                    configuration: config.index as u32,
+                    seed,
+                    phase: EpisodePhase::Evaluation,
+                }
+            })
+            .collect()
+    }
+
+    fn run_episode(
+        &mut self,
+        episode: &EpisodeInfo,
+        actor: &mut dyn Actor,
+        operator: &mut dyn Operator,
+    ) -> Result<EpisodeLog, EnvError> {
+        let index = episode.configuration as usize;
+        if index >= self.kind.eval_size() {
+            return Err(EnvError::UnknownConfiguration(episode.configuration));
+        }
+        let config = TaskConfig {
+            kind: self.kind,
+            index,
+        };
+        let record = SimLoop::new(config, episode.seed, self.mode)
+            .with_phase(episode.phase)
+            .with_actor(actor)
+            .with_operator(operator)
+            .run();
+        Ok(record.log(*episode))
+    }
+}

@@ -1,0 +1,63 @@
+//! The one decision pipeline: base policy, then actor, then operator.
+//!
+//! Every loop runs it for every chunk request: the in-process simulator, the real-time
+//! host session and the idealised reference loop. The host's sensors complete the request
+//! ([`BasePolicy::observe`]), the base policy infers `ā` and `z`, the actor's clamped
+//! residual is added to `ā`'s execution region, and the operator may then take over. The
+//! result is the chunk to send and its [`DecisionEntry`] for the log.
+
+use crate::actor::{Actor, DecisionInput};
+use crate::episode::DecisionEntry;
+use crate::operator::Operator;
+use crate::policy::{BasePolicy, PolicyError};
+use protocol::S1ChunkRequest;
+
+/// What a decision produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decided {
+    /// The log entry; `entry.chunk` is what to send. Its `late` flag is the loop's to set.
+    pub entry: DecisionEntry,
+}
+
+/// Runs the pipeline for `request`. A policy error means there is no chunk for it (the
+/// controller goes on with what it has); an actor error leaves the chunk uncorrected and
+/// is kept in the entry.
+pub fn decide(
+    policy: &mut dyn BasePolicy,
+    actor: &mut dyn Actor,
+    operator: &mut dyn Operator,
+    request: &S1ChunkRequest,
+) -> Result<Decided, PolicyError> {
+    let mut request = *request;
+    policy.observe(&mut request);
+    let inference = policy.infer(&request)?;
+    let mut chunk = inference.reference;
+    let input = DecisionInput {
+        request: &request,
+        token: &inference.token,
+        reference: &inference.reference,
+    };
+    let (residual, actor_error) = match actor.residual(&input) {
+        Ok(r) => {
+            let r = r.clamped();
+            r.apply_to(&mut chunk);
+            (Some(r), None)
+        }
+        Err(e) => (None, Some(e)),
+    };
+    let intervention = operator.intervene(&input, &mut chunk);
+    chunk.intervention = intervention;
+    Ok(Decided {
+        entry: DecisionEntry {
+            request,
+            token: inference.token,
+            reference: inference.reference,
+            residual,
+            actor_error,
+            chunk,
+            intervention,
+            latency: inference.latency,
+            late: false,
+        },
+    })
+}
