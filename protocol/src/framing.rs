@@ -32,8 +32,10 @@ pub const CRC_LEN: usize = 4;
 /// The byte that ends every frame (and never occurs inside one).
 pub const DELIMITER: u8 = 0x00;
 
-/// CRC-32/ISO-HDLC. Sixteen lookup tables (16 KiB of read-only data) make it about five
-/// times faster than one table on a 4 KiB chunk; the controller has the flash to spare.
+/// CRC-32/ISO-HDLC, slice-by-16. Sixteen lookup tables (16 KiB of read-only data) make it
+/// 9 to 10 times faster than one table on S1 payloads of 0.75 to 4 KB (`benches/crc.rs`,
+/// both measured in one run on a 2-core x86-64 host); the controller has the flash to
+/// spare. No CRC instruction helps on x86: SSE4.2's computes CRC-32C, another polynomial.
 static CRC32: Crc<u32, Table<16>> = Crc::<u32, Table<16>>::new(&CRC_32_ISO_HDLC);
 
 /// CRC-32 of `bytes` as used by the framing (exposed so tests and tools agree on it).
