@@ -21,6 +21,11 @@
 //!
 //! `protocol/smoothrl_s1.dbc` describes the S1 frames for bus tools; a test checks it
 //! against this module.
+//!
+//! Bus load: [`classic_frame_bits`] and [`fd_frame_bits`] count a frame's bits on the wire
+//! (worst-case bit stuffing included), [`CanLayout::tick_time_ns`] and
+//! [`CanLayout::bus_load_ppm`] the bus time of a tick's setpoints and feedback; WIRE.md's
+//! bus-load table is theirs (a test checks it).
 
 use core::fmt;
 use core::ops::Range;
@@ -57,14 +62,18 @@ pub const fn classic_frames(channels: usize) -> usize {
 /// Data length of a node's FD frame: the smallest valid FD length for `seq`, `flags` and the
 /// channels (valid lengths: 0..=8, 12, 16, 20, 24, 32, 48, 64).
 pub const fn fd_data_len(channels: usize) -> usize {
-    let needed = 2 + 2 * channels;
-    if needed <= 8 {
-        needed
-    } else if needed <= 24 {
-        needed.div_ceil(4) * 4
-    } else if needed <= 32 {
+    fd_data_len_for_bytes(channels.saturating_mul(2).saturating_add(2))
+}
+
+/// The smallest valid FD data length holding `bytes` bytes (64 past 64: the caller checks).
+const fn fd_data_len_for_bytes(bytes: usize) -> usize {
+    if bytes <= 8 {
+        bytes
+    } else if bytes <= 24 {
+        bytes.div_ceil(4) * 4
+    } else if bytes <= 32 {
         32
-    } else if needed <= 48 {
+    } else if bytes <= 48 {
         48
     } else {
         64
@@ -845,6 +854,213 @@ fn pack_node(
     }
 }
 
+/// Bit stuffing counted by [`classic_frame_bits`] and [`fd_frame_bits`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Stuffing {
+    /// No dynamic stuff bits (the shortest the frame can be; CAN FD's fixed stuff bits in
+    /// the CRC field are still counted, they are always sent).
+    None,
+    /// The most dynamic stuff bits any identifier and data can need: after the first five
+    /// bits of the stuffed region, one every four, `floor((g - 1) / 4)` for a stuffed region
+    /// of `g` bits.
+    WorstCase,
+}
+
+/// Bits of one frame on the wire, by the bit rate they are sent at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct FrameBits {
+    /// Bits at the nominal (arbitration) bit rate: all of a classic frame.
+    pub nominal: u32,
+    /// Bits at the data bit rate (CAN FD with bit rate switch; zero for classic frames).
+    pub data: u32,
+}
+
+impl FrameBits {
+    /// Every bit of the frame, whatever its rate.
+    pub const fn total(self) -> u32 {
+        self.nominal + self.data
+    }
+
+    /// Time the frame occupies the bus at `rates`, in nanoseconds, rounded up; `None` for a
+    /// zero bit rate.
+    pub const fn time_ns(self, rates: BitRates) -> Option<u64> {
+        let (Some(nominal), Some(data)) = (
+            bits_time_ns(self.nominal, rates.nominal_bps),
+            bits_time_ns(self.data, rates.data_bps),
+        ) else {
+            return None;
+        };
+        nominal.checked_add(data)
+    }
+}
+
+/// `ceil(bits * 1e9 / bps)`; a rate of zero is `None` unless there are no bits.
+const fn bits_time_ns(bits: u32, bps: u32) -> Option<u64> {
+    if bits == 0 {
+        return Some(0);
+    }
+    if bps == 0 {
+        return None;
+    }
+    // bits < 2^32 and 1e9 < 2^30: the product fits a u64.
+    Some((bits as u64 * 1_000_000_000).div_ceil(bps as u64))
+}
+
+/// Bit rates of a bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct BitRates {
+    /// Nominal (arbitration) bit rate, bits per second.
+    pub nominal_bps: u32,
+    /// Data-phase bit rate of CAN FD frames with bit rate switch, bits per second (unused
+    /// by classic frames).
+    pub data_bps: u32,
+}
+
+impl BitRates {
+    /// Classic CAN at `bps` (data phase at the same rate).
+    pub const fn classic(bps: u32) -> Self {
+        Self {
+            nominal_bps: bps,
+            data_bps: bps,
+        }
+    }
+
+    /// CAN FD with bit rate switch: `nominal_bps` arbitration, `data_bps` data phase.
+    pub const fn fd(nominal_bps: u32, data_bps: u32) -> Self {
+        Self {
+            nominal_bps,
+            data_bps,
+        }
+    }
+}
+
+/// Worst-case dynamic stuff bits in a stuffed region of `bits` bits.
+const fn worst_stuff_bits(bits: u32) -> u32 {
+    bits.saturating_sub(1) / 4
+}
+
+/// Bits on the wire of a classic base frame (11-bit id) with `len` data bytes, interframe
+/// space included; `None` past 8 bytes.
+///
+/// `SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4, data 8·len, CRC 15` is the stuffed region
+/// (`34 + 8·len` bits), then `CRC delimiter 1, ACK 2, EOF 7, intermission 3`: `47 + 8·len`
+/// bits without stuffing, plus at most `floor((34 + 8·len - 1) / 4)` stuff bits (135 bits
+/// for 8 bytes).
+pub const fn classic_frame_bits(len: usize, stuffing: Stuffing) -> Option<FrameBits> {
+    if len > CLASSIC_DATA_LEN {
+        return None;
+    }
+    // len <= 8.
+    let data = 8 * len as u32;
+    let stuff = match stuffing {
+        Stuffing::None => 0,
+        Stuffing::WorstCase => worst_stuff_bits(34 + data),
+    };
+    Some(FrameBits {
+        nominal: 47 + data + stuff,
+        data: 0,
+    })
+}
+
+/// Bits on the wire of a CAN FD base frame (11-bit id, bit rate switch on) with `len` data
+/// bytes, interframe space included; `None` unless `len` is a valid FD length.
+///
+/// Nominal rate: `SOF 1, id 11, RRS 1, IDE 1, FDF 1, res 1, BRS 1` and `CRC delimiter 1,
+/// ACK 2, EOF 7, intermission 3`: 30 bits (the BRS and CRC delimiter bits switch rate at
+/// their sample points; both are counted whole at the slower rate). Data rate: `ESI 1,
+/// DLC 4, data 8·len`, the stuff count (4 bits), the CRC (17 bits up to 16 data bytes, 21
+/// above) and the fixed stuff bits of the CRC field, one before its first bit and one after
+/// every fourth (6 with CRC-17, 7 with CRC-21). Dynamic stuffing covers SOF to the end of
+/// the data (`22 + 8·len` bits): at most `floor((22 + 8·len - 1) / 4)` stuff bits, of which
+/// at most 4 fall in the 17 nominal-rate bits; the worst case counts 4 there and the rest
+/// at the data rate.
+pub const fn fd_frame_bits(len: usize, stuffing: Stuffing) -> Option<FrameBits> {
+    if len > FD_MAX_DATA_LEN || fd_data_len_for_bytes(len) != len {
+        return None;
+    }
+    // len <= 64.
+    let data = 8 * len as u32;
+    let (crc, fixed_stuff) = if len <= 16 { (17, 6) } else { (21, 7) };
+    let (nominal_stuff, data_stuff) = match stuffing {
+        Stuffing::None => (0, 0),
+        Stuffing::WorstCase => {
+            let all = worst_stuff_bits(22 + data);
+            let nominal = worst_stuff_bits(17);
+            (nominal, all - nominal)
+        }
+    };
+    Some(FrameBits {
+        nominal: 30 + nominal_stuff,
+        data: 5 + data + 4 + crc + fixed_stuff + data_stuff,
+    })
+}
+
+/// One node's frames per tick in `mode`: the bits of each and how many.
+fn node_frame_bits(
+    group: NodeGroup,
+    mode: CanMode,
+    stuffing: Stuffing,
+) -> Option<(FrameBits, usize)> {
+    let channels = usize::from(group.channels);
+    match mode {
+        CanMode::Classic => Some((
+            classic_frame_bits(CLASSIC_DATA_LEN, stuffing)?,
+            classic_frames(channels),
+        )),
+        CanMode::Fd => Some((fd_frame_bits(fd_data_len(channels), stuffing)?, 1)),
+    }
+}
+
+impl<const D: usize> CanLayout<D> {
+    /// Bits on the wire of one tick's frames in one direction (the setpoints; the feedback
+    /// frames have the same lengths), summed by bit rate.
+    pub fn tick_bits(&self, mode: CanMode, stuffing: Stuffing) -> Option<FrameBits> {
+        let mut sum = FrameBits {
+            nominal: 0,
+            data: 0,
+        };
+        for group in self.groups() {
+            let (bits, frames) = node_frame_bits(*group, mode, stuffing)?;
+            let frames = u32::try_from(frames).ok()?;
+            sum.nominal = sum.nominal.checked_add(bits.nominal.checked_mul(frames)?)?;
+            sum.data = sum.data.checked_add(bits.data.checked_mul(frames)?)?;
+        }
+        Some(sum)
+    }
+
+    /// Bus time of one tick in both directions (setpoints and feedback), nanoseconds.
+    pub fn tick_time_ns(&self, mode: CanMode, rates: BitRates, stuffing: Stuffing) -> Option<u64> {
+        let mut time = 0u64;
+        for group in self.groups() {
+            let (bits, frames) = node_frame_bits(*group, mode, stuffing)?;
+            let frames = u64::try_from(frames).ok()?;
+            // Setpoints and feedback: the same frames twice.
+            let node = bits.time_ns(rates)?.checked_mul(frames)?.checked_mul(2)?;
+            time = time.checked_add(node)?;
+        }
+        Some(time)
+    }
+
+    /// Bus load of setpoints and feedback at `servo_hz` ticks a second, in parts per
+    /// million of the bus time (above 1 000 000: the bus cannot carry it), rounded up.
+    pub fn bus_load_ppm(
+        &self,
+        mode: CanMode,
+        rates: BitRates,
+        servo_hz: u32,
+        stuffing: Stuffing,
+    ) -> Option<u64> {
+        let per_second_ns = self
+            .tick_time_ns(mode, rates, stuffing)?
+            .checked_mul(u64::from(servo_hz))?;
+        // ns per second / 1e9 * 1e6.
+        Some(per_second_ns.div_ceil(1_000))
+    }
+}
+
 /// How a received sequence number relates to the previous one on the same id.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -963,6 +1179,112 @@ mod tests {
         assert_eq!(t.observe(2), SeqClass::Gap(254));
         t.reset();
         assert_eq!(t.observe(9), SeqClass::First);
+    }
+
+    #[test]
+    fn classic_frame_bits_by_hand() {
+        // 8 bytes: 47 + 64 = 111 bits; stuffed region 34 + 64 = 98 bits, at most
+        // floor(97 / 4) = 24 stuff bits: the textbook 135.
+        let worst = FrameBits {
+            nominal: 135,
+            data: 0,
+        };
+        assert_eq!(
+            classic_frame_bits(8, Stuffing::None),
+            Some(FrameBits {
+                nominal: 111,
+                data: 0
+            })
+        );
+        assert_eq!(classic_frame_bits(8, Stuffing::WorstCase), Some(worst));
+        // No data: 47 bits, floor(33 / 4) = 8 stuff bits.
+        assert_eq!(
+            classic_frame_bits(0, Stuffing::WorstCase).map(FrameBits::total),
+            Some(55)
+        );
+        assert_eq!(classic_frame_bits(9, Stuffing::None), None);
+        // 135 bits at 1 Mbit/s: 135 µs; at 500 kbit/s, 270 µs.
+        assert_eq!(worst.time_ns(BitRates::classic(1_000_000)), Some(135_000));
+        assert_eq!(worst.time_ns(BitRates::classic(500_000)), Some(270_000));
+        assert_eq!(worst.time_ns(BitRates::classic(0)), None);
+    }
+
+    #[test]
+    fn fd_frame_bits_by_hand() {
+        // 20 bytes (an S1 arm node): CRC-21 with 7 fixed stuff bits. Data phase: ESI 1 +
+        // DLC 4 + 160 + stuff count 4 + CRC 21 + 7 = 197 bits. Dynamic stuffing over
+        // 22 + 160 = 182 bits: floor(181 / 4) = 45, 4 of them in the 17 arbitration bits.
+        let worst = FrameBits {
+            nominal: 34,
+            data: 238,
+        };
+        assert_eq!(fd_frame_bits(20, Stuffing::WorstCase), Some(worst));
+        assert_eq!(
+            fd_frame_bits(20, Stuffing::None),
+            Some(FrameBits {
+                nominal: 30,
+                data: 197
+            })
+        );
+        // 1 / 5 Mbit/s: 34 µs + 238 · 200 ns.
+        assert_eq!(
+            worst.time_ns(BitRates::fd(1_000_000, 5_000_000)),
+            Some(81_600)
+        );
+        // 6 bytes (grippers, head): CRC-17 with 6 fixed stuff bits, 5 + 48 + 4 + 17 + 6 = 80;
+        // floor((22 + 48 - 1) / 4) = 17 stuff bits, 13 in the data phase.
+        assert_eq!(
+            fd_frame_bits(6, Stuffing::WorstCase),
+            Some(FrameBits {
+                nominal: 34,
+                data: 93
+            })
+        );
+        // 16 bytes is the last length with CRC-17, 64 the longest frame.
+        assert_eq!(
+            fd_frame_bits(16, Stuffing::None).map(|b| b.data),
+            Some(5 + 128 + 4 + 17 + 6)
+        );
+        assert_eq!(
+            fd_frame_bits(64, Stuffing::None).map(|b| b.data),
+            Some(5 + 512 + 4 + 21 + 7)
+        );
+        for invalid in [9, 13, 25, 33, 49, 65] {
+            assert_eq!(fd_frame_bits(invalid, Stuffing::None), None, "{invalid}");
+        }
+    }
+
+    #[test]
+    fn s1_bus_load() {
+        let s1 = CanLayout::S1;
+        // Classic: 11 frames of 135 bits each way, 2 970 µs a tick at 1 Mbit/s.
+        let classic = BitRates::classic(1_000_000);
+        let worst = Stuffing::WorstCase;
+        assert_eq!(
+            s1.tick_bits(CanMode::Classic, worst),
+            Some(FrameBits {
+                nominal: 11 * 135,
+                data: 0
+            })
+        );
+        assert_eq!(
+            s1.tick_time_ns(CanMode::Classic, classic, worst),
+            Some(2_970_000)
+        );
+        // 600 ticks a second need 1.782 s of bus time a second.
+        assert_eq!(
+            s1.bus_load_ppm(CanMode::Classic, classic, 600, worst),
+            Some(1_782_000)
+        );
+        // FD at 1 / 5 Mbit/s: three 20-byte frames (81.6 µs) and two 6-byte ones
+        // (34 µs + 93 · 200 ns = 52.6 µs) each way: 700 µs a tick, 42 % at 600 Hz.
+        let fd = BitRates::fd(1_000_000, 5_000_000);
+        assert_eq!(s1.tick_time_ns(CanMode::Fd, fd, worst), Some(700_000));
+        assert_eq!(s1.bus_load_ppm(CanMode::Fd, fd, 600, worst), Some(420_000));
+        assert_eq!(
+            s1.bus_load_ppm(CanMode::Fd, fd, 1_000, worst),
+            Some(700_000)
+        );
     }
 
     #[test]

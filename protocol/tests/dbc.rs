@@ -217,3 +217,35 @@ fn dbc_matches_the_layout() {
         assert_eq!(seen, 2 + channels.values().len(), "{}", msg.name);
     }
 }
+
+/// The bus time the DBC's frames take per tick (every message once: setpoints and feedback)
+/// is the layout's, so the bus-load table in WIRE.md holds for the frames the DBC describes.
+#[test]
+fn dbc_frames_take_the_layouts_bus_time() {
+    let (messages, fd_ids) = parse(DBC);
+    let rates = [
+        BitRates::classic(1_000_000),
+        BitRates::fd(1_000_000, 2_000_000),
+        BitRates::fd(1_000_000, 5_000_000),
+    ];
+    for stuffing in [Stuffing::None, Stuffing::WorstCase] {
+        for rate in rates {
+            for mode in [CanMode::Classic, CanMode::Fd] {
+                let from_dbc: u64 = messages
+                    .iter()
+                    .filter(|(id, _)| fd_ids.contains(id) == (mode == CanMode::Fd))
+                    .map(|(_, m)| {
+                        let len = usize::from(m.len);
+                        let bits = match mode {
+                            CanMode::Classic => classic_frame_bits(len, stuffing),
+                            CanMode::Fd => fd_frame_bits(len, stuffing),
+                        };
+                        bits.unwrap().time_ns(rate).unwrap()
+                    })
+                    .sum();
+                let from_layout = CanLayout::S1.tick_time_ns(mode, rate, stuffing).unwrap();
+                assert_eq!(from_dbc, from_layout, "{mode:?} {rate:?} {stuffing:?}");
+            }
+        }
+    }
+}
