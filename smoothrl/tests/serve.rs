@@ -91,9 +91,16 @@ fn serve_with_controller(args: &[&str], extra: &[&Path]) -> String {
     text
 }
 
-/// The number of reports on the summary line (no safe stop) of episode `n` (`toss #config`).
+/// The number of reports on the summary line (no safe stop) of episode `n`, which must
+/// have run `toss #config`.
 fn reports_of(text: &str, n: u32, config: usize) -> u32 {
-    let prefix = format!("episode {n} (toss #{config})");
+    let started = format!("(toss #{config}): ");
+    assert!(
+        text.lines()
+            .any(|l| l.starts_with(&format!("serve: episode {n}/")) && l.contains(&started)),
+        "episode {n} did not run toss #{config}: {text}"
+    );
+    let prefix = format!("episode {n}: ");
     let line = text
         .lines()
         .find(|l| l.starts_with(&prefix))
