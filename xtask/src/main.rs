@@ -4,7 +4,9 @@
 //! - `cargo xtask train`  setup if needed, then the main job: a simulated training run.
 //! - `cargo xtask test`   setup if needed, then the whole suite, with a summary.
 //! - `cargo xtask vm-test BIN [ARGS...]`  runs one test binary inside the vcan micro-VM.
+//! - `cargo xtask bench-compare`  times the learner's steps against the PyTorch reference.
 
+mod bench_compare;
 mod process;
 mod setup;
 mod suite;
@@ -22,6 +24,9 @@ commands:
   test               setup, then fmt, clippy, all tests, the no_std proof and the vcan tests
   vm-test BIN [ARGS...]
                      run a test binary built on this host inside the vcan micro-VM
+  bench-compare [--passes N] [--threads N] [--warmup N] [--iters N]
+                     time the learner's critic and actor steps against the PyTorch eager
+                     reference (host-learner/bench-ref), with the machine's sgemm floor
   help               this text";
 
 fn main() -> ExitCode {
@@ -32,6 +37,7 @@ fn main() -> ExitCode {
         Some("train") => suite::train(&root, &args[1..]),
         Some("test") => suite::test(&root),
         Some("vm-test") => vm_test(&root, &args[1..]),
+        Some("bench-compare") => bench_compare::run(&root, &args[1..]),
         Some("help" | "-h" | "--help") | None => {
             println!("{USAGE}");
             Ok(())
