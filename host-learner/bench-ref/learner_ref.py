@@ -213,8 +213,9 @@ def step_flops():
     return {"critic_step": critic, "actor_step": actor}
 
 
-def sgemm_rate(size=4096, reps=5):
-    """GFLOP/s of one large square float32 matmul (best of `reps`)."""
+def sgemm_rate(size=2048, reps=20):
+    """GFLOP/s of a large square float32 matmul, the best of `reps` (on a shared machine
+    the best run is the one least disturbed)."""
     a = torch.randn(size, size)
     b = torch.randn(size, size)
     out = torch.empty(size, size)

@@ -27,7 +27,7 @@ struct Options {
 impl Default for Options {
     fn default() -> Self {
         Self {
-            passes: 2,
+            passes: 3,
             threads: 2,
             warmup: 5,
             iters: 20,
@@ -243,8 +243,8 @@ pub fn run(root: &Path, args: &[String]) -> Result<()> {
          (anything above 0 is other work sharing the cores)"
     );
     println!(
-        "reference: PyTorch {}; sgemm rate: {sgemm:.1} GFLOP/s (4096² float32 matmul, best of \
-         5, best pass)",
+        "reference: PyTorch {}; sgemm rate: {sgemm:.1} GFLOP/s (2048² float32 matmul, best of \
+         20, best pass)",
         first["torch"].as_str().unwrap_or("?")
     );
     println!();
@@ -297,6 +297,7 @@ mod tests {
         assert_eq!(parse_options(&[]).expect("defaults"), Options::default());
         let parsed = parse_options(&args(&["--passes", "3", "--iters", "7"])).expect("parse");
         assert_eq!((parsed.passes, parsed.iters, parsed.threads), (3, 7, 2));
+        assert_eq!(Options::default().passes, 3);
         assert!(parse_options(&args(&["--passes"])).is_err());
         assert!(parse_options(&args(&["--passes", "0"])).is_err());
         assert!(parse_options(&args(&["--fast"])).is_err());

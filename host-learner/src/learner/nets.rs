@@ -1,12 +1,22 @@
-//! The actor and the REDQ critic ensemble: LayerNorm MLPs whose members are batched on a
-//! leading ensemble dimension, so `N` critics cost one `baddbmm` per layer rather than a
-//! loop over `N` modules.
+//! The actor and the REDQ critic ensemble: LayerNorm MLPs whose members are stacked on a
+//! leading ensemble dimension (one var store tensor per layer for all `N` critics).
+//!
+//! Two ways to run them:
+//! * [`EnsembleMlp::forward`]: every member at once, one `baddbmm` per layer, the
+//!   LayerNorm normalising without an affine and each member's gain and shift applied by
+//!   broadcasting;
+//! * [`EnsembleMlp::member`] and [`MemberMlp::forward`]: one member through views of the
+//!   stacked tensors (no copy), each LayerNorm taking that member's gain and shift inside
+//!   libtorch's kernel. The learner's steps run member by member this way: a member's
+//!   activations (`B × 512` floats per layer) stay in the core's cache between its forward
+//!   and its backward, where the batched form streams `N` times as much through memory on
+//!   every elementwise pass.
 
 use super::config::{LearnerConfig, Shapes};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Init};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// Seed offsets of the actor's and the critics' initial weights (mixed with the run seed).
 const ACTOR_INIT: u64 = 0xAC70_0000_0000_0001;
@@ -54,11 +64,29 @@ impl EnsembleLinear {
         self.bias.baddbmm(x, &self.weight, 1.0, 1.0)
     }
 
-    fn select(&self, members: &Tensor) -> Self {
-        Self {
-            weight: self.weight.index_select(0, members),
-            bias: self.bias.index_select(0, members),
+    /// Member `i`'s `[in, out]` weight and `[1, out]` bias: views sharing storage with the
+    /// stacked tensors, detached from their autograd history.
+    fn member(&self, i: i64, trainable: bool) -> MemberLinear {
+        MemberLinear {
+            weight: member_view(&self.weight, i, trainable),
+            bias: member_view(&self.bias, i, trainable),
         }
+    }
+}
+
+/// Row `i` of a stacked tensor as a view with no autograd history; with `trainable`, a
+/// leaf that requires grad, so [`Tensor::run_backward`] can return its gradient.
+fn member_view(stacked: &Tensor, i: i64, trainable: bool) -> Tensor {
+    leaf(tch::no_grad(|| stacked.get(i)), trainable)
+}
+
+/// `view` detached from its history; with `trainable`, a leaf that requires grad.
+fn leaf(view: Tensor, trainable: bool) -> Tensor {
+    let view = view.detach();
+    if trainable {
+        view.set_requires_grad(true)
+    } else {
+        view
     }
 }
 
@@ -92,12 +120,10 @@ impl EnsembleLayerNorm {
             + &self.shift
     }
 
-    fn select(&self, members: &Tensor) -> Self {
-        Self {
-            gain: self.gain.index_select(0, members),
-            shift: self.shift.index_select(0, members),
-            width: self.width,
-        }
+    /// Member `i`'s gain and shift as `[W]` views (the shape `layer_norm` takes).
+    fn member(&self, i: i64, trainable: bool) -> (Tensor, Tensor) {
+        let row = |t: &Tensor| leaf(tch::no_grad(|| t.get(i).reshape([-1])), trainable);
+        (row(&self.gain), row(&self.shift))
     }
 }
 
@@ -162,17 +188,61 @@ impl EnsembleMlp {
         Self::run(&self.hidden, &self.out, x)
     }
 
-    /// `[B, in] -> [M, B, out]`: only the members listed in `members` (int64 indices).
+    /// `[B, in] -> [M, B, out]`: only the members listed in `members` (an int64 vector),
+    /// each through views of its rows of the stacked tensors: nothing is gathered or
+    /// copied. Panics if `members` is not an int64 vector of indices in `0..N`.
     pub fn forward_members(&self, members: &Tensor, x: &Tensor) -> Tensor {
-        let hidden: Vec<_> = self
-            .hidden
+        let indices = Vec::<i64>::try_from(members.to_device(Device::Cpu).reshape([-1]))
+            .unwrap_or_else(|e| panic!("ensemble members must be an int64 vector: {e}"));
+        self.forward_indices(&indices, x)
+    }
+
+    /// [`EnsembleMlp::forward_members`] with the indices on the host.
+    pub fn forward_indices(&self, members: &[i64], x: &Tensor) -> Tensor {
+        let outputs: Vec<Tensor> = members
             .iter()
-            .map(|(l, n)| (l.select(members), n.select(members)))
+            .map(|&i| self.member(i, false).forward(x))
             .collect();
-        let out = self.out.select(members);
-        let count = members.size()[0];
-        let x = x.unsqueeze(0).expand([count, -1, -1], false);
-        Self::run(&hidden, &out, x)
+        Tensor::stack(&outputs, 0)
+    }
+
+    /// Member `i` alone, as views of the stacked tensors (no copy, no autograd history).
+    /// With `trainable`, every view is a leaf that requires grad, so a backward from the
+    /// member's output yields a gradient for each of [`MemberMlp::parameters`], in
+    /// [`EnsembleMlp::stacked`]'s order. Panics if `i` is not in `0..N`, as indexing does.
+    pub fn member(&self, i: i64, trainable: bool) -> MemberMlp {
+        assert!(
+            (0..self.members).contains(&i),
+            "ensemble member {i} of {}",
+            self.members
+        );
+        MemberMlp {
+            hidden: self
+                .hidden
+                .iter()
+                .map(|(linear, norm)| {
+                    let (gain, shift) = norm.member(i, trainable);
+                    MemberLayer {
+                        linear: linear.member(i, trainable),
+                        gain,
+                        shift,
+                        width: norm.width,
+                    }
+                })
+                .collect(),
+            out: self.out.member(i, trainable),
+        }
+    }
+
+    /// The stacked tensors, layer by layer: weight, bias, gain, shift of each hidden layer,
+    /// then the output layer's weight and bias.
+    pub fn stacked(&self) -> Vec<&Tensor> {
+        let mut out = Vec::with_capacity(4 * self.hidden.len() + 2);
+        for (linear, norm) in &self.hidden {
+            out.extend([&linear.weight, &linear.bias, &norm.gain, &norm.shift]);
+        }
+        out.extend([&self.out.weight, &self.out.bias]);
+        out
     }
 
     fn run(
@@ -184,6 +254,89 @@ impl EnsembleMlp {
             norm.forward(&linear.forward(&h)).relu()
         });
         out.forward(&h)
+    }
+}
+
+/// One member's affine map: `[in, out]` weight, `[1, out]` bias.
+#[derive(Debug)]
+struct MemberLinear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+/// One member's hidden layer; the LayerNorm's gain and shift are `[W]`, the shape
+/// libtorch's `layer_norm` takes them in.
+#[derive(Debug)]
+struct MemberLayer {
+    linear: MemberLinear,
+    gain: Tensor,
+    shift: Tensor,
+    width: i64,
+}
+
+impl MemberLayer {
+    /// `relu(LayerNorm(pre))` with the affine inside the kernel.
+    fn activate(&self, pre: &Tensor) -> Tensor {
+        pre.layer_norm(
+            [self.width],
+            Some(&self.gain),
+            Some(&self.shift),
+            LAYER_NORM_EPS,
+            false,
+        )
+        .relu_()
+    }
+}
+
+/// One member of an [`EnsembleMlp`] as views of its rows of the stacked tensors
+/// ([`EnsembleMlp::member`]).
+#[derive(Debug)]
+pub struct MemberMlp {
+    hidden: Vec<MemberLayer>,
+    out: MemberLinear,
+}
+
+impl MemberMlp {
+    /// `[B, in] -> [B, out]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let h = self.hidden.iter().fold(x.shallow_clone(), |h, layer| {
+            layer.activate(&layer.linear.bias.addmm(&h, &layer.linear.weight))
+        });
+        self.out.bias.addmm(&h, &self.out.weight)
+    }
+
+    /// The same map on the input `[fixed, varying]` (columns), with the first layer split
+    /// at that boundary: `fixed · W[..k] + varying · W[k..]`. A gradient into the input
+    /// then costs `varying`'s columns of the first layer only.
+    pub fn forward_split(&self, fixed: &Tensor, varying: &Tensor) -> Tensor {
+        let Some((first, rest)) = self.hidden.split_first() else {
+            return self.forward(&Tensor::cat(&[fixed, varying], 1));
+        };
+        let k = fixed.size()[1];
+        let w = &first.linear.weight;
+        let wk = w.size()[0];
+        let mut pre = first.linear.bias.addmm(fixed, &w.narrow(0, 0, k));
+        let _ = pre.addmm_(varying, &w.narrow(0, k, wk - k));
+        let h = rest.iter().fold(first.activate(&pre), |h, layer| {
+            layer.activate(&layer.linear.bias.addmm(&h, &layer.linear.weight))
+        });
+        self.out.bias.addmm(&h, &self.out.weight)
+    }
+
+    /// The member's views, in [`EnsembleMlp::stacked`]'s order (LayerNorm gains and shifts
+    /// as `[W]` rather than the stacked `[1, W]` rows).
+    pub fn parameters(&self) -> Vec<&Tensor> {
+        let mut out = Vec::with_capacity(4 * self.hidden.len() + 2);
+        for layer in &self.hidden {
+            out.extend([
+                &layer.linear.weight,
+                &layer.linear.bias,
+                &layer.gain,
+                &layer.shift,
+            ]);
+        }
+        out.extend([&self.out.weight, &self.out.bias]);
+        out
     }
 }
 
@@ -229,6 +382,27 @@ impl Actor {
         let residual = self.mlp.forward(&input).squeeze_dim(0).tanh() * self.bound;
         reference + residual.reshape([batch, self.span, self.trainable])
     }
+
+    /// The actor's network (one member).
+    pub fn mlp(&self) -> &EnsembleMlp {
+        &self.mlp
+    }
+
+    /// [`Actor::forward`] through `net`, the actor's member views from
+    /// [`EnsembleMlp::member`] (trainable leaves for a gradient step, plain views to only
+    /// evaluate), with each LayerNorm's affine inside the kernel.
+    pub fn forward_member(
+        &self,
+        net: &MemberMlp,
+        z: &Tensor,
+        s: &Tensor,
+        reference: &Tensor,
+    ) -> Tensor {
+        let batch = reference.size()[0];
+        let input = Tensor::cat(&[z, s, &reference.reshape([batch, -1])], 1);
+        let residual = net.forward(&input).tanh_() * self.bound;
+        reference + residual.reshape([batch, self.span, self.trainable])
+    }
 }
 
 /// The REDQ ensemble of `N` critics `Q_i(z, s, ã[0,n), a[n,2n))`.
@@ -259,6 +433,11 @@ impl CriticEnsemble {
         self.mlp.members()
     }
 
+    /// The stacked networks.
+    pub fn mlp(&self) -> &EnsembleMlp {
+        &self.mlp
+    }
+
     /// Every critic: `[B, Z]`, `[B, S]`, `[B, n, A]`, `[B, n, A]` -> `[N, B, 1]`.
     pub fn forward(&self, z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
         self.mlp.forward(&Self::input(z, s, committed, executed))
@@ -277,7 +456,8 @@ impl CriticEnsemble {
             .forward_members(members, &Self::input(z, s, committed, executed))
     }
 
-    fn input(z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
+    /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]`.
+    pub fn input(z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
         let batch = z.size()[0];
         Tensor::cat(
             &[
@@ -297,8 +477,8 @@ pub fn soft_update(target: &nn::VarStore, online: &nn::VarStore, tau: f64) {
     tch::no_grad(|| {
         for (name, mut t) in target.variables() {
             if let Some(o) = online.get(&name) {
-                t *= 1.0 - tau;
-                t += o * tau;
+                // t + tau·(o − t), one pass over each variable.
+                let _ = t.lerp_(o, tau);
             }
         }
     });
@@ -364,6 +544,91 @@ mod tests {
         // Members differ: independent initialisation.
         let spread = (all.get(0) - all.get(1)).abs().max().double_value(&[]);
         assert!(spread > 1e-4);
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
+    #[test]
+    fn one_member_through_views_equals_the_batched_ensemble_and_its_gradients() {
+        tch::manual_seed(3);
+        let (shapes, config) = small();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let critics = CriticEnsemble::new(&vs.root(), &shapes, &config);
+        // Gains and shifts away from 1 and 0, so each member's affine matters.
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                if name.contains("norm") {
+                    t.copy_(&(Tensor::randn_like(&t) * 0.5 + 0.5));
+                }
+            }
+        });
+        let mlp = critics.mlp();
+        let width = shapes.critic_input() as i64;
+        let x = Tensor::randn([5, width], (Kind::Float, Device::Cpu));
+        let all = mlp.forward(&x);
+        // The batched ensemble's gradients of a weighted sum of its outputs, by autograd.
+        let w = Tensor::randn([4, 5, 1], (Kind::Float, Device::Cpu));
+        let stacked = mlp.stacked();
+        let batched_grads =
+            Tensor::run_backward(&[(&all * &w).sum(Kind::Float)], &stacked, false, false);
+        for i in 0..4 {
+            let member = mlp.member(i, true);
+            let one = member.forward(&x);
+            assert!(max_diff(&one, &all.get(i)) < 1e-5, "member {i}");
+            let split = member.forward_split(&x.narrow(1, 0, 3), &x.narrow(1, 3, width - 3));
+            assert!(
+                max_diff(&split, &all.get(i)) < 1e-5,
+                "member {i}, split input"
+            );
+            let grads = Tensor::run_backward(
+                &[(&one * w.get(i)).sum(Kind::Float)],
+                &member.parameters(),
+                false,
+                false,
+            );
+            assert_eq!(grads.len(), stacked.len());
+            for (k, (g, batched)) in grads.iter().zip(&batched_grads).enumerate() {
+                let want = batched.get(i).reshape(g.size());
+                let scale = want.abs().max().double_value(&[]).max(1e-3);
+                assert!(max_diff(g, &want) < 1e-5 * scale, "member {i}, tensor {k}");
+            }
+        }
+        // The views share storage: a member's weights are the stacked rows themselves.
+        let member = mlp.member(2, false);
+        tch::no_grad(|| {
+            let _ = stacked[0].get(2).fill_(0.25);
+        });
+        assert_eq!(member.parameters()[0].double_value(&[0, 0]), 0.25);
+    }
+
+    #[test]
+    fn the_actor_through_views_equals_the_batched_actor() {
+        tch::manual_seed(4);
+        let (shapes, config) = small();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let actor = Actor::new(&vs.root(), &shapes, &config);
+        tch::no_grad(|| {
+            for (name, mut t) in vs.variables() {
+                if name.contains("norm") {
+                    t.copy_(&(Tensor::randn_like(&t) * 0.5 + 0.5));
+                } else if name.contains("out") {
+                    // A residual well inside tanh's curve rather than near zero.
+                    t *= 300.0;
+                }
+            }
+        });
+        let z = Tensor::randn([6, 3], (Kind::Float, Device::Cpu));
+        let s = Tensor::randn([6, 2], (Kind::Float, Device::Cpu));
+        let r = Tensor::randn([6, 4, 2], (Kind::Float, Device::Cpu));
+        let net = actor.mlp().member(0, false);
+        let batched = actor.forward(&z, &s, &r);
+        assert!(
+            max_diff(&batched, &r) > 0.01,
+            "the residual must be sizeable"
+        );
+        assert!(max_diff(&actor.forward_member(&net, &z, &s, &r), &batched) < 1e-6);
     }
 
     #[test]

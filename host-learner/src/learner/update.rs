@@ -5,7 +5,7 @@ use super::batch::Batch;
 use super::config::{LearnerConfig, Shapes};
 use super::error::{LearnerError, Result};
 use super::losses::{self, ActorWeights};
-use super::nets::{Actor, CriticEnsemble, soft_update};
+use super::nets::{Actor, CriticEnsemble, EnsembleMlp, soft_update};
 use super::optim::Adam;
 use super::rng::LearnerRng;
 use serde::{Deserialize, Serialize};
@@ -71,6 +71,10 @@ pub struct Learner {
     critic_targets: CriticEnsemble,
     pub(crate) actor_opt: Adam,
     pub(crate) critic_opt: Adam,
+    /// For each of the actor's and the critics' stacked tensors ([`EnsembleMlp::stacked`]
+    /// order), its variable in the optimiser and how it is updated.
+    actor_slots: Vec<Slot>,
+    critic_slots: Vec<Slot>,
     pub(crate) rng: LearnerRng,
     pub(crate) counters: Counters,
 }
@@ -99,6 +103,8 @@ impl Learner {
         critic_target_vs.freeze();
         let actor_opt = Adam::new(&actor_vs, config.actor_lr);
         let critic_opt = Adam::new(&critic_vs, config.critic_lr);
+        let actor_slots = optimiser_slots(&actor_opt, actor.mlp())?;
+        let critic_slots = optimiser_slots(&critic_opt, critics.mlp())?;
         let rng = LearnerRng::from_seed(config.seed ^ 0x5EED_0F5A_1007);
         Ok(Self {
             config,
@@ -114,6 +120,8 @@ impl Learner {
             critic_targets,
             actor_opt,
             critic_opt,
+            actor_slots,
+            critic_slots,
             rng,
             counters: Counters::default(),
         })
@@ -180,13 +188,19 @@ impl Learner {
     }
 
     /// The TD target `y [B, 1]` for `batch`, with an explicit critic subset (int64
-    /// indices) and clipped noise `[B, 2n, A]`. No gradient flows through it.
+    /// indices) and clipped noise `[B, 2n, A]`. No gradient flows through it, and no
+    /// autograd graph is built: the target networks run under `no_grad`, the subset
+    /// through views of the stacked target weights.
     pub fn td_target(&self, batch: &Batch, subset: &Tensor, clipped_noise: &Tensor) -> Tensor {
         let n = self.shapes.budget as i64;
         tch::no_grad(|| {
-            let chunk =
-                self.actor_target
-                    .forward(&batch.next_z, &batch.next_state, &batch.next_reference);
+            let net = self.actor_target.mlp().member(0, false);
+            let chunk = self.actor_target.forward_member(
+                &net,
+                &batch.next_z,
+                &batch.next_state,
+                &batch.next_reference,
+            );
             let smoothed = losses::smoothed_target_action(
                 &chunk,
                 &batch.next_reference,
@@ -227,47 +241,118 @@ impl Learner {
     }
 
     /// One gradient step of every critic towards the TD target (Algorithm 1, lines 24–28).
+    ///
+    /// The loss `Σ_i mean_B (Q_i − y)²` is a sum of one term per critic, so each critic's
+    /// gradient is its own term's: the critics run one after the other, each forward and
+    /// backward through views of its rows of the stacked weights while its activations
+    /// are still in cache. Its weight matrices' rows get their Adam update right away,
+    /// while the gradient is in cache too (the other critics never read them); the small
+    /// vectors' gradients are staged and updated once for all critics. Every variable
+    /// gets exactly one update of one Adam step, as a whole-ensemble step would give.
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
-        self.critic_opt.zero_grad();
-        let q = self
-            .critics
-            .forward(&batch.z, &batch.state, &batch.committed, &batch.executed);
-        let loss = losses::critic_loss(&q, &y);
-        loss.backward();
-        self.critic_opt.step();
+        let x = CriticEnsemble::input(&batch.z, &batch.state, &batch.committed, &batch.executed);
+        let mlp = self.critics.mlp();
+        let step = self.critic_opt.begin_step();
+        let mut loss = Tensor::zeros([], (Kind::Float, self.device));
+        let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
+        for i in 0..mlp.members() {
+            let member = mlp.member(i, true);
+            let q = member.forward(&x);
+            let member_loss = losses::critic_loss(&q.unsqueeze(0), &y);
+            let grads = Tensor::run_backward(&[&member_loss], &member.parameters(), false, false);
+            // Member i's rows of each weight matrix, while its gradient is in cache (the
+            // other members' forwards read only their own rows); the small vectors wait
+            // for one update of all members' rows.
+            for (slot, grad) in self.critic_slots.iter().zip(&grads) {
+                match *slot {
+                    Slot::Rows(index) => self.critic_opt.update(&step, index, Some(i), grad),
+                    Slot::Staged(index) => self.critic_opt.stage(index, Some(i), grad),
+                }
+            }
+            tch::no_grad(|| {
+                loss += member_loss.detach();
+                q_sum += q.detach().mean(Kind::Float);
+            });
+        }
+        for slot in &self.critic_slots {
+            if let Slot::Staged(index) = *slot {
+                self.critic_opt.update_staged(&step, index);
+            }
+        }
         self.counters.critic_steps += 1;
         CriticStats {
             loss: loss.double_value(&[]),
-            q_mean: q.mean(Kind::Float).double_value(&[]),
+            q_mean: q_sum.double_value(&[]) / mlp.members() as f64,
             target_mean: y.mean(Kind::Float).double_value(&[]),
         }
     }
 
-    /// One gradient step of the actor on Eq. 5 (Algorithm 1, line 30). The critics are
-    /// frozen meanwhile: the value gradient flows through them to the actor's `a[n,2n)`
-    /// without accumulating in their weights.
+    /// One gradient step of the actor on Eq. 5 (Algorithm 1, line 30). The critics stay
+    /// fixed: they run on views of their weights that take no gradient, and the value
+    /// gradient flows through them to the actor's `a[n,2n)` only (their first layer's
+    /// input gradient is computed for those columns alone).
+    ///
+    /// `−Q` is the mean of one term per critic, so its gradient `g = ∂(−Q)/∂a[n,2n)` is
+    /// gathered critic by critic, each forward and backward while its activations are in
+    /// cache; it then enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose
+    /// gradient is `g`, next to the BC and smoothness terms.
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
-        self.critic_vs.freeze();
-        self.actor_opt.zero_grad();
-        let chunk = self.actor.forward(&batch.z, &batch.state, &batch.reference);
-        let loss = losses::actor_loss(
-            &self.critics,
-            batch,
-            &chunk,
-            self.shapes.budget as i64,
-            self.actor_weights(),
+        let n = self.shapes.budget as i64;
+        let b = batch.size();
+        let weights = self.actor_weights();
+        let net = self.actor.mlp().member(0, true);
+        let chunk = self
+            .actor
+            .forward_member(&net, &batch.z, &batch.state, &batch.reference);
+        let executed = chunk.narrow(1, n, n).reshape([b, -1]);
+        let varying = executed.detach().set_requires_grad(true);
+        let fixed = Tensor::cat(
+            &[&batch.z, &batch.state, &batch.committed.reshape([b, -1])],
+            1,
         );
-        loss.total.backward();
-        self.actor_opt.step();
-        self.critic_vs.unfreeze();
+        let critics = self.critics.mlp();
+        let members = critics.members();
+        let mut value_grad = varying.zeros_like();
+        let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
+        for i in 0..members {
+            let q = critics
+                .member(i, false)
+                .forward_split(&fixed, &varying)
+                .mean(Kind::Float);
+            let grad = Tensor::run_backward(&[&q], &[&varying], false, false);
+            tch::no_grad(|| {
+                for g in &grad {
+                    value_grad += g;
+                }
+                q_sum += q.detach();
+            });
+        }
+        let q = q_sum / members as f64;
+        let bc = losses::bc_term(&chunk, &batch.target);
+        let smooth = losses::smoothness_term(
+            &losses::executed_sequence(&batch.committed, &chunk, n),
+            weights.orders,
+        );
+        let value_term = (&executed * (value_grad * (-1.0 / members as f64))).sum(Kind::Float);
+        let surrogate = &bc * weights.bc + &smooth * weights.smooth + value_term;
+        let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
+        let step = self.actor_opt.begin_step();
+        for (slot, grad) in self.actor_slots.iter().zip(&grads) {
+            self.actor_opt.update(&step, slot.index(), Some(0), grad);
+        }
         self.counters.actor_steps += 1;
+        let (q, bc, smooth) = (
+            q.double_value(&[]),
+            bc.double_value(&[]),
+            smooth.double_value(&[]),
+        );
         ActorStats {
-            loss: loss.total.double_value(&[]),
-            q: loss.q.double_value(&[]),
-            bc: loss.bc.double_value(&[]),
-            smooth: loss.smooth.double_value(&[]),
+            loss: -q + bc * weights.bc + smooth * weights.smooth,
+            q,
+            bc,
+            smooth,
         }
     }
 
@@ -363,6 +448,47 @@ impl Learner {
         }
         Ok(out)
     }
+}
+
+/// How a stacked tensor's variable is updated in a step that runs member by member.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Slot {
+    /// Row by row, each right after its member's backward (the weight matrices).
+    Rows(usize),
+    /// Gradients staged row by row, then one update of the whole variable (the small
+    /// vectors, whose per-row updates would cost more in calls than in arithmetic).
+    Staged(usize),
+}
+
+impl Slot {
+    /// Rows of at least this many values are updated as they come.
+    const ROW_UPDATE_MIN: i64 = 1 << 14;
+
+    fn index(self) -> usize {
+        match self {
+            Self::Rows(index) | Self::Staged(index) => index,
+        }
+    }
+}
+
+/// For each of `mlp`'s stacked tensors, its variable in `opt` and how it is updated.
+fn optimiser_slots(opt: &Adam, mlp: &EnsembleMlp) -> Result<Vec<Slot>> {
+    mlp.stacked()
+        .into_iter()
+        .map(|t| {
+            let index = opt.index_of(t).ok_or_else(|| LearnerError::Shape {
+                what: "network tensor among the optimiser's variables".to_owned(),
+                expected: 1,
+                actual: 0,
+            })?;
+            let row = t.numel() as i64 / t.size().first().copied().unwrap_or(1).max(1);
+            Ok(if row >= Slot::ROW_UPDATE_MIN {
+                Slot::Rows(index)
+            } else {
+                Slot::Staged(index)
+            })
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -518,6 +644,179 @@ mod tests {
         }
         let last = last.expect("ran");
         assert!((last.q_mean - 0.5 / 0.75).abs() < 0.05, "{last:?}");
+    }
+
+    fn grads_of(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+        crate::learner::nets::sorted_variables(vs)
+            .into_iter()
+            .map(|(name, t)| (name, t.grad().copy()))
+            .collect()
+    }
+
+    /// The gradient Adam's first step saw, from its first moment: `m = (1 − β1)·g` after
+    /// one step from zero.
+    fn first_step_gradients(opt: &Adam) -> Vec<(String, Tensor)> {
+        assert_eq!(opt.steps(), 1);
+        opt.state()
+            .into_iter()
+            .filter_map(|(name, t)| {
+                let var = name.strip_prefix("m.")?.to_owned();
+                Some((var, t / 0.1))
+            })
+            .collect()
+    }
+
+    fn assert_close(got: &[(String, Tensor)], want: &[(String, Tensor)], what: &str) {
+        assert_eq!(got.len(), want.len());
+        for ((name, g), (_, w)) in got.iter().zip(want) {
+            let scale = w.abs().max().double_value(&[]).max(1e-6);
+            let diff = (g - w).abs().max().double_value(&[]);
+            assert!(diff <= 2e-4 * scale, "{what} {name}: {diff} of {scale}");
+        }
+    }
+
+    /// A learner whose LayerNorm gains and shifts are away from 1 and 0 and whose actor's
+    /// residual is sizeable, so every part of the math shows in the gradients.
+    fn perturbed_learner() -> (Learner, Batch) {
+        // 128 units: the 128 × 128 weight rows are updated row by row as each member's
+        // backward ends, the smaller tensors staged (see `Slot`); both paths are checked.
+        let config = LearnerConfig {
+            hidden_width: 128,
+            ..tiny_config()
+        };
+        assert_eq!(128 * 128, Slot::ROW_UPDATE_MIN);
+        let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+        // From a stream of this test's own (libtorch's global generator is shared with
+        // the tests running alongside), in name order: the same draws land on the same
+        // variables in every learner.
+        let mut rng = LearnerRng::from_seed(7);
+        tch::no_grad(|| {
+            for vs in l.var_stores() {
+                for (name, mut t) in crate::learner::nets::sorted_variables(vs) {
+                    if name.contains("norm") {
+                        let mut values = vec![0f32; t.numel()];
+                        rng.fill_normal(&mut values);
+                        let noise = Tensor::from_slice(&values).reshape(t.size());
+                        t.copy_(&(noise * 0.5 + 0.5));
+                    } else if name.starts_with("actor.out") {
+                        t *= 300.0;
+                    }
+                }
+            }
+        });
+        let batch = Batch::synthetic(&tiny_shapes(), 8, l.rng_mut(), Device::Cpu);
+        (l, batch)
+    }
+
+    #[test]
+    fn critic_step_gradients_equal_autograd_through_the_batched_ensemble() {
+        let (mut fast, batch) = perturbed_learner();
+        let (mut plain, _) = perturbed_learner();
+        // The same step written the direct way: the whole ensemble batched, the target
+        // subset gathered from every target critic's output, one backward of the summed
+        // loss.
+        let (subset, noise) = plain.draw_target_randomness(&batch);
+        let n = plain.shapes.budget as i64;
+        let y = tch::no_grad(|| {
+            let chunk =
+                plain
+                    .actor_target
+                    .forward(&batch.next_z, &batch.next_state, &batch.next_reference);
+            let smoothed =
+                losses::smoothed_target_action(&chunk, &batch.next_reference, &noise, 0.05);
+            let every = plain.critic_targets.forward(
+                &batch.next_z,
+                &batch.next_state,
+                &batch.next_committed,
+                &smoothed.narrow(1, n, n),
+            );
+            let q = every.index_select(0, &subset);
+            losses::critic_target(&batch.reward, &batch.done, plain.span_discount(), &q)
+        });
+        plain.critic_opt.zero_grad();
+        let q = plain
+            .critics
+            .forward(&batch.z, &batch.state, &batch.committed, &batch.executed);
+        let loss = losses::critic_loss(&q, &y);
+        loss.backward();
+        let want = grads_of(&plain.critic_vs);
+
+        let stats = fast.critic_step(&batch);
+        assert_close(
+            &first_step_gradients(&fast.critic_opt),
+            &want,
+            "critic gradient",
+        );
+        assert!((stats.loss - loss.double_value(&[])).abs() < 1e-4 * stats.loss.abs().max(1.0));
+        let q_mean = q.mean(Kind::Float).double_value(&[]);
+        assert!(
+            (stats.q_mean - q_mean).abs() < 1e-5,
+            "{stats:?} vs {q_mean}"
+        );
+        let y_mean = y.mean(Kind::Float).double_value(&[]);
+        assert!(
+            (stats.target_mean - y_mean).abs() < 1e-5,
+            "{stats:?} vs {y_mean}"
+        );
+    }
+
+    #[test]
+    fn actor_step_gradients_equal_autograd_through_eq_5() {
+        let (mut fast, batch) = perturbed_learner();
+        let (mut plain, _) = perturbed_learner();
+        // Eq. 5 the direct way: the batched actor and critics, critics frozen, one backward.
+        plain.critic_vs.freeze();
+        plain.actor_opt.zero_grad();
+        let chunk = plain
+            .actor
+            .forward(&batch.z, &batch.state, &batch.reference);
+        let n = plain.shapes.budget as i64;
+        let loss = losses::actor_loss(&plain.critics, &batch, &chunk, n, plain.actor_weights());
+        loss.total.backward();
+        let want = grads_of(&plain.actor_vs);
+        let critics_before = weight_fingerprint(&fast.critic_vs);
+
+        let stats = fast.actor_step(&batch);
+        assert_close(
+            &first_step_gradients(&fast.actor_opt),
+            &want,
+            "actor gradient",
+        );
+        for (got, want) in [
+            (stats.loss, loss.total.double_value(&[])),
+            (stats.q, loss.q.double_value(&[])),
+            (stats.bc, loss.bc.double_value(&[])),
+            (stats.smooth, loss.smooth.double_value(&[])),
+        ] {
+            assert!((got - want).abs() < 1e-5 * want.abs().max(1.0), "{stats:?}");
+        }
+        // The critics and their optimiser are untouched by the actor step.
+        assert_eq!(weight_fingerprint(&fast.critic_vs), critics_before);
+        assert_eq!(fast.critic_opt.steps(), 0);
+    }
+
+    #[test]
+    fn the_same_seed_gives_bitwise_the_same_training() {
+        let values = |l: &Learner| -> Vec<Vec<f32>> {
+            l.var_stores()
+                .iter()
+                .flat_map(|vs| crate::learner::nets::sorted_variables(vs))
+                .map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).expect("floats"))
+                .collect()
+        };
+        let run = || {
+            let mut l = tiny_learner();
+            let shapes = tiny_shapes();
+            for _ in 0..2 {
+                l.train_on_episode(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
+                    .expect("training");
+            }
+            assert_eq!(l.counters().actor_steps, 2);
+            values(&l)
+        };
+        let first = run();
+        assert_eq!(first, run(), "same seed, same weights to the bit");
+        assert_ne!(first, values(&tiny_learner()), "training moved the weights");
     }
 
     #[test]
