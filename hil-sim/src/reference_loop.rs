@@ -182,6 +182,36 @@ impl<'a> ReferenceLoop<'a> {
             ExecutionMode::Synchronous => self.clock.frames_ceil(latency),
         };
 
+        let ended = self.issue_window(&committed, pause_frames);
+        // Handover at t_k + n; a late chunk is dropped as stale.
+        if !late {
+            self.source = Source {
+                frames: chunk.frames,
+                first_frame: t_k,
+                seq: Some(self.k),
+            };
+        }
+        let record = DecisionRecord {
+            seq: self.k,
+            frame: t_k,
+            latency,
+            late,
+            intervention: chunk.intervention,
+            pause_frames,
+        };
+        self.record.push_decision(entry, record);
+        self.k += 1;
+        if ended || self.action_frame >= self.task.episode_frames() {
+            self.finish_episode();
+            return false;
+        }
+        true
+    }
+
+    /// Issues the window that starts at decision `k`: the synchronous pause (holding),
+    /// then the committed frames, and reports it as chunk `k − 1`'s execution region (or
+    /// the tail of the chunk still in force). Returns whether the episode is decided.
+    fn issue_window(&mut self, committed: &[Action; BUDGET], pause_frames: u32) -> bool {
         let window_start = self.record.frames.len() + 1;
         if pause_frames > 0 {
             self.pauses += 1;
@@ -208,7 +238,7 @@ impl<'a> ReferenceLoop<'a> {
             self.record.reports.push(ExecReport {
                 episode: self.info.episode,
                 seq: self.k - 1,
-                issued: committed,
+                issued: *committed,
                 clamps: ClampCounts::default(),
                 flags: ReportFlags {
                     late: !on_time,
@@ -217,30 +247,7 @@ impl<'a> ReferenceLoop<'a> {
                 },
             });
         }
-
-        // Handover at t_k + n; a late chunk is dropped as stale.
-        if !late {
-            self.source = Source {
-                frames: chunk.frames,
-                first_frame: t_k,
-                seq: Some(self.k),
-            };
-        }
-        let record = DecisionRecord {
-            seq: self.k,
-            frame: t_k,
-            latency,
-            late,
-            intervention: chunk.intervention,
-            pause_frames,
-        };
-        self.record.push_decision(entry, record);
-        self.k += 1;
-        if ended || self.action_frame >= self.task.episode_frames() {
-            self.finish_episode();
-            return false;
-        }
-        true
+        ended
     }
 
     /// Issues one frame; returns whether the episode is decided.

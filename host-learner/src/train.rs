@@ -175,6 +175,9 @@ pub struct RunSummary {
     pub counters: Counters,
     /// Wall time of this invocation.
     pub wall: Duration,
+    /// Time the trainer spent in critic and actor steps (batch sampling included) during
+    /// this invocation: the run's learner compute, to set against `wall`.
+    pub learner_compute: Duration,
 }
 
 /// The checkpoint's run state (`checkpoint/run.json`).
@@ -278,6 +281,8 @@ struct TrainerProgress {
     critic_steps: AtomicU64,
     actor_steps: AtomicU64,
     episodes: AtomicU64,
+    /// Nanoseconds spent in updates.
+    update_nanos: AtomicU64,
 }
 
 impl TrainerProgress {
@@ -304,10 +309,15 @@ impl Trainer {
             let limit = self.replay.trainable_len_through(id);
             let device = self.learner.device();
             let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
+            let updating = Instant::now();
             let stats = self.learner.train_on_episode(|rng, count| {
                 let rows = replay.sample_first(rng, count, limit)?;
                 crate::learner::Batch::from_transitions(&shapes, &rows, device)
             })?;
+            let nanos = u64::try_from(updating.elapsed().as_nanos()).unwrap_or(u64::MAX);
+            self.progress
+                .update_nanos
+                .fetch_add(nanos, Ordering::Relaxed);
             if stats.iter().any(|s| s.actor.is_some()) {
                 self.publish_snapshot()?;
             }
@@ -612,46 +622,11 @@ async fn run(
     let task = env.task().to_owned();
     let started = Instant::now();
     let out = &options.out;
-    std::fs::create_dir_all(out).map_err(|source| RunError::OutDir {
-        path: out.clone(),
-        source,
-    })?;
-    // Fail before any work if the folder is not writable.
-    write_atomically(&out.join(".writable"), b"")?;
-    let _ = std::fs::remove_file(out.join(".writable"));
+    prepare_out(out)?;
     let ckpt = checkpoint_dir(out);
     let replay_file = replay_path(out);
     let shapes = Shapes::s1(env.token_dims());
-
-    let (learner, state) = if options.resume {
-        let state = read_run_state(&ckpt)?;
-        if state.task != task || state.seed != options.seed {
-            return Err(RunError::Checkpoint {
-                path: ckpt,
-                reason: format!(
-                    "it belongs to task {} seed {}, not task {task} seed {}",
-                    state.task, state.seed, options.seed
-                ),
-            });
-        }
-        let learner = Learner::load_checkpoint(&ckpt.join(&state.learner_file), options.device)?;
-        if learner.counters() != state.counters {
-            return Err(RunError::Checkpoint {
-                path: ckpt,
-                reason: "learner file and run.json disagree".into(),
-            });
-        }
-        (learner, Some(state))
-    } else {
-        if replay_file.exists() || ckpt.exists() {
-            return Err(RunError::RunExists { path: out.clone() });
-        }
-        let config = LearnerConfig {
-            seed: options.seed,
-            ..options.config.clone()
-        };
-        (Learner::new(config, shapes.clone(), options.device)?, None)
-    };
+    let (learner, state) = open_learner(options, &task, &shapes)?;
     let config = learner.config().clone();
     let sync_updates = state
         .as_ref()
@@ -661,17 +636,7 @@ async fn run(
         .as_ref()
         .map_or_else(Vec::new, |s| s.evaluations.clone());
 
-    let mut replay = ReplayStore::open(&replay_file, &shapes)?;
-    let stored: Vec<EpisodeId> = replay.episodes()?.into_iter().map(|e| e.id).collect();
-    if (stored.len() as u64) < u64::from(trained_through) {
-        return Err(RunError::Checkpoint {
-            path: ckpt,
-            reason: format!(
-                "trained through {trained_through} episodes, the replay holds only {}",
-                stored.len()
-            ),
-        });
-    }
+    let (mut replay, stored) = open_replay(&replay_file, &shapes, trained_through, &ckpt)?;
     let reader = ReplayStore::open_reader(&replay_file, &shapes)?;
     let initial = Arc::new(ActorSnapshot::of(
         learner.var_stores()[0],
@@ -706,7 +671,14 @@ async fn run(
         sync_updates,
     };
 
-    let mut net = Rc::new(PolicyNet::new(&shapes, &config));
+    let mut rollout = Rollout {
+        net: Rc::new(PolicyNet::new(&shapes, &config)),
+        noise_std: (config.exploration_noise * config.correction_bound) as f32,
+        shapes,
+        config,
+        task: task.clone(),
+        seed: options.seed,
+    };
     if evaluations.is_empty() {
         let point = evaluate(env, options.seed, 0, None, observer)?;
         observer.evaluated(&point);
@@ -717,42 +689,16 @@ async fn run(
     }
 
     observer.start(trained_through, options.episodes);
-    let noise_std = (config.exploration_noise * config.correction_bound) as f32;
     for index in trained_through + 1..=options.episodes {
-        let (id, success) = if let Some(&id) = stored.get(index as usize - 1) {
-            (id, None)
-        } else {
-            let online = index > config.seed_episodes;
-            let mut info = env.training_episode(options.seed, index);
-            info.phase = if online {
-                EpisodePhase::Online
-            } else {
-                EpisodePhase::Seed
-            };
-            // Seed episodes run the base policy alone.
-            let mut actor = if online {
-                link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
+        let (id, success) = match stored.get(index as usize - 1) {
+            // Already in the replay (a resumed run): the trainer catches up on it.
+            Some(&id) => (id, None),
+            None => {
+                let (id, success) = rollout
+                    .episode(index, &mut link, env, operator, &mut replay)
                     .await?;
-                let newest = link.newest();
-                if newest.actor_steps != net.actor_steps() || index == config.seed_episodes + 1 {
-                    load_into(&mut net, &newest, &shapes, &config)?;
-                }
-                let noise = (noise_std > 0.0)
-                    .then(|| (LearnerRng::from_seed(info.seed ^ 0xE8B1_0E00), noise_std));
-                NetActor::new(Some(Rc::clone(&net)), noise)
-            } else {
-                NetActor::new(None, None)
-            };
-            let log = env.run_episode(&info, &mut actor, operator)?;
-            drop(actor);
-            let (transitions, interventions) = transitions_from_log(&log, &shapes, config.gamma)?;
-            let id = replay.begin_episode(&EpisodeMeta {
-                task: task.clone(),
-                configuration: info.configuration,
-                seed: info.seed,
-            })?;
-            replay.finish_episode(id, log.outcome, interventions, &transitions)?;
-            (id, Some(log.succeeded()))
+                (id, Some(success))
+            }
         };
         link.appended(index, id)?;
         if sync_updates {
@@ -761,8 +707,8 @@ async fn run(
         observer.episode(index, success.unwrap_or(false), progress.counters());
         if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
             let snapshot = link.barrier().await?;
-            load_into(&mut net, &snapshot, &shapes, &config)?;
-            let point = evaluate(env, options.seed, index, Some(&net), observer)?;
+            rollout.load(&snapshot)?;
+            let point = evaluate(env, options.seed, index, Some(&rollout.net), observer)?;
             observer.evaluated(&point);
             evaluations.push(point);
             link.checkpoint(ckpt.clone(), run_state(&evaluations))
@@ -784,23 +730,153 @@ async fn run(
         report,
         counters,
         wall: started.elapsed(),
+        learner_compute: Duration::from_nanos(progress.update_nanos.load(Ordering::Relaxed)),
     })
 }
 
-/// Loads `snapshot` into the rollout's network (a new one if an episode still holds it).
-fn load_into(
-    net: &mut Rc<PolicyNet>,
-    snapshot: &ActorSnapshot,
-    shapes: &Shapes,
-    config: &LearnerConfig,
-) -> RunResult<()> {
-    if Rc::get_mut(net).is_none() {
-        *net = Rc::new(PolicyNet::new(shapes, config));
-    }
-    if let Some(n) = Rc::get_mut(net) {
-        n.load(snapshot)?;
-    }
+/// Creates the run folder and checks, before any work, that it is writable.
+fn prepare_out(out: &Path) -> RunResult<()> {
+    std::fs::create_dir_all(out).map_err(|source| RunError::OutDir {
+        path: out.to_owned(),
+        source,
+    })?;
+    write_atomically(&out.join(".writable"), b"")?;
+    let _ = std::fs::remove_file(out.join(".writable"));
     Ok(())
+}
+
+/// The learner of a fresh run, or the checkpoint's with its run state on `--resume`.
+fn open_learner(
+    options: &RunOptions,
+    task: &str,
+    shapes: &Shapes,
+) -> RunResult<(Learner, Option<RunState>)> {
+    let ckpt = checkpoint_dir(&options.out);
+    if options.resume {
+        let state = read_run_state(&ckpt)?;
+        if state.task != task || state.seed != options.seed {
+            return Err(RunError::Checkpoint {
+                path: ckpt,
+                reason: format!(
+                    "it belongs to task {} seed {}, not task {task} seed {}",
+                    state.task, state.seed, options.seed
+                ),
+            });
+        }
+        let learner = Learner::load_checkpoint(&ckpt.join(&state.learner_file), options.device)?;
+        if learner.counters() != state.counters {
+            return Err(RunError::Checkpoint {
+                path: ckpt,
+                reason: "learner file and run.json disagree".into(),
+            });
+        }
+        Ok((learner, Some(state)))
+    } else {
+        if replay_path(&options.out).exists() || ckpt.exists() {
+            return Err(RunError::RunExists {
+                path: options.out.clone(),
+            });
+        }
+        let config = LearnerConfig {
+            seed: options.seed,
+            ..options.config.clone()
+        };
+        Ok((Learner::new(config, shapes.clone(), options.device)?, None))
+    }
+}
+
+/// The replay store and the episodes it already holds, which must cover what the
+/// checkpoint was trained through.
+fn open_replay(
+    file: &Path,
+    shapes: &Shapes,
+    trained_through: u32,
+    ckpt: &Path,
+) -> RunResult<(ReplayStore, Vec<EpisodeId>)> {
+    let replay = ReplayStore::open(file, shapes)?;
+    let stored: Vec<EpisodeId> = replay.episodes()?.into_iter().map(|e| e.id).collect();
+    if (stored.len() as u64) < u64::from(trained_through) {
+        return Err(RunError::Checkpoint {
+            path: ckpt.to_owned(),
+            reason: format!(
+                "trained through {trained_through} episodes, the replay holds only {}",
+                stored.len()
+            ),
+        });
+    }
+    Ok((replay, stored))
+}
+
+/// Process 1's own state: its copy of the actor and what it needs to run an episode.
+struct Rollout {
+    net: Rc<PolicyNet>,
+    shapes: Shapes,
+    config: LearnerConfig,
+    noise_std: f32,
+    task: String,
+    seed: u64,
+}
+
+impl Rollout {
+    /// Runs training episode `index` in `env` (base policy alone while seeding, else the
+    /// newest published actor), and appends it to the replay. Returns its row and success.
+    async fn episode(
+        &mut self,
+        index: u32,
+        link: &mut TrainerLink,
+        env: &mut dyn Environment,
+        operator: &mut dyn Operator,
+        replay: &mut ReplayStore,
+    ) -> RunResult<(EpisodeId, bool)> {
+        let config = &self.config;
+        let online = index > config.seed_episodes;
+        let mut info = env.training_episode(self.seed, index);
+        info.phase = if online {
+            EpisodePhase::Online
+        } else {
+            EpisodePhase::Seed
+        };
+        let mut actor = if online {
+            link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
+                .await?;
+            let newest = link.newest();
+            if newest.actor_steps != self.net.actor_steps() || index == config.seed_episodes + 1 {
+                self.load(&newest)?;
+            }
+            let noise = (self.noise_std > 0.0).then(|| {
+                (
+                    LearnerRng::from_seed(info.seed ^ 0xE8B1_0E00),
+                    self.noise_std,
+                )
+            });
+            NetActor::new(Some(Rc::clone(&self.net)), noise)
+        } else {
+            NetActor::new(None, None)
+        };
+        let log = env.run_episode(&info, &mut actor, operator)?;
+        drop(actor);
+        let (transitions, interventions) =
+            transitions_from_log(&log, &self.shapes, self.config.gamma)?;
+        let id = replay.begin_episode(&EpisodeMeta {
+            task: self.task.clone(),
+            configuration: info.configuration,
+            seed: info.seed,
+        })?;
+        replay.finish_episode(id, log.outcome, interventions, &transitions)?;
+        Ok((id, log.succeeded()))
+    }
+
+    /// Loads `snapshot` into the rollout's network (a new one if an episode still holds
+    /// the old).
+    fn load(&mut self, snapshot: &ActorSnapshot) -> RunResult<()> {
+        if Rc::get_mut(&mut self.net).is_none() {
+            self.net = Rc::new(PolicyNet::new(&self.shapes, &self.config));
+        }
+        if let Some(n) = Rc::get_mut(&mut self.net) {
+            n.load(snapshot)?;
+        }
+        Ok(())
+    }
 }
 
 fn write_report(options: &RunOptions, task: &str, points: &[EvalPoint]) -> RunResult<Report> {

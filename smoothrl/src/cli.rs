@@ -299,11 +299,18 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     progress.done();
     let summary = summary?;
     println!("{}", summary.report.table());
+    let wall = summary.wall.as_secs_f64();
+    let compute = summary.learner_compute.as_secs_f64();
     println!(
-        "{} critic iterations, {} actor steps; wall time {:.1} s; report in {}",
+        "{} critic iterations, {} actor steps; wall time {wall:.1} s, of which learner \
+         updates {compute:.1} s (wall / updates {:.2}); report in {}",
         summary.counters.critic_steps,
         summary.counters.actor_steps,
-        summary.wall.as_secs_f64(),
+        if compute > 0.0 {
+            wall / compute
+        } else {
+            f64::NAN
+        },
         out.join("report.json").display()
     );
     Ok(())

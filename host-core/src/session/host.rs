@@ -410,51 +410,13 @@ impl HostSession {
         episode: u32,
         driver: &mut dyn Driver,
     ) -> Result<EpisodeSummary, HostError> {
-        let n = BUDGET as u32;
         let started = Instant::now();
         let start: S1HostMessage = HostMessage::EpisodeStart(EpisodeStart { episode });
         self.link.send(&start)?;
-        let mut s = EpisodeSummary {
-            episode,
-            outcome: Outcome::Failure,
-            frames: 0,
-            requests: Vec::new(),
-            decisions: Vec::new(),
-            reports: Vec::new(),
-            sent: Vec::new(),
-            withheld: 0,
-            faults: Vec::new(),
-            controller_end: None,
-            telemetry: None,
-            late: 0,
-            fallback: 0,
-            rejected: 0,
-            committed_mismatches: 0,
-            report_gaps: 0,
-            reset_frames: 0,
-            wall: Duration::ZERO,
-        };
-        // Chunks waiting for their delay: (send at, chunk, delay).
-        let mut queue: Vec<(Instant, S1Chunk, Duration)> = Vec::new();
-        let mut hold: Option<[Action; BUDGET]> = None;
-        let mut next_frame: u32 = 0;
+        let mut drive = EpisodeDrive::new(episode);
         let mut last_heard = Instant::now();
-        let mut decided: Option<Outcome> = None;
-        while decided.is_none() {
-            let now = Instant::now();
-            queue.sort_by_key(|(at, _, _)| *at);
-            while queue.first().is_some_and(|(at, _, _)| *at <= now) {
-                let (_, chunk, delay) = queue.remove(0);
-                let msg: S1HostMessage = HostMessage::Chunk(chunk);
-                self.link.send(&msg)?;
-                s.sent.push((chunk.seq, delay));
-            }
-            let wait = queue
-                .first()
-                .map_or(Duration::from_millis(20), |(at, _, _)| {
-                    at.saturating_duration_since(now)
-                })
-                .min(Duration::from_millis(20));
+        while drive.decided.is_none() {
+            let wait = drive.send_due(&mut self.link, Instant::now())?;
             let Some(msg) = self.link.recv_timeout(wait)? else {
                 if last_heard.elapsed() > self.silence_timeout {
                     return Err(HostError::Silent(last_heard.elapsed()));
@@ -462,58 +424,10 @@ impl HostSession {
                 continue;
             };
             last_heard = Instant::now();
-            match msg {
-                ControllerMessage::ChunkRequest(r) if r.episode == episode => {
-                    if r.seq == 0 {
-                        hold = Some(r.committed);
-                    } else if r.seq == 1
-                        && next_frame == 0
-                        && let Some(h) = hold
-                    {
-                        // The hold window [0, n) was issued: it is the plant's first window.
-                        decided = driver.on_frames(0, &h);
-                        next_frame = n;
-                    }
-                    if let Some(prev) = s.reports.last()
-                        && prev.seq + 1 == r.seq
-                        && prev.issued != r.committed
-                    {
-                        s.committed_mismatches += 1;
-                    }
-                    s.requests.push(r);
-                    match driver.answer(&r) {
-                        Some((chunk, d)) => queue.push((Instant::now() + d, chunk, d)),
-                        None => s.withheld += 1,
-                    }
-                }
-                ControllerMessage::ExecReport(rep) if rep.episode == episode => {
-                    s.late += u32::from(rep.flags.late);
-                    s.fallback += u32::from(rep.flags.fallback);
-                    s.rejected += u32::from(rep.flags.rejected);
-                    // A window beyond the frame counter's range cannot be one of ours.
-                    let first = rep.seq.checked_add(1).and_then(|k| k.checked_mul(n));
-                    if let (None, Some(first)) = (decided, first) {
-                        if first > next_frame {
-                            s.report_gaps += (first - next_frame) / n;
-                        }
-                        if first >= next_frame {
-                            decided = driver.on_frames(first, &rep.issued);
-                            next_frame = first + n;
-                        }
-                    }
-                    s.reports.push(rep);
-                }
-                ControllerMessage::Fault(f) if f.episode == episode => s.faults.push(f),
-                ControllerMessage::EpisodeEnd(e) if e.episode == episode => {
-                    s.controller_end = Some(e);
-                    decided = Some(Outcome::Aborted);
-                }
-                ControllerMessage::Telemetry(t) => s.telemetry = Some(t),
-                // Other episodes' messages (a previous episode's last words), a second Hello.
-                _ => {}
-            }
+            drive.on_message(msg, driver);
         }
-        s.outcome = decided.unwrap_or(Outcome::Failure);
+        let mut s = drive.summary;
+        s.outcome = drive.decided.unwrap_or(Outcome::Failure);
         s.frames = driver.frames_stepped();
         s.decisions = driver.take_decisions();
         if s.controller_end.is_none() {
@@ -525,8 +439,13 @@ impl HostSession {
             self.link.send(&end)?;
         }
         s.wall = started.elapsed();
-        // The controller sends telemetry when its episode stops; take it (and any last
-        // report) before the next episode starts.
+        self.take_last_words(&mut s)?;
+        Ok(s)
+    }
+
+    /// The controller sends telemetry when its episode stops; takes it (and any last
+    /// fault or end) before the next episode starts.
+    fn take_last_words(&mut self, s: &mut EpisodeSummary) -> Result<(), HostError> {
         let until = Instant::now() + Duration::from_millis(300);
         while let Some(left) = until.checked_duration_since(Instant::now()) {
             match self.link.recv_timeout(left)? {
@@ -534,18 +453,145 @@ impl HostSession {
                     s.telemetry = Some(t);
                     break;
                 }
-                Some(ControllerMessage::Fault(f)) if f.episode == episode => s.faults.push(f),
-                Some(ControllerMessage::EpisodeEnd(e)) if e.episode == episode => {
+                Some(ControllerMessage::Fault(f)) if f.episode == s.episode => s.faults.push(f),
+                Some(ControllerMessage::EpisodeEnd(e)) if e.episode == s.episode => {
                     s.controller_end = Some(e);
                 }
                 Some(_) => {}
                 None => break,
             }
         }
-        Ok(s)
+        Ok(())
     }
 }
 
+/// One episode in progress on the host: chunks waiting for their send time, the frames
+/// confirmed so far, what the controller said.
+struct EpisodeDrive {
+    summary: EpisodeSummary,
+    /// Chunks waiting for their delay: (send at, chunk, delay), sorted by send time.
+    queue: Vec<(Instant, S1Chunk, Duration)>,
+    /// The first request's committed region: the hold window `[0, n)`.
+    hold: Option<[Action; BUDGET]>,
+    /// The first episode frame not yet confirmed issued.
+    next_frame: u32,
+    decided: Option<Outcome>,
+}
+
+impl EpisodeDrive {
+    fn new(episode: u32) -> Self {
+        Self {
+            summary: EpisodeSummary {
+                episode,
+                outcome: Outcome::Failure,
+                frames: 0,
+                requests: Vec::new(),
+                decisions: Vec::new(),
+                reports: Vec::new(),
+                sent: Vec::new(),
+                withheld: 0,
+                faults: Vec::new(),
+                controller_end: None,
+                telemetry: None,
+                late: 0,
+                fallback: 0,
+                rejected: 0,
+                committed_mismatches: 0,
+                report_gaps: 0,
+                reset_frames: 0,
+                wall: Duration::ZERO,
+            },
+            queue: Vec::new(),
+            hold: None,
+            next_frame: 0,
+            decided: None,
+        }
+    }
+
+    /// Sends every chunk whose time has come; returns how long to wait for the next
+    /// message (until the next chunk is due, at most 20 ms).
+    fn send_due(&mut self, link: &mut ControllerLink, now: Instant) -> Result<Duration, HostError> {
+        self.queue.sort_by_key(|(at, _, _)| *at);
+        while self.queue.first().is_some_and(|(at, _, _)| *at <= now) {
+            let (_, chunk, delay) = self.queue.remove(0);
+            let msg: S1HostMessage = HostMessage::Chunk(chunk);
+            link.send(&msg)?;
+            self.summary.sent.push((chunk.seq, delay));
+        }
+        Ok(self
+            .queue
+            .first()
+            .map_or(Duration::from_millis(20), |(at, _, _)| {
+                at.saturating_duration_since(now)
+            })
+            .min(Duration::from_millis(20)))
+    }
+
+    fn on_message(&mut self, msg: S1ControllerMessage, driver: &mut dyn Driver) {
+        let episode = self.summary.episode;
+        match msg {
+            ControllerMessage::ChunkRequest(r) if r.episode == episode => {
+                self.on_request(r, driver);
+            }
+            ControllerMessage::ExecReport(rep) if rep.episode == episode => {
+                self.on_report(rep, driver);
+            }
+            ControllerMessage::Fault(f) if f.episode == episode => self.summary.faults.push(f),
+            ControllerMessage::EpisodeEnd(e) if e.episode == episode => {
+                self.summary.controller_end = Some(e);
+                self.decided = Some(Outcome::Aborted);
+            }
+            ControllerMessage::Telemetry(t) => self.summary.telemetry = Some(t),
+            // Other episodes' messages (a previous episode's last words), a second Hello.
+            _ => {}
+        }
+    }
+
+    fn on_request(&mut self, r: S1ChunkRequest, driver: &mut dyn Driver) {
+        let s = &mut self.summary;
+        if r.seq == 0 {
+            self.hold = Some(r.committed);
+        } else if r.seq == 1
+            && self.next_frame == 0
+            && let Some(h) = self.hold
+        {
+            // The hold window [0, n) was issued: it is the plant's first window.
+            self.decided = driver.on_frames(0, &h);
+            self.next_frame = BUDGET as u32;
+        }
+        if let Some(prev) = s.reports.last()
+            && prev.seq.checked_add(1) == Some(r.seq)
+            && prev.issued != r.committed
+        {
+            s.committed_mismatches += 1;
+        }
+        s.requests.push(r);
+        match driver.answer(&r) {
+            Some((chunk, d)) => self.queue.push((Instant::now() + d, chunk, d)),
+            None => s.withheld += 1,
+        }
+    }
+
+    fn on_report(&mut self, rep: S1ExecReport, driver: &mut dyn Driver) {
+        let n = BUDGET as u32;
+        let s = &mut self.summary;
+        s.late += u32::from(rep.flags.late);
+        s.fallback += u32::from(rep.flags.fallback);
+        s.rejected += u32::from(rep.flags.rejected);
+        // A window beyond the frame counter's range cannot be one of ours.
+        let first = rep.seq.checked_add(1).and_then(|k| k.checked_mul(n));
+        if let (None, Some(first)) = (self.decided, first) {
+            if first > self.next_frame {
+                s.report_gaps += (first - self.next_frame) / n;
+            }
+            if first >= self.next_frame {
+                self.decided = driver.on_frames(first, &rep.issued);
+                self.next_frame = first.saturating_add(n);
+            }
+        }
+        s.reports.push(rep);
+    }
+}
 /// What a series of episodes on one session did.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HostReport {
