@@ -29,8 +29,9 @@
 //! | `63` | episode progress, frame / episode length |
 
 pub use protocol::s1::{
-    ACTION_DIMS, BUDGET, FRAME_RATE_HZ, HEAD_PAN, HEAD_TILT, HORIZON, LEFT_GRIPPER, RESIDUAL_BOUND,
-    RIGHT_GRIPPER, STATE_DIMS, TRAINABLE, TRAINABLE_DIMS,
+    ACTION_DIMS, BUDGET, EFFECTOR_DIMS, EFFECTORS, FRAME_RATE_HZ, HEAD_PAN, HEAD_TILT, HORIZON,
+    LEFT_ARM, LEFT_GRIPPER, POSITION_DIMS, RESIDUAL_BOUND, RIGHT_ARM, RIGHT_GRIPPER, STATE_DIMS,
+    TORSO, TRAINABLE, TRAINABLE_DIMS, VELOCITY_BASE, VELOCITY_DIMS,
 };
 
 /// One S1 action frame.
@@ -51,21 +52,21 @@ pub enum Effector {
 
 impl Effector {
     /// All three, in layout order.
-    pub const ALL: [Self; 3] = [Self::Left, Self::Right, Self::Torso];
+    pub const ALL: [Self; EFFECTORS] = [Self::Left, Self::Right, Self::Torso];
 
     /// First action dim of this effector's 9-dim block (its x position).
     pub const fn base(self) -> usize {
-        9 * self as usize
+        LEFT_ARM + EFFECTOR_DIMS * self as usize
     }
 
     /// First state dim of this effector's velocity.
     pub const fn velocity_base(self) -> usize {
-        31 + 3 * self as usize
+        VELOCITY_BASE + POSITION_DIMS * self as usize
     }
 }
 
-/// First state dim of the task observation.
-pub const OBS_BASE: usize = 40;
+/// First state dim of the task observation (right after the effector velocities).
+pub const OBS_BASE: usize = VELOCITY_BASE + VELOCITY_DIMS;
 /// Task observation dims.
 pub const OBS_DIMS: usize = 12;
 /// First state dim of the task progress flags.
@@ -115,5 +116,9 @@ mod tests {
         assert!(TRAINABLE_DIMS.iter().all(|&d| d < 18 || d == 27 || d == 28));
         assert_eq!(FLAGS_BASE + FLAGS_DIMS, TASK_ONE_HOT);
         assert_eq!(OBS_BASE + OBS_DIMS, FLAGS_BASE);
+        assert_eq!(OBS_BASE, 40);
+        assert_eq!(Effector::Right.base(), RIGHT_ARM);
+        assert_eq!(Effector::Torso.base(), TORSO);
+        assert_eq!(Effector::Torso.velocity_base() + POSITION_DIMS, OBS_BASE);
     }
 }

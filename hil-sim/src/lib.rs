@@ -32,6 +32,7 @@ pub mod base_policy;
 pub mod body;
 pub mod bus;
 pub mod clock;
+mod controller_side;
 pub mod environment;
 pub mod episode;
 pub mod layout;

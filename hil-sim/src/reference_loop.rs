@@ -10,7 +10,7 @@
 //! takes over if its latency was within the budget; a late chunk is dropped and the chunk
 //! in force keeps going into its tail `[2n, H)`. If the tail runs out the episode is aborted
 //! (the real executor decelerates to a safe stop inside its limits; here the robot just
-//! holds). After each window an [`S1ExecReport`] records what was issued.
+//! holds). After each window an [`protocol::S1ExecReport`] records what was issued.
 //!
 //! **Synchronous mode** (the baseline the paper's async loop replaces). The same requests
 //! and the same issued action sequence, but at every chunk boundary the robot stops,

@@ -12,6 +12,8 @@
 //!    through the seam's decision pipeline ([`host_core::decide`]: the simulated base
 //!    policy, then the [`Actor`] and the [`Operator`]), each
 //!    `ExecReport` is kept as what was really issued, `Fault` / `EpisodeEnd` abort the episode.
+//!    Feedback reader, velocity estimate, measured state, output stage and CAN output are
+//!    the real-time controller's own ([`crate::realtime::controller`]), shared code.
 //! 3. **Bus.** The issued setpoints are packed with the protocol's CAN layout and sent on an
 //!    [`InProcessBus`], optionally through a [`FaultyBus`] on the controller's side.
 //! 4. **Motor nodes.** The simulated drives ([`MotorNodes`]) decode the setpoints, move at
@@ -53,25 +55,32 @@ use crate::bus::{
     InProcessBus, Micros,
 };
 use crate::clock::{FrameClock, SimDuration};
+use crate::controller_side::{ControllerSide, FeedbackReader, tick_start};
 use crate::episode::{DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord};
 use crate::layout::{
-    ACTION_DIMS, Action, BUDGET, Effector, HORIZON, LEFT_GRIPPER, STATE_DIMS, State,
+    ACTION_DIMS, Action, BUDGET, EFFECTOR_DIMS, Effector, HEAD_PAN, HORIZON, LEFT_GRIPPER,
+    POSITION_DIMS, State,
 };
 use crate::metrics::smoothness;
 use crate::motors::{BankCounters, ChannelDynamics, MotorConfig, MotorError, MotorNodes};
-use crate::motors::{NodeCounters, S1_SERVO_RATE_HZ};
+use crate::motors::{NodeCounters, S1_SERVO_RATE_HZ, s1_channels};
+use crate::realtime::merge_scene;
 use crate::rng::{SimRng, Stream};
-use crate::stage::StageExecutor;
+use crate::stage::S1Event;
 use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
 use core::fmt;
-use firmware_core::{Counters, Event, Instant, RejectReason, S1Executor, SetupError, Source};
+use firmware_core::{Counters, Event, Instant, Issued, RejectReason, S1Executor, SetupError};
+use firmware_core::{Phase, Source};
 use host_core::{Actor, EpisodeInfo, EpisodePhase, NoOperator, Operator, ZeroActor, decide};
-use protocol::can::{CanFrame, CanLayout, CanMode, NodeStatus, SeqClass, SequenceTracker};
+use protocol::can::{CanFrame, CanMode};
 use protocol::{
     EpisodeEnd, EpisodeStart, Fault, Limits, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
     Telemetry,
 };
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
+
+pub use crate::controller_side::FeedbackCounters;
+pub use crate::stage::TxCounters;
 
 /// Most frames the controller keeps issuing after a safe stop for the braking to finish.
 pub const SETTLE_FRAMES: u32 = 2 * HORIZON as u32;
@@ -187,17 +196,12 @@ pub fn s1_limits() -> Limits<ACTION_DIMS> {
     };
     for e in Effector::ALL {
         let reach = if e == Effector::Torso { 0.5 } else { 1.0 };
-        set(e.base()..e.base() + 3, (-reach, reach), 3.0, 20.0, 600.0);
-        set(e.base() + 3..e.base() + 9, (-2.0, 2.0), 3.0, 20.0, 600.0);
+        let (position, block_end) = (e.base() + POSITION_DIMS, e.base() + EFFECTOR_DIMS);
+        set(e.base()..position, (-reach, reach), 3.0, 20.0, 600.0);
+        set(position..block_end, (-2.0, 2.0), 3.0, 20.0, 600.0);
     }
-    set(
-        LEFT_GRIPPER..LEFT_GRIPPER + 2,
-        (0.0, 1.0),
-        30.0,
-        1000.0,
-        30_000.0,
-    );
-    set(LEFT_GRIPPER + 2..ACTION_DIMS, (-1.5, 1.5), 3.0, 20.0, 600.0);
+    set(LEFT_GRIPPER..HEAD_PAN, (0.0, 1.0), 30.0, 1000.0, 30_000.0);
+    set(HEAD_PAN..ACTION_DIMS, (-1.5, 1.5), 3.0, 20.0, 600.0);
     Limits {
         position_min: protocol::Action(lo),
         position_max: protocol::Action(hi),
@@ -218,12 +222,8 @@ pub fn s1_motor_config(mode: CanMode) -> MotorConfig {
     // A little beyond 0..1 so an open or closed gripper does not read as "at limit".
     let gripper = ChannelDynamics::first_order(bw, 40.0, (-0.1, 1.1));
     let head = ChannelDynamics::first_order(bw, 8.0, (-1.5, 1.5));
-    let mut channels = vec![arm; 18];
-    channels.extend([torso; 9]);
-    channels.extend([gripper; 2]);
-    channels.extend([head; 2]);
     MotorConfig {
-        channels,
+        channels: s1_channels(arm, torso, gripper, head),
         ..MotorConfig::ideal(mode).with_servo_rate(S1_SERVO_RATE_HZ)
     }
 }
@@ -250,34 +250,6 @@ impl fmt::Display for StackError {
 }
 
 impl std::error::Error for StackError {}
-
-/// What the controller saw of the motor feedback.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct FeedbackCounters {
-    /// Feedback frames decoded.
-    pub frames: u64,
-    /// Frames that did not decode (corrupted or foreign).
-    pub decode_errors: u64,
-    /// Feedback frames lost, from the sequence gaps.
-    pub lost: u64,
-    /// Feedback frames received twice.
-    pub repeated: u64,
-    /// Frames whose status said a setpoint was lost or the node holds.
-    pub setpoint_lost: u64,
-}
-
-/// What the controller put on the bus.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct TxCounters {
-    /// Ticks of setpoints sent (hold ticks included).
-    pub ticks: u64,
-    /// Hold ticks of synchronous mode.
-    pub hold_ticks: u64,
-    /// Setpoint frames handed to the bus.
-    pub frames: u64,
-    /// Frames the bus refused (bus-off).
-    pub errors: u64,
-}
 
 /// The stack's side of an episode: counters of every layer and the executor's own events.
 #[derive(Debug, Clone, PartialEq)]
@@ -348,47 +320,12 @@ impl CanBus for ControllerBus {
     }
 }
 
-/// The latest measured pose of every dimension, from feedback frames.
-struct FeedbackReader {
-    layout: CanLayout<ACTION_DIMS>,
-    measured: [f32; ACTION_DIMS],
-    trackers: BTreeMap<u32, SequenceTracker>,
-    counters: FeedbackCounters,
-}
-
-impl FeedbackReader {
-    fn on_frame(&mut self, frame: &CanFrame) {
-        let Ok(fb) = self.layout.decode_feedback(frame) else {
-            self.counters.decode_errors += 1;
-            return;
-        };
-        match self.trackers.entry(frame.id).or_default().observe(fb.seq) {
-            SeqClass::Repeated => {
-                self.counters.repeated += 1;
-                return;
-            }
-            SeqClass::Gap(n) => self.counters.lost += u64::from(n),
-            SeqClass::First | SeqClass::Next => {}
-        }
-        self.counters.frames += 1;
-        if fb.status.contains(NodeStatus::SETPOINT_LOST) {
-            self.counters.setpoint_lost += 1;
-        }
-        fb.channels.copy_into(&mut self.measured);
-    }
-}
-
-/// Everything below the host: executor, bus, fault layer, motor nodes.
+/// Everything below the host: the controller's side, bus, fault layer, motor nodes.
 struct Stack {
     bus: InProcessBus,
-    controller: StageExecutor,
+    controller: ControllerSide,
     link: ControllerBus,
     motors: MotorNodes<BusEndpoint, ACTION_DIMS>,
-    feedback: FeedbackReader,
-    layout: CanLayout<ACTION_DIMS>,
-    tx_seq: u8,
-    tx: TxCounters,
-    scratch: Vec<CanFrame>,
 }
 
 impl Stack {
@@ -408,70 +345,27 @@ impl Stack {
             OutputStage::Frame(_) => None,
             OutputStage::Servo { ratio } => Some(ratio),
         };
-        let mode = match config.output {
-            OutputStage::Frame(mode) => mode,
-            OutputStage::Servo { .. } => CanMode::Fd,
-        };
-        let controller =
-            StageExecutor::new(LoopConfig::S1, &config.limits, initial, mode, servo_ratio)
-                .map_err(StackError::Executor)?;
-        let layout = CanLayout::S1;
+        // The drives start where the task does: the controller's first reading.
+        let controller = ControllerSide::new(
+            FeedbackReader::new(initial.0),
+            LoopConfig::S1,
+            &config.limits,
+            config.output.can_mode(),
+            servo_ratio,
+        )
+        .map_err(StackError::Executor)?;
         Ok(Self {
             bus,
             controller,
             link,
             motors,
-            feedback: FeedbackReader {
-                layout,
-                measured: initial.0,
-                trackers: BTreeMap::new(),
-                counters: FeedbackCounters::default(),
-            },
-            layout,
-            tx_seq: 0,
-            tx: TxCounters::default(),
-            scratch: Vec::new(),
         })
-    }
-
-    /// Sends one tick of setpoint frames. `seq` is the controller's own tick counter: it
-    /// equals the servo executor's in asynchronous runs and also counts synchronous holds,
-    /// so the drives see one unbroken sequence.
-    fn send_tick(&mut self, now: Micros, frames: &[CanFrame]) {
-        for frame in frames {
-            let mut f = *frame;
-            f.data[0] = self.tx_seq;
-            self.tx.frames += 1;
-            if self.link.send(now, &f).is_err() {
-                self.tx.errors += 1;
-            }
-        }
-        self.tx_seq = self.tx_seq.wrapping_add(1);
-        self.tx.ticks += 1;
-    }
-
-    /// Packs `setpoints` with the layout and sends them as one tick.
-    fn send_setpoints(&mut self, now: Micros, setpoints: &[f32; ACTION_DIMS], mode: CanMode) {
-        let mut frames = std::mem::take(&mut self.scratch);
-        frames.clear();
-        // Setpoints come from the executor (finite by construction) or repeat its last one.
-        if self
-            .layout
-            .pack_setpoints_with(self.tx_seq, setpoints, mode, |f| frames.push(f))
-            .is_err()
-        {
-            self.tx.errors += 1;
-        }
-        self.send_tick(now, &frames);
-        self.scratch = frames;
     }
 
     fn drain_feedback(&mut self, now: Micros) {
         // The in-process bus and the fault layer never fail a receive; a bus-off window
         // only loses frames, which the sequence trackers count.
-        while let Ok(Some(frame)) = self.link.recv(now) {
-            self.feedback.on_frame(&frame);
-        }
+        let _ = self.controller.read_feedback(&mut self.link, now);
     }
 
     fn stats(&self) -> (BankCounters, Vec<NodeCounters>, Option<FaultStats>) {
@@ -516,21 +410,15 @@ pub struct SimLoop<'a> {
     in_flight: VecDeque<InFlight>,
     /// Controller ticks left in a synchronous hold.
     hold_ticks: u32,
-    /// The last setpoint put on the bus (what a hold repeats).
-    last_setpoint: Action,
     /// The last frame-rate action the executor issued.
     last_issued: Action,
-    /// Measured pose at the previous frame start, for the velocity estimate.
-    prev_measured: [f32; ACTION_DIMS],
-    velocity: [f32; 9],
     action_frame: u32,
     done: bool,
     aborted: bool,
     settle_left: u32,
     pauses: u32,
     windows: Vec<core::ops::Range<usize>>,
-    events: Vec<Event<ACTION_DIMS, STATE_DIMS, BUDGET>>,
-    servo_frames: Vec<CanFrame>,
+    events: Vec<S1Event>,
     faults: Vec<Fault>,
     executor_end: Option<EpisodeEnd>,
     rejected: Vec<(u32, RejectReason)>,
@@ -581,10 +469,7 @@ impl<'a> SimLoop<'a> {
             exec_ticks: 0,
             in_flight: VecDeque::new(),
             hold_ticks: 0,
-            last_setpoint: hold,
             last_issued: hold,
-            prev_measured: hold.0,
-            velocity: [0.0; 9],
             action_frame: 0,
             done: false,
             aborted: false,
@@ -592,7 +477,6 @@ impl<'a> SimLoop<'a> {
             pauses: 0,
             windows: Vec::new(),
             events: Vec::new(),
-            servo_frames: Vec::new(),
             faults: Vec::new(),
             executor_end: None,
             rejected: Vec::new(),
@@ -703,8 +587,8 @@ impl<'a> SimLoop<'a> {
             motors,
             nodes,
             bus_faults,
-            feedback: self.stack.feedback.counters,
-            tx: self.stack.tx,
+            feedback: self.stack.controller.feedback_counters(),
+            tx: self.stack.controller.tx_counters(),
             faults: self.faults.clone(),
             executor_end: self.executor_end,
             rejected: self.rejected.clone(),
@@ -735,7 +619,7 @@ impl<'a> SimLoop<'a> {
                 return false;
             }
             let exec = self.stack.controller.frames();
-            let at_decision = exec.phase() == firmware_core::Phase::Running
+            let at_decision = exec.phase() == Phase::Running
                 && exec.next_episode_frame().is_multiple_of(BUDGET as u32);
             if at_decision && self.hold_ticks == 0 {
                 return true;
@@ -773,9 +657,12 @@ impl<'a> SimLoop<'a> {
 
     /// Start of controller tick `tick` of the wall clock, µs.
     fn tick_time(&self, tick: u64) -> Micros {
-        let rate = u64::from(self.clock.rate_hz) * u64::from(self.ticks_per_frame());
-        let t = u128::from(tick) * 1_000_000 / u128::from(rate.max(1));
-        Micros::try_from(t).unwrap_or(Micros::MAX)
+        tick_start(tick, self.tick_rate_hz())
+    }
+
+    /// Controller ticks per second.
+    fn tick_rate_hz(&self) -> u64 {
+        u64::from(self.clock.rate_hz) * u64::from(self.ticks_per_frame())
     }
 
     fn ticks_per_frame(&self) -> u32 {
@@ -804,31 +691,41 @@ impl<'a> SimLoop<'a> {
     /// Velocity of each effector from the feedback over the last frame.
     fn sample_velocity(&mut self, now: Micros) {
         self.stack.drain_feedback(now);
-        let measured = self.stack.feedback.measured;
-        let rate = self.clock.rate_hz as f32;
-        for (e, chunk) in Effector::ALL.iter().zip(self.velocity.chunks_exact_mut(3)) {
-            for (k, v) in chunk.iter_mut().enumerate() {
-                let d = e.base() + k;
-                *v = (measured[d] - self.prev_measured[d]) * rate;
-            }
-        }
-        self.prev_measured = measured;
+        self.stack
+            .controller
+            .sample_velocity(self.clock.rate_hz as f32);
     }
 
     /// The controller's state: poses and velocities from feedback, the rest from the task.
     fn controller_state(&self) -> State {
-        let mut s = self.task.observe();
-        s.0[..ACTION_DIMS].copy_from_slice(&self.stack.feedback.measured);
-        for e in Effector::ALL {
-            let b = e.velocity_base();
-            let v = 3 * e as usize;
-            s.0[b..b + 3].copy_from_slice(&self.velocity[v..v + 3]);
-        }
+        let mut s = self.stack.controller.proprio_state();
+        merge_scene(&mut s, &self.task.observe());
         s
     }
 
     /// One controller tick at `now`; returns whether the executor issued a frame.
     fn controller_tick(&mut self, now: Micros) -> bool {
+        self.deliver_chunks(now);
+        self.stack.drain_feedback(now);
+        if self.hold_ticks > 0 {
+            self.hold_ticks -= 1;
+            self.stack.controller.hold(&mut self.stack.link, now);
+            return false;
+        }
+        let Some(issued) = self.executor_tick(now) else {
+            return false;
+        };
+        self.on_issued(&issued);
+        let events = std::mem::take(&mut self.events);
+        for event in &events {
+            self.on_event(now, event);
+        }
+        self.events = events;
+        true
+    }
+
+    /// Offers the executor every chunk that has arrived by `now`; keeps the refusals.
+    fn deliver_chunks(&mut self, now: Micros) {
         while let Some(next) = self.in_flight.front() {
             if next.arrival > now {
                 break;
@@ -839,52 +736,24 @@ impl<'a> SimLoop<'a> {
                 self.rejected.push((chunk.seq, reason));
             }
         }
-        self.stack.drain_feedback(now);
-        if self.hold_ticks > 0 {
-            self.hold_ticks -= 1;
-            self.stack.tx.hold_ticks += 1;
-            let hold = self.last_setpoint.0;
-            self.stack
-                .send_setpoints(now, &hold, self.config.output.can_mode());
-            return false;
-        }
+    }
+
+    /// Ticks the executor on its own clock (which stops during holds) with the
+    /// controller's state; its setpoints go on the bus, its events into `self.events`.
+    fn executor_tick(&mut self, now: Micros) -> Option<Issued<ACTION_DIMS>> {
         let state = self.controller_state();
-        let rate = u64::from(self.clock.rate_hz) * u64::from(self.ticks_per_frame());
-        let exec_now = Instant::from_micros(
-            u64::try_from(u128::from(self.exec_ticks) * 1_000_000 / u128::from(rate.max(1)))
-                .unwrap_or(u64::MAX),
-        );
+        let exec_now = Instant::from_micros(tick_start(self.exec_ticks, self.tick_rate_hz()));
         self.exec_ticks += 1;
-        self.events.clear();
-        let issued = match &mut self.stack.controller {
-            StageExecutor::Frame { exec, mode } => {
-                let mode = *mode;
-                let out = exec.tick(exec_now, &state);
-                self.events.extend_from_slice(out.events);
-                let issued = out.issued;
-                if let Some(issued) = issued {
-                    self.last_setpoint = issued.action;
-                    self.stack.send_setpoints(now, &issued.action.0, mode);
-                }
-                issued
-            }
-            StageExecutor::Servo(exec) => {
-                let out = exec.tick(exec_now, &state);
-                self.events.extend_from_slice(out.events);
-                let issued = out.frame;
-                let setpoint = out.setpoint.copied();
-                self.servo_frames.clear();
-                self.servo_frames.extend_from_slice(out.can_frames);
-                if let Some(setpoint) = setpoint {
-                    self.last_setpoint = setpoint;
-                    self.stack.send_tick(now, &self.servo_frames);
-                }
-                issued
-            }
-        };
-        let Some(issued) = issued else {
-            return false;
-        };
+        let stack = &mut self.stack;
+        stack
+            .controller
+            .tick(&mut stack.link, now, exec_now, &state, &mut self.events)
+            .issued
+    }
+
+    /// Books a frame the executor issued: the action frame, and whether the handover due
+    /// at it was on time.
+    fn on_issued(&mut self, issued: &Issued<ACTION_DIMS>) {
         self.last_issued = issued.action;
         if let Some(f) = issued.episode_frame {
             self.action_frame = f + 1;
@@ -897,23 +766,23 @@ impl<'a> SimLoop<'a> {
                 }
             }
         }
-        let events = std::mem::take(&mut self.events);
-        for event in &events {
-            match event {
-                Event::ChunkRequest(request) => self.on_request(now, request),
-                Event::ExecReport(report) => self.record.reports.push(*report),
-                Event::Fault(fault) => {
-                    self.faults.push(*fault);
-                    self.aborted = true;
-                }
-                Event::EpisodeEnd(end) => {
-                    self.executor_end = Some(*end);
-                    self.aborted = true;
-                }
+    }
+
+    /// One executor event: a request goes to the host, a report into the record, a fault or
+    /// a safe stop aborts the episode.
+    fn on_event(&mut self, now: Micros, event: &S1Event) {
+        match event {
+            Event::ChunkRequest(request) => self.on_request(now, request),
+            Event::ExecReport(report) => self.record.reports.push(*report),
+            Event::Fault(fault) => {
+                self.faults.push(*fault);
+                self.aborted = true;
+            }
+            Event::EpisodeEnd(end) => {
+                self.executor_end = Some(*end);
+                self.aborted = true;
             }
         }
-        self.events = events;
-        true
     }
 
     /// The host's side of a request: inference, residual, operator, the answer's journey.

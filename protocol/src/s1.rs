@@ -34,6 +34,19 @@ pub const HEAD_PAN: usize = 29;
 /// Head tilt action dim.
 pub const HEAD_TILT: usize = 30;
 
+/// Cartesian end effectors: left arm, right arm and torso, in that order from [`LEFT_ARM`].
+pub const EFFECTORS: usize = 3;
+/// Action dims of one end effector's block: its position, then its rotation (6D).
+pub const EFFECTOR_DIMS: usize = 9;
+/// Dims of one end effector's position, and of its linear velocity: x, y, z.
+pub const POSITION_DIMS: usize = 3;
+/// First state dim of the end-effector velocities, right after the measured pose of every
+/// action dim (`0..ACTION_DIMS`).
+pub const VELOCITY_BASE: usize = ACTION_DIMS;
+/// State dims of the end-effector velocities: [`POSITION_DIMS`] per effector, in effector
+/// order (`VELOCITY_BASE..VELOCITY_BASE + VELOCITY_DIMS`), m/s.
+pub const VELOCITY_DIMS: usize = EFFECTORS * POSITION_DIMS;
+
 /// Number of trainable action dims.
 pub const TRAINABLE: usize = 20;
 
@@ -83,5 +96,14 @@ mod tests {
         assert!(TRAINABLE_DIMS.iter().all(|&d| d < ACTION_DIMS));
         assert!(TRAINABLE_DIMS[..18].iter().all(|&d| d < TORSO));
         assert_eq!(LOOP.validate(), Ok(()));
+    }
+
+    #[test]
+    fn effector_blocks_tile_the_action_up_to_the_grippers() {
+        assert_eq!(RIGHT_ARM, LEFT_ARM + EFFECTOR_DIMS);
+        assert_eq!(TORSO, RIGHT_ARM + EFFECTOR_DIMS);
+        assert_eq!(LEFT_GRIPPER, LEFT_ARM + EFFECTORS * EFFECTOR_DIMS);
+        const { assert!(POSITION_DIMS <= EFFECTOR_DIMS) };
+        const { assert!(VELOCITY_BASE + VELOCITY_DIMS <= STATE_DIMS) };
     }
 }

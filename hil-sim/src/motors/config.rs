@@ -3,6 +3,7 @@
 use crate::bus::Micros;
 use core::fmt;
 use protocol::can::CanMode;
+use protocol::s1::{ACTION_DIMS, HEAD_PAN, LEFT_GRIPPER, TORSO};
 
 /// Response of one channel (joint or gripper) to its setpoint.
 ///
@@ -79,6 +80,28 @@ pub struct MotorConfig {
 /// Servo rate of the S1 motor nodes.
 pub const S1_SERVO_RATE_HZ: u32 = 600;
 
+/// S1 servo ticks per control frame: the servo executor's ratio that drives the nodes at
+/// their own rate (20).
+pub const S1_SERVO_RATIO: u16 = (S1_SERVO_RATE_HZ / protocol::s1::FRAME_RATE_HZ) as u16;
+
+/// One channel per S1 action dim, in layout order: `arm` for both arms' dims, `torso` for
+/// the torso's, `gripper` for both grippers, `head` for pan and tilt.
+pub fn s1_channels(
+    arm: ChannelDynamics,
+    torso: ChannelDynamics,
+    gripper: ChannelDynamics,
+    head: ChannelDynamics,
+) -> Vec<ChannelDynamics> {
+    (0..ACTION_DIMS)
+        .map(|dim| match dim {
+            d if d < TORSO => arm,
+            d if d < LEFT_GRIPPER => torso,
+            d if d < HEAD_PAN => gripper,
+            _ => head,
+        })
+        .collect()
+}
+
 /// Default setpoint timeout: three 30 Hz control frames.
 pub const DEFAULT_SETPOINT_TIMEOUT: Micros = 100_000;
 
@@ -90,8 +113,8 @@ impl MotorConfig {
             mode,
             servo_rate_hz: S1_SERVO_RATE_HZ,
             setpoint_timeout: DEFAULT_SETPOINT_TIMEOUT,
-            channels: vec![ChannelDynamics::IDEAL; 31],
-            initial: vec![0.0; 31],
+            channels: vec![ChannelDynamics::IDEAL; ACTION_DIMS],
+            initial: vec![0.0; ACTION_DIMS],
             noise_std: 0.0,
             seed: 0,
         }
@@ -105,12 +128,8 @@ impl MotorConfig {
         let torso = ChannelDynamics::first_order(4.0, 1.5, (-2.5, 2.5));
         let gripper = ChannelDynamics::first_order(10.0, 4.0, (0.0, 1.0));
         let head = ChannelDynamics::first_order(6.0, 3.0, (-1.5, 1.5));
-        let mut channels = vec![arm; 18];
-        channels.extend([torso; 9]);
-        channels.extend([gripper; 2]);
-        channels.extend([head; 2]);
         Self {
-            channels,
+            channels: s1_channels(arm, torso, gripper, head),
             ..Self::ideal(mode)
         }
     }

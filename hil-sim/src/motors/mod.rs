@@ -20,6 +20,7 @@ pub mod process;
 
 pub use config::{
     ChannelDynamics, DEFAULT_SETPOINT_TIMEOUT, MotorConfig, MotorConfigError, S1_SERVO_RATE_HZ,
+    S1_SERVO_RATIO, s1_channels,
 };
 
 use crate::bus::{BusError, CanBus, Micros};
@@ -29,6 +30,7 @@ use protocol::can::{
     CanError, CanFrame, CanLayout, CanMode, NodeStatus, SETPOINT_CLASSIC_BASE, SETPOINT_FD_BASE,
     SeqClass, SequenceTracker, SetpointFrame, classic_frames,
 };
+use protocol::s1::ACTION_DIMS;
 use rand_chacha::ChaCha8Rng;
 use rand_core::{RngCore, SeedableRng};
 
@@ -322,7 +324,7 @@ impl<B, const D: usize> fmt::Debug for MotorNodes<B, D> {
     }
 }
 
-impl<B: CanBus> MotorNodes<B, 31> {
+impl<B: CanBus> MotorNodes<B, ACTION_DIMS> {
     /// The S1 robot's five nodes on `bus`.
     pub fn s1(bus: B, config: MotorConfig) -> Result<Self, MotorError> {
         Self::new(bus, CanLayout::S1, config)

@@ -2,7 +2,9 @@
 //! between the host (TCP) and the motor nodes (CAN).
 //!
 //! [`run`] connects to the host, handshakes, waits until every motor node has reported its
-//! position, builds the executor at that measured pose, then runs a deadline loop:
+//! position, builds the controller's side (feedback reader, velocity estimate, executor,
+//! CAN output: the same pipeline as the in-process loop's, in `controller_side`) at that
+//! measured pose, then runs a deadline loop, one tick at a time:
 //!
 //! 1. sleep until tick `k`'s deadline on the monotonic clock (`k / rate` after the start,
 //!    computed from `k`, so rounding never drifts); a loop more than a few ticks late
@@ -16,29 +18,30 @@
 //! If the host goes away the executor carries on with what it has (its tail, then a safe
 //! stop), and the run ends once it holds still.
 
-use super::proprio_state;
 use crate::bus::{
     BusConfig, BusEndpoint, BusError, CanBus, FaultPlan, FaultPlanError, FaultStats, FaultyBus,
     InProcessBus, Micros, SocketCanBus,
 };
-use crate::layout::{ACTION_DIMS, Effector, FRAME_RATE_HZ};
-use crate::motors::{MotorConfig, MotorError, MotorNodes};
+use crate::controller_side::{ControllerSide, FeedbackReader, tick_start};
+use crate::layout::{ACTION_DIMS, Action, FRAME_RATE_HZ};
+use crate::motors::{MotorConfig, MotorError, MotorNodes, S1_SERVO_RATIO};
 use crate::sim_loop::s1_limits;
-use crate::stage::StageExecutor;
+use crate::stage::S1Event;
 use core::fmt;
-use firmware_core::{Counters, Event, Instant as ExecInstant, Phase};
+use firmware_core::{Counters, Instant as ExecInstant, Issued, Phase};
 use firmware_core::{RejectReason, SetupError};
 use host_core::session::link::{Link, LinkCounters, LinkError};
-use protocol::can::{CanFrame, CanLayout, CanMode, SequenceTracker};
+use protocol::can::{CanFrame, CanMode};
 use protocol::framing::S1_HOST_FRAME_MAX;
 use protocol::{
-    Action, ControllerMessage, HandshakeError, Hello, HostMessage, Limits, LoopConfig,
-    PROTOCOL_VERSION, S1ControllerMessage, S1HostMessage, Telemetry, check_reply,
+    ControllerMessage, HandshakeError, Hello, HostMessage, Limits, LoopConfig, PROTOCOL_VERSION,
+    S1ControllerMessage, S1HostMessage, Telemetry, check_reply,
 };
-use std::collections::BTreeMap;
 use std::net::TcpStream;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
+
+pub use crate::controller_side::FeedbackCounters;
 
 /// The line [`run`] prints on stdout once the handshake is done and the executor runs.
 pub const READY_LINE: &str = "hil-controller: ready";
@@ -66,6 +69,21 @@ impl OutputStage {
         match self {
             Self::Frame(_) => 1,
             Self::Servo { ratio, .. } => u32::from(ratio.max(1)),
+        }
+    }
+
+    /// The CAN mode of the setpoints.
+    pub fn can_mode(self) -> CanMode {
+        match self {
+            Self::Frame(mode) | Self::Servo { mode, .. } => mode,
+        }
+    }
+
+    /// Servo ticks per frame, `None` for the frame-rate executor.
+    fn servo_ratio(self) -> Option<u16> {
+        match self {
+            Self::Frame(_) => None,
+            Self::Servo { ratio, .. } => Some(ratio),
         }
     }
 }
@@ -117,7 +135,7 @@ impl ControllerConfig {
             host: host.to_owned(),
             bus: BusBackend::SocketCan(iface.to_owned()),
             output: OutputStage::Servo {
-                ratio: 20,
+                ratio: S1_SERVO_RATIO,
                 mode: CanMode::Fd,
             },
             loop_config: LoopConfig::S1,
@@ -202,19 +220,6 @@ impl fmt::Display for ControllerError {
 }
 
 impl std::error::Error for ControllerError {}
-
-/// What the controller saw of the motor feedback.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct FeedbackCounters {
-    /// Feedback frames decoded.
-    pub frames: u64,
-    /// Frames that did not decode as feedback (corrupted, or other traffic).
-    pub other: u64,
-    /// Feedback frames lost, from the sequence gaps.
-    pub lost: u64,
-    /// Feedback frames received twice.
-    pub repeated: u64,
-}
 
 /// What a finished run did.
 #[derive(Debug, Clone, PartialEq)]
@@ -352,61 +357,6 @@ impl CanBus for NullBus {
     }
 }
 
-/// The latest measured pose of every dimension, from feedback frames.
-struct Feedback {
-    layout: CanLayout<ACTION_DIMS>,
-    measured: [f32; ACTION_DIMS],
-    seen: [bool; ACTION_DIMS],
-    trackers: BTreeMap<u32, SequenceTracker>,
-    counters: FeedbackCounters,
-}
-
-impl Feedback {
-    fn new() -> Self {
-        Self {
-            layout: CanLayout::S1,
-            measured: [0.0; ACTION_DIMS],
-            seen: [false; ACTION_DIMS],
-            trackers: BTreeMap::new(),
-            counters: FeedbackCounters::default(),
-        }
-    }
-
-    fn drain(&mut self, bus: &mut dyn CanBus, now: Micros) -> Result<(), ControllerError> {
-        loop {
-            match bus.recv(now) {
-                Ok(Some(frame)) => self.on_frame(&frame),
-                Ok(None) => return Ok(()),
-                // A bus-off window loses frames; the sequence trackers count them.
-                Err(BusError::BusOff) => return Ok(()),
-                Err(e) => return Err(ControllerError::Bus(e)),
-            }
-        }
-    }
-
-    fn on_frame(&mut self, frame: &CanFrame) {
-        let Ok(fb) = self.layout.decode_feedback(frame) else {
-            self.counters.other += 1;
-            return;
-        };
-        match self.trackers.entry(frame.id).or_default().observe(fb.seq) {
-            protocol::can::SeqClass::Repeated => {
-                self.counters.repeated += 1;
-                return;
-            }
-            protocol::can::SeqClass::Gap(n) => self.counters.lost += u64::from(n),
-            protocol::can::SeqClass::First | protocol::can::SeqClass::Next => {}
-        }
-        self.counters.frames += 1;
-        fb.channels.copy_into(&mut self.measured);
-        for d in fb.channels.dims() {
-            if let Some(s) = self.seen.get_mut(d) {
-                *s = true;
-            }
-        }
-    }
-}
-
 fn connect(config: &ControllerConfig) -> Result<TcpStream, ControllerError> {
     let deadline = Instant::now() + config.connect_timeout;
     loop {
@@ -425,6 +375,14 @@ fn connect(config: &ControllerConfig) -> Result<TcpStream, ControllerError> {
 }
 
 type HostLink = Link<S1HostMessage, S1_HOST_FRAME_MAX>;
+
+/// Connects to the host and handshakes: the link, once the host accepted.
+fn connect_to_host(config: &ControllerConfig) -> Result<HostLink, ControllerError> {
+    let stream = connect(config)?;
+    let mut link = HostLink::new(stream).map_err(|e| ControllerError::Link(e.into()))?;
+    handshake(config, &mut link)?;
+    Ok(link)
+}
 
 fn handshake(config: &ControllerConfig, link: &mut HostLink) -> Result<u16, ControllerError> {
     let hello: S1ControllerMessage = ControllerMessage::Hello(Hello {
@@ -459,229 +417,289 @@ pub fn run(
     config: &ControllerConfig,
     shutdown: &AtomicBool,
 ) -> Result<ControllerReport, ControllerError> {
-    let stream = connect(config)?;
-    let mut link = HostLink::new(stream).map_err(|e| ControllerError::Link(e.into()))?;
-    handshake(config, &mut link)?;
-
+    let link = connect_to_host(config)?;
     let mut can = Can::open(config)?;
     let origin = Instant::now();
-    let mut feedback = Feedback::new();
-    // The executor starts where the robot is: wait for every node's position.
+    // The executor starts where the robot is.
+    let feedback = wait_for_feedback(config, &mut can, origin)?;
+    let initial = protocol::Action(*feedback.measured());
+    let side = ControllerSide::new(
+        feedback,
+        config.loop_config,
+        &config.limits,
+        config.output.can_mode(),
+        config.output.servo_ratio(),
+    )
+    .map_err(ControllerError::Setup)?;
+    print_ready(config);
+
+    let mut lp = DeadlineLoop::new(config, link, can, side, initial, origin);
+    while lp.tick(shutdown)? {}
+    Ok(lp.finish())
+}
+
+/// Waits until every motor node has reported its position (the reader then holds the
+/// measured pose), or `config.feedback_timeout` has passed.
+fn wait_for_feedback(
+    config: &ControllerConfig,
+    can: &mut Can,
+    origin: Instant,
+) -> Result<FeedbackReader, ControllerError> {
+    let mut feedback = FeedbackReader::new([0.0; ACTION_DIMS]);
     let wait_until = origin + config.feedback_timeout;
-    while !feedback.seen.iter().all(|&s| s) {
+    while !feedback.all_seen() {
         let now = micros_since(origin);
         can.advance(now)?;
-        feedback.drain(can.link(), now)?;
+        feedback
+            .drain(can.link(), now)
+            .map_err(ControllerError::Bus)?;
         if Instant::now() > wait_until {
-            let missing = (0..ACTION_DIMS).filter(|&d| !feedback.seen[d]).collect();
+            let missing = feedback.missing().collect();
             return Err(ControllerError::NoFeedback { missing });
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    let initial = Action(feedback.measured);
-    let (mode, servo_ratio) = match config.output {
-        OutputStage::Frame(mode) => (mode, None),
-        OutputStage::Servo { ratio, mode } => (mode, Some(ratio)),
-    };
-    let mut exec = StageExecutor::new(
-        config.loop_config,
-        &config.limits,
-        &initial,
-        mode,
-        servo_ratio,
-    )
-    .map_err(ControllerError::Setup)?;
-    {
-        use std::io::Write;
-        let mut out = std::io::stdout().lock();
-        // A closed stdout must not stop the robot.
-        let _ = writeln!(
-            out,
-            "{READY_LINE} host={} tick_rate_hz={} output={:?}",
-            config.host,
-            config.tick_rate_hz(),
-            config.output
-        );
-        let _ = out.flush();
+    Ok(feedback)
+}
+
+/// Prints [`READY_LINE`] and what runs.
+fn print_ready(config: &ControllerConfig) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    // A closed stdout must not stop the robot.
+    let _ = writeln!(
+        out,
+        "{READY_LINE} host={} tick_rate_hz={} output={:?}",
+        config.host,
+        config.tick_rate_hz(),
+        config.output
+    );
+    let _ = out.flush();
+}
+
+/// The deadline loop of [`run`]: the controller's side, its links and the loop's own state.
+struct DeadlineLoop<'a> {
+    config: &'a ControllerConfig,
+    link: HostLink,
+    can: Can,
+    side: ControllerSide,
+    /// The monotonic clock's origin (bus time counts from it).
+    origin: Instant,
+    /// Bus time of tick 0 (executor time counts from it).
+    start: Micros,
+    /// Ticks per second.
+    rate: u64,
+    ticks_per_frame: u64,
+    /// The next tick.
+    k: u64,
+    report: ControllerReport,
+    frames_in_episode: u32,
+    was_running: bool,
+    last_issued: Action,
+    /// Frames in a row that issued the same action.
+    still_frames: u32,
+    events: Vec<S1Event>,
+}
+
+impl<'a> DeadlineLoop<'a> {
+    fn new(
+        config: &'a ControllerConfig,
+        link: HostLink,
+        can: Can,
+        side: ControllerSide,
+        initial: Action,
+        origin: Instant,
+    ) -> Self {
+        Self {
+            config,
+            link,
+            can,
+            side,
+            origin,
+            start: micros_since(origin),
+            rate: u64::from(config.tick_rate_hz().max(1)),
+            ticks_per_frame: u64::from(config.output.ticks_per_frame()),
+            k: 0,
+            report: ControllerReport {
+                elapsed: Duration::ZERO,
+                ticks: 0,
+                skipped_ticks: 0,
+                late_ticks: 0,
+                executor: Counters::default(),
+                telemetry: Telemetry::default(),
+                link: LinkCounters::default(),
+                refused: Vec::new(),
+                feedback: FeedbackCounters::default(),
+                can_frames_sent: 0,
+                can_send_errors: 0,
+                bus_faults: None,
+                host_lost: false,
+            },
+            frames_in_episode: 0,
+            was_running: false,
+            last_issued: initial,
+            still_frames: 0,
+            events: Vec::new(),
+        }
     }
 
-    let rate = u64::from(config.tick_rate_hz().max(1));
-    let ticks_per_frame = u64::from(config.output.ticks_per_frame());
-    let deadline_of = |k: u64| -> Micros {
-        Micros::try_from(u128::from(k) * 1_000_000 / u128::from(rate)).unwrap_or(Micros::MAX)
-    };
-    let layout = CanLayout::<ACTION_DIMS>::S1;
-    let start = micros_since(origin);
-    let mut k: u64 = 0;
-    let mut report = ControllerReport {
-        elapsed: Duration::ZERO,
-        ticks: 0,
-        skipped_ticks: 0,
-        late_ticks: 0,
-        executor: Counters::default(),
-        telemetry: Telemetry::default(),
-        link: LinkCounters::default(),
-        refused: Vec::new(),
-        feedback: FeedbackCounters::default(),
-        can_frames_sent: 0,
-        can_send_errors: 0,
-        bus_faults: None,
-        host_lost: false,
-    };
-    let mut prev_measured = feedback.measured;
-    let mut velocity = [0.0f32; 9];
-    let mut tx_seq: u8 = 0;
-    let mut frames_in_episode: u32 = 0;
-    let mut was_running = false;
-    let mut last_issued = initial;
-    let mut still_frames = 0u32;
-    let mut pending_events: Vec<Event<ACTION_DIMS, 64, 6>> = Vec::new();
-    let mut frames_buf: Vec<CanFrame> = Vec::new();
+    /// Executor time of tick `k`, µs from `start`.
+    fn deadline_of(&self, k: u64) -> Micros {
+        tick_start(k, self.rate)
+    }
 
-    loop {
-        // 1. The deadline of tick k (executor time counts from `start`).
-        let deadline = start + deadline_of(k);
-        let now = micros_since(origin);
-        if now < deadline {
-            std::thread::sleep(Duration::from_micros(deadline - now));
-        } else if now - deadline > MAX_TICKS_BEHIND * deadline_of(1).max(1) {
-            let behind = (now - start) * rate / 1_000_000;
-            report.skipped_ticks += behind.saturating_sub(k);
-            k = behind;
-        }
-        let exec_now = ExecInstant::from_micros(deadline_of(k));
-        let now = micros_since(origin);
+    /// One tick of the loop; `false` once the run is over.
+    fn tick(&mut self, shutdown: &AtomicBool) -> Result<bool, ControllerError> {
+        // 1. The deadline of tick k.
+        let exec_now = self.wait_for_deadline();
+        let now = micros_since(self.origin);
         if shutdown.load(Ordering::Relaxed)
-            || config
+            || self
+                .config
                 .duration
                 .is_some_and(|d| Duration::from_micros(now) >= d)
         {
-            break;
+            return Ok(false);
         }
-
         // 2. Host messages.
-        if !report.host_lost {
-            loop {
-                match link.try_recv() {
-                    Ok(Some(msg)) => {
-                        let frames = exec.frames_mut();
-                        let outcome = match msg {
-                            HostMessage::EpisodeStart(s) => {
-                                frames_in_episode = 0;
-                                frames.start_episode(&s)
-                            }
-                            HostMessage::Chunk(c) => frames.on_chunk(&c),
-                            HostMessage::EpisodeEnd(e) => frames.end_episode(&e),
-                            // A second reply is harmless; the handshake is over.
-                            HostMessage::HelloReply(_) => Ok(()),
-                        };
-                        if let Err(reason) = outcome {
-                            report.refused.push(reason);
-                        }
-                    }
-                    Ok(None) => break,
-                    Err(_) => {
-                        report.host_lost = true;
-                        break;
-                    }
-                }
-            }
+        self.read_host();
+        // 3. Motor feedback: the measured state.
+        self.can.advance(now)?;
+        self.side
+            .read_feedback(self.can.link(), now)
+            .map_err(ControllerError::Bus)?;
+        if self.k.is_multiple_of(self.ticks_per_frame) {
+            self.side
+                .sample_velocity(f32::from(self.config.loop_config.frame_rate_hz));
         }
+        let state = self.side.proprio_state();
+        // 4. The executor: setpoints to the bus, events to the host.
+        let issued = self
+            .side
+            .tick(self.can.link(), now, exec_now, &state, &mut self.events)
+            .issued;
+        self.send_events();
+        // 5. Telemetry, and the end of a run without a host.
+        Ok(self.end_tick(issued))
+    }
 
-        // 3. Motor feedback.
-        can.advance(now)?;
-        feedback.drain(can.link(), now)?;
-        let frame_boundary = k.is_multiple_of(ticks_per_frame);
-        if frame_boundary {
-            let fps = f32::from(config.loop_config.frame_rate_hz);
-            for (e, chunk) in Effector::ALL.iter().zip(velocity.chunks_exact_mut(3)) {
-                for (i, v) in chunk.iter_mut().enumerate() {
-                    let d = e.base() + i;
-                    *v = (feedback.measured[d] - prev_measured[d]) * fps;
-                }
-            }
-            prev_measured = feedback.measured;
+    /// Sleeps until tick `k`'s deadline; a loop too far behind skips ahead instead. The
+    /// executor time of the tick.
+    fn wait_for_deadline(&mut self) -> ExecInstant {
+        let deadline = self.start + self.deadline_of(self.k);
+        let now = micros_since(self.origin);
+        if now < deadline {
+            std::thread::sleep(Duration::from_micros(deadline - now));
+        } else if now - deadline > MAX_TICKS_BEHIND * self.deadline_of(1).max(1) {
+            let behind = (now - self.start) * self.rate / 1_000_000;
+            self.report.skipped_ticks += behind.saturating_sub(self.k);
+            self.k = behind;
         }
-        let state = proprio_state(&feedback.measured, &velocity);
+        ExecInstant::from_micros(self.deadline_of(self.k))
+    }
 
-        // 4. The executor.
-        pending_events.clear();
-        frames_buf.clear();
-        let issued = match &mut exec {
-            StageExecutor::Frame { exec, mode } => {
-                let out = exec.tick(exec_now, &state);
-                pending_events.extend_from_slice(out.events);
-                if let Some(issued) = out.issued {
-                    // Executor output is finite by construction.
-                    let _ = layout.pack_setpoints_with(tx_seq, &issued.action.0, *mode, |f| {
-                        frames_buf.push(f)
-                    });
-                    tx_seq = tx_seq.wrapping_add(1);
-                }
-                out.issued
-            }
-            StageExecutor::Servo(exec) => {
-                let out = exec.tick(exec_now, &state);
-                pending_events.extend_from_slice(out.events);
-                frames_buf.extend_from_slice(out.can_frames);
-                out.frame
-            }
-        };
-        for f in &frames_buf {
-            match can.link().send(now, f) {
-                Ok(()) => report.can_frames_sent += 1,
-                Err(_) => report.can_send_errors += 1,
-            }
+    /// Every host message that arrived, until there is none or the host has gone.
+    fn read_host(&mut self) {
+        if self.report.host_lost {
+            return;
         }
-        if !report.host_lost {
-            for event in &pending_events {
-                let msg: S1ControllerMessage = (*event).into();
-                if link.send(&msg).is_err() {
-                    report.host_lost = true;
+        loop {
+            match self.link.try_recv() {
+                Ok(Some(msg)) => self.on_host_message(msg),
+                Ok(None) => break,
+                Err(_) => {
+                    self.report.host_lost = true;
                     break;
                 }
             }
         }
+    }
 
-        // 5. Telemetry, and the end of a run without a host.
-        let running = exec.frames().phase() == Phase::Running;
-        if let Some(issued) = issued {
-            if running {
-                frames_in_episode += 1;
+    /// Hands a host message to the executor; keeps the reason of a refusal.
+    fn on_host_message(&mut self, msg: S1HostMessage) {
+        let frames = self.side.frames_mut();
+        let outcome = match msg {
+            HostMessage::EpisodeStart(s) => {
+                self.frames_in_episode = 0;
+                frames.start_episode(&s)
             }
-            let periodic = running
-                && config.telemetry_every > 0
-                && frames_in_episode.is_multiple_of(config.telemetry_every);
-            if (periodic || (was_running && !running)) && !report.host_lost {
-                let msg: S1ControllerMessage =
-                    ControllerMessage::Telemetry(exec.frames().telemetry());
-                if link.send(&msg).is_err() {
-                    report.host_lost = true;
-                }
-            }
-            still_frames = if issued.action == last_issued {
-                still_frames + 1
-            } else {
-                0
-            };
-            last_issued = issued.action;
-        }
-        was_running = running;
-        report.ticks += 1;
-        k += 1;
-        if micros_since(origin) > start + deadline_of(k) {
-            report.late_ticks += 1;
-        }
-        if report.host_lost && !running && still_frames >= 2 {
-            break;
+            HostMessage::Chunk(c) => frames.on_chunk(&c),
+            HostMessage::EpisodeEnd(e) => frames.end_episode(&e),
+            // A second reply is harmless; the handshake is over.
+            HostMessage::HelloReply(_) => Ok(()),
+        };
+        if let Err(reason) = outcome {
+            self.report.refused.push(reason);
         }
     }
 
-    report.elapsed = origin.elapsed();
-    report.executor = *exec.frames().counters();
-    report.telemetry = exec.frames().telemetry();
-    report.link = link.counters().clone();
-    report.feedback = feedback.counters;
-    report.bus_faults = can.faulty.as_ref().map(|f| f.stats());
-    Ok(report)
+    /// Sends the tick's executor events to the host, while it is there.
+    fn send_events(&mut self) {
+        if self.report.host_lost {
+            return;
+        }
+        for event in &self.events {
+            let msg: S1ControllerMessage = (*event).into();
+            if self.link.send(&msg).is_err() {
+                self.report.host_lost = true;
+                break;
+            }
+        }
+    }
+
+    /// Telemetry on the frames issued, the loop's counters; whether the run goes on (it
+    /// ends once the host has gone and the executor holds still).
+    fn end_tick(&mut self, issued: Option<Issued<ACTION_DIMS>>) -> bool {
+        let running = self.side.frames().phase() == Phase::Running;
+        if let Some(issued) = issued {
+            self.on_issued(&issued, running);
+        }
+        self.was_running = running;
+        self.report.ticks += 1;
+        self.k += 1;
+        if micros_since(self.origin) > self.start + self.deadline_of(self.k) {
+            self.report.late_ticks += 1;
+        }
+        !(self.report.host_lost && !running && self.still_frames >= 2)
+    }
+
+    /// A frame issued: periodic telemetry while an episode runs and once when it stops,
+    /// and whether the robot holds still.
+    fn on_issued(&mut self, issued: &Issued<ACTION_DIMS>, running: bool) {
+        if running {
+            self.frames_in_episode += 1;
+        }
+        let periodic = running
+            && self.config.telemetry_every > 0
+            && self
+                .frames_in_episode
+                .is_multiple_of(self.config.telemetry_every);
+        if (periodic || (self.was_running && !running)) && !self.report.host_lost {
+            let msg: S1ControllerMessage =
+                ControllerMessage::Telemetry(self.side.frames().telemetry());
+            if self.link.send(&msg).is_err() {
+                self.report.host_lost = true;
+            }
+        }
+        self.still_frames = if issued.action == self.last_issued {
+            self.still_frames + 1
+        } else {
+            0
+        };
+        self.last_issued = issued.action;
+    }
+
+    /// The report of the run.
+    fn finish(self) -> ControllerReport {
+        let mut report = self.report;
+        report.elapsed = self.origin.elapsed();
+        report.executor = *self.side.frames().counters();
+        report.telemetry = self.side.frames().telemetry();
+        report.link = self.link.counters().clone();
+        report.feedback = self.side.feedback_counters();
+        report.can_send_errors = self.side.tx_refused();
+        report.can_frames_sent = self.side.tx_counters().frames - report.can_send_errors;
+        report.bus_faults = self.can.faulty.as_ref().map(|f| f.stats());
+        report
+    }
 }

@@ -21,7 +21,7 @@
 //!   frames, end-effector velocities from their differences over a frame) and the rest zero.
 //!   The scene (what the cameras see), the task's progress flags, the task one-hot and the
 //!   episode progress are the host's: it merges them into the state from its plant
-//!   ([`merge_scene`], in [`world::PlantPolicy::observe`]) before the pipeline sees the
+//!   ([`merge_scene`], in `PlantPolicy`'s `observe`, [`world`]) before the pipeline sees the
 //!   request, as a host that runs the cameras next to the policy would.
 //! * **Plant** ([`world`]): the task's physics runs host-side, in a world the simulated
 //!   base policy (its cameras) and the simulated operator (who watches and labels the
@@ -47,7 +47,10 @@ pub const PROPRIO_DIMS: core::ops::Range<usize> = 0..OBS_BASE;
 
 /// The controller's state: measured poses (`0..31`) and effector velocities (`31..40`);
 /// everything the controller cannot measure is zero.
-pub fn proprio_state(measured: &[f32; ACTION_DIMS], velocity: &[f32; 9]) -> State {
+pub fn proprio_state(
+    measured: &[f32; ACTION_DIMS],
+    velocity: &[f32; protocol::s1::VELOCITY_DIMS],
+) -> State {
     let mut s = [0.0f32; STATE_DIMS];
     s[..ACTION_DIMS].copy_from_slice(measured);
     for e in Effector::ALL {
