@@ -3,10 +3,12 @@
 //! - `cargo xtask setup`  installs what the build and tests need (idempotent).
 //! - `cargo xtask train`  setup if needed, then the main job: a simulated training run.
 //! - `cargo xtask test`   setup if needed, then the whole suite, with a summary.
+//! - `cargo xtask fuzz --hours H`  runs every fuzz target, `H` hours in all.
 //! - `cargo xtask vm-test BIN [ARGS...]`  runs one test binary inside the vcan micro-VM.
 //! - `cargo xtask bench-compare`  times the learner's steps against the PyTorch reference.
 
 mod bench_compare;
+mod fuzz;
 mod process;
 mod setup;
 mod suite;
@@ -21,7 +23,10 @@ usage: cargo xtask <command>
 commands:
   setup              install libtorch (and, where the kernel has no vcan, QEMU and a kernel)
   train [ARGS...]    setup, then `smoothrl train` (extra ARGS are passed on)
-  test               setup, then fmt, clippy, all tests, the no_std proof and the vcan tests
+  test               setup, then fmt, clippy, all tests, the no_std proof, the vcan tests
+                     and a short run of every fuzz target
+  fuzz --hours H     run every cargo-fuzz target in fuzz/ (nightly), H hours in all split
+                     evenly, on fuzz/corpus/<target> and the tracked seeds fuzz/seeds/<target>
   vm-test BIN [ARGS...]
                      run a test binary built on this host inside the vcan micro-VM
   bench-compare [--passes N] [--threads N] [--warmup N] [--iters N]
@@ -36,6 +41,7 @@ fn main() -> ExitCode {
         Some("setup") => setup::run(&root).map(|_| ()),
         Some("train") => suite::train(&root, &args[1..]),
         Some("test") => suite::test(&root),
+        Some("fuzz") => fuzz::command(&root, &args[1..]),
         Some("vm-test") => vm_test(&root, &args[1..]),
         Some("bench-compare") => bench_compare::run(&root, &args[1..]),
         Some("help" | "-h" | "--help") | None => {

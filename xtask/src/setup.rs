@@ -100,7 +100,7 @@ fn ensure_cantools(root: &Path) -> Result<()> {
 
 /// The nightly toolchain the image ships, and `cargo-fuzz` on it (installed from
 /// crates.io when missing). No nightly is not an error: the fuzz step says it skipped.
-fn ensure_fuzzer() -> Result<Result<(), String>> {
+pub(crate) fn ensure_fuzzer() -> Result<Result<(), String>> {
     let nightly =
         quiet_stdout(Command::new("rustup").args(["run", "nightly", "rustc", "--version"]));
     let Some(nightly) = nightly else {

@@ -19,12 +19,6 @@ const VCAN_TEST_TARGETS: &[(&str, &str)] = &[
     ("hil-sim", "vcan_hil"),
 ];
 
-/// cargo-fuzz targets in `fuzz/`, each run for a bounded time by `cargo xtask test`.
-const FUZZ_TARGETS: &[&str] = &["stream_decoder", "can_decoder"];
-
-/// Bounded fuzzing time per target inside the test suite (longer runs: by hand).
-const FUZZ_SECONDS_PER_TARGET: u32 = 20;
-
 /// `cargo xtask train`: setup, then `smoothrl train --task toss --seed 0` (arguments after
 /// `train` replace those defaults or add to them). Release mode: the simulator and the
 /// sample decoding run about an order of magnitude slower in a debug build.
@@ -134,8 +128,15 @@ pub fn test(root: &Path) -> Result<()> {
     suite.run(vcan_step_name(&env), || vcan_tests(root, &env));
     match &env.fuzzer {
         Ok(()) => suite.run(
-            format!("fuzz: {} s per target", FUZZ_SECONDS_PER_TARGET),
-            || fuzz(root),
+            format!(
+                "fuzz: {} targets, {} s each",
+                crate::fuzz::TARGETS.len(),
+                crate::fuzz::SUITE_SECONDS_PER_TARGET
+            ),
+            || {
+                crate::fuzz::run_all(root, crate::fuzz::SUITE_SECONDS_PER_TARGET)?;
+                Ok(Counts::default())
+            },
         ),
         Err(reason) => suite.skip("fuzz", reason),
     }
@@ -388,21 +389,6 @@ fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
     // Run with `--ignored`: every test counted here was ignored in the plain run.
     counts.ran_ignored = counts.passed + counts.failed;
     Ok(counts)
-}
-
-/// Runs each cargo-fuzz target for a bounded time; a crash (or a build failure) fails.
-fn fuzz(root: &Path) -> StepResult {
-    for target in FUZZ_TARGETS {
-        let mut command = Command::new("rustup");
-        command
-            .current_dir(root)
-            .args(["run", "nightly", "cargo", "fuzz", "run", target, "--"])
-            .arg(format!("-max_total_time={FUZZ_SECONDS_PER_TARGET}"));
-        if !status(&mut command)? {
-            bail!("fuzz target {target} failed: see fuzz/artifacts/{target}");
-        }
-    }
-    Ok(Counts::default())
 }
 
 /// `cargo test --no-run` for the named test targets; returns (target, executable).
