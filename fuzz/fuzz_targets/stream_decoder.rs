@@ -9,6 +9,9 @@ use protocol::framing::{
 use protocol::{S1ControllerMessage, S1HostMessage};
 use serde::Serialize;
 
+/// Size of the decoder checked against the `cobs` crate.
+const ORACLE_MAX: usize = 8192;
+
 fuzz_target!(|data: &[u8]| {
     // The first byte picks where the stream is split in two reads.
     let Some((&split, stream)) = data.split_first() else {
@@ -38,14 +41,15 @@ fuzz_target!(|data: &[u8]| {
     // One shot over the whole input.
     let _ = framing::decode_frame::<S1HostMessage>(&mut stream.to_vec());
 
-    // The first span against the reference COBS decoder.
+    // The first span against the reference COBS decoder (one that fits the decoder: the
+    // seed streams make inputs longer than it).
     let body = stream.split(|&b| b == 0).next().unwrap_or_default();
-    if !body.is_empty() {
+    if !body.is_empty() && body.len() < ORACLE_MAX {
         let mut theirs = body.to_vec();
         let reference = cobs::decode_in_place(&mut theirs).ok();
         let mut frame = body.to_vec();
         frame.push(0);
-        let mut decoder = FrameDecoder::<8192>::new();
+        let mut decoder = FrameDecoder::<ORACLE_MAX>::new();
         match decoder.feed_raw(&frame).0 {
             Some(Ok(payload)) => {
                 let n = reference.expect("the cobs crate accepts what the framing accepts");

@@ -22,8 +22,9 @@ pub const TARGETS: &[&str] = &[
     "executor",
 ];
 
-/// Fuzzing time per target inside `cargo xtask test` (longer runs: `cargo xtask fuzz`).
-pub const SUITE_SECONDS_PER_TARGET: u64 = 20;
+/// Fuzzing time per target inside `cargo xtask test` (longer runs: `cargo xtask fuzz`). With
+/// about 5 s of start-up per target the step stays under two minutes on a 2-core machine.
+pub const SUITE_SECONDS_PER_TARGET: u64 = 18;
 
 /// Runs every target for `seconds` each; a crash (or a build failure) is an error.
 pub fn run_all(root: &Path, seconds: u64) -> Result<()> {
