@@ -9,6 +9,9 @@
 //! issued next; no event is dropped; every event goes out as a decodable message. Every
 //! accepted chunk is one the executor may accept (running episode, requested seq, first
 //! frame, finite), and an episode start or end is refused exactly when it must be.
+//!
+//! How deep a corpus goes: `SMOOTHRL_FUZZ_STATS=1 fuzz/target/<triple>/release/executor
+//! -runs=0 fuzz/corpus/executor` prints the executor's counters after each input.
 #![no_main]
 
 use firmware_core::{Event, Executor, Instant, Phase};
@@ -72,19 +75,31 @@ fn setup(u: &mut Unstructured<'_>) -> Result<(Limits<D>, Action<D>)> {
     Ok((l, initial))
 }
 
-/// Chunk frames: a constant target, a walk, or any values at all (non-finite included).
+/// Chunk frames: a constant target, a ramp, a walk, or any values at all (non-finite
+/// included). Ramps and targets take few input bytes, so long inputs are not needed.
 fn frames(u: &mut Unstructured<'_>, around: &Action<D>) -> Result<[Action<D>; H]> {
     let mut frames = [*around; H];
-    match u.int_in_range(0u8..=3)? {
+    let step = |u: &mut Unstructured<'_>| -> Result<f32> {
+        Ok(f32::from(u.int_in_range(-20i8..=20)?) * 0.005)
+    };
+    match u.int_in_range(0u8..=5)? {
         0 => {
             let target = Action([any_f32(u)?, any_f32(u)?, any_f32(u)?]);
             frames = [target; H];
         }
         1 | 2 => {
+            let slope = [step(u)?, step(u)?, step(u)?];
+            for (i, f) in frames.iter_mut().enumerate() {
+                for (x, s) in f.0.iter_mut().zip(slope) {
+                    *x += s * (i + 1) as f32;
+                }
+            }
+        }
+        3 | 4 => {
             let mut at = *around;
             for f in &mut frames {
                 for x in &mut at.0 {
-                    *x += f32::from(u.int_in_range(-20i8..=20)?) * 0.005;
+                    *x += step(u)?;
                 }
                 *f = at;
             }
@@ -335,21 +350,88 @@ fn dispatch(exec: &mut Exec, checker: &mut Checker, msg: Host) {
     }
 }
 
+/// The executor, its checker, and the host link in front of it.
+struct Rig {
+    exec: Exec,
+    checker: Checker,
+    decoder: FrameDecoder<HOST_MAX>,
+    wire: Vec<u8>,
+    now: u64,
+}
+
+impl Rig {
+    /// Advances the clock by `gap` and ticks; returns the events of an issued frame.
+    fn tick(&mut self, gap: u64) -> Vec<Event<D, 1, N>> {
+        self.now = self.now.saturating_add(gap);
+        let out = self
+            .exec
+            .tick(Instant::from_micros(self.now), &State([0.0]));
+        let (issued, events) = (out.issued, out.events.to_vec());
+        match issued {
+            Some(i) => self
+                .checker
+                .frame(&self.exec, i.action, i.episode_frame, &events),
+            None => assert!(events.is_empty()),
+        }
+        events
+    }
+
+    /// Bytes from the host, decoded and handed to the executor.
+    fn receive(&mut self, bytes: &[u8]) {
+        for m in self.decoder.decode_iter::<Host>(bytes).flatten() {
+            dispatch(&mut self.exec, &mut self.checker, m);
+        }
+    }
+
+    /// `msg` through the wire, sometimes with one byte damaged.
+    fn send(&mut self, u: &mut Unstructured<'_>, msg: &Host) -> Result<()> {
+        let n = framing::encode(msg, &mut self.wire).expect("fits");
+        let mut frame = self.wire[..n].to_vec();
+        if u.ratio(1u8, 32)? {
+            let at = u.choose_index(n)?;
+            frame[at] ^= u.int_in_range(1u8..=255)?;
+        }
+        self.receive(&frame);
+        Ok(())
+    }
+
+    fn chunk(
+        &self,
+        u: &mut Unstructured<'_>,
+        episode: u32,
+        seq: u32,
+        first_frame: u32,
+    ) -> Result<Host> {
+        Ok(Host::Chunk(Chunk {
+            episode,
+            seq,
+            first_frame,
+            frames: frames(u, &Action(self.exec.issued_f64().map(|p| p as f32)))?,
+            intervention: *u.choose(&[
+                Intervention::None,
+                Intervention::Absolute,
+                Intervention::Residual,
+            ])?,
+        }))
+    }
+}
+
 fn run(u: &mut Unstructured<'_>) -> Result<()> {
     let (limits, initial) = setup(u)?;
-    let mut exec = Exec::new(CONFIG, &limits, &initial).expect("limits in the tested ranges");
-    let mut checker = Checker::new(limits, &initial);
-    let mut decoder = FrameDecoder::<HOST_MAX>::new();
-    let mut wire = vec![0u8; HOST_MAX];
-    let mut now = 0u64;
-    let state = State([0.0]);
+    let mut rig = Rig {
+        exec: Exec::new(CONFIG, &limits, &initial).expect("limits in the tested ranges"),
+        checker: Checker::new(limits, &initial),
+        decoder: FrameDecoder::new(),
+        wire: vec![0u8; HOST_MAX],
+        now: 0,
+    };
     for _ in 0..MAX_STEPS {
         if u.is_empty() {
             break;
         }
         let msg = match u.int_in_range(0u8..=15)? {
             // Ticks: one frame period apart, a run of them, or any gap (overruns).
-            0..=4 => {
+            0..=3 => {
                 let (count, gap) = match u.int_in_range(0u8..=3)? {
                     0 => (1, PERIOD_US),
                     1 => (u.int_in_range(1u8..=30)?, PERIOD_US),
@@ -357,36 +439,38 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
                     _ => (1, u.int_in_range(0..=2_000_000)?),
                 };
                 for _ in 0..count {
-                    now += gap;
-                    let out = exec.tick(Instant::from_micros(now), &state);
-                    let (issued, events) = (out.issued, out.events.to_vec());
-                    match issued {
-                        Some(i) => checker.frame(&exec, i.action, i.episode_frame, &events),
-                        None => assert!(events.is_empty()),
+                    rig.tick(gap);
+                }
+                None
+            }
+            // A steady host: frames on time, each request answered at once (mostly).
+            4 | 5 => {
+                let count = u.int_in_range(1u8..=60)?;
+                for _ in 0..count {
+                    for e in rig.tick(PERIOD_US) {
+                        // (An exhausted input answers every request.)
+                        if let Event::ChunkRequest(r) = e
+                            && u.ratio(15u8, 16)?
+                        {
+                            let msg = rig.chunk(u, r.episode, r.seq, r.frame)?;
+                            rig.send(u, &msg)?;
+                        }
                     }
                 }
                 None
             }
             // The chunk the executor asked for last, or nearly.
-            5..=8 => {
-                let seq = near_u32(u, exec.requested().unwrap_or(0))?;
-                Some(Host::Chunk(Chunk {
-                    episode: near_u32(u, exec.episode())?,
-                    seq,
-                    first_frame: near_u32(u, seq.wrapping_mul(N as u32))?,
-                    frames: frames(u, &Action(exec.issued_f64().map(|p| p as f32)))?,
-                    intervention: *u.choose(&[
-                        Intervention::None,
-                        Intervention::Absolute,
-                        Intervention::Residual,
-                    ])?,
-                }))
+            6..=8 => {
+                let seq = near_u32(u, rig.exec.requested().unwrap_or(0))?;
+                let episode = near_u32(u, rig.exec.episode())?;
+                let first_frame = near_u32(u, seq.wrapping_mul(N as u32))?;
+                Some(rig.chunk(u, episode, seq, first_frame)?)
             }
             9 | 10 => Some(Host::EpisodeStart(EpisodeStart {
-                episode: near_u32(u, exec.episode().wrapping_add(1))?,
+                episode: near_u32(u, rig.exec.episode().wrapping_add(1))?,
             })),
             11 => Some(Host::EpisodeEnd(EpisodeEnd {
-                episode: near_u32(u, exec.episode())?,
+                episode: near_u32(u, rig.exec.episode())?,
                 frame: u.arbitrary()?,
                 outcome: *u.choose(&[Outcome::Success, Outcome::Failure, Outcome::Aborted])?,
             })),
@@ -397,23 +481,26 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
             _ => {
                 let len = u.int_in_range(1usize..=12)?;
                 let noise = u.bytes(len)?.to_vec();
-                for m in decoder.decode_iter::<Host>(&noise).flatten() {
-                    dispatch(&mut exec, &mut checker, m);
-                }
+                rig.receive(&noise);
                 None
             }
         };
         if let Some(msg) = msg {
-            let n = framing::encode(&msg, &mut wire).expect("fits");
-            let frame = &mut wire[..n];
-            if u.ratio(1u8, 32)? {
-                let at = u.choose_index(n)?;
-                frame[at] ^= u.int_in_range(1u8..=255)?;
-            }
-            for m in decoder.decode_iter::<Host>(frame).flatten() {
-                dispatch(&mut exec, &mut checker, m);
-            }
+            rig.send(u, &msg)?;
         }
+    }
+    let c = rig.exec.counters();
+    if std::env::var_os("SMOOTHRL_FUZZ_STATS").is_some() {
+        eprintln!(
+            "STATS frames={} handovers={} late={} safe_stops={} clamps={} accepted={} overruns={}",
+            c.frames,
+            c.handovers,
+            c.late_chunks,
+            c.safe_stops,
+            c.clamps.total(),
+            c.accepted_chunks,
+            c.overruns
+        );
     }
     Ok(())
 }
