@@ -87,7 +87,7 @@ pub struct EpisodeLog {
 /// Why a log cannot be learned from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum LogError {
-    /// Decisions out of order.
+    /// Decisions out of sequence order.
     DecisionOrder {
         /// Position in the log.
         index: usize,
@@ -130,20 +130,21 @@ impl EpisodeLog {
             .count()
     }
 
-    /// Checks that the decisions are numbered `0, 1, 2, …` and that the actor never
-    /// failed: a failed actor is an error to report, not a base-policy episode to learn
-    /// from.
+    /// Checks that the decisions come in increasing sequence order (a decision whose
+    /// inference gave no chunk is missing; its window is the controller's fallback) and
+    /// that the actor never failed: a failed actor is an error to report, not a
+    /// base-policy episode to learn from.
     pub fn check(&self) -> Result<(), LogError> {
+        let mut previous: Option<u32> = None;
         for (index, d) in self.decisions.iter().enumerate() {
-            if u32::try_from(index).ok() != Some(d.request.seq) {
-                return Err(LogError::DecisionOrder {
-                    index,
-                    seq: d.request.seq,
-                });
+            let seq = d.request.seq;
+            if previous.is_some_and(|p| seq <= p) {
+                return Err(LogError::DecisionOrder { index, seq });
             }
+            previous = Some(seq);
             if let Some(error) = &d.actor_error {
                 return Err(LogError::Actor {
-                    seq: d.request.seq,
+                    seq,
                     error: error.clone(),
                 });
             }

@@ -122,3 +122,20 @@ fn an_unknown_configuration_is_a_typed_error() {
         Err(host_core::EnvError::UnknownConfiguration(99))
     );
 }
+
+#[test]
+fn a_log_with_a_missing_decision_is_learnable_but_one_out_of_order_is_not() {
+    let mut env = ScriptedEnvironment::default();
+    let info = env.training_episode(2, 1);
+    let mut log = env
+        .run_episode(&info, &mut ZeroActor, &mut NoOperator)
+        .expect("episode");
+    // A decision whose inference gave no chunk is simply absent.
+    log.decisions.remove(3);
+    log.check().expect("a gap is allowed");
+    log.decisions.swap(1, 2);
+    assert!(matches!(
+        log.check(),
+        Err(LogError::DecisionOrder { index: 2, seq: 1 })
+    ));
+}

@@ -318,6 +318,21 @@ mod tests {
     }
 
     #[test]
+    fn a_decision_without_a_chunk_leaves_a_gap_not_an_error() {
+        let mut log = episode(&mut NetActor::new(None, None));
+        // Inference 3 gave no chunk: no decision 3, and the controller fell back onto
+        // chunk 2's tail for window 3.
+        log.decisions.remove(3);
+        if let Some(r) = log.reports.iter_mut().find(|r| r.seq == 3) {
+            r.flags.late = true;
+            r.flags.fallback = true;
+        }
+        let (transitions, _) = transitions_from_log(&log, &shapes(), 0.99).expect("build");
+        assert!(transitions.iter().all(|t| t.seq != 3));
+        assert!(transitions.iter().any(|t| t.seq == 5 && !t.excluded));
+    }
+
+    #[test]
     fn windows_reported_off_schedule_are_excluded() {
         let mut log = episode(&mut NetActor::new(None, None));
         if let Some(r) = log.reports.iter_mut().find(|r| r.seq == 5) {
