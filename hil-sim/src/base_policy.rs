@@ -22,7 +22,7 @@
 
 use crate::clock::{FrameClock, SimDuration};
 use crate::layout::{
-    ACTION_DIMS, Action, BUDGET, Effector, HORIZON, LEFT_GRIPPER, RIGHT_GRIPPER, TASK_ONE_HOT,
+    ACTION_DIMS, Action, BUDGET, Effector, HORIZON, LEFT_GRIPPER, RIGHT_GRIPPER, State,
 };
 use crate::rng::{SimRng, Stream};
 use crate::tasks::{Plan, SCENE_FEATURES, Scene, Skill, TaskKind};
@@ -124,6 +124,9 @@ pub struct SimBasePolicy {
     token_rng: SimRng,
     projection: &'static Projection,
     view: Option<EpisodeView>,
+    /// What the policy's cameras show: the task's observation of the scene, given by the
+    /// loop ([`SimBasePolicy::see`]). The controller's request carries proprioception only.
+    camera: Option<State>,
 }
 
 /// The token projection: fixed weights and offsets, the same for every policy instance.
@@ -161,6 +164,7 @@ impl SimBasePolicy {
             token_rng: SimRng::new(seed, Stream::Token),
             projection: projection(),
             view: None,
+            camera: None,
         }
     }
 
@@ -180,6 +184,19 @@ impl SimBasePolicy {
         &self.latency
     }
 
+    /// Shows the policy's cameras `observed`: the scene part (dims 40..64) of the task's
+    /// observation. The policy perceives the scene from it, with its perception noise, at
+    /// an episode's first request; nothing of it reaches the request the actor sees.
+    pub fn see(&mut self, observed: &State) {
+        self.camera = Some(*observed);
+    }
+
+    /// What the cameras show, or the request's state where no camera was given (a caller
+    /// that builds full states itself).
+    fn scene_source<'s>(&'s self, request: &'s S1ChunkRequest) -> &'s State {
+        self.camera.as_ref().unwrap_or(&request.state)
+    }
+
     /// Perceives the scene once per episode (at its first request).
     fn view(&mut self, request: &S1ChunkRequest) -> &EpisodeView {
         if self
@@ -190,8 +207,9 @@ impl SimBasePolicy {
             self.view = None;
         }
         let (kind, noise) = (self.kind, &mut self.noise);
+        let source = self.camera.as_ref().unwrap_or(&request.state);
         self.view.get_or_insert_with(|| {
-            let perceived = Scene::from_state(kind, &request.state).perceived(noise);
+            let perceived = Scene::from_state(kind, source).perceived(noise);
             EpisodeView {
                 episode: request.episode,
                 base: perceived.plan(Skill::Base),
@@ -252,7 +270,7 @@ impl SimBasePolicy {
                 join_committed(request, &v.ideal),
             ),
             _ => {
-                let scene = Scene::from_state(self.kind, &request.state);
+                let scene = Scene::from_state(self.kind, self.scene_source(request));
                 (
                     join_committed(request, &scene.plan(Skill::Base)),
                     join_committed(request, &scene.plan(Skill::Ideal)),
@@ -271,9 +289,8 @@ impl SimBasePolicy {
     fn token(&mut self, request: &S1ChunkRequest, scene: &Scene) -> RlToken {
         let mut f = [0.0f64; TOKEN_FEATURES];
         let s = &request.state.0;
-        for k in 0..3 {
-            f[k] = f64::from(s[TASK_ONE_HOT + k]);
-        }
+        // The task one-hot: the policy knows which task it was prompted with.
+        f[self.kind.index()] = 1.0;
         f[3..3 + SCENE_FEATURES].copy_from_slice(&scene.features());
         let phase = f64::from(request.frame) / f64::from(self.kind.episode_frames());
         let tau = core::f64::consts::TAU;

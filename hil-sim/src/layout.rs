@@ -78,6 +78,16 @@ pub const TASK_ONE_HOT: usize = 60;
 /// State dim of episode progress.
 pub const PROGRESS: usize = 63;
 
+/// What the robot itself measures of `state`: the poses and velocities (dims
+/// `0..OBS_BASE`); the scene, progress flags, task one-hot and episode progress are zero.
+pub fn proprio_only(state: &State) -> State {
+    let mut s = *state;
+    for x in &mut s.0[OBS_BASE..] {
+        *x = 0.0;
+    }
+    s
+}
+
 /// The position `[x, y, z]` of `effector` in an action (offset from its home).
 pub fn position(action: &Action, effector: Effector) -> [f64; 3] {
     let b = effector.base();

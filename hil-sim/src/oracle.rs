@@ -4,7 +4,8 @@
 
 use crate::base_policy::SimBasePolicy;
 use crate::layout::TRAINABLE_DIMS;
-use crate::tasks::TaskKind;
+use crate::rng::{SimRng, Stream};
+use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
 use host_core::{Actor, ActorError, DecisionInput, EpisodeInfo, ResidualChunk};
 
 /// The oracle: it runs its own copy of the episode's simulated base policy (same seed,
@@ -25,7 +26,15 @@ impl OracleActor {
 
 impl Actor for OracleActor {
     fn begin(&mut self, episode: &EpisodeInfo) {
-        self.policy = Some(SimBasePolicy::new(self.kind, episode.seed));
+        // The oracle is privileged: it sees the episode's scene as the loop builds it.
+        let config = TaskConfig {
+            kind: self.kind,
+            index: episode.configuration as usize,
+        };
+        let task = Task::new(config, &mut SimRng::new(episode.seed, Stream::Task));
+        let mut policy = SimBasePolicy::new(self.kind, episode.seed);
+        policy.see(&task.observe());
+        self.policy = Some(policy);
     }
 
     fn residual(&mut self, input: &DecisionInput<'_>) -> Result<ResidualChunk, ActorError> {

@@ -24,7 +24,7 @@
 use crate::base_policy::{LatencyModel, SimBasePolicy, budget_span};
 use crate::clock::FrameClock;
 use crate::episode::{DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord};
-use crate::layout::{Action, BUDGET, HORIZON, State};
+use crate::layout::{Action, BUDGET, HORIZON, State, proprio_only};
 use crate::metrics::smoothness;
 use crate::rng::{SimRng, Stream};
 use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
@@ -152,7 +152,7 @@ impl<'a> ReferenceLoop<'a> {
             episode: self.info.episode,
             seq: self.k,
             frame: t_k,
-            state: self.task.observe(),
+            state: proprio_only(&self.task.observe()),
             committed,
         };
         if !self.begun {
@@ -160,6 +160,8 @@ impl<'a> ReferenceLoop<'a> {
             self.actor.begin(&self.info);
             self.operator.begin(&self.info);
         }
+        // The policy's cameras see the scene; the request carries proprioception only.
+        self.policy.see(&self.task.observe());
         // The simulated policy always answers.
         let Ok(decided) = decide(
             &mut self.policy,

@@ -64,7 +64,6 @@ use crate::layout::{
 use crate::metrics::smoothness;
 use crate::motors::{BankCounters, ChannelDynamics, MotorConfig, MotorError, MotorNodes};
 use crate::motors::{NodeCounters, S1_SERVO_RATE_HZ, s1_channels};
-use crate::realtime::merge_scene;
 use crate::rng::{SimRng, Stream};
 use crate::stage::S1Event;
 use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
@@ -696,11 +695,10 @@ impl<'a> SimLoop<'a> {
             .sample_velocity(self.clock.rate_hz as f32);
     }
 
-    /// The controller's state: poses and velocities from feedback, the rest from the task.
+    /// The controller's state: poses and velocities from feedback, nothing else. The
+    /// scene reaches the host only through the base policy's cameras (and so its token).
     fn controller_state(&self) -> State {
-        let mut s = self.stack.controller.proprio_state();
-        merge_scene(&mut s, &self.task.observe());
-        s
+        self.stack.controller.proprio_state()
     }
 
     /// One controller tick at `now`; returns whether the executor issued a frame.
@@ -790,6 +788,8 @@ impl<'a> SimLoop<'a> {
         // The window this request commits starts with the next state.
         self.windows
             .push(self.record.frames.len() + 1..self.record.frames.len() + 1);
+        // The policy's cameras see the scene as it is now.
+        self.policy.see(&self.task.observe());
         // The simulated policy always answers.
         let Ok(decided) = decide(
             &mut self.policy,

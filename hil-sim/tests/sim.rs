@@ -75,7 +75,9 @@ fn the_oracle_correction_fits_the_residual_bound() {
             let mut lp = ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous)
                 .with_actor(OracleActor::new(kind));
             while lp.decision_step() {}
-            let policy = hil_sim::base_policy::SimBasePolicy::new(kind, seed);
+            let mut policy = hil_sim::base_policy::SimBasePolicy::new(kind, seed);
+            // The requests carry proprioception only: the policy's cameras see the scene.
+            policy.see(&record_scene(config, seed));
             let record = lp.into_record();
             for request in &record.requests {
                 let c = policy.oracle_correction(request);
@@ -303,4 +305,11 @@ fn synchronous_execution_pauses_at_every_boundary_and_jerks() {
         a.smoothness.effectors[right].windows.len(),
         a.decisions.len()
     );
+}
+
+/// The task's observation at the start of episode `seed` of `config` (what a camera sees).
+fn record_scene(config: TaskConfig, seed: u64) -> hil_sim::layout::State {
+    use hil_sim::rng::{SimRng, Stream};
+    use hil_sim::tasks::{Plant, Task};
+    Task::new(config, &mut SimRng::new(seed, Stream::Task)).observe()
 }

@@ -465,3 +465,25 @@ fn a_host_that_never_answers_in_time_runs_the_tail_out_into_a_safe_stop() {
     let hold = record.frames[0].issued;
     assert!(record.frames.iter().all(|f| f.issued == hold));
 }
+
+#[test]
+fn the_learner_state_is_proprioception_only_and_the_scene_reaches_it_through_the_token() {
+    use hil_sim::layout::OBS_BASE;
+    // Toss #0 and #2: the same object, bins at different distances. Nothing the
+    // controller measures differs at the first decision; what the cameras see does.
+    let run = |index| {
+        let config = TaskConfig {
+            kind: TaskKind::Toss,
+            index,
+        };
+        SimLoop::new(config, 21, ExecutionMode::Asynchronous).run()
+    };
+    let (near, far) = (run(0), run(2));
+    assert_eq!(near.requests[0].state, far.requests[0].state);
+    assert_ne!(near.tokens[0], far.tokens[0], "the token carries the scene");
+    for record in [&near, &far] {
+        for r in &record.requests {
+            assert!(r.state.0[OBS_BASE..].iter().all(|&x| x == 0.0), "{:?}", r.state);
+        }
+    }
+}

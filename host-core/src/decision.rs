@@ -1,8 +1,8 @@
 //! The one decision pipeline: base policy, then actor, then operator.
 //!
 //! Every loop runs it for every chunk request: the in-process simulator, the real-time
-//! host session and the idealised reference loop. The host's sensors complete the request
-//! ([`BasePolicy::observe`]), the base policy infers `ā` and `z`, the actor's clamped
+//! host session and the idealised reference loop. The base policy infers `ā` and `z` (what
+//! it perceives of the scene reaches the rest only through `z`), the actor's clamped
 //! residual is added to `ā`'s execution region, and the operator may then take over. The
 //! result is the chunk to send and its [`DecisionEntry`] for the log.
 
@@ -28,8 +28,7 @@ pub fn decide(
     operator: &mut dyn Operator,
     request: &S1ChunkRequest,
 ) -> Result<Decided, PolicyError> {
-    let mut request = *request;
-    policy.observe(&mut request);
+    let request = *request;
     let inference = policy.infer(&request)?;
     let mut chunk = inference.reference;
     let input = DecisionInput {

@@ -45,11 +45,6 @@ pub trait BasePolicy {
     /// A new episode starts (a simulated policy reseeds; a server may ignore it).
     fn begin(&mut self, _episode: &EpisodeInfo) {}
 
-    /// Fills what the host's own sensors add to the controller's request before anyone
-    /// sees it (a host that runs the cameras next to the policy). The default adds
-    /// nothing: the controller's measured state is all there is.
-    fn observe(&mut self, _request: &mut S1ChunkRequest) {}
-
     /// One inference for `request`.
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError>;
 }
@@ -58,9 +53,6 @@ pub trait BasePolicy {
 impl<T: BasePolicy + ?Sized> BasePolicy for &mut T {
     fn begin(&mut self, episode: &EpisodeInfo) {
         (**self).begin(episode)
-    }
-    fn observe(&mut self, request: &mut S1ChunkRequest) {
-        (**self).observe(request)
     }
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
         (**self).infer(request)

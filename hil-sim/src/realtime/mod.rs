@@ -19,13 +19,14 @@
 //! * **What the controller knows.** Only what it measures: each `ChunkRequest`'s state has
 //!   the proprioceptive part filled in ([`PROPRIO_DIMS`]: measured poses from the feedback
 //!   frames, end-effector velocities from their differences over a frame) and the rest zero.
-//!   The scene (what the cameras see), the task's progress flags, the task one-hot and the
-//!   episode progress are the host's: it merges them into the state from its plant
-//!   ([`merge_scene`], in `PlantPolicy`'s `observe`, [`world`]) before the pipeline sees the
-//!   request, as a host that runs the cameras next to the policy would.
+//!   The scene (what the cameras see) is the base policy's alone: the simulated policy's
+//!   cameras look at the host's plant ([`world::PlantPolicy`]), and what it perceives
+//!   reaches the actor and the critic only through its RL token. The request the learner
+//!   sees keeps the controller's proprioception.
 //! * **Plant** ([`world`]): the task's physics runs host-side, in a world the simulated
 //!   base policy (its cameras) and the simulated operator (who watches and labels the
-//!   outcome, [`world::PlantWatcher`]) share; the host itself is `host_core::session`. It is stepped frame by frame
+//!   outcome, [`world::PlantWatcher`]) share; the host itself is `host_core::session`. It
+//!   is stepped frame by frame
 //!   with the actions the controller reports as issued: the hold window `[0, n)` from the
 //!   first request's committed region (confirmed by the next request), then every
 //!   `ExecReport`'s window. It therefore trails the robot by up to two budgets, which
@@ -59,10 +60,4 @@ pub fn proprio_state(
         s[b..b + 3].copy_from_slice(&velocity[v..v + 3]);
     }
     protocol::State(s)
-}
-
-/// Copies the host's part of the state (scene, flags, task one-hot, progress: dims
-/// `40..64`) from `observed` into `state`, keeping the controller's measurements.
-pub fn merge_scene(state: &mut State, observed: &State) {
-    state.0[OBS_BASE..].copy_from_slice(&observed.0[OBS_BASE..]);
 }

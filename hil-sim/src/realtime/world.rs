@@ -3,10 +3,10 @@
 //!
 //! The plant runs host-side and trails the robot: [`PlantWatcher`] steps it with every
 //! frame the controller confirms issued and says when the task is decided.
-//! [`PlantPolicy`] is the simulated base policy whose host-side sensors merge the plant's
-//! scene into each request ([`super::merge_scene`]). Both hold the same [`SimWorld`].
+//! [`PlantPolicy`] is the simulated base policy whose cameras see the plant's scene; the
+//! request the actor sees keeps the controller's proprioception only. Both hold the same
+//! [`SimWorld`].
 
-use super::merge_scene;
 use crate::base_policy::{LatencyModel, SimBasePolicy};
 use crate::layout::Action;
 use crate::rng::{SimRng, Stream};
@@ -55,8 +55,8 @@ impl SimWorld {
     }
 }
 
-/// The simulated base policy behind a host that runs the cameras: the plant's scene goes
-/// into each request, the drawn latency becomes a real wait.
+/// The simulated base policy behind a host that runs the cameras: it sees the plant's
+/// scene, and the drawn latency becomes a real wait.
 pub struct PlantPolicy {
     world: SimWorld,
     latency: LatencyModel,
@@ -103,13 +103,12 @@ impl BasePolicy for PlantPolicy {
         self.policy = SimBasePolicy::new(self.world.kind, episode.seed).with_latency(self.latency);
     }
 
-    fn observe(&mut self, request: &mut S1ChunkRequest) {
-        if let Some(observed) = self.world.with(|t| t.observe()) {
-            merge_scene(&mut request.state, &observed);
-        }
-    }
-
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
+        // The host's cameras see the plant's scene; the request keeps the controller's
+        // proprioception only.
+        if let Some(observed) = self.world.with(|t| t.observe()) {
+            self.policy.see(&observed);
+        }
         let mut inference = BasePolicy::infer(&mut self.policy, request)?;
         if let Some(f) = self.delay.as_mut() {
             inference.latency = f(request.seq, inference.latency)
