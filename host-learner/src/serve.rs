@@ -17,7 +17,7 @@
 
 use crate::episode::{NetActor, PolicyNet, transitions_from_log};
 use crate::learner::{EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore, Shapes};
-use crate::train::{RunError, load_learner, policy_of};
+use crate::train::{RunError, load_checkpoint, policy_of};
 use host_core::session::{self, EpisodeSpec, EpisodeSummary, HostError, HostReport};
 use host_core::{BasePolicy, Operator};
 use protocol::LoopConfig;
@@ -153,7 +153,17 @@ pub fn serve(
     shutdown: &AtomicBool,
 ) -> Result<HostReport, ServeError> {
     let mut loaded = match &options.checkpoint {
-        Some(path) => Some(load_learner(path, tch::Device::Cpu)?.0),
+        Some(path) => {
+            let loaded = load_checkpoint(path, tch::Device::Cpu)?;
+            if let Some(task) = loaded.task.filter(|t| *t != options.task) {
+                return Err(RunError::Checkpoint {
+                    path: path.clone(),
+                    reason: format!("a checkpoint of task {task}, not of {}", options.task),
+                }
+                .into());
+            }
+            Some(loaded.learner)
+        }
         None => None,
     };
     // Without learning, one copy of the actor serves every episode.

@@ -73,8 +73,11 @@ pub enum RunError {
         /// The operating system's error.
         source: std::io::Error,
     },
-    /// `--resume` without a checkpoint to resume from.
-    #[error("--resume: no checkpoint at {} (nothing to resume)", path.display())]
+    /// `--resume` without a checkpoint (or replay) to resume from.
+    #[error(
+        "--resume: no checkpoint at {} (nothing to resume); run without --resume to start the run",
+        path.display()
+    )]
     NoCheckpoint {
         /// Where the checkpoint was looked for.
         path: PathBuf,
@@ -95,6 +98,31 @@ pub enum RunError {
         path: PathBuf,
         /// What does not fit.
         reason: String,
+    },
+    /// The learner's weights stopped being finite; the checkpoint written before is kept.
+    #[error(
+        "the learner diverged ({cause}); nothing was saved over the last good checkpoint in {}: \
+         `--resume` continues from it (lower learning rates may be needed)",
+        dir.display()
+    )]
+    Diverged {
+        /// The checkpoint folder, still holding the last good checkpoint.
+        dir: PathBuf,
+        /// Which tensor was not finite.
+        cause: LearnerError,
+    },
+    /// `--resume` found a checkpoint it cannot use (damaged, checksum mismatch, not
+    /// finite).
+    #[error(
+        "cannot resume from {}: {cause}; restore that folder from a copy, or start a fresh run \
+         with another --out",
+        path.display()
+    )]
+    Unresumable {
+        /// The checkpoint folder.
+        path: PathBuf,
+        /// What is wrong with it.
+        cause: Box<RunError>,
     },
     /// The learner failed (configuration, replay, libtorch, checkpoint file).
     #[error(transparent)]
@@ -193,6 +221,11 @@ pub struct RunState {
     pub trained_through: u32,
     /// The learner file in the checkpoint folder.
     pub learner_file: String,
+    /// SHA-256 of the learner file (lowercase hex), checked when it is loaded. Manifests
+    /// written before it was recorded lack it; their learner file is checked for
+    /// structure and finiteness only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner_sha256: Option<String>,
     /// The trainer's counters (also inside the learner file).
     pub counters: Counters,
     /// Evaluation points done so far.
@@ -343,7 +376,9 @@ impl Trainer {
         Ok(())
     }
 
-    /// Writes the learner file, then `run.json` naming it, then drops older learner files.
+    /// Writes the learner file (verified, refused if not finite), then `run.json` naming
+    /// it with its SHA-256 (read back and compared), and only then drops older learner
+    /// files: a crash or an error at any point leaves the previous checkpoint loadable.
     fn checkpoint(&self, dir: &Path, mut state: RunState) -> RunResult<()> {
         std::fs::create_dir_all(dir).map_err(|source| RunError::OutDir {
             path: dir.to_owned(),
@@ -352,11 +387,26 @@ impl Trainer {
         state.trained_through = self.trained_through;
         state.counters = self.learner.counters();
         state.learner_file = format!("learner-{:06}.pt", self.trained_through);
-        self.learner
-            .save_checkpoint(&dir.join(&state.learner_file))?;
+        let sha = self
+            .learner
+            .save_checkpoint(&dir.join(&state.learner_file))
+            .map_err(|e| match e {
+                LearnerError::NonFinite { .. } => RunError::Diverged {
+                    dir: dir.to_owned(),
+                    cause: e,
+                },
+                e => RunError::Learner(e),
+            })?;
+        state.learner_sha256 = Some(sha);
         let json = serde_json::to_vec_pretty(&state)
             .map_err(|e| RunError::Trainer(format!("run state: {e}")))?;
         write_atomically(&dir.join("run.json"), &json)?;
+        if read_run_state(dir)? != state {
+            return Err(RunError::Checkpoint {
+                path: dir.join("run.json"),
+                reason: "reads back other than it was written".into(),
+            });
+        }
         if let Ok(entries) = std::fs::read_dir(dir) {
             for entry in entries.flatten() {
                 let name = entry.file_name().to_string_lossy().into_owned();
@@ -409,20 +459,64 @@ pub fn read_run_state(dir: &Path) -> RunResult<RunState> {
     Ok(state)
 }
 
-/// Loads the learner a checkpoint names: `path` is a checkpoint folder (with `run.json`)
-/// or a learner file. Returns it with the episodes it was trained through (if known).
-pub fn load_learner(path: &Path, device: Device) -> RunResult<(Learner, Option<u32>)> {
+/// A checkpoint as [`load_checkpoint`] found it.
+#[derive(Debug)]
+pub struct LoadedCheckpoint {
+    /// The learner.
+    pub learner: Learner,
+    /// Episodes it was trained through (from the manifest; a bare file does not say).
+    pub trained_through: Option<u32>,
+    /// The run's task (from the manifest; a bare file does not say).
+    pub task: Option<String>,
+}
+
+/// Loads the learner a checkpoint names: `path` is a checkpoint folder (with `run.json`,
+/// whose recorded SHA-256 the learner file must match) or a bare learner file (checked
+/// for structure and finiteness).
+pub fn load_checkpoint(path: &Path, device: Device) -> RunResult<LoadedCheckpoint> {
     if path.is_dir() {
         let state = read_run_state(path)?;
-        let learner = Learner::load_checkpoint(&path.join(&state.learner_file), device)?;
-        Ok((learner, Some(state.trained_through)))
+        let learner = load_named_learner(path, &state, device)?;
+        Ok(LoadedCheckpoint {
+            learner,
+            trained_through: Some(state.trained_through),
+            task: Some(state.task),
+        })
     } else if path.is_file() {
-        Ok((Learner::load_checkpoint(path, device)?, None))
+        Ok(LoadedCheckpoint {
+            learner: Learner::load_checkpoint(path, device)?,
+            trained_through: None,
+            task: None,
+        })
     } else {
         Err(RunError::NoCheckpoint {
             path: path.to_owned(),
         })
     }
+}
+
+/// [`load_checkpoint`]'s learner with the episodes it was trained through (if known).
+pub fn load_learner(path: &Path, device: Device) -> RunResult<(Learner, Option<u32>)> {
+    let loaded = load_checkpoint(path, device)?;
+    Ok((loaded.learner, loaded.trained_through))
+}
+
+/// The learner file `state` names in `dir`, checked against its recorded SHA-256.
+fn load_named_learner(dir: &Path, state: &RunState, device: Device) -> RunResult<Learner> {
+    let name = Path::new(&state.learner_file);
+    // The manifest names a file of its own folder, nothing else.
+    if name.components().count() != 1 || name.file_name().is_none() {
+        return Err(RunError::Checkpoint {
+            path: dir.join("run.json"),
+            reason: format!("learner file {:?} is not a file name", state.learner_file),
+        });
+    }
+    let learner = Learner::load_checkpoint_verified(
+        &dir.join(name),
+        device,
+        state.learner_sha256.as_deref(),
+    )?;
+    Ok(learner)
 }
 
 /// A rollout-side network holding `learner`'s current actor.
@@ -624,6 +718,8 @@ async fn run(
     let out = &options.out;
     prepare_out(out)?;
     let ckpt = checkpoint_dir(out);
+    remove_orphan_temps(out);
+    remove_orphan_temps(&ckpt);
     let replay_file = replay_path(out);
     let shapes = Shapes::s1(env.token_dims());
     let (learner, state) = open_learner(options, &task, &shapes)?;
@@ -666,6 +762,7 @@ async fn run(
         seed: options.seed,
         trained_through: 0,
         learner_file: String::new(),
+        learner_sha256: None,
         counters: Counters::default(),
         evaluations: evaluations.clone(),
         sync_updates,
@@ -752,8 +849,26 @@ fn open_learner(
     shapes: &Shapes,
 ) -> RunResult<(Learner, Option<RunState>)> {
     let ckpt = checkpoint_dir(&options.out);
+    let manifest = ckpt.join("run.json").exists();
+    let replay = replay_path(&options.out).exists();
+    let fresh = || -> RunResult<Learner> {
+        let config = LearnerConfig {
+            seed: options.seed,
+            ..options.config.clone()
+        };
+        Ok(Learner::new(config, shapes.clone(), options.device)?)
+    };
+    if options.resume && !manifest {
+        if replay {
+            // Stopped before its first checkpoint: the learner it started with is the
+            // fresh one of this seed and configuration, which catches up on the replay's
+            // episodes as the resumed run goes.
+            return Ok((fresh()?, None));
+        }
+        return Err(RunError::NoCheckpoint { path: ckpt });
+    }
     if options.resume {
-        let state = read_run_state(&ckpt)?;
+        let state = read_run_state(&ckpt).map_err(|e| unresumable(&ckpt, e))?;
         if state.task != task || state.seed != options.seed {
             return Err(RunError::Checkpoint {
                 path: ckpt,
@@ -763,7 +878,8 @@ fn open_learner(
                 ),
             });
         }
-        let learner = Learner::load_checkpoint(&ckpt.join(&state.learner_file), options.device)?;
+        let learner =
+            load_named_learner(&ckpt, &state, options.device).map_err(|e| unresumable(&ckpt, e))?;
         if learner.counters() != state.counters {
             return Err(RunError::Checkpoint {
                 path: ckpt,
@@ -772,16 +888,45 @@ fn open_learner(
         }
         Ok((learner, Some(state)))
     } else {
-        if replay_path(&options.out).exists() || ckpt.exists() {
+        // A checkpoint folder without a manifest and without a replay is what a crash in
+        // the very first write can leave (orphan files only): not a run.
+        if replay || manifest {
             return Err(RunError::RunExists {
                 path: options.out.clone(),
             });
         }
-        let config = LearnerConfig {
-            seed: options.seed,
-            ..options.config.clone()
+        Ok((fresh()?, None))
+    }
+}
+
+/// A checkpoint that cannot be resumed from, with how to recover.
+fn unresumable(ckpt: &Path, cause: RunError) -> RunError {
+    match cause {
+        RunError::NoCheckpoint { .. } => cause,
+        cause => RunError::Unresumable {
+            path: ckpt.to_owned(),
+            cause: Box::new(cause),
+        },
+    }
+}
+
+/// Removes temporary files a killed process left in `dir` (`*.tmp-PID` of a process that
+/// is no longer running, `*.partial` of the report), so a resumed run starts clean.
+fn remove_orphan_temps(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let orphan = match name.rsplit_once(".tmp-") {
+            Some((_, pid)) if !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()) => {
+                pid != std::process::id().to_string() && !Path::new("/proc").join(pid).exists()
+            }
+            _ => name.ends_with(".partial"),
         };
-        Ok((Learner::new(config, shapes.clone(), options.device)?, None))
+        if orphan && entry.file_type().is_ok_and(|t| t.is_file()) {
+            let _ = std::fs::remove_file(entry.path());
+        }
     }
 }
 
@@ -1038,6 +1183,103 @@ mod tests {
         assert_eq!(resumed.counters, counters_after(7, 3, 2, 2));
         assert_eq!(resumed.counters, reference.counters);
         assert_eq!(resumed.report, reference.report);
+    }
+
+    #[test]
+    fn a_run_whose_learner_diverges_stops_and_keeps_the_last_good_checkpoint() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut options = tiny(dir.path(), 8, vec![8], true);
+        // Adam steps of 1e30 overflow the weights within a few updates.
+        options.config.critic_lr = 1e30;
+        options.config.actor_lr = 1e30;
+        let err = run_scripted(&options, &mut NoOperator).expect_err("diverges");
+        let text = err.to_string();
+        assert!(
+            matches!(
+                err,
+                RunError::Diverged { .. } | RunError::Learner(LearnerError::NonFinite { .. })
+            ),
+            "{text}"
+        );
+        assert!(text.contains("non-finite"), "{text}");
+        // The base point's checkpoint is intact and verified; no NaN reached the replay.
+        let ckpt = checkpoint_dir(dir.path());
+        let state = read_run_state(&ckpt).expect("run state");
+        assert_eq!(state.learner_file, "learner-000000.pt");
+        load_checkpoint(&ckpt, Device::Cpu).expect("the last good checkpoint loads");
+        let check = crate::learner::check_store(&replay_path(dir.path()), true).expect("check");
+        assert!(check.problems.is_empty(), "{:?}", check.problems);
+    }
+
+    #[test]
+    fn resume_refuses_a_corrupt_learner_file_and_leaves_it_alone() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        run_scripted(&tiny(dir.path(), 4, vec![4], true), &mut NoOperator).expect("first");
+        let ckpt = checkpoint_dir(dir.path());
+        let state = read_run_state(&ckpt).expect("run state");
+        assert!(
+            state.learner_sha256.is_some(),
+            "the manifest records the checksum"
+        );
+        let file = ckpt.join(&state.learner_file);
+        let mut bytes = std::fs::read(&file).expect("read");
+        let middle = bytes.len() / 2;
+        bytes[middle] ^= 0x01;
+        std::fs::write(&file, &bytes).expect("write");
+        let listing = |d: &Path| -> Vec<String> {
+            let mut names: Vec<String> = std::fs::read_dir(d)
+                .expect("list")
+                .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+                .collect();
+            names.sort();
+            names
+        };
+        let before = listing(&ckpt);
+        let mut options = tiny(dir.path(), 7, vec![4, 7], true);
+        options.resume = true;
+        let err = run_scripted(&options, &mut NoOperator).expect_err("corrupt");
+        assert!(
+            matches!(&err, RunError::Unresumable { cause, .. }
+                if matches!(**cause, RunError::Learner(LearnerError::Checksum { .. }))),
+            "{err}"
+        );
+        assert!(err.to_string().contains("another --out"), "{err}");
+        assert_eq!(listing(&ckpt), before, "nothing written, nothing deleted");
+        assert_eq!(std::fs::read(&file).expect("read"), bytes);
+    }
+
+    #[test]
+    fn a_folder_with_a_replay_but_no_checkpoint_resumes_from_the_replay() {
+        let whole = tempfile::tempdir().expect("tempdir");
+        let reference =
+            run_scripted(&tiny(whole.path(), 7, vec![4, 7], true), &mut NoOperator).expect("run");
+
+        let dir = tempfile::tempdir().expect("tempdir");
+        run_scripted(&tiny(dir.path(), 4, vec![4], true), &mut NoOperator).expect("first");
+        // What a kill before the first manifest leaves: a replay, no run.json, orphan
+        // temporary files of the dead process.
+        let ckpt = checkpoint_dir(dir.path());
+        std::fs::remove_file(ckpt.join("run.json")).expect("remove run.json");
+        let orphans = [
+            ckpt.join(".learner-000004.pt.tmp-4000000001"),
+            ckpt.join("run.tmp-4000000001"),
+            dir.path().join("report.partial"),
+        ];
+        for o in &orphans {
+            std::fs::write(o, b"half").expect("orphan");
+        }
+        let mut options = tiny(dir.path(), 7, vec![4, 7], true);
+        assert!(matches!(
+            run_scripted(&options, &mut NoOperator),
+            Err(RunError::RunExists { .. })
+        ));
+        options.resume = true;
+        let resumed = run_scripted(&options, &mut NoOperator).expect("resumed");
+        assert_eq!(resumed.report, reference.report);
+        assert_eq!(resumed.counters, reference.counters);
+        for o in &orphans {
+            assert!(!o.exists(), "{} removed", o.display());
+        }
     }
 
     #[test]

@@ -6,13 +6,25 @@
 //! `meta`. It is written to a temporary file in the same folder, synced, and renamed over
 //! the old checkpoint, so a crash leaves either the old or the new checkpoint, never half
 //! of one.
+//!
+//! **Integrity.** Every tensor is checked to be finite before a checkpoint is written (a
+//! learner whose weights went NaN is refused with [`LearnerError::NonFinite`] instead of
+//! overwriting good weights) and again when one is loaded. [`Learner::save_checkpoint`]
+//! reads the file back and returns its SHA-256; a run records it in its manifest
+//! (`checkpoint/run.json`) and [`Learner::load_checkpoint_verified`] checks it before
+//! parsing. A bare learner file (no manifest, such as `serve --learn`'s `learner.pt`)
+//! carries no checksum of its own: loading it checks its structure (every tensor present
+//! with the configured shape), its metadata's sizes against the memory ceilings, and the
+//! finiteness of every tensor, which catches a truncated or NaN-filled file but not a
+//! finite bit flip.
 
 use super::config::{LearnerConfig, Shapes};
-use super::error::{LearnerError, Result};
+use super::error::{LearnerError, Result, first_line};
 use super::nets::sorted_variables;
 use super::rng::{LearnerRng, RngState};
 use super::update::{Counters, Learner};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::io::{Cursor, Write};
 use std::path::Path;
@@ -67,8 +79,14 @@ impl Learner {
         out
     }
 
-    /// Writes the checkpoint to `path` atomically.
-    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+    /// Writes the checkpoint to `path` atomically (the temporary file is read back and
+    /// checked before it replaces the old one) and returns the SHA-256
+    /// (lowercase hex) of what is on disk. Refused with [`LearnerError::NonFinite`],
+    /// before anything is written, if any weight or optimiser moment is NaN or infinite.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<String> {
+        for (name, t) in self.state_tensors() {
+            check_finite(&t, || format!("`{name}` of the learner about to be saved"))?;
+        }
         let meta = Meta {
             format: FORMAT,
             config: self.config().clone(),
@@ -97,13 +115,30 @@ impl Learner {
             .ok_or_else(|| error(path, "the path names no file"))?
             .to_string_lossy();
         let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+        let expected = sha256_hex(&bytes);
+        // The old file is replaced only by a new one read back whole from the disk.
         let written = (|| {
             let mut file = std::fs::File::create(&tmp)?;
             file.write_all(&bytes)?;
             file.sync_all()?;
-            std::fs::rename(&tmp, path)
+            std::fs::read(&tmp)
         })();
-        if let Err(e) = written {
+        let actual = match written {
+            Ok(back) => sha256_hex(&back),
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                return Err(io(e));
+            }
+        };
+        if actual != expected {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(LearnerError::Checksum {
+                path: tmp,
+                expected,
+                actual,
+            });
+        }
+        if let Err(e) = std::fs::rename(&tmp, path) {
             let _ = std::fs::remove_file(&tmp);
             return Err(io(e));
         }
@@ -114,23 +149,46 @@ impl Learner {
         {
             let _ = d.sync_all();
         }
-        Ok(())
+        Ok(expected)
     }
 
     /// A learner on `device` in exactly the state [`Learner::save_checkpoint`] wrote.
+    /// Without a recorded checksum to compare, the file's structure, sizes and the
+    /// finiteness of every tensor are what is checked.
     pub fn load_checkpoint(path: &Path, device: Device) -> Result<Self> {
+        Self::load_checkpoint_verified(path, device, None)
+    }
+
+    /// [`Learner::load_checkpoint`], first checking the file's SHA-256 against `sha256`
+    /// (lowercase hex, as [`Learner::save_checkpoint`] returned it) where one is given.
+    pub fn load_checkpoint_verified(
+        path: &Path,
+        device: Device,
+        sha256: Option<&str>,
+    ) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|source| LearnerError::Io {
             path: path.to_owned(),
             source,
         })?;
+        if let Some(expected) = sha256 {
+            let actual = sha256_hex(&bytes);
+            if !actual.eq_ignore_ascii_case(expected) {
+                return Err(LearnerError::Checksum {
+                    path: path.to_owned(),
+                    expected: expected.to_owned(),
+                    actual,
+                });
+            }
+        }
         let tensors: HashMap<String, Tensor> = Tensor::load_multi_from_stream(Cursor::new(bytes))
-            .map_err(|e| error(path, e.to_string()))?
+            .map_err(|e| error(path, first_line(&e.to_string())))?
             .into_iter()
             .collect();
         let meta = tensors
             .get(META)
             .ok_or_else(|| error(path, "no `meta` entry"))?;
-        let json = Vec::<u8>::try_from(meta).map_err(|e| error(path, e.to_string()))?;
+        let json =
+            Vec::<u8>::try_from(meta).map_err(|e| error(path, first_line(&e.to_string())))?;
         let meta: Meta = serde_json::from_slice(&json).map_err(|e| error(path, e.to_string()))?;
         if meta.format != FORMAT {
             return Err(error(
@@ -138,7 +196,14 @@ impl Learner {
                 format!("format {} (this build reads {FORMAT})", meta.format),
             ));
         }
-        let mut learner = Learner::new(meta.config, meta.shapes, device)?;
+        // The sizes come from the file: checked against their ceilings and the memory
+        // budget (by `Learner::new`) before anything is allocated for them.
+        let mut learner = Learner::new(meta.config, meta.shapes, device).map_err(|e| match e {
+            LearnerError::InvalidConfig { .. } | LearnerError::Shape { .. } => {
+                error(path, format!("its metadata: {e}"))
+            }
+            e => e,
+        })?;
         let targets = learner.state_tensors();
         tch::no_grad(|| -> Result<()> {
             for (name, mut dst) in targets {
@@ -151,6 +216,7 @@ impl Learner {
                         format!("`{name}` is {:?}, expected {:?}", src.size(), dst.size()),
                     ));
                 }
+                check_finite(src, || format!("`{name}` of checkpoint {}", path.display()))?;
                 dst.copy_(src);
             }
             Ok(())
@@ -162,6 +228,31 @@ impl Learner {
         learner.critic_opt.set_steps(meta.critic_adam_steps);
         Ok(learner)
     }
+}
+
+/// The SHA-256 of `bytes` in lowercase hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// [`LearnerError::NonFinite`] (naming `what`) if any element of `t` is NaN or infinite.
+fn check_finite(t: &Tensor, what: impl FnOnce() -> String) -> Result<()> {
+    if !t.is_floating_point() || t.numel() == 0 {
+        return Ok(());
+    }
+    let finite = t.f_isfinite()?.f_all()?.f_int64_value(&[])? != 0;
+    if finite {
+        return Ok(());
+    }
+    let bad = t.f_isfinite()?.f_logical_not()?;
+    let value = t.f_masked_select(&bad)?.f_double_value(&[0])? as f32;
+    Err(LearnerError::NonFinite {
+        what: what(),
+        value,
+    })
 }
 
 #[cfg(test)]
@@ -212,6 +303,92 @@ mod tests {
             .map(|e| e.expect("entry").file_name())
             .collect();
         assert_eq!(names, ["learner.ckpt"]);
+    }
+
+    #[test]
+    fn non_finite_weights_are_never_saved_and_never_loaded() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("learner.ckpt");
+        let learner = tiny_learner();
+        let good_sha = learner.save_checkpoint(&path).expect("save");
+        let good = std::fs::read(&path).expect("read");
+        assert_eq!(sha256_hex(&good), good_sha);
+
+        // Weights gone NaN: refused before anything is written; the good file stays.
+        let (name, mut t) = learner
+            .state_tensors()
+            .into_iter()
+            .find(|(n, _)| n.starts_with("critic/"))
+            .expect("a critic tensor");
+        let kept = t.copy();
+        tch::no_grad(|| {
+            let _ = t.fill_(f64::NAN);
+        });
+        let err = learner.save_checkpoint(&path).expect_err("NaN weights");
+        assert!(
+            matches!(err, LearnerError::NonFinite { ref what, .. } if what.contains(&name)),
+            "{err}"
+        );
+        assert_eq!(std::fs::read(&path).expect("read"), good, "untouched");
+        tch::no_grad(|| t.copy_(&kept));
+
+        // A file whose archive holds an infinite tensor is refused on load.
+        let mut tensors = Tensor::load_multi(&path).expect("archive");
+        let victim = tensors
+            .iter_mut()
+            .find(|(n, _)| n.starts_with("actor/"))
+            .expect("an actor tensor");
+        victim.1 = victim.1.fill(f64::INFINITY);
+        let poisoned = dir.path().join("poisoned.ckpt");
+        Tensor::save_multi(&tensors, &poisoned).expect("save archive");
+        let err = Learner::load_checkpoint(&poisoned, Device::Cpu).expect_err("inf weights");
+        assert!(matches!(err, LearnerError::NonFinite { .. }), "{err}");
+    }
+
+    #[test]
+    fn sizes_in_a_checkpoint_are_checked_before_anything_is_allocated() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("learner.ckpt");
+        tiny_learner().save_checkpoint(&path).expect("save");
+        let tensors = Tensor::load_multi(&path).expect("archive");
+        for (key, value) in [
+            ("critics", 100_000u64),
+            ("hidden_layers", 100_000_000),
+            ("hidden_width", 1 << 62),
+        ] {
+            let mut tensors: Vec<(String, Tensor)> =
+                tensors.iter().map(|(n, t)| (n.clone(), t.copy())).collect();
+            let meta = tensors
+                .iter_mut()
+                .find(|(n, _)| n == META)
+                .expect("meta entry");
+            let json = Vec::<u8>::try_from(&meta.1).expect("bytes");
+            let mut doc: serde_json::Value = serde_json::from_slice(&json).expect("json");
+            doc["config"][key] = value.into();
+            meta.1 = Tensor::from_slice(&serde_json::to_vec(&doc).expect("json"));
+            let edited = dir.path().join(format!("{key}.ckpt"));
+            Tensor::save_multi(&tensors, &edited).expect("save archive");
+            let err = Learner::load_checkpoint(&edited, Device::Cpu).expect_err(key);
+            assert!(
+                matches!(err, LearnerError::Checkpoint { ref reason, .. } if reason.contains(key)),
+                "{key}: {err}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_recorded_checksum_catches_a_flipped_bit() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("learner.ckpt");
+        let sha = tiny_learner().save_checkpoint(&path).expect("save");
+        Learner::load_checkpoint_verified(&path, Device::Cpu, Some(&sha)).expect("verified");
+        let mut bytes = std::fs::read(&path).expect("read");
+        let middle = bytes.len() / 2;
+        bytes[middle] ^= 0x10;
+        std::fs::write(&path, &bytes).expect("write");
+        let err = Learner::load_checkpoint_verified(&path, Device::Cpu, Some(&sha))
+            .expect_err("flipped bit");
+        assert!(matches!(err, LearnerError::Checksum { .. }), "{err}");
     }
 
     #[test]

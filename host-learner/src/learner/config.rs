@@ -153,6 +153,15 @@ impl LearnerConfig {
         positive_int("hidden_layers", self.hidden_layers)?;
         positive_int("hidden_width", self.hidden_width)?;
         positive_int("critics", self.critics)?;
+        at_most(
+            "critic_iterations_per_episode",
+            self.critic_iterations_per_episode,
+            MAX_CRITIC_ITERATIONS,
+        )?;
+        at_most("batch_size", self.batch_size, MAX_BATCH_SIZE)?;
+        at_most("hidden_layers", self.hidden_layers, MAX_HIDDEN_LAYERS)?;
+        at_most("hidden_width", self.hidden_width, MAX_HIDDEN_WIDTH)?;
+        at_most("critics", self.critics, MAX_CRITICS)?;
         if self.critic_subset == 0 || self.critic_subset > self.critics {
             return Err(invalid(
                 "critic_subset",
@@ -184,6 +193,98 @@ impl LearnerConfig {
         }
         Ok(())
     }
+}
+
+/// Memory the learner may plan to hold: its parameters in every copy it keeps and one
+/// update's activations ([`LearnerConfig::memory_bytes`]). Configurations beyond it are
+/// refused before anything is allocated.
+pub const MEMORY_BUDGET_BYTES: u64 = 8 << 30;
+/// Copies of each actor parameter the learner side holds: online weights, gradient,
+/// target, Adam's two moments, the published snapshot and the rollout's network.
+pub const ACTOR_COPIES: u64 = 7;
+/// Copies of each critic parameter: online weights, gradient, target, Adam's two moments.
+pub const CRITIC_COPIES: u64 = 5;
+/// Activation values kept per hidden unit, batch row and critic in one update (forward
+/// output, LayerNorm statistics and output, their gradients, the target pass).
+pub const ACTIVATION_COPIES: u64 = 8;
+/// Ceiling of `critics` (REDQ ensembles are tens of members).
+pub const MAX_CRITICS: usize = 1024;
+/// Ceiling of `hidden_layers`.
+pub const MAX_HIDDEN_LAYERS: usize = 64;
+/// Ceiling of `hidden_width`.
+pub const MAX_HIDDEN_WIDTH: usize = 1 << 16;
+/// Ceiling of `batch_size`.
+pub const MAX_BATCH_SIZE: usize = 1 << 20;
+/// Ceiling of `critic_iterations_per_episode`.
+pub const MAX_CRITIC_ITERATIONS: u32 = 1 << 20;
+/// Ceiling of each of the shapes' sizes (`z_dim`, `state_dim`, `action_dim`, `budget`).
+pub const MAX_SHAPE_DIM: usize = 1 << 20;
+
+impl LearnerConfig {
+    /// Bytes the learner plans to hold for `shapes`: parameters × 4 bytes × the copies
+    /// kept ([`ACTOR_COPIES`], [`CRITIC_COPIES`]) plus one update's hidden activations,
+    /// computed with checked arithmetic. An error names the setting that overflows or
+    /// exceeds [`MEMORY_BUDGET_BYTES`].
+    pub fn memory_bytes(&self, shapes: &Shapes) -> Result<u64> {
+        let over = || {
+            invalid(
+                "hidden_width",
+                format!(
+                    "critics = {}, hidden_layers = {}, hidden_width = {}, batch_size = {} need \
+                     more than the learner's memory budget of {} GiB",
+                    self.critics,
+                    self.hidden_layers,
+                    self.hidden_width,
+                    self.batch_size,
+                    MEMORY_BUDGET_BYTES >> 30
+                ),
+            )
+        };
+        let n = |v: usize| u64::try_from(v).map_err(|_| over());
+        let (layers, width) = (n(self.hidden_layers)?, n(self.hidden_width)?);
+        // in·w + w (+ LayerNorm 2w), (layers − 1) × (w·w + 3w), w·out + out.
+        let mlp = |input: u64, output: u64| -> Option<u64> {
+            let first = input
+                .checked_mul(width)?
+                .checked_add(width.checked_mul(3)?)?;
+            let hidden = width
+                .checked_mul(width)?
+                .checked_add(width.checked_mul(3)?)?;
+            let rest = hidden.checked_mul(layers.checked_sub(1)?)?;
+            let last = width.checked_mul(output)?.checked_add(output)?;
+            first.checked_add(rest)?.checked_add(last)
+        };
+        let actor = mlp(n(shapes.actor_input())?, n(shapes.actor_output())?).ok_or_else(over)?;
+        let critic = mlp(n(shapes.critic_input())?, 1)
+            .and_then(|c| c.checked_mul(n(self.critics).ok()?))
+            .ok_or_else(over)?;
+        let activations = n(self.batch_size)?
+            .checked_mul(n(self.critics)?)
+            .and_then(|v| v.checked_mul(layers))
+            .and_then(|v| v.checked_mul(width))
+            .and_then(|v| v.checked_mul(ACTIVATION_COPIES));
+        let values = actor
+            .checked_mul(ACTOR_COPIES)
+            .zip(critic.checked_mul(CRITIC_COPIES))
+            .and_then(|(a, c)| a.checked_add(c))
+            .zip(activations)
+            .and_then(|(p, a)| p.checked_add(a));
+        let bytes = values.and_then(|v| v.checked_mul(4)).ok_or_else(over)?;
+        if bytes > MEMORY_BUDGET_BYTES {
+            return Err(over());
+        }
+        Ok(bytes)
+    }
+}
+
+fn at_most<T: PartialOrd + std::fmt::Display>(field: &'static str, value: T, max: T) -> Result<()> {
+    if value > max {
+        return Err(invalid(
+            field,
+            format!("{value} is above the ceiling {max}"),
+        ));
+    }
+    Ok(())
 }
 
 fn invalid(field: &'static str, reason: String) -> LearnerError {
@@ -272,6 +373,10 @@ impl Shapes {
 
     /// Checks the sizes once.
     pub fn validate(&self) -> Result<()> {
+        at_most("z_dim", self.z_dim, MAX_SHAPE_DIM)?;
+        at_most("state_dim", self.state_dim, MAX_SHAPE_DIM)?;
+        at_most("action_dim", self.action_dim, MAX_SHAPE_DIM)?;
+        at_most("budget", self.budget, MAX_SHAPE_DIM)?;
         if self.action_dim == 0 {
             return Err(invalid("action_dim", "must be at least 1".to_owned()));
         }
@@ -330,6 +435,42 @@ mod tests {
         assert_eq!(c.gamma, 0.98);
         assert_eq!(c.w_k, [1.0, 2.0, 3.0]);
         assert_eq!(c.batch_size, 256);
+    }
+
+    #[test]
+    fn sizes_above_their_ceilings_or_the_memory_budget_are_typed_errors() {
+        for (text, field) in [
+            ("critics = 100000", "critics"),
+            ("hidden_layers = 100000000", "hidden_layers"),
+            ("hidden_width = 4611686018427387904", "hidden_width"),
+            ("batch_size = 4611686018427387904", "batch_size"),
+        ] {
+            let err = LearnerConfig::from_toml_str(text).expect_err(text);
+            assert!(
+                matches!(err, LearnerError::InvalidConfig { field: f, .. } if f == field),
+                "{text}: {err}"
+            );
+        }
+        let shapes = Shapes::s1(256);
+        let defaults = LearnerConfig::default()
+            .memory_bytes(&shapes)
+            .expect("the defaults fit");
+        assert!(defaults < MEMORY_BUDGET_BYTES / 8, "{defaults}");
+        // Each size under its own ceiling, together far over the budget.
+        let big = LearnerConfig {
+            critics: MAX_CRITICS,
+            hidden_layers: MAX_HIDDEN_LAYERS,
+            hidden_width: MAX_HIDDEN_WIDTH,
+            ..LearnerConfig::default()
+        };
+        big.validate().expect("each size is within its ceiling");
+        let err = big.memory_bytes(&shapes).expect_err("over the budget");
+        assert!(err.to_string().contains("memory budget"), "{err}");
+        let huge_shapes = Shapes {
+            z_dim: usize::MAX,
+            ..Shapes::s1(256)
+        };
+        assert!(huge_shapes.validate().is_err());
     }
 
     #[test]

@@ -49,9 +49,38 @@ pub enum LearnerError {
     /// The replay store holds data this build cannot use (other shapes, a bad blob).
     #[error("replay store: {0}")]
     Replay(String),
-    /// libtorch reported an error.
-    #[error("libtorch: {0}")]
-    Torch(#[from] tch::TchError),
+    /// libtorch reported an error. Its display is the first line of libtorch's message:
+    /// the C++ backtrace that follows is dropped (and the error carries no source, so
+    /// an error chain does not print it either).
+    #[error("libtorch: {}", first_line(&.0.to_string()))]
+    Torch(tch::TchError),
+    /// A value that must be finite is NaN or infinite (a transition's field, a weight).
+    #[error("non-finite value {value} in {what}")]
+    NonFinite {
+        /// Where it was found.
+        what: String,
+        /// The value (NaN or an infinity).
+        value: f32,
+    },
+    /// A file's SHA-256 is not the one its manifest records.
+    #[error("{}: SHA-256 {actual} does not match the recorded {expected}", path.display())]
+    Checksum {
+        /// The file.
+        path: PathBuf,
+        /// The digest the manifest records (hex).
+        expected: String,
+        /// The digest of the file's bytes (hex).
+        actual: String,
+    },
+    /// The replay store's database is damaged (its integrity check failed); nothing is
+    /// appended to it.
+    #[error("replay store {} is damaged: {report}", path.display())]
+    ReplayDamaged {
+        /// The database file.
+        path: PathBuf,
+        /// What SQLite's integrity check reported (its first lines).
+        report: String,
+    },
     /// A checkpoint is malformed or does not fit this learner.
     #[error("checkpoint {}: {reason}", path.display())]
     Checkpoint {
@@ -62,5 +91,47 @@ pub enum LearnerError {
     },
 }
 
+impl From<tch::TchError> for LearnerError {
+    fn from(e: tch::TchError) -> Self {
+        Self::Torch(e)
+    }
+}
+
+/// The first non-empty line of a (libtorch) message, without the C++ backtrace frames
+/// libtorch appends.
+pub fn first_line(message: &str) -> &str {
+    let line = message
+        .lines()
+        .map(str::trim)
+        .find(|l| !l.is_empty())
+        .unwrap_or("");
+    // libtorch's backtrace sometimes follows on the same line.
+    match line.find(" Exception raised from ") {
+        Some(at) => line[..at].trim_end(),
+        None => line,
+    }
+}
+
 /// Shorthand for results of learner operations.
 pub type Result<T, E = LearnerError> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_libtorch_error_shows_its_first_line_only() {
+        let message = "PytorchStreamReader failed reading zip archive: failed finding central \
+                       directory\nException raised from valid at ../caffe2/serialize/inline_container.cc:236 \
+                       (most recent call first):\nframe #0: c10::Error::Error(...) + 0x9c \
+                       (0x7f in libc10.so)\nframe #1: ...";
+        let err = LearnerError::from(tch::TchError::Torch(message.to_owned()));
+        let shown = err.to_string();
+        assert_eq!(
+            shown,
+            "libtorch: Internal torch error: PytorchStreamReader failed reading zip archive: failed finding central \
+             directory"
+        );
+        assert!(std::error::Error::source(&err).is_none());
+    }
+}

@@ -27,7 +27,9 @@ pub mod update;
 pub use batch::Batch;
 pub use config::{LearnerConfig, Shapes};
 pub use error::{LearnerError, Result};
-pub use replay::{EpisodeId, EpisodeMeta, EpisodeRecord, ReplayStore};
+pub use replay::{
+    EpisodeId, EpisodeMeta, EpisodeRecord, Integrity, ReplayStore, StoreCheck, check_store,
+};
 pub use rng::LearnerRng;
 pub use transition::{Decision, Transition, TransitionBuilder, WindowReport};
 pub use update::{ActorStats, Counters, CriticStats, IterationStats, Learner};

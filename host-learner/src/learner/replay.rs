@@ -9,6 +9,12 @@
 //! One writer (the rollout process) opens with [`ReplayStore::open`]; other processes (the
 //! trainer) use [`ReplayStore::open_reader`], which never discards the writer's episode in
 //! flight, and pick up newly completed episodes with [`ReplayStore::refresh`].
+//!
+//! Damage: the writer runs SQLite's `PRAGMA quick_check` when it opens the store
+//! ([`ReplayStore::open_with`] with [`Integrity::Full`] runs the full `integrity_check`);
+//! a store that fails it, or is not an SQLite database at all, is
+//! [`LearnerError::ReplayDamaged`] and is never appended to. [`check_store`] reports what is
+//! wrong with a store (or its counts) without changing it.
 
 use super::batch::Batch;
 use super::config::Shapes;
@@ -60,6 +66,10 @@ CREATE TABLE IF NOT EXISTS transitions (
 CREATE INDEX IF NOT EXISTS transitions_by_episode ON transitions(episode);
 ";
 
+const SELECT_TRANSITION_WITH_ID: &str = "SELECT id, seq, frame, reward, done, intervened, \
+     excluded, state, z, committed, executed, target, reference, next_state, next_z, \
+     next_reference, next_committed FROM transitions";
+
 const SELECT_TRANSITION: &str = "SELECT seq, frame, reward, done, intervened, excluded, state, z, \
      committed, executed, target, reference, next_state, next_z, next_reference, next_committed \
      FROM transitions";
@@ -110,6 +120,183 @@ pub struct EpisodeRecord {
     pub transitions: u64,
 }
 
+/// How thoroughly [`ReplayStore::open_with`] checks the database before using it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Integrity {
+    /// `PRAGMA quick_check`: every page and b-tree, not index contents (linear in size).
+    #[default]
+    Quick,
+    /// `PRAGMA integrity_check`: also that every index matches its table (slower).
+    Full,
+}
+
+impl Integrity {
+    fn pragma(self) -> &'static str {
+        match self {
+            Self::Quick => "PRAGMA quick_check(20)",
+            Self::Full => "PRAGMA integrity_check(20)",
+        }
+    }
+}
+
+/// What [`check_store`] found in a replay store.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct StoreCheck {
+    /// Completed episodes.
+    pub complete_episodes: u64,
+    /// Episodes in flight when a writer stopped (discarded by the next writer).
+    pub incomplete_episodes: u64,
+    /// Transitions of completed episodes.
+    pub transitions: u64,
+    /// Of those, trainable ones (not excluded).
+    pub trainable: u64,
+    /// What is wrong (empty: nothing).
+    pub problems: Vec<String>,
+}
+
+/// Whether an SQLite error means the file is damaged or not a database.
+fn is_damage(e: &rusqlite::Error) -> bool {
+    matches!(
+        e.sqlite_error_code(),
+        Some(rusqlite::ErrorCode::DatabaseCorrupt | rusqlite::ErrorCode::NotADatabase)
+    )
+}
+
+/// Runs `integrity` on `conn`: `Ok(())` when SQLite answers `ok`, else the damage.
+fn integrity(conn: &Connection, path: &Path, integrity: Integrity) -> Result<()> {
+    let damaged = |report: String| LearnerError::ReplayDamaged {
+        path: path.to_owned(),
+        report,
+    };
+    let lines = (|| -> rusqlite::Result<Vec<String>> {
+        let mut stmt = conn.prepare(integrity.pragma())?;
+        let rows = stmt.query_map([], |r| r.get::<_, String>(0))?;
+        rows.collect()
+    })();
+    match lines {
+        Ok(lines) if lines.len() == 1 && lines[0] == "ok" => Ok(()),
+        Ok(lines) => Err(damaged(lines.join("; "))),
+        Err(e) if is_damage(&e) => Err(damaged(e.to_string())),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Checks the replay store at `path` without changing it: SQLite's integrity check
+/// (`full`: `integrity_check`, else `quick_check`), the stored layout, each completed
+/// episode's transition count, and every transition's sizes and finiteness. A damaged
+/// database is [`LearnerError::ReplayDamaged`]; problems with the rows are listed in the
+/// result.
+pub fn check_store(path: &Path, full: bool) -> Result<StoreCheck> {
+    if !path.is_file() {
+        return Err(LearnerError::Replay(format!(
+            "{}: no replay store there",
+            path.display()
+        )));
+    }
+    let conn = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    conn.busy_timeout(Duration::from_secs(10))?;
+    let level = if full {
+        Integrity::Full
+    } else {
+        Integrity::Quick
+    };
+    integrity(&conn, path, level)?;
+    let damaged = |e: rusqlite::Error| {
+        if is_damage(&e) {
+            LearnerError::ReplayDamaged {
+                path: path.to_owned(),
+                report: e.to_string(),
+            }
+        } else {
+            e.into()
+        }
+    };
+    let mut out = StoreCheck::default();
+    let layout: Option<String> = conn
+        .query_row("SELECT value FROM meta WHERE key = 'layout'", [], |r| {
+            r.get(0)
+        })
+        .optional()
+        .map_err(damaged)?;
+    let Some(layout) = layout else {
+        out.problems.push("no stored layout".to_owned());
+        return Ok(out);
+    };
+    let layout: StoredLayout = match serde_json::from_str(&layout) {
+        Ok(l) => l,
+        Err(e) => {
+            out.problems.push(format!("stored layout: {e}"));
+            return Ok(out);
+        }
+    };
+    let shapes = Shapes {
+        z_dim: layout.z_dim,
+        state_dim: layout.state_dim,
+        action_dim: layout.action_dim,
+        budget: layout.budget,
+        // Only the sizes matter to a transition's check.
+        trainable_dims: vec![0],
+    };
+    if let Err(e) = shapes.validate() {
+        out.problems.push(format!("stored layout: {e}"));
+        return Ok(out);
+    }
+    let count = |sql: &str| -> Result<u64> {
+        let n: i64 = conn.query_row(sql, [], |r| r.get(0)).map_err(damaged)?;
+        Ok(u64::try_from(n).unwrap_or(0))
+    };
+    out.complete_episodes = count("SELECT COUNT(*) FROM episodes WHERE complete = 1")?;
+    out.incomplete_episodes = count("SELECT COUNT(*) FROM episodes WHERE complete = 0")?;
+    let mut stmt = conn
+        .prepare(
+            "SELECT e.id, e.transitions, COUNT(t.id) FROM episodes e LEFT JOIN transitions t \
+             ON t.episode = e.id WHERE e.complete = 1 GROUP BY e.id ORDER BY e.id",
+        )
+        .map_err(damaged)?;
+    let rows = stmt
+        .query_map([], |r| {
+            Ok((
+                r.get::<_, i64>(0)?,
+                r.get::<_, i64>(1)?,
+                r.get::<_, i64>(2)?,
+            ))
+        })
+        .map_err(damaged)?;
+    for row in rows {
+        let (id, recorded, stored) = row.map_err(damaged)?;
+        if recorded != stored {
+            out.problems.push(format!(
+                "episode {id} records {recorded} transitions, {stored} are stored"
+            ));
+        }
+    }
+    let mut stmt = conn
+        .prepare(&format!(
+            "{SELECT_TRANSITION_WITH_ID} WHERE episode IN (SELECT id FROM episodes WHERE complete = 1) ORDER BY id"
+        ))
+        .map_err(damaged)?;
+    let mut rows = stmt.query([]).map_err(damaged)?;
+    while let Some(r) = rows.next().map_err(damaged)? {
+        let id: i64 = r.get(0).map_err(damaged)?;
+        out.transitions += 1;
+        match read_row_at(r, 1) {
+            Ok(t) => {
+                if let Err(e) = t.check(&shapes) {
+                    out.problems.push(format!("transition row {id}: {e}"));
+                } else if !t.excluded {
+                    out.trainable += 1;
+                }
+            }
+            Err(e) => out.problems.push(format!("transition row {id}: {e}")),
+        }
+        if out.problems.len() >= 20 {
+            out.problems.push("(stopped after 20 problems)".to_owned());
+            break;
+        }
+    }
+    Ok(out)
+}
+
 /// An episode's row id.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub struct EpisodeId(pub i64);
@@ -132,9 +319,15 @@ pub struct ReplayStore {
 
 impl ReplayStore {
     /// Opens (or creates) the store as its one writer: incomplete episodes left by a crash
-    /// are discarded.
+    /// are discarded. An existing store is first checked with `PRAGMA quick_check`.
     pub fn open(path: &Path, shapes: &Shapes) -> Result<Self> {
-        let mut store = Self::connect(path, shapes)?;
+        Self::open_with(path, shapes, Integrity::Quick)
+    }
+
+    /// [`ReplayStore::open`] with the given integrity check: a store that fails it is
+    /// [`LearnerError::ReplayDamaged`] and nothing is written to it.
+    pub fn open_with(path: &Path, shapes: &Shapes, check: Integrity) -> Result<Self> {
+        let mut store = Self::connect(path, shapes, Some(check))?;
         let tx = store.conn.transaction()?;
         tx.execute(
             "DELETE FROM transitions WHERE episode IN (SELECT id FROM episodes WHERE complete = 0)",
@@ -147,16 +340,32 @@ impl ReplayStore {
     }
 
     /// Opens an existing or new store to read and sample, leaving episodes in flight alone.
+    /// The reader runs no integrity check of its own (the writer, which opens first in a
+    /// run, does); damage it meets is still an error.
     pub fn open_reader(path: &Path, shapes: &Shapes) -> Result<Self> {
-        let mut store = Self::connect(path, shapes)?;
+        let mut store = Self::connect(path, shapes, None)?;
         store.refresh()?;
         Ok(store)
     }
 
-    fn connect(path: &Path, shapes: &Shapes) -> Result<Self> {
+    fn connect(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
         shapes.validate()?;
+        Self::connect_checked(path, shapes, check).map_err(|e| match e {
+            LearnerError::Sqlite(e) if is_damage(&e) => LearnerError::ReplayDamaged {
+                path: path.to_owned(),
+                report: e.to_string(),
+            },
+            e => e,
+        })
+    }
+
+    fn connect_checked(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
+        let existed = path.is_file();
         let conn = Connection::open(path)?;
         conn.busy_timeout(Duration::from_secs(10))?;
+        if let Some(check) = check.filter(|_| existed) {
+            integrity(&conn, path, check)?;
+        }
         let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
         if !mode.eq_ignore_ascii_case("wal") {
             return Err(LearnerError::Replay(format!(
@@ -239,6 +448,9 @@ impl ReplayStore {
         transitions: &[Transition],
         after_row: &mut dyn FnMut(usize),
     ) -> Result<()> {
+        // The whole episode is checked before anything of it is written: one bad
+        // transition (a wrong length, a NaN) refuses the episode as a whole; its row stays
+        // incomplete (never sampled, discarded by the next `open`).
         for t in transitions {
             t.check(&self.shapes)?;
         }
@@ -441,23 +653,28 @@ impl ReplayStore {
 }
 
 fn read_row(r: &rusqlite::Row<'_>) -> rusqlite::Result<Transition> {
+    read_row_at(r, 0)
+}
+
+/// A transition from the row's columns `at..at + 16` (in [`SELECT_TRANSITION`]'s order).
+fn read_row_at(r: &rusqlite::Row<'_>, at: usize) -> rusqlite::Result<Transition> {
     Ok(Transition {
-        seq: r.get(0)?,
-        frame: r.get(1)?,
-        reward: r.get::<_, f64>(2)? as f32,
-        done: r.get(3)?,
-        intervened: r.get(4)?,
-        excluded: r.get(5)?,
-        state: floats(r, 6)?,
-        z: floats(r, 7)?,
-        committed: floats(r, 8)?,
-        executed: floats(r, 9)?,
-        target: floats(r, 10)?,
-        reference: floats(r, 11)?,
-        next_state: floats(r, 12)?,
-        next_z: floats(r, 13)?,
-        next_reference: floats(r, 14)?,
-        next_committed: floats(r, 15)?,
+        seq: r.get(at)?,
+        frame: r.get(at + 1)?,
+        reward: r.get::<_, f64>(at + 2)? as f32,
+        done: r.get(at + 3)?,
+        intervened: r.get(at + 4)?,
+        excluded: r.get(at + 5)?,
+        state: floats(r, at + 6)?,
+        z: floats(r, at + 7)?,
+        committed: floats(r, at + 8)?,
+        executed: floats(r, at + 9)?,
+        target: floats(r, at + 10)?,
+        reference: floats(r, at + 11)?,
+        next_state: floats(r, at + 12)?,
+        next_z: floats(r, at + 13)?,
+        next_reference: floats(r, at + 14)?,
+        next_committed: floats(r, at + 15)?,
     })
 }
 
@@ -690,6 +907,120 @@ mod tests {
             "finished twice"
         );
         assert_eq!(store.trainable_len(), 4);
+    }
+
+    #[test]
+    fn an_episode_with_a_non_finite_value_is_refused_whole() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let shapes = tiny_shapes();
+        let mut store = ReplayStore::open(&dir.path().join("r.sqlite"), &shapes).expect("open");
+        let poisons: [fn(&mut Transition); 5] = [
+            |t| t.state[1] = f32::NAN,
+            |t| t.z[0] = f32::INFINITY,
+            |t| t.executed[2] = f32::NEG_INFINITY,
+            |t| t.target[0] = f32::NAN,
+            |t| t.reward = f32::NAN,
+        ];
+        for poison in poisons {
+            let id = store.begin_episode(&meta(0)).expect("begin");
+            let mut bad = episode(0);
+            // The last transition is poisoned: the three clean ones before it are not
+            // stored either.
+            poison(&mut bad[3]);
+            let err = store
+                .finish_episode(id, Outcome::Success, 0, &bad)
+                .expect_err("poisoned episode");
+            assert!(matches!(err, LearnerError::NonFinite { .. }), "{err}");
+        }
+        let rows: i64 = store
+            .conn
+            .query_row("SELECT COUNT(*) FROM transitions", [], |r| r.get(0))
+            .expect("count");
+        assert_eq!(rows, 0, "nothing of a poisoned episode is stored");
+        assert_eq!(store.complete_episodes().expect("count"), 0);
+        assert_eq!(store.trainable_len(), 0);
+    }
+
+    #[test]
+    fn a_damaged_store_is_refused_and_never_appended_to() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("r.sqlite");
+        let shapes = tiny_shapes();
+        {
+            let mut store = ReplayStore::open(&path, &shapes).expect("open");
+            for e in 0..40 {
+                write_episode(&mut store, e);
+            }
+        }
+        let healthy = check_store(&path, true).expect("check");
+        assert_eq!(
+            (
+                healthy.complete_episodes,
+                healthy.transitions,
+                healthy.trainable
+            ),
+            (40, 160, 159)
+        );
+        assert!(healthy.problems.is_empty(), "{:?}", healthy.problems);
+        // Closing checkpointed the WAL into the file: scribble over pages in its middle.
+        let mut bytes = std::fs::read(&path).expect("read");
+        assert!(bytes.len() > 8 * 4096, "{} bytes", bytes.len());
+        for b in &mut bytes[3 * 4096..5 * 4096] {
+            *b = 0xA5;
+        }
+        std::fs::write(&path, &bytes).expect("write");
+        for full in [false, true] {
+            let level = if full {
+                Integrity::Full
+            } else {
+                Integrity::Quick
+            };
+            let err = ReplayStore::open_with(&path, &shapes, level).expect_err("damaged");
+            assert!(matches!(err, LearnerError::ReplayDamaged { .. }), "{err}");
+            let err = check_store(&path, full).expect_err("damaged");
+            assert!(matches!(err, LearnerError::ReplayDamaged { .. }), "{err}");
+        }
+        assert_eq!(
+            std::fs::read(&path).expect("read"),
+            bytes,
+            "nothing written"
+        );
+        // Not a database at all.
+        let junk = dir.path().join("junk.sqlite");
+        std::fs::write(&junk, vec![7u8; 3 * 4096]).expect("write");
+        let err = ReplayStore::open(&junk, &shapes).expect_err("junk");
+        assert!(matches!(err, LearnerError::ReplayDamaged { .. }), "{err}");
+    }
+
+    #[test]
+    fn a_store_check_lists_bad_rows() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("r.sqlite");
+        let shapes = tiny_shapes();
+        {
+            let mut store = ReplayStore::open(&path, &shapes).expect("open");
+            write_episode(&mut store, 0);
+            write_episode(&mut store, 1);
+            // A NaN written behind the store's back, and a short blob.
+            store
+                .conn
+                .execute(
+                    "UPDATE transitions SET reward = ?1 WHERE seq = 1 AND episode = 1",
+                    [f64::NAN],
+                )
+                .ok();
+            store
+                .conn
+                .execute("UPDATE transitions SET z = x'00000000' WHERE seq = 2", [])
+                .expect("update");
+        }
+        let check = check_store(&path, false).expect("check");
+        assert_eq!(check.complete_episodes, 2);
+        assert!(
+            check.problems.iter().any(|p| p.contains("transition z")),
+            "{:?}",
+            check.problems
+        );
     }
 
     #[test]

@@ -69,7 +69,7 @@ pub struct Transition {
 }
 
 impl Transition {
-    /// Checks every field's length against `shapes`.
+    /// Checks every field's length against `shapes`, then that every value is finite.
     pub fn check(&self, shapes: &Shapes) -> Result<()> {
         let d = shapes.action_dim;
         let n = shapes.budget;
@@ -91,6 +91,33 @@ impl Transition {
                     what: format!("transition {}", what),
                     expected,
                     actual,
+                });
+            }
+        }
+        self.check_finite()
+    }
+
+    /// Checks that every value (state, token, actions, references, reward) is finite: a
+    /// NaN or infinity that entered the replay would reach every later batch.
+    pub fn check_finite(&self) -> Result<()> {
+        let fields: [(&'static str, &[f32]); 11] = [
+            ("state", &self.state),
+            ("z", &self.z),
+            ("committed", &self.committed),
+            ("executed", &self.executed),
+            ("target", &self.target),
+            ("reference", &self.reference),
+            ("next_state", &self.next_state),
+            ("next_z", &self.next_z),
+            ("next_reference", &self.next_reference),
+            ("next_committed", &self.next_committed),
+            ("reward", std::slice::from_ref(&self.reward)),
+        ];
+        for (field, values) in fields {
+            if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+                return Err(LearnerError::NonFinite {
+                    what: format!("transition {} `{field}`[{index}]", self.seq),
+                    value: values[index],
                 });
             }
         }

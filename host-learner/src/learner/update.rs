@@ -85,6 +85,8 @@ impl Learner {
     pub fn new(config: LearnerConfig, shapes: Shapes, device: Device) -> Result<Self> {
         config.validate()?;
         shapes.validate()?;
+        // Refuse sizes beyond the memory budget before any tensor is allocated.
+        config.memory_bytes(&shapes)?;
         // The initial weights come from streams seeded by `config.seed` (see `nets`); the
         // learner's own stream draws the rest, so a checkpoint can carry it.
         let actor_vs = nn::VarStore::new(device);
