@@ -109,7 +109,7 @@ pub enum RunError {
         /// The checkpoint folder, still holding the last good checkpoint.
         dir: PathBuf,
         /// Which tensor was not finite.
-        cause: LearnerError,
+        cause: Box<LearnerError>,
     },
     /// `--resume` found a checkpoint it cannot use (damaged, checksum mismatch, not
     /// finite).
@@ -393,17 +393,24 @@ impl Trainer {
             .map_err(|e| match e {
                 LearnerError::NonFinite { .. } => RunError::Diverged {
                     dir: dir.to_owned(),
-                    cause: e,
+                    cause: Box::new(e),
                 },
                 e => RunError::Learner(e),
             })?;
         state.learner_sha256 = Some(sha);
         let json = serde_json::to_vec_pretty(&state)
             .map_err(|e| RunError::Trainer(format!("run state: {e}")))?;
-        write_atomically(&dir.join("run.json"), &json)?;
-        if read_run_state(dir)? != state {
+        let manifest = dir.join("run.json");
+        write_atomically(&manifest, &json)?;
+        // Read back: the same bytes, naming the same learner file and checksum.
+        let back = read_run_state(dir)?;
+        let same_bytes = std::fs::read(&manifest).is_ok_and(|b| b == json);
+        if !same_bytes
+            || back.learner_file != state.learner_file
+            || back.learner_sha256 != state.learner_sha256
+        {
             return Err(RunError::Checkpoint {
-                path: dir.join("run.json"),
+                path: manifest,
                 reason: "reads back other than it was written".into(),
             });
         }

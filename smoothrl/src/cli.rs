@@ -2,7 +2,7 @@
 //! simulator's task) and calls the learner's library.
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::{Args, Subcommand, ValueEnum};
 use hil_sim::base_policy::{LatencyModel, TOKEN_DIMS};
 use hil_sim::environment::SimEnvironment;
 use hil_sim::host_core::{NoOperator, Operator};
@@ -14,7 +14,7 @@ use host_learner::learner::LearnerConfig;
 use host_learner::report::Report;
 use host_learner::serve::{LearnOptions, ServeOptions};
 use host_learner::train::{
-    self, EvalPoint, Observer, RunError, RunOptions, load_learner, policy_of, report_of,
+    self, EvalPoint, Observer, RunError, RunOptions, load_checkpoint, policy_of, report_of,
 };
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
@@ -97,6 +97,24 @@ pub struct EvalArgs {
     /// Output folder [default: runs/<task>-seed<seed>-eval].
     #[arg(long)]
     pub out: Option<PathBuf>,
+}
+
+/// `smoothrl replay`.
+#[derive(Debug, Subcommand)]
+pub enum ReplayCommand {
+    /// Check a replay store: SQLite's integrity check, then every episode and transition
+    /// (sizes, finite values). Prints `ok` with the counts, or what is wrong.
+    Check(ReplayCheckArgs),
+}
+
+/// `smoothrl replay check`.
+#[derive(Debug, Args)]
+pub struct ReplayCheckArgs {
+    /// A run folder (its `replay.sqlite`) or a replay store file.
+    pub dir: PathBuf,
+    /// Run SQLite's full `integrity_check` (indexes too) instead of `quick_check`.
+    #[arg(long)]
+    pub full: bool,
 }
 
 /// `smoothrl serve`.
@@ -390,7 +408,52 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `smoothrl replay check`: what is wrong with a replay store, or `ok` with its counts.
+pub fn replay(command: &ReplayCommand) -> anyhow::Result<()> {
+    let ReplayCommand::Check(args) = command;
+    let file = if args.dir.is_dir() {
+        train::replay_path(&args.dir)
+    } else {
+        args.dir.clone()
+    };
+    let check = host_learner::learner::check_store(&file, args.full)?;
+    let counts = format!(
+        "{} complete episodes ({} incomplete, discarded by the next writer), {} transitions \
+         ({} trainable)",
+        check.complete_episodes, check.incomplete_episodes, check.transitions, check.trainable
+    );
+    if check.problems.is_empty() {
+        println!("{}: ok: {counts}", file.display());
+        return Ok(());
+    }
+    for problem in &check.problems {
+        println!("{}: {problem}", file.display());
+    }
+    anyhow::bail!(
+        "replay store {}: {} problem(s); {counts}",
+        file.display(),
+        check.problems.len()
+    )
+}
+
+/// Refuses to write an evaluation's report into a folder holding a training run (its
+/// replay store or checkpoint), whose `report.json` it would overwrite.
+fn not_a_run_folder(out: &Path) -> anyhow::Result<()> {
+    if train::replay_path(out).exists() || train::checkpoint_dir(out).exists() {
+        anyhow::bail!(
+            "--out {} holds a training run; eval does not write over its report: choose \
+             another --out",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
 /// `smoothrl eval`: the evaluation set once, base policy alone or a checkpoint's actor.
+///
+/// The report's point is the checkpoint's cumulative episodes: from the run's manifest,
+/// or for a bare learner file from its counters (training starts at the
+/// `seed_episodes`-th episode), and at least 1, since 0 labels the base policy alone.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     set_threads(1);
     let out = args.out.clone().unwrap_or_else(|| {
@@ -400,10 +463,26 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             args.seed
         ))
     });
+    not_a_run_folder(&out)?;
     let (net, episodes) = match &args.checkpoint {
         Some(path) => {
-            let (learner, trained) = load_learner(path, tch::Device::Cpu)?;
-            (Some(Rc::new(policy_of(&learner)?)), trained.unwrap_or(0))
+            let loaded = load_checkpoint(path, tch::Device::Cpu)?;
+            if let Some(task) = &loaded.task
+                && task != task_name(args.task)
+            {
+                anyhow::bail!(
+                    "{} is a checkpoint of task {task}, not of --task {}",
+                    path.display(),
+                    task_name(args.task)
+                );
+            }
+            let episodes = loaded.trained_through.unwrap_or_else(|| {
+                let c = loaded.learner.counters();
+                let seed = u64::from(loaded.learner.config().seed_episodes);
+                let cumulative = (c.episodes + seed).saturating_sub(1).max(1);
+                u32::try_from(cumulative).unwrap_or(u32::MAX)
+            });
+            (Some(Rc::new(policy_of(&loaded.learner)?)), episodes)
         }
         None => (None, 0),
     };

@@ -3,7 +3,7 @@
 use clap::{Parser, Subcommand};
 mod cli;
 
-use cli::{EvalArgs, ServeArgs, TrainArgs, eval, serve, train};
+use cli::{EvalArgs, ReplayCommand, ServeArgs, TrainArgs, eval, replay, serve, train};
 use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
@@ -22,6 +22,9 @@ enum Command {
     Eval(EvalArgs),
     /// Serve the actor (or the base policy) to a real-time controller process over TCP.
     Serve(ServeArgs),
+    /// Inspect a run's replay store.
+    #[command(subcommand)]
+    Replay(ReplayCommand),
 }
 
 fn main() -> ExitCode {
@@ -29,10 +32,27 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
-            eprintln!("smoothrl: error: {error:#}");
+            eprintln!("smoothrl: error: {}", error_text(&error));
             ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes, each once: a cause whose text the message before it already
+/// shows (an error type that prints its source itself) is not repeated.
+fn error_text(error: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in error.chain() {
+        let part = cause.to_string();
+        if part.is_empty() || text.contains(&part) {
+            continue;
+        }
+        if !text.is_empty() {
+            text.push_str(": ");
+        }
+        text.push_str(&part);
+    }
+    text
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -40,6 +60,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Serve(args)) => serve(&args),
+        Some(Command::Replay(command)) => replay(&command),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

@@ -100,6 +100,80 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
             .expect("json");
     assert_eq!(json["checkpoints"][0]["episodes"], 6);
     assert_eq!(json["checkpoints"][0]["successes"], points[2]["successes"]);
+
+    // The bare learner file: the same actor, labelled by its counters, not "base".
+    let bare_out = dir.path().join("eval-bare");
+    let output = run(smoothrl()
+        .args(["eval", "--task", "toss", "--seed", "3", "--checkpoint"])
+        .arg(out.join("checkpoint/learner-000006.pt"))
+        .arg("--out")
+        .arg(&bare_out));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout}");
+    assert!(!stdout.contains("base"), "{stdout}");
+    assert_eq!(report_json(&bare_out)["checkpoints"][0]["episodes"], 6);
+
+    // eval does not write into the training run's folder, nor take another task's actor.
+    let report_before = std::fs::read(out.join("report.json")).expect("report");
+    fails_with(
+        smoothrl()
+            .args(["eval", "--task", "toss", "--seed", "3", "--out"])
+            .arg(&out),
+        "holds a training run",
+    );
+    assert_eq!(
+        std::fs::read(out.join("report.json")).expect("report"),
+        report_before
+    );
+    fails_with(
+        smoothrl()
+            .args(["eval", "--task", "pen-cap", "--seed", "3", "--checkpoint"])
+            .arg(out.join("checkpoint"))
+            .arg("--out")
+            .arg(dir.path().join("eval-pen")),
+        "checkpoint of task toss, not of --task pen-cap",
+    );
+
+    // The replay store checks out, with its counts.
+    let output = run(smoothrl().args(["replay", "check"]).arg(&out));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout}");
+    assert!(stdout.contains("ok: 6 complete episodes"), "{stdout}");
+}
+
+#[test]
+fn a_damaged_replay_or_checkpoint_gives_a_short_clear_error() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let junk = dir.path().join("replay.sqlite");
+    std::fs::write(&junk, vec![0x5Au8; 8192]).expect("write");
+    fails_with(
+        smoothrl().args(["replay", "check"]).arg(dir.path()),
+        "is damaged",
+    );
+    // A fresh run refuses the folder, a resumed one refuses the damaged store.
+    fails_with(
+        smoothrl()
+            .args([
+                "train", "--task", "toss", "--seed", "1", "--resume", "--out",
+            ])
+            .arg(dir.path()),
+        "is damaged",
+    );
+    let garbage = dir.path().join("garbage.pt");
+    std::fs::write(&garbage, b"PK\x03\x04 not a checkpoint").expect("write");
+    let output = run(smoothrl()
+        .args(["eval", "--task", "toss", "--seed", "1", "--checkpoint"])
+        .arg(&garbage)
+        .arg("--out")
+        .arg(dir.path().join("eval")));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(stderr.contains("garbage.pt"), "{stderr}");
+    assert!(
+        !stderr.contains("frame #") && !stderr.contains("Exception raised"),
+        "libtorch's backtrace: {stderr}"
+    );
+    assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
 }
 
 fn fails_with(cmd: &mut Command, needle: &str) {
@@ -133,6 +207,18 @@ fn bad_input_gives_a_clear_error_and_a_non_zero_exit() {
             .arg("--out")
             .arg(&out),
         "/nonexistent/learner.toml",
+    );
+    // The OS's cause is printed once.
+    let output = run(
+        train(&["--task", "toss", "--config", "/nonexistent/learner.toml"])
+            .arg("--out")
+            .arg(&out),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(
+        stderr.matches("No such file or directory").count(),
+        1,
+        "{stderr}"
     );
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "batch_size = 0\n").expect("write");
@@ -252,4 +338,156 @@ fn a_kill_9_mid_run_then_resume_completes_and_loses_at_most_the_episode_in_fligh
         .filter_map(|p| p["episodes"].as_u64())
         .collect();
     assert_eq!(points, [0, 40]);
+}
+
+/// A small deterministic generator for the kill instants (xorshift64*).
+struct Instants(u64);
+
+impl Instants {
+    fn below(&mut self, limit: Duration) -> Duration {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        let r = self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11;
+        limit.mul_f64(r as f64 / (1u64 << 53) as f64)
+    }
+}
+
+/// The train arguments of the crash test's runs (seed 11, six episodes, evaluations at
+/// 3 and 6, inline updates so a resumed run reproduces the uninterrupted one).
+fn crash_run(cmd: &mut Command, config: &Path, out: &Path, resume: bool) {
+    cmd.args(["train", "--task", "toss", "--seed", "11", "--episodes", "6"])
+        .args(["--eval-at", "3,6", "--sync-updates", "--config"])
+        .arg(config)
+        .arg("--out")
+        .arg(out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    if resume {
+        cmd.arg("--resume");
+    }
+}
+
+fn report_json(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))
+        .expect("json")
+}
+
+/// Kills `smoothrl train` at randomised instants (many in its first two seconds, the rest
+/// anywhere in a run), over and over in each of several folders, resuming each time:
+/// every folder ends with the uninterrupted run's report, or a refusal that says how to
+/// recover (which the test then follows).
+#[test]
+fn kills_at_random_instants_then_resume_reproduce_the_uninterrupted_report() {
+    const FOLDERS: usize = 5;
+    const KILLS_PER_FOLDER: usize = 11;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = tiny_config(dir.path());
+    let seed = std::env::var("SMOOTHRL_KILL_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(1, |d| d.as_nanos() as u64)
+                | 1
+        });
+    eprintln!("kill instants from SMOOTHRL_KILL_SEED={seed}");
+    let mut instants = Instants(seed);
+
+    let reference = dir.path().join("reference");
+    let started = Instant::now();
+    let mut cmd = smoothrl();
+    crash_run(&mut cmd, &config, &reference, false);
+    let output = run(&mut cmd);
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let whole = started.elapsed();
+    let expected = report_json(&reference);
+
+    let (mut kills, mut early, mut refusals) = (0, 0, 0);
+    for folder in 0..FOLDERS {
+        let out = dir.path().join(format!("crash-{folder}"));
+        let (mut resume, mut killed) = (false, 0);
+        let mut attempts = 0;
+        loop {
+            attempts += 1;
+            assert!(attempts < 200, "folder {folder} never finished");
+            let mut cmd = smoothrl();
+            crash_run(&mut cmd, &config, &out, resume);
+            let mut child = cmd.spawn().expect("spawn");
+            let kill_at = (killed < KILLS_PER_FOLDER).then(|| {
+                // Every other kill falls in the first two seconds.
+                if killed % 2 == 0 {
+                    instants.below(Duration::from_secs(2))
+                } else {
+                    instants.below(whole + Duration::from_millis(500))
+                }
+            });
+            let spawned = Instant::now();
+            let status = loop {
+                if let Some(status) = child.try_wait().expect("wait") {
+                    break Some(status);
+                }
+                if kill_at.is_some_and(|at| spawned.elapsed() >= at) {
+                    child.kill().expect("kill -9");
+                    child.wait().expect("reaped");
+                    break None;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            };
+            let Some(status) = status else {
+                killed += 1;
+                kills += 1;
+                early += usize::from(spawned.elapsed() < Duration::from_secs(2));
+                // Whatever the kill left, resuming is the first thing to try.
+                resume = true;
+                continue;
+            };
+            let mut stderr = String::new();
+            if let Some(mut pipe) = child.stderr.take() {
+                use std::io::Read;
+                let _ = pipe.read_to_string(&mut stderr);
+            }
+            if status.success() {
+                if killed >= KILLS_PER_FOLDER {
+                    break;
+                }
+                // Finished before its kill: start over in a new subfolder is not needed;
+                // the remaining kills go to the next attempt of a finished run (resume).
+                resume = true;
+                continue;
+            }
+            // Refused: the error must say how to recover, and the test does as it says.
+            refusals += 1;
+            if resume && stderr.contains("run without --resume") {
+                resume = false;
+            } else if !resume && stderr.contains("pass --resume") {
+                resume = true;
+            } else {
+                panic!("folder {folder}: refused without a way to recover: {stderr}");
+            }
+        }
+        assert_eq!(
+            report_json(&out),
+            expected,
+            "folder {folder} after {killed} kills"
+        );
+        assert_eq!(complete_episodes(&out), 6, "folder {folder}");
+        let leftovers: Vec<String> = std::fs::read_dir(out.join("checkpoint"))
+            .expect("checkpoint folder")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(".tmp-"))
+            .collect();
+        assert!(leftovers.is_empty(), "folder {folder}: {leftovers:?}");
+    }
+    eprintln!(
+        "{kills} kills ({early} in a process's first two seconds), {refusals} refusals, \
+         uninterrupted run {whole:.1?}"
+    );
+    assert!(kills >= 50, "{kills} kills");
+    assert!(early >= 10, "{early} kills in the first two seconds");
 }
