@@ -124,6 +124,31 @@ pub enum RunError {
         /// What is wrong with it.
         cause: Box<RunError>,
     },
+    /// A training episode produced a non-finite value (the actor's output, or the
+    /// environment's); the episode was not stored.
+    #[error(
+        "episode {index} was refused: {cause}; nothing of it was stored and the last good \
+         checkpoint in {} is kept: `--resume` continues from it (if the actor diverged, lower \
+         learning rates may be needed)",
+        dir.display()
+    )]
+    PoisonedEpisode {
+        /// The episode (1-based).
+        index: u32,
+        /// The checkpoint folder.
+        dir: PathBuf,
+        /// The value that was not finite.
+        cause: Box<LearnerError>,
+    },
+    /// A checkpoint to load (`eval`, `serve`) is not there.
+    #[error(
+        "no checkpoint at {} (expected a checkpoint folder holding run.json, or a learner file)",
+        path.display()
+    )]
+    MissingCheckpoint {
+        /// The path given.
+        path: PathBuf,
+    },
     /// The learner failed (configuration, replay, libtorch, checkpoint file).
     #[error(transparent)]
     Learner(#[from] LearnerError),
@@ -481,8 +506,14 @@ pub struct LoadedCheckpoint {
 /// whose recorded SHA-256 the learner file must match) or a bare learner file (checked
 /// for structure and finiteness).
 pub fn load_checkpoint(path: &Path, device: Device) -> RunResult<LoadedCheckpoint> {
+    let missing = || RunError::MissingCheckpoint {
+        path: path.to_owned(),
+    };
     if path.is_dir() {
-        let state = read_run_state(path)?;
+        let state = read_run_state(path).map_err(|e| match e {
+            RunError::NoCheckpoint { .. } => missing(),
+            e => e,
+        })?;
         let learner = load_named_learner(path, &state, device)?;
         Ok(LoadedCheckpoint {
             learner,
@@ -496,9 +527,7 @@ pub fn load_checkpoint(path: &Path, device: Device) -> RunResult<LoadedCheckpoin
             task: None,
         })
     } else {
-        Err(RunError::NoCheckpoint {
-            path: path.to_owned(),
-        })
+        Err(missing())
     }
 }
 
@@ -800,7 +829,17 @@ async fn run(
             None => {
                 let (id, success) = rollout
                     .episode(index, &mut link, env, operator, &mut replay)
-                    .await?;
+                    .await
+                    .map_err(|e| match e {
+                        RunError::Learner(cause @ LearnerError::NonFinite { .. }) => {
+                            RunError::PoisonedEpisode {
+                                index,
+                                dir: ckpt.clone(),
+                                cause: Box::new(cause),
+                            }
+                        }
+                        e => e,
+                    })?;
                 (id, Some(success))
             }
         };
@@ -1201,14 +1240,20 @@ mod tests {
         options.config.actor_lr = 1e30;
         let err = run_scripted(&options, &mut NoOperator).expect_err("diverges");
         let text = err.to_string();
+        // Either the trainer's checkpoint or the rollout's next episode (with the
+        // diverged actor) meets the non-finite value first.
         assert!(
             matches!(
                 err,
-                RunError::Diverged { .. } | RunError::Learner(LearnerError::NonFinite { .. })
+                RunError::Diverged { .. } | RunError::PoisonedEpisode { .. }
             ),
             "{text}"
         );
-        assert!(text.contains("non-finite"), "{text}");
+        assert!(
+            text.contains("non-finite") && text.contains("--resume"),
+            "{text}"
+        );
+        eprintln!("{text}");
         // The base point's checkpoint is intact and verified; no NaN reached the replay.
         let ckpt = checkpoint_dir(dir.path());
         let state = read_run_state(&ckpt).expect("run state");
@@ -1216,6 +1261,52 @@ mod tests {
         load_checkpoint(&ckpt, Device::Cpu).expect("the last good checkpoint loads");
         let check = crate::learner::check_store(&replay_path(dir.path()), true).expect("check");
         assert!(check.problems.is_empty(), "{:?}", check.problems);
+    }
+
+    /// Intervenes on the first chunk of the `at`-th episode it watches with NaN actions.
+    struct Poisoner {
+        at: usize,
+        seen: usize,
+        first: bool,
+    }
+
+    impl Operator for Poisoner {
+        fn begin(&mut self, _: &EpisodeInfo) {
+            self.seen += 1;
+            self.first = true;
+        }
+
+        fn intervene(&mut self, _: &DecisionInput<'_>, chunk: &mut S1Chunk) -> Intervention {
+            if self.seen == self.at && std::mem::replace(&mut self.first, false) {
+                for frame in chunk.frames.iter_mut() {
+                    frame.0[0] = f32::NAN;
+                }
+                Intervention::Absolute
+            } else {
+                Intervention::None
+            }
+        }
+    }
+
+    #[test]
+    fn a_poisoned_episode_stops_the_run_before_anything_of_it_is_stored() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut operator = Poisoner {
+            at: 2,
+            seen: 0,
+            first: false,
+        };
+        let err =
+            run_scripted(&tiny(dir.path(), 5, vec![5], true), &mut operator).expect_err("poisoned");
+        assert!(
+            matches!(err, RunError::PoisonedEpisode { index: 2, .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("--resume"), "{err}");
+        let check = crate::learner::check_store(&replay_path(dir.path()), true).expect("check");
+        assert_eq!(check.complete_episodes, 1, "episode 1 only");
+        assert!(check.problems.is_empty(), "{:?}", check.problems);
+        load_checkpoint(&checkpoint_dir(dir.path()), Device::Cpu).expect("base checkpoint");
     }
 
     #[test]
