@@ -35,6 +35,7 @@ pub mod clock;
 mod controller_side;
 pub mod environment;
 pub mod episode;
+pub mod lateness;
 pub mod layout;
 pub mod metrics;
 pub mod motors;

@@ -7,7 +7,7 @@
 
 use hil_sim::base_policy::LatencyModel;
 use hil_sim::host_core::session::link::Link;
-use hil_sim::host_core::session::{self as host, EpisodeSpec, HostError};
+use hil_sim::host_core::session::{self as host, EpisodeSpec, EpisodeSummary, HostError};
 use hil_sim::host_core::{EpisodeInfo, EpisodePhase, ZeroActor};
 use hil_sim::layout::BUDGET;
 use hil_sim::protocol::can::CanMode;
@@ -145,7 +145,9 @@ fn bad_frames_from_the_controller_are_counted_and_skipped() {
 
 fn short_episode(output: OutputStage, garbage: bool) {
     let l = listener();
-    let c = spawn_controller(controller_config(&l, output));
+    let config = controller_config(&l, output);
+    let tick_rate_hz = config.tick_rate_hz();
+    let c = spawn_controller(config);
     let mut session = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10)).unwrap();
     if garbage {
         // Noise on the host's side of the stream, before the episode's messages.
@@ -191,6 +193,7 @@ fn short_episode(output: OutputStage, garbage: bool) {
     assert_eq!(s.committed_mismatches, 0);
     assert_eq!(s.report_gaps, 0);
     assert!(s.telemetry.is_some());
+    check_lateness(&s, &report, tick_rate_hz, output.ticks_per_frame());
     assert!(report.host_lost);
     assert_eq!(report.feedback.lost, 0);
     if garbage {
@@ -198,6 +201,34 @@ fn short_episode(output: OutputStage, garbage: bool) {
     } else {
         assert_eq!(report.link.bad_frames, 0);
     }
+}
+
+/// The loop's lateness summary reached the host at the episode's end, with a tick count
+/// that covers the episode's frames, and the controller's final one counts every tick.
+fn check_lateness(s: &EpisodeSummary, report: &ControllerReport, rate: u32, per_frame: u32) {
+    let l = s.lateness.expect("the host got no lateness summary");
+    assert_eq!(l.tick_rate_hz, rate, "{l:?}");
+    let covered = u64::from(l.ticks) + u64::from(l.skipped);
+    assert!(
+        covered >= u64::from(s.frames) * u64::from(per_frame),
+        "{l:?} {s:?}"
+    );
+    assert!(
+        l.p50_us <= l.p99_us && l.p99_us <= l.p999_us && l.p999_us <= l.max_us,
+        "{l:?}"
+    );
+    assert!(l.missed <= l.ticks, "{l:?}");
+    let end = report.lateness;
+    assert_eq!(end.tick_rate_hz, rate);
+    assert!(end.ticks >= l.ticks, "{end:?} {l:?}");
+    // Every tick run, and at most the one the loop woke for and then stopped.
+    let ran = u32::try_from(report.ticks).unwrap();
+    assert!(
+        end.ticks == ran || end.ticks == ran + 1,
+        "{end:?} {report:?}"
+    );
+    assert_eq!(u64::from(end.skipped), report.skipped_ticks);
+    assert!(report.to_string().contains("tick lateness at"), "{report}");
 }
 
 #[test]

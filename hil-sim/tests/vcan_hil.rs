@@ -516,3 +516,39 @@ fn late_chunks_fall_back_then_safe_stop_and_reports_match_the_bus() {
     check_ranges(&decoded, &ranges);
     check_reports_against_bus(&s, &setpoint_ticks(&decoded));
 }
+
+/// The controller process measures each tick's lateness at 600 Hz and the host's episode
+/// summary holds it: the rate, a tick count that covers the episode's frames, ordered
+/// quantiles.
+#[test]
+#[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
+fn the_loop_lateness_histogram_reaches_the_host() {
+    let motors = start_motors(true);
+    let frames = 48;
+    let (mut policy, mut watcher) = on_time();
+    let s = run_episode(
+        &["--output", "servo", "--ratio", "20"],
+        &mut policy,
+        &mut watcher,
+        &toss(frames),
+    );
+    drop(motors);
+    let l = s
+        .lateness
+        .expect("no lateness summary in the episode summary");
+    eprintln!("lateness: {l:?}");
+    assert_eq!(l.tick_rate_hz, 600, "{l:?}");
+    let covered = u64::from(l.ticks) + u64::from(l.skipped);
+    assert!(
+        covered >= u64::from(s.frames) * 20,
+        "{l:?}, {} frames",
+        s.frames
+    );
+    // Not more ticks than the controller could have run since it started (60 s at most).
+    assert!(l.ticks <= 600 * 60, "{l:?}");
+    assert!(
+        l.p50_us <= l.p99_us && l.p99_us <= l.p999_us && l.p999_us <= l.max_us,
+        "{l:?}"
+    );
+    assert!(l.missed <= l.ticks, "{l:?}");
+}

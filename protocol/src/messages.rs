@@ -268,6 +268,35 @@ pub struct Fault {
     pub kind: FaultKind,
 }
 
+/// Controller -> host: how late the real-time loop's ticks started against their deadlines,
+/// since the controller started. Sent when an episode stops and when the controller exits.
+///
+/// Lateness of a tick is the time from its deadline on the monotonic clock to the moment
+/// its work starts (the loop wakes). Quantiles come from a log-linear histogram, so each is
+/// within 1/32 of the true value (exact below 64 µs) and never below it; `max_us` is exact.
+/// Values saturate at `u32::MAX`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Lateness {
+    /// The loop's tick rate, Hz.
+    pub tick_rate_hz: u32,
+    /// Ticks measured.
+    pub ticks: u32,
+    /// Median lateness, µs.
+    pub p50_us: u32,
+    /// 99th percentile, µs.
+    pub p99_us: u32,
+    /// 99.9th percentile, µs.
+    pub p999_us: u32,
+    /// Largest lateness seen, µs.
+    pub max_us: u32,
+    /// Missed deadlines: ticks that started at or after the next tick's deadline (lateness
+    /// of at least one tick period).
+    pub missed: u32,
+    /// Ticks never run because the loop fell too far behind and skipped ahead.
+    pub skipped: u32,
+}
+
 /// Every message the controller sends.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -284,6 +313,8 @@ pub enum ControllerMessage<const D: usize, const S: usize, const N: usize> {
     Telemetry(Telemetry),
     /// A fault.
     Fault(Fault),
+    /// How late the controller's loop ticks ran (at episode end and at exit).
+    Lateness(Lateness),
 }
 
 /// Every message the host sends.

@@ -219,6 +219,19 @@ fn controller_messages() -> Vec<(&'static str, S1ControllerMessage)> {
             "controller-fault-host-lost",
             C::Fault(fault(FaultKind::HostLost)),
         ),
+        (
+            "controller-lateness",
+            C::Lateness(Lateness {
+                tick_rate_hz: 600,
+                ticks: 36_000,
+                p50_us: 62,
+                p99_us: 180,
+                p999_us: 1_200,
+                max_us: u32::MAX,
+                missed: 3,
+                skipped: 0,
+            }),
+        ),
     ]
 }
 
@@ -319,9 +332,10 @@ fn controller_kind(msg: &S1ControllerMessage) -> usize {
         ControllerMessage::EpisodeEnd(_) => 3,
         ControllerMessage::Telemetry(_) => 4,
         ControllerMessage::Fault(_) => 5,
+        ControllerMessage::Lateness(_) => 6,
     }
 }
-const CONTROLLER_KINDS: usize = 6;
+const CONTROLLER_KINDS: usize = 7;
 
 #[test]
 fn every_message_kind_has_a_seed() {

@@ -4,7 +4,8 @@
 use clap::{Parser, ValueEnum};
 use hil_sim::bus::{FaultPlan, FaultRates};
 use hil_sim::protocol::can::CanMode;
-use hil_sim::realtime::controller::{self, ControllerConfig, OutputStage};
+use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
+use hil_sim::sim_loop::s1_motor_config;
 use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
@@ -45,6 +46,12 @@ struct Args {
     /// Seed of the fault schedule.
     #[arg(long, default_value_t = 1)]
     fault_seed: u64,
+    /// Simulate the motor nodes on an in-process bus instead of `--iface` (no CAN needed).
+    #[arg(long)]
+    in_process: bool,
+    /// Do not lock memory or ask for SCHED_FIFO.
+    #[arg(long)]
+    no_realtime: bool,
 }
 
 fn main() -> ExitCode {
@@ -55,6 +62,10 @@ fn main() -> ExitCode {
         CanMode::Fd
     };
     let mut config = ControllerConfig::s1(&args.host, &args.iface);
+    config.realtime = !args.no_realtime;
+    if args.in_process {
+        config.bus = BusBackend::InProcess(s1_motor_config(mode));
+    }
     config.output = match args.output {
         Output::Frame => OutputStage::Frame(mode),
         Output::Servo => OutputStage::Servo {

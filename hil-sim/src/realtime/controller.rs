@@ -15,6 +15,13 @@
 //!    its events to the host;
 //! 5. send `Telemetry` once a second of frames and when an episode ends.
 //!
+//! Each tick's lateness (from its deadline to the moment the loop woke for it) goes into a
+//! fixed-size histogram ([`crate::lateness`]); its summary (p50, p99, p99.9, max, missed
+//! deadlines: ticks that started at or after the next tick's deadline) goes to the host as
+//! `Lateness` when an episode stops and at exit, and is printed at exit. With
+//! [`ControllerConfig::realtime`] the process locks its memory and asks for `SCHED_FIFO`
+//! first ([`super::rt`]); the ready line says what it got.
+//!
 //! If the host goes away the executor carries on with what it has (its tail, then a safe
 //! stop), and the run ends once it holds still.
 
@@ -23,6 +30,7 @@ use crate::bus::{
     InProcessBus, Micros, SocketCanBus,
 };
 use crate::controller_side::{ControllerSide, FeedbackReader, tick_start};
+use crate::lateness::{LatenessHistogram, LatenessLine};
 use crate::layout::{ACTION_DIMS, Action, FRAME_RATE_HZ};
 use crate::motors::{MotorConfig, MotorError, MotorNodes, S1_SERVO_RATIO};
 use crate::sim_loop::s1_limits;
@@ -34,8 +42,8 @@ use host_core::session::link::{Link, LinkCounters, LinkError};
 use protocol::can::{CanFrame, CanMode};
 use protocol::framing::S1_HOST_FRAME_MAX;
 use protocol::{
-    ControllerMessage, HandshakeError, Hello, HostMessage, Limits, LoopConfig, PROTOCOL_VERSION,
-    S1ControllerMessage, S1HostMessage, Telemetry, check_reply,
+    ControllerMessage, HandshakeError, Hello, HostMessage, Lateness, Limits, LoopConfig,
+    PROTOCOL_VERSION, S1ControllerMessage, S1HostMessage, Telemetry, check_reply,
 };
 use std::net::TcpStream;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -125,6 +133,9 @@ pub struct ControllerConfig {
     pub duration: Option<Duration>,
     /// Frames between two `Telemetry` messages while an episode runs.
     pub telemetry_every: u32,
+    /// Lock the process's memory and ask for `SCHED_FIFO` before the loop starts
+    /// (`hil-controller` does; tests running the loop in their own process do not).
+    pub realtime: bool,
 }
 
 impl ControllerConfig {
@@ -147,6 +158,7 @@ impl ControllerConfig {
             feedback_timeout: Duration::from_secs(10),
             duration: None,
             telemetry_every: FRAME_RATE_HZ,
+            realtime: false,
         }
     }
 
@@ -250,6 +262,8 @@ pub struct ControllerReport {
     pub bus_faults: Option<FaultStats>,
     /// The host went away before the run ended.
     pub host_lost: bool,
+    /// Tick lateness against the deadlines over the whole run.
+    pub lateness: Lateness,
 }
 
 impl fmt::Display for ControllerReport {
@@ -282,7 +296,8 @@ impl fmt::Display for ControllerReport {
             self.feedback.frames,
             self.feedback.lost,
             if self.host_lost { "; host lost" } else { "" }
-        )
+        )?;
+        writeln!(f, "  {}", LatenessLine(&self.lateness))
     }
 }
 
@@ -431,7 +446,8 @@ pub fn run(
         config.output.servo_ratio(),
     )
     .map_err(ControllerError::Setup)?;
-    print_ready(config);
+    let realtime = config.realtime.then(super::rt::setup);
+    print_ready(config, realtime.as_ref());
 
     let mut lp = DeadlineLoop::new(config, link, can, side, initial, origin);
     while lp.tick(shutdown)? {}
@@ -462,17 +478,21 @@ fn wait_for_feedback(
     Ok(feedback)
 }
 
-/// Prints [`READY_LINE`] and what runs.
-fn print_ready(config: &ControllerConfig) {
+/// Prints [`READY_LINE`], what runs and what the real-time setup got.
+fn print_ready(config: &ControllerConfig, realtime: Option<&super::rt::RealtimeSetup>) {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     // A closed stdout must not stop the robot.
     let _ = writeln!(
         out,
-        "{READY_LINE} host={} tick_rate_hz={} output={:?}",
+        "{READY_LINE} host={} tick_rate_hz={} output={:?} {}",
         config.host,
         config.tick_rate_hz(),
-        config.output
+        config.output,
+        match realtime {
+            Some(rt) => rt.to_string(),
+            None => "realtime: not requested".to_owned(),
+        }
     );
     let _ = out.flush();
 }
@@ -499,6 +519,8 @@ struct DeadlineLoop<'a> {
     /// Frames in a row that issued the same action.
     still_frames: u32,
     events: Vec<S1Event>,
+    /// Each tick's lateness against its deadline.
+    lateness: LatenessHistogram,
 }
 
 impl<'a> DeadlineLoop<'a> {
@@ -534,12 +556,17 @@ impl<'a> DeadlineLoop<'a> {
                 can_send_errors: 0,
                 bus_faults: None,
                 host_lost: false,
+                lateness: Lateness::default(),
             },
             frames_in_episode: 0,
             was_running: false,
             last_issued: initial,
             still_frames: 0,
             events: Vec::new(),
+            lateness: LatenessHistogram::new(tick_start(
+                1,
+                u64::from(config.tick_rate_hz().max(1)),
+            )),
         }
     }
 
@@ -583,16 +610,20 @@ impl<'a> DeadlineLoop<'a> {
         Ok(self.end_tick(issued))
     }
 
-    /// Sleeps until tick `k`'s deadline; a loop too far behind skips ahead instead. The
-    /// executor time of the tick.
+    /// Sleeps until tick `k`'s deadline and records how late it woke; a loop too far
+    /// behind skips ahead instead. The executor time of the tick.
     fn wait_for_deadline(&mut self) -> ExecInstant {
         let deadline = self.start + self.deadline_of(self.k);
-        let now = micros_since(self.origin);
+        let mut now = micros_since(self.origin);
         if now < deadline {
             std::thread::sleep(Duration::from_micros(deadline - now));
-        } else if now - deadline > MAX_TICKS_BEHIND * self.deadline_of(1).max(1) {
+            now = micros_since(self.origin);
+        }
+        self.lateness.record(now.saturating_sub(deadline));
+        if now > deadline && now - deadline > MAX_TICKS_BEHIND * self.deadline_of(1).max(1) {
             let behind = (now - self.start) * self.rate / 1_000_000;
             self.report.skipped_ticks += behind.saturating_sub(self.k);
+            self.lateness.skip(behind.saturating_sub(self.k));
             self.k = behind;
         }
         ExecInstant::from_micros(self.deadline_of(self.k))
@@ -651,6 +682,11 @@ impl<'a> DeadlineLoop<'a> {
     /// ends once the host has gone and the executor holds still).
     fn end_tick(&mut self, issued: Option<Issued<ACTION_DIMS>>) -> bool {
         let running = self.side.frames().phase() == Phase::Running;
+        if self.was_running && !running {
+            // The episode stopped (on any tick, servo ticks too). Before the telemetry: the
+            // host takes that as the episode's last word.
+            self.send_lateness();
+        }
         if let Some(issued) = issued {
             self.on_issued(&issued, running);
         }
@@ -689,9 +725,23 @@ impl<'a> DeadlineLoop<'a> {
         self.last_issued = issued.action;
     }
 
-    /// The report of the run.
-    fn finish(self) -> ControllerReport {
+    /// Sends the lateness summary so far to the host, while it is there.
+    fn send_lateness(&mut self) {
+        if self.report.host_lost {
+            return;
+        }
+        let summary = self.lateness.summary(self.config.tick_rate_hz());
+        let msg: S1ControllerMessage = ControllerMessage::Lateness(summary);
+        if self.link.send(&msg).is_err() {
+            self.report.host_lost = true;
+        }
+    }
+
+    /// The report of the run; the lateness summary goes to the host a last time.
+    fn finish(mut self) -> ControllerReport {
+        self.send_lateness();
         let mut report = self.report;
+        report.lateness = self.lateness.summary(self.config.tick_rate_hz());
         report.elapsed = self.origin.elapsed();
         report.executor = *self.side.frames().counters();
         report.telemetry = self.side.frames().telemetry();

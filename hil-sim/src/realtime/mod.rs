@@ -37,6 +37,7 @@
 //!   episode starts where its plant does whatever the previous one left.
 
 pub mod controller;
+pub mod rt;
 pub mod world;
 
 use crate::layout::{ACTION_DIMS, Effector, OBS_BASE, STATE_DIMS, State};

@@ -30,7 +30,7 @@ use protocol::framing::S1_CONTROLLER_FRAME_MAX;
 use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
 use protocol::{
     Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, Fault, FaultKind, HandshakeError, Hello,
-    HelloReply, HostMessage, Intervention, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
+    HelloReply, HostMessage, Intervention, Lateness, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
     S1ControllerMessage, S1ExecReport, S1HostMessage, Telemetry, answer_hello,
 };
 use std::net::{SocketAddr, TcpListener};
@@ -119,6 +119,9 @@ pub struct EpisodeSummary {
     pub controller_end: Option<EpisodeEnd>,
     /// The last telemetry received.
     pub telemetry: Option<Telemetry>,
+    /// The controller loop's tick lateness, the last summary received (sent when the
+    /// episode stops: counted since the controller started).
+    pub lateness: Option<Lateness>,
     /// Reports flagged late / fallback / rejected.
     pub late: u32,
     /// Reports issued from the previous chunk's tail.
@@ -453,6 +456,7 @@ impl HostSession {
                     s.telemetry = Some(t);
                     break;
                 }
+                Some(ControllerMessage::Lateness(l)) => s.lateness = Some(l),
                 Some(ControllerMessage::Fault(f)) if f.episode == s.episode => s.faults.push(f),
                 Some(ControllerMessage::EpisodeEnd(e)) if e.episode == s.episode => {
                     s.controller_end = Some(e);
@@ -493,6 +497,7 @@ impl EpisodeDrive {
                 faults: Vec::new(),
                 controller_end: None,
                 telemetry: None,
+                lateness: None,
                 late: 0,
                 fallback: 0,
                 rejected: 0,
@@ -542,6 +547,7 @@ impl EpisodeDrive {
                 self.decided = Some(Outcome::Aborted);
             }
             ControllerMessage::Telemetry(t) => self.summary.telemetry = Some(t),
+            ControllerMessage::Lateness(l) => self.summary.lateness = Some(l),
             // Other episodes' messages (a previous episode's last words), a second Hello.
             _ => {}
         }
