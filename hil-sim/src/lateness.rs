@@ -99,15 +99,23 @@ impl LatenessHistogram {
         }
     }
 
-    /// Records one tick that started `lateness_us` after its deadline.
+    /// Records one tick that started `lateness_us` after its deadline; missed when that is
+    /// at least the period.
     pub fn record(&mut self, lateness_us: u64) {
+        self.record_tick(lateness_us, lateness_us >= self.period_us);
+    }
+
+    /// Records one tick that started `lateness_us` after its deadline, `missed` when it
+    /// started at or after the next tick's deadline (for deadlines that are not exactly one
+    /// period apart, such as whole microseconds at 600 Hz: 1666 or 1667 µs).
+    pub fn record_tick(&mut self, lateness_us: u64, missed: bool) {
         let b = bucket_of(lateness_us);
         if let Some(c) = self.counts.get_mut(b) {
             *c = c.saturating_add(1);
         }
         self.total += 1;
         self.max = self.max.max(lateness_us);
-        if lateness_us >= self.period_us {
+        if missed {
             self.missed += 1;
         }
     }
@@ -296,5 +304,9 @@ mod tests {
         assert_eq!((s.ticks, s.missed, s.skipped), (10, 0, 4));
         h.record(100);
         assert_eq!(h.missed(), 1);
+        // The caller's own missed test (deadlines not exactly one period apart).
+        h.record_tick(99, true);
+        h.record_tick(100, false);
+        assert_eq!((h.missed(), h.ticks(), h.max()), (2, 13, 100));
     }
 }

@@ -619,7 +619,9 @@ impl<'a> DeadlineLoop<'a> {
             std::thread::sleep(Duration::from_micros(deadline - now));
             now = micros_since(self.origin);
         }
-        self.lateness.record(now.saturating_sub(deadline));
+        let next = self.start + self.deadline_of(self.k + 1);
+        self.lateness
+            .record_tick(now.saturating_sub(deadline), now >= next);
         if now > deadline && now - deadline > MAX_TICKS_BEHIND * self.deadline_of(1).max(1) {
             let behind = (now - self.start) * self.rate / 1_000_000;
             self.report.skipped_ticks += behind.saturating_sub(self.k);
