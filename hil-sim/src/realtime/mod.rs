@@ -10,7 +10,8 @@
 //!   `Hello`; the host answers with `protocol::answer_hello`; anything but `Accepted` ends
 //!   the connection with a typed error on both sides. Then the host sends `EpisodeStart`,
 //!   `Chunk` and `EpisodeEnd`; the controller sends `ChunkRequest`, `ExecReport`, `Fault`,
-//!   `EpisodeEnd` (safe stop) and `Telemetry`.
+//!   `EpisodeEnd` (safe stop), `Telemetry` and `Lateness` (its loop's tick lateness, when an
+//!   episode stops and at exit).
 //! * **Controller** ([`controller`]): one std thread on a monotonic deadline loop at the
 //!   frame rate (frame-rate executor, one CAN tick per frame) or at the servo rate (servo
 //!   executor, CAN FD or classic); the executor gets the loop's deadline as `now`. It
