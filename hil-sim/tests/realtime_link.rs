@@ -192,7 +192,10 @@ fn short_episode(output: OutputStage, garbage: bool) {
     assert_eq!(s.late, 0);
     assert_eq!(s.committed_mismatches, 0);
     assert_eq!(s.report_gaps, 0);
-    assert!(s.telemetry.is_some());
+    // The telemetry sent when the episode stopped (at the servo rate too), not only a
+    // periodic one: it counts every frame of the reset and the episode.
+    let t = s.telemetry.unwrap();
+    assert!(t.frames >= s.frames + s.reset_frames, "{t:?} {s:?}");
     check_lateness(&s, &report, tick_rate_hz, output.ticks_per_frame());
     assert!(report.host_lost);
     assert_eq!(report.feedback.lost, 0);

@@ -685,9 +685,11 @@ impl<'a> DeadlineLoop<'a> {
     fn end_tick(&mut self, issued: Option<Issued<ACTION_DIMS>>) -> bool {
         let running = self.side.frames().phase() == Phase::Running;
         if self.was_running && !running {
-            // The episode stopped (on any tick, servo ticks too). Before the telemetry: the
-            // host takes that as the episode's last word.
+            // The episode stopped, on whatever tick (at the servo rate mostly one that
+            // issues no frame). Lateness first: the host takes the telemetry as the
+            // episode's last word.
             self.send_lateness();
+            self.send_telemetry();
         }
         if let Some(issued) = issued {
             self.on_issued(&issued, running);
@@ -701,8 +703,8 @@ impl<'a> DeadlineLoop<'a> {
         !(self.report.host_lost && !running && self.still_frames >= 2)
     }
 
-    /// A frame issued: periodic telemetry while an episode runs and once when it stops,
-    /// and whether the robot holds still.
+    /// A frame issued: periodic telemetry while an episode runs, and whether the robot
+    /// holds still.
     fn on_issued(&mut self, issued: &Issued<ACTION_DIMS>, running: bool) {
         if running {
             self.frames_in_episode += 1;
@@ -712,12 +714,8 @@ impl<'a> DeadlineLoop<'a> {
             && self
                 .frames_in_episode
                 .is_multiple_of(self.config.telemetry_every);
-        if (periodic || (self.was_running && !running)) && !self.report.host_lost {
-            let msg: S1ControllerMessage =
-                ControllerMessage::Telemetry(self.side.frames().telemetry());
-            if self.link.send(&msg).is_err() {
-                self.report.host_lost = true;
-            }
+        if periodic {
+            self.send_telemetry();
         }
         self.still_frames = if issued.action == self.last_issued {
             self.still_frames + 1
@@ -725,6 +723,17 @@ impl<'a> DeadlineLoop<'a> {
             0
         };
         self.last_issued = issued.action;
+    }
+
+    /// Sends the executor's telemetry to the host, while it is there.
+    fn send_telemetry(&mut self) {
+        if self.report.host_lost {
+            return;
+        }
+        let msg: S1ControllerMessage = ControllerMessage::Telemetry(self.side.frames().telemetry());
+        if self.link.send(&msg).is_err() {
+            self.report.host_lost = true;
+        }
     }
 
     /// Sends the lateness summary so far to the host, while it is there.
