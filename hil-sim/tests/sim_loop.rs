@@ -483,7 +483,11 @@ fn the_learner_state_is_proprioception_only_and_the_scene_reaches_it_through_the
     assert_ne!(near.tokens[0], far.tokens[0], "the token carries the scene");
     for record in [&near, &far] {
         for r in &record.requests {
-            assert!(r.state.0[OBS_BASE..].iter().all(|&x| x == 0.0), "{:?}", r.state);
+            assert!(
+                r.state.0[OBS_BASE..].iter().all(|&x| x == 0.0),
+                "{:?}",
+                r.state
+            );
         }
     }
 }
