@@ -13,8 +13,8 @@ use hil_sim::layout::BUDGET;
 use hil_sim::protocol::can::CanMode;
 use hil_sim::protocol::framing::S1_HOST_FRAME_MAX;
 use hil_sim::protocol::{
-    ControllerMessage, HandshakeError, Hello, HelloReply, HostMessage, LoopConfig, Outcome,
-    PROTOCOL_VERSION, S1ControllerMessage, S1HostMessage, Telemetry,
+    ControllerMessage, HandshakeError, Hello, HelloReply, HostMessage, Key, LoopConfig, Nonce,
+    Outcome, PROTOCOL_VERSION, Role, S1ControllerMessage, S1HostMessage, SessionKeys, Telemetry,
 };
 use hil_sim::realtime::controller::{
     self, BusBackend, ControllerConfig, ControllerError, ControllerReport, OutputStage,
@@ -57,7 +57,7 @@ fn a_different_loop_is_refused_on_both_sides() {
         frame_rate_hz: 50,
         ..LoopConfig::S1
     };
-    let err = host::accept(&l, &host_config, Duration::from_secs(10))
+    let err = host::accept(&l, &host_config, &Key::PUBLIC, Duration::from_secs(10))
         .err()
         .unwrap();
     let expected = HandshakeError::ConfigMismatch { host: host_config };
@@ -79,7 +79,7 @@ fn another_version_is_refused_on_both_sides() {
     let mut config = controller_config(&l, OutputStage::Frame(CanMode::Classic));
     config.version = PROTOCOL_VERSION + 1;
     let c = spawn_controller(config);
-    let err = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10))
+    let err = host::accept(&l, &LoopConfig::S1, &Key::PUBLIC, Duration::from_secs(10))
         .err()
         .unwrap();
     let expected = HandshakeError::VersionMismatch {
@@ -109,12 +109,27 @@ fn bad_frames_from_the_controller_are_counted_and_skipped() {
             version: PROTOCOL_VERSION,
             config: LoopConfig::S1,
             limits: s1_limits(),
+            nonce: Nonce([5; 16]),
         });
         link.send(&hello).unwrap();
         let reply = link.recv_timeout(Duration::from_secs(10)).unwrap();
-        assert!(matches!(
-            reply,
-            Some(HostMessage::HelloReply(HelloReply::Accepted { .. }))
+        let Some(HostMessage::HelloReply(HelloReply::Accepted { nonce, .. })) = reply else {
+            panic!("{reply:?}");
+        };
+        let ControllerMessage::Hello(hello) = hello else {
+            unreachable!()
+        };
+        let tag =
+            hil_sim::protocol::auth::hello_tag(&Key::PUBLIC, Role::Controller, &hello, &nonce);
+        let auth: S1ControllerMessage = ControllerMessage::Auth(tag);
+        link.send(&auth).unwrap();
+        let proof = link.recv_timeout(Duration::from_secs(10)).unwrap();
+        assert!(matches!(proof, Some(HostMessage::Auth(_))), "{proof:?}");
+        link.authenticate(SessionKeys::new(
+            &Key::PUBLIC,
+            Role::Controller,
+            &hello.nonce,
+            &nonce,
         ));
         // Line noise ending in a delimiter, then a frame with a flipped byte.
         link.send_raw(&[0x13, 0x37, 0xff, 0x00]).unwrap();
@@ -130,7 +145,8 @@ fn bad_frames_from_the_controller_are_counted_and_skipped() {
         link.send(&t).unwrap();
         std::thread::sleep(Duration::from_millis(200));
     });
-    let mut session = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10)).unwrap();
+    let mut session =
+        host::accept(&l, &LoopConfig::S1, &Key::PUBLIC, Duration::from_secs(10)).unwrap();
     let msg = session
         .link()
         .recv_timeout(Duration::from_secs(10))
@@ -146,7 +162,8 @@ fn bad_frames_from_the_controller_are_counted_and_skipped() {
 fn short_episode(output: OutputStage, garbage: bool) {
     let l = listener();
     let c = spawn_controller(controller_config(&l, output));
-    let mut session = host::accept(&l, &LoopConfig::S1, Duration::from_secs(10)).unwrap();
+    let mut session =
+        host::accept(&l, &LoopConfig::S1, &Key::PUBLIC, Duration::from_secs(10)).unwrap();
     if garbage {
         // Noise on the host's side of the stream, before the episode's messages.
         session.link().send_raw(&[0x05, 0xaa, 0xbb, 0x00]).unwrap();

@@ -15,7 +15,7 @@ use hil_sim::host_core::session::{self as host, EpisodeSpec, EpisodeSummary, iss
 use hil_sim::host_core::{EpisodeInfo, EpisodePhase, ZeroActor};
 use hil_sim::layout::{ACTION_DIMS, BUDGET};
 use hil_sim::motors::process::READY_LINE as MOTORS_READY;
-use hil_sim::protocol::{FaultKind, LoopConfig, Outcome};
+use hil_sim::protocol::{FaultKind, Key, LoopConfig, Outcome};
 use hil_sim::realtime::controller::READY_LINE as CONTROLLER_READY;
 use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld};
 use hil_sim::rng::{SimRng, Stream};
@@ -162,8 +162,13 @@ fn run_episode(
         .args(["--host", &addr, "--iface", &iface(), "--duration-s", "60"])
         .args(controller_args);
     let (mut controller, rx) = spawn_lines(command);
-    let mut session = host::accept(&listener, &LoopConfig::S1, Duration::from_secs(30))
-        .expect("controller handshake");
+    let mut session = host::accept(
+        &listener,
+        &LoopConfig::S1,
+        &Key::PUBLIC,
+        Duration::from_secs(30),
+    )
+    .expect("controller handshake");
     let line = rx.recv_timeout(Duration::from_secs(30)).expect("ready");
     assert!(line.starts_with(CONTROLLER_READY), "{line}");
     session.silence_timeout = Duration::from_secs(15);

@@ -24,6 +24,7 @@ use crc::{CRC_32_ISO_HDLC, Crc, Table};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
+use crate::auth::{AUTH_OVERHEAD, AuthError, NONCE_LEN, Opener, Sealer, TAG_LEN};
 use crate::messages::{S1_ACTION_DIMS, S1_BUDGET, S1_HORIZON, S1_STATE_DIMS};
 
 /// Bytes of the CRC-32 that follows the payload.
@@ -66,18 +67,18 @@ const fn max(a: usize, b: usize) -> usize {
 }
 
 /// Largest postcard encoding of a [`crate::HelloReply`].
-pub const HELLO_REPLY_MAX: usize = 1 + max(U16, 1 + max(2 * U16, LOOP_CONFIG));
+pub const HELLO_REPLY_MAX: usize = 1 + max(U16 + NONCE_LEN, 1 + max(2 * U16, LOOP_CONFIG));
 
 /// Largest postcard encoding of a [`crate::ControllerMessage<D, S, N>`].
 pub const fn controller_payload_max(d: usize, s: usize, n: usize) -> usize {
-    let hello = U16 + LOOP_CONFIG + 5 * d * F32;
+    let hello = U16 + LOOP_CONFIG + 5 * d * F32 + NONCE_LEN;
     let request = 3 * U32 + s * F32 + n * d * F32;
     let report = 2 * U32 + n * d * F32 + 4 * U16 + 3;
     let episode_end = 2 * U32 + 1;
     let telemetry = 6 * U32;
     let fault = 2 * U32 + 1;
     1 + max(
-        max(hello, request),
+        max(max(hello, TAG_LEN), request),
         max(max(report, episode_end), max(telemetry, fault)),
     )
 }
@@ -87,20 +88,21 @@ pub const fn host_payload_max(d: usize, h: usize) -> usize {
     let episode_start = U32;
     let chunk = 3 * U32 + h * d * F32 + 1;
     let episode_end = 2 * U32 + 1;
-    1 + max(max(HELLO_REPLY_MAX, episode_start), max(chunk, episode_end))
+    1 + max(
+        max(max(HELLO_REPLY_MAX, TAG_LEN), episode_start),
+        max(chunk, episode_end),
+    )
 }
 
-/// Longest frame of an [`crate::S1ControllerMessage`]: size of the host's decoder and of
-/// the controller's encode buffer.
-pub const S1_CONTROLLER_FRAME_MAX: usize = max_frame_len(controller_payload_max(
-    S1_ACTION_DIMS,
-    S1_STATE_DIMS,
-    S1_BUDGET,
-));
+/// Longest (authenticated) frame of an [`crate::S1ControllerMessage`]: size of the host's
+/// decoder and of the controller's encode buffer.
+pub const S1_CONTROLLER_FRAME_MAX: usize =
+    max_frame_len(controller_payload_max(S1_ACTION_DIMS, S1_STATE_DIMS, S1_BUDGET) + AUTH_OVERHEAD);
 
-/// Longest frame of an [`crate::S1HostMessage`] (a full chunk): size of the controller's
-/// decoder and of the host's encode buffer.
-pub const S1_HOST_FRAME_MAX: usize = max_frame_len(host_payload_max(S1_ACTION_DIMS, S1_HORIZON));
+/// Longest (authenticated) frame of an [`crate::S1HostMessage`] (a full chunk): size of the
+/// controller's decoder and of the host's encode buffer.
+pub const S1_HOST_FRAME_MAX: usize =
+    max_frame_len(host_payload_max(S1_ACTION_DIMS, S1_HORIZON) + AUTH_OVERHEAD);
 
 /// Why a frame could not be encoded or decoded.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -129,6 +131,9 @@ pub enum FrameError {
     Postcard(postcard::Error),
     /// Decoding: the message ended before the payload did.
     TrailingBytes,
+    /// An authenticated frame's counter or tag was refused (or, encoding, the counter ran
+    /// out).
+    Auth(AuthError),
 }
 
 impl fmt::Display for FrameError {
@@ -147,6 +152,7 @@ impl fmt::Display for FrameError {
             }
             Self::Postcard(e) => write!(f, "postcard: {e}"),
             Self::TrailingBytes => f.write_str("bytes left after the message"),
+            Self::Auth(e) => write!(f, "authentication: {e}"),
         }
     }
 }
@@ -157,12 +163,32 @@ impl core::error::Error for FrameError {}
 ///
 /// Allocation-free and in place: `out` needs [`max_frame_len`] of the payload, not twice it.
 pub fn encode<T: Serialize + ?Sized>(msg: &T, out: &mut [u8]) -> Result<usize, FrameError> {
+    encode_with(msg, out, None)
+}
+
+/// As [`encode`], for the frames after the handshake: the payload is followed by the
+/// sealer's counter and tag, `COBS(payload ‖ counter ‖ tag ‖ crc32) ‖ 00` (`WIRE.md` §2).
+/// Needs [`crate::auth::AUTH_OVERHEAD`] more bytes than [`encode`].
+pub fn encode_sealed<T: Serialize + ?Sized>(
+    msg: &T,
+    sealer: &mut Sealer,
+    out: &mut [u8],
+) -> Result<usize, FrameError> {
+    encode_with(msg, out, Some(sealer))
+}
+
+fn encode_with<T: Serialize + ?Sized>(
+    msg: &T,
+    out: &mut [u8],
+    sealer: Option<&mut Sealer>,
+) -> Result<usize, FrameError> {
+    let trailer = if sealer.is_some() { AUTH_OVERHEAD } else { 0 };
     let len = out.len();
     // Room that lets COBS move the payload forward without overtaking unread bytes.
     let start = 1 + len / 254;
     // The payload and its CRC end before the delimiter's slot.
     let end = len
-        .checked_sub(1 + CRC_LEN)
+        .checked_sub(1 + CRC_LEN + trailer)
         .filter(|&end| end >= start)
         .ok_or(FrameError::BufferTooSmall)?;
     let region = out.get_mut(start..end).ok_or(FrameError::BufferTooSmall)?;
@@ -172,7 +198,20 @@ pub fn encode<T: Serialize + ?Sized>(msg: &T, out: &mut [u8]) -> Result<usize, F
             other => FrameError::Postcard(other),
         })?
         .len();
-    let payload_end = start + payload_len;
+    let mut payload_end = start + payload_len;
+    if let Some(sealer) = sealer {
+        let seal = sealer
+            .seal(
+                out.get(start..payload_end)
+                    .ok_or(FrameError::BufferTooSmall)?,
+            )
+            .map_err(FrameError::Auth)?;
+        out.get_mut(payload_end..payload_end + AUTH_OVERHEAD)
+            .ok_or(FrameError::BufferTooSmall)?
+            .copy_from_slice(&seal);
+        payload_end += AUTH_OVERHEAD;
+    }
+    let payload_len = payload_end - start;
     let crc = crc32(
         out.get(start..payload_end)
             .ok_or(FrameError::BufferTooSmall)?,
@@ -287,7 +326,21 @@ fn cobs_encode_in_place(buf: &mut [u8], start: usize, len: usize) -> Option<usiz
 /// Decodes in place (the buffer is overwritten). Checks COBS, CRC, the message and that
 /// nothing follows it.
 pub fn decode_frame<T: DeserializeOwned>(frame: &mut [u8]) -> Result<T, FrameError> {
-    let payload = decode_payload(frame)?;
+    decode_message(decode_payload(frame)?)
+}
+
+/// As [`decode_frame`], for an authenticated frame: also checks its tag and counter with
+/// `opener` (which only advances on a frame whose tag verifies).
+pub fn decode_sealed_frame<T: DeserializeOwned>(
+    frame: &mut [u8],
+    opener: &mut Opener,
+) -> Result<T, FrameError> {
+    let body = decode_payload(frame)?;
+    decode_message(opener.open(body).map_err(FrameError::Auth)?)
+}
+
+/// The one message that fills `payload` exactly.
+pub fn decode_message<T: DeserializeOwned>(payload: &[u8]) -> Result<T, FrameError> {
     let (msg, rest) = postcard::take_from_bytes(payload).map_err(FrameError::Postcard)?;
     if rest.is_empty() {
         Ok(msg)

@@ -2,7 +2,11 @@
 //!
 //! The controller sends `Hello` first on every connection and sends nothing else until the
 //! reply. The host answers with [`answer_hello`]; anything but `Accepted` ends the connection.
+//! `Accepted` carries the host's nonce; the two `Auth` messages that follow
+//! ([`crate::auth::hello_tag`]) prove to each side that the other holds the key
+//! (`WIRE.md` §3).
 
+use crate::auth::Nonce;
 use crate::config::LoopConfig;
 use crate::messages::{HandshakeError, Hello, HelloReply, Limits, PROTOCOL_VERSION};
 
@@ -10,11 +14,16 @@ use crate::messages::{HandshakeError, Hello, HelloReply, Limits, PROTOCOL_VERSIO
 ///
 /// Checks, in order: the protocol version; the controller's configuration on its own
 /// (including that its action dims are `D` and its limits are sane); equality with the
-/// host's configuration.
-pub fn answer_hello<const D: usize>(hello: &Hello<D>, host: &LoopConfig) -> HelloReply {
+/// host's configuration. `nonce` is the host's fresh challenge of this connection.
+pub fn answer_hello<const D: usize>(
+    hello: &Hello<D>,
+    host: &LoopConfig,
+    nonce: Nonce,
+) -> HelloReply {
     match check_hello(hello, host) {
         Ok(()) => HelloReply::Accepted {
             version: PROTOCOL_VERSION,
+            nonce,
         },
         Err(e) => HelloReply::Rejected(e),
     }
@@ -58,11 +67,14 @@ fn limits_are_sane<const D: usize>(limits: &Limits<D>) -> bool {
     ranges_ok && rates_ok
 }
 
-/// The controller's reading of the host's reply: the host's version, or why it refused.
-pub fn check_reply(reply: &HelloReply) -> Result<u16, HandshakeError> {
+/// The controller's reading of the host's reply: the host's version and nonce, or why it
+/// refused.
+pub fn check_reply(reply: &HelloReply) -> Result<(u16, Nonce), HandshakeError> {
     match *reply {
-        HelloReply::Accepted { version } if version == PROTOCOL_VERSION => Ok(version),
-        HelloReply::Accepted { version } => Err(HandshakeError::VersionMismatch {
+        HelloReply::Accepted { version, nonce } if version == PROTOCOL_VERSION => {
+            Ok((version, nonce))
+        }
+        HelloReply::Accepted { version, .. } => Err(HandshakeError::VersionMismatch {
             host: version,
             controller: PROTOCOL_VERSION,
         }),
@@ -97,19 +109,23 @@ mod tests {
             version: PROTOCOL_VERSION,
             config: config(),
             limits: limits(),
+            nonce: Nonce([3; 16]),
         }
     }
 
+    const N: Nonce = Nonce([9; 16]);
+
     #[test]
     fn accepts_a_matching_controller() {
-        let reply = answer_hello(&hello(), &config());
+        let reply = answer_hello(&hello(), &config(), N);
         assert_eq!(
             reply,
             HelloReply::Accepted {
-                version: PROTOCOL_VERSION
+                version: PROTOCOL_VERSION,
+                nonce: N
             }
         );
-        assert_eq!(check_reply(&reply), Ok(PROTOCOL_VERSION));
+        assert_eq!(check_reply(&reply), Ok((PROTOCOL_VERSION, N)));
     }
 
     #[test]
@@ -126,7 +142,7 @@ mod tests {
             host: PROTOCOL_VERSION,
             controller: PROTOCOL_VERSION + 1,
         };
-        let reply = answer_hello(&h, &config());
+        let reply = answer_hello(&h, &config(), N);
         assert_eq!(reply, HelloReply::Rejected(expected));
         assert_eq!(check_reply(&reply), Err(expected));
     }
@@ -152,7 +168,7 @@ mod tests {
         negative.limits.velocity_max.0[0] = -1.0;
         for h in [bad_config, wrong_dims, inverted, nan, negative] {
             assert_eq!(
-                answer_hello(&h, &config()),
+                answer_hello(&h, &config(), N),
                 HelloReply::Rejected(HandshakeError::InvalidConfig),
                 "{h:?}"
             );
@@ -166,7 +182,7 @@ mod tests {
             ..config()
         };
         assert_eq!(
-            answer_hello(&hello(), &host),
+            answer_hello(&hello(), &host, N),
             HelloReply::Rejected(HandshakeError::ConfigMismatch { host })
         );
     }
@@ -174,7 +190,10 @@ mod tests {
     #[test]
     fn controller_refuses_a_host_of_another_version() {
         assert_eq!(
-            check_reply(&HelloReply::Accepted { version: 7 }),
+            check_reply(&HelloReply::Accepted {
+                version: 7,
+                nonce: N
+            }),
             Err(HandshakeError::VersionMismatch {
                 host: 7,
                 controller: PROTOCOL_VERSION

@@ -6,6 +6,7 @@
 //! in `WIRE.md` beside this crate.
 #![no_std]
 
+pub mod auth;
 pub mod can;
 pub mod config;
 pub mod framing;
@@ -13,6 +14,7 @@ pub mod handshake;
 pub mod messages;
 pub mod s1;
 
+pub use auth::{AuthError, Key, Nonce, Role, SessionKeys, Tag};
 pub use can::{CanFrame, CanLayout, CanMode, SequenceTracker};
 pub use config::{ConfigError, LoopConfig};
 pub use framing::{FrameDecoder, FrameError, decode_frame, encode};

@@ -4,12 +4,13 @@
 //! generics so other robots fit; the `S1*` aliases are the paper's reference platform.
 //! All messages are encoded with postcard (see `WIRE.md` beside this crate).
 
+use crate::auth::{Nonce, Tag};
 use crate::config::LoopConfig;
 use serde::{Deserialize, Serialize};
 use serde_big_array::BigArray;
 
 /// Wire protocol version, checked in the handshake.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 
 /// S1 action dimensions ([`crate::s1::ACTION_DIMS`]).
 pub const S1_ACTION_DIMS: usize = crate::s1::ACTION_DIMS;
@@ -66,6 +67,8 @@ pub struct Hello<const D: usize> {
     pub config: LoopConfig,
     /// The limits it enforces.
     pub limits: Limits<D>,
+    /// The controller's fresh nonce of this connection (the host's challenge answer binds it).
+    pub nonce: Nonce,
 }
 
 /// Host -> controller, answer to [`Hello`].
@@ -76,6 +79,9 @@ pub enum HelloReply {
     Accepted {
         /// [`PROTOCOL_VERSION`] of the host.
         version: u16,
+        /// The host's fresh nonce: the controller answers it with its
+        /// [`crate::auth::hello_tag`] in [`ControllerMessage::Auth`].
+        nonce: Nonce,
     },
     /// The host cannot serve this controller.
     Rejected(HandshakeError),
@@ -99,6 +105,10 @@ pub enum HandshakeError {
     },
     /// The controller's configuration is invalid on its own.
     InvalidConfig,
+    /// The controller's handshake tag did not verify: it does not hold the host's key.
+    Unauthenticated,
+    /// The host already serves a controller.
+    Busy,
 }
 
 /// Controller -> host at decision frame `t_k = k·n`: "send chunk `seq` before frame
@@ -284,6 +294,8 @@ pub enum ControllerMessage<const D: usize, const S: usize, const N: usize> {
     Telemetry(Telemetry),
     /// A fault.
     Fault(Fault),
+    /// Handshake: the controller's proof of the key, answering the host's nonce.
+    Auth(Tag),
 }
 
 /// Every message the host sends.
@@ -298,6 +310,8 @@ pub enum HostMessage<const D: usize, const H: usize> {
     Chunk(Chunk<D, H>),
     /// End the episode (task outcome decided by the host).
     EpisodeEnd(EpisodeEnd),
+    /// Handshake: the host's proof of the key, after the controller's.
+    Auth(Tag),
 }
 
 /// [`ChunkRequest`] on the S1 platform.

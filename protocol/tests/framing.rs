@@ -49,8 +49,9 @@ fn controller_message() -> impl Strategy<Value = CMsg> {
         any::<u16>(),
         config(),
         [action(), action(), action(), action(), action()],
+        any::<[u8; 16]>(),
     )
-        .prop_map(|(version, config, [a, b, c, d, e])| {
+        .prop_map(|(version, config, [a, b, c, d, e], nonce)| {
             CMsg::Hello(Hello {
                 version,
                 config,
@@ -61,6 +62,7 @@ fn controller_message() -> impl Strategy<Value = CMsg> {
                     acceleration_max: d,
                     jerk_max: e,
                 },
+                nonce: Nonce(nonce),
             })
         });
     let request = (any::<[u32; 3]>(), action::<3>(), [action(), action()]).prop_map(
@@ -128,17 +130,23 @@ fn controller_message() -> impl Strategy<Value = CMsg> {
             kind,
         })
     });
-    prop_oneof![hello, request, report, end, telemetry, fault]
+    let auth = any::<[u8; 16]>().prop_map(|t| CMsg::Auth(Tag(t)));
+    prop_oneof![hello, request, report, end, telemetry, fault, auth]
 }
 
 fn host_message() -> impl Strategy<Value = HMsg> {
     let reply = prop_oneof![
-        any::<u16>().prop_map(|version| HelloReply::Accepted { version }),
+        (any::<u16>(), any::<[u8; 16]>()).prop_map(|(version, nonce)| HelloReply::Accepted {
+            version,
+            nonce: Nonce(nonce)
+        }),
         any::<[u16; 2]>().prop_map(|[host, controller]| HelloReply::Rejected(
             HandshakeError::VersionMismatch { host, controller }
         )),
         config().prop_map(|host| HelloReply::Rejected(HandshakeError::ConfigMismatch { host })),
         Just(HelloReply::Rejected(HandshakeError::InvalidConfig)),
+        Just(HelloReply::Rejected(HandshakeError::Unauthenticated)),
+        Just(HelloReply::Rejected(HandshakeError::Busy)),
     ]
     .prop_map(HMsg::HelloReply);
     let start = any::<u32>().prop_map(|episode| HMsg::EpisodeStart(EpisodeStart { episode }));
@@ -158,7 +166,8 @@ fn host_message() -> impl Strategy<Value = HMsg> {
             })
         },
     );
-    prop_oneof![reply, start, chunk]
+    let auth = any::<[u8; 16]>().prop_map(|t| HMsg::Auth(Tag(t)));
+    prop_oneof![reply, start, chunk, auth]
 }
 
 /// Whether two messages have the same encoding (so NaN payloads compare equal).

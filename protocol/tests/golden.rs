@@ -37,9 +37,17 @@ fn config2() -> LoopConfig {
     }
 }
 
+/// The controller's and host's nonces of the vectors.
+const NONCE_C: Nonce = Nonce([
+    0xa0, 0xa1, 0xa2, 0xa3, 0xa4, 0xa5, 0xa6, 0xa7, 0xa8, 0xa9, 0xaa, 0xab, 0xac, 0xad, 0xae, 0xaf,
+]);
+const NONCE_H: Nonce = Nonce([
+    0xb0, 0xb1, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7, 0xb8, 0xb9, 0xba, 0xbb, 0xbc, 0xbd, 0xbe, 0xbf,
+]);
+
 fn hello() -> Hello<2> {
     Hello {
-        version: 1,
+        version: 2,
         config: config2(),
         limits: Limits {
             position_min: Action([-1.0, -2.0]),
@@ -48,18 +56,21 @@ fn hello() -> Hello<2> {
             acceleration_max: Action([1.5, 1.5]),
             jerk_max: Action([0.25, 0.25]),
         },
+        nonce: NONCE_C,
     }
 }
 
 #[rustfmt::skip]
-const HELLO: [u8; 45] = [
-    0x01,                         // version 1
+const HELLO: [u8; 61] = [
+    0x02,                         // version 2
     0x02, 0x1e, 0x06, 0x20,       // config: 2 dims, 30 Hz, n = 6, H = 32
     0x00, 0x00, 0x80, 0xbf,  0x00, 0x00, 0x00, 0xc0, // position_min -1.0, -2.0
     0x00, 0x00, 0x80, 0x3f,  0x00, 0x00, 0x00, 0x40, // position_max  1.0,  2.0
     0x00, 0x00, 0x00, 0x3f,  0x00, 0x00, 0x00, 0x3f, // velocity_max  0.5,  0.5
     0x00, 0x00, 0xc0, 0x3f,  0x00, 0x00, 0xc0, 0x3f, // acceleration  1.5,  1.5
     0x00, 0x00, 0x80, 0x3e,  0x00, 0x00, 0x80, 0x3e, // jerk_max      0.25, 0.25
+    0xa0, 0xa1, 0xa2, 0xa3, 0xa4, 0xa5, 0xa6, 0xa7,  // nonce: 16 bytes, no length prefix
+    0xa8, 0xa9, 0xaa, 0xab, 0xac, 0xad, 0xae, 0xaf,
 ];
 
 fn request() -> ChunkRequest<2, 3, 2> {
@@ -173,7 +184,13 @@ fn hello_bytes() {
 
 #[test]
 fn hello_reply_bytes() {
-    check(&HelloReply::Accepted { version: 1 }, &[0x00, 0x01]);
+    check(
+        &HelloReply::Accepted {
+            version: 2,
+            nonce: NONCE_H,
+        },
+        &prefixed(0, &prefixed(2, &NONCE_H.0)),
+    );
     check(
         &HelloReply::Rejected(HandshakeError::VersionMismatch {
             host: 1,
@@ -191,6 +208,11 @@ fn hello_reply_bytes() {
         &HelloReply::Rejected(HandshakeError::InvalidConfig),
         &[0x01, 0x02],
     );
+    check(
+        &HelloReply::Rejected(HandshakeError::Unauthenticated),
+        &[0x01, 0x03],
+    );
+    check(&HelloReply::Rejected(HandshakeError::Busy), &[0x01, 0x04]);
 }
 
 #[test]
@@ -248,14 +270,19 @@ fn controller_message_bytes() {
     );
     check(&CMsg::Telemetry(TELEMETRY), &prefixed(4, &TELEMETRY_BYTES));
     check(&CMsg::Fault(FAULT), &prefixed(5, &FAULT_BYTES));
+    check(&CMsg::Auth(Tag([0x5a; 16])), &prefixed(6, &[0x5a; 16]));
 }
 
 #[test]
 fn host_message_bytes() {
     check(
-        &HMsg::HelloReply(HelloReply::Accepted { version: 1 }),
-        &[0x00, 0x00, 0x01],
+        &HMsg::HelloReply(HelloReply::Accepted {
+            version: 2,
+            nonce: NONCE_H,
+        }),
+        &prefixed(0, &prefixed(0, &prefixed(2, &NONCE_H.0))),
     );
+    check(&HMsg::Auth(Tag([0x5a; 16])), &prefixed(4, &[0x5a; 16]));
     check(
         &HMsg::EpisodeStart(EpisodeStart { episode: 7 }),
         &[0x01, 0x07],
@@ -279,11 +306,20 @@ fn framed_bytes() {
     // payload 01 07, CRC c6a6b61d: no zero anywhere, one COBS block of 6 bytes.
     let start = HMsg::EpisodeStart(EpisodeStart { episode: 7 });
     frame(&start, &[0x07, 0x01, 0x07, 0x1d, 0xb6, 0xa6, 0xc6, 0x00]);
-    // payload 00 00 01, CRC 8846e984: two leading zeros become two one-byte blocks.
-    let accepted = HMsg::HelloReply(HelloReply::Accepted { version: 1 });
+    // payload 00 00 02 b0..bf, CRC 6ac3297d: two leading zeros become two one-byte blocks.
+    let accepted = HMsg::HelloReply(HelloReply::Accepted {
+        version: 2,
+        nonce: NONCE_H,
+    });
+    #[rustfmt::skip]
     frame(
         &accepted,
-        &[0x01, 0x01, 0x06, 0x01, 0x84, 0xe9, 0x46, 0x88, 0x00],
+        &[
+            0x01, 0x01, 0x16, 0x02,
+            0xb0, 0xb1, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7,
+            0xb8, 0xb9, 0xba, 0xbb, 0xbc, 0xbd, 0xbe, 0xbf,
+            0x7d, 0x29, 0xc3, 0x6a, 0x00,
+        ],
     );
     // payload 03 04 02 00, CRC 06cebaac.
     let end = CMsg::EpisodeEnd(EpisodeEnd {
@@ -345,7 +381,112 @@ fn payload_maxima_are_tight() {
     assert_eq!(n, host_payload_max(31, 32));
     let reply = HelloReply::Rejected(HandshakeError::ConfigMismatch { host: max_config });
     let n = postcard::to_slice(&reply, &mut buf).unwrap().len();
+    assert!(n <= HELLO_REPLY_MAX);
+    let reply = HelloReply::Accepted {
+        version: u16::MAX,
+        nonce: NONCE_H,
+    };
+    let n = postcard::to_slice(&reply, &mut buf).unwrap().len();
     assert_eq!(n, HELLO_REPLY_MAX);
     let mut out = vec![0u8; framing::S1_HOST_FRAME_MAX];
-    assert!(framing::encode(&S1HostMessage::Chunk(big), &mut out).is_ok());
+    let key = Key::from_bytes(KEY);
+    let mut sealer = SessionKeys::new(&key, Role::Host, &NONCE_C, &NONCE_H).sealer;
+    assert!(framing::encode_sealed(&S1HostMessage::Chunk(big), &mut sealer, &mut out).is_ok());
+}
+
+const KEY: [u8; 32] = [0x42; 32];
+
+/// The handshake tags of `hello()` and `NONCE_H` under `KEY`, computed independently
+/// (Python's `hmac` and `hashlib`: HMAC-SHA-256 over `"smoothrl-hello" ‖ role ‖ nonce_c ‖
+/// nonce_h ‖ version u16 le ‖ config 4 × u16 le ‖ limits 10 × f32 le`, first 16 bytes).
+#[test]
+fn hello_tags() {
+    use protocol::auth::{hello_tag, verify_hello_tag};
+    let key = Key::from_bytes(KEY);
+    let controller = hello_tag(&key, Role::Controller, &hello(), &NONCE_H);
+    assert_eq!(
+        controller.0,
+        [
+            0x64, 0xaf, 0x84, 0x5d, 0x2b, 0x72, 0x18, 0xb3, 0x57, 0xa2, 0x02, 0x13, 0xe9, 0x5a,
+            0x88, 0x54
+        ]
+    );
+    let host = hello_tag(&key, Role::Host, &hello(), &NONCE_H);
+    assert_eq!(
+        host.0,
+        [
+            0xf5, 0x68, 0x3e, 0xd6, 0xfa, 0x16, 0x72, 0x66, 0xf2, 0x84, 0x8e, 0x20, 0xc5, 0x38,
+            0x73, 0xc3
+        ]
+    );
+    assert!(verify_hello_tag(
+        &key,
+        Role::Controller,
+        &hello(),
+        &NONCE_H,
+        &controller
+    ));
+    assert!(!verify_hello_tag(
+        &key,
+        Role::Host,
+        &hello(),
+        &NONCE_H,
+        &controller
+    ));
+    assert!(!verify_hello_tag(
+        &Key::PUBLIC,
+        Role::Controller,
+        &hello(),
+        &NONCE_H,
+        &controller
+    ));
+    let mut other = hello();
+    other.limits.jerk_max.0[1] = 0.5;
+    assert!(!verify_hello_tag(
+        &key,
+        Role::Controller,
+        &other,
+        &NONCE_H,
+        &controller
+    ));
+}
+
+/// The host's first authenticated frame, `EpisodeStart { episode: 7 }`: payload `01 07`,
+/// counter 1 (`u64` le), tag = HMAC-SHA-256(key, `"smoothrl-frame" ‖ 02 ‖ nonce_c ‖ nonce_h
+/// ‖ counter ‖ payload`) truncated to 16 bytes, CRC-32 over all of it (`c3 6e c4 d3`), COBS,
+/// delimiter. Computed independently (Python). Replaying it, or flipping a bit, is refused.
+#[test]
+fn sealed_frame_bytes() {
+    let key = Key::from_bytes(KEY);
+    let mut host = SessionKeys::new(&key, Role::Host, &NONCE_C, &NONCE_H);
+    let mut controller = SessionKeys::new(&key, Role::Controller, &NONCE_C, &NONCE_H);
+    let start = HMsg::EpisodeStart(EpisodeStart { episode: 7 });
+    let mut out = [0u8; 64];
+    let n = framing::encode_sealed(&start, &mut host.sealer, &mut out).unwrap();
+    #[rustfmt::skip]
+    let expected = [
+        0x04, 0x01, 0x07, 0x01, 0x01, 0x01, 0x01, 0x01, 0x01, 0x01, // payload, counter 1
+        0x15, 0x3d, 0x80, 0x04, 0x97, 0x67, 0x74, 0x5d, 0x63, 0xf6, 0x30, 0x80, 0xa5, 0xd5,
+        0xc3, 0xd2, 0x3c, // tag
+        0xc3, 0x6e, 0xc4, 0xd3, 0x00, // CRC, delimiter
+    ];
+    assert_eq!(&out[..n], &expected);
+    let mut frame = expected;
+    let got: HMsg = framing::decode_sealed_frame(&mut frame, &mut controller.opener).unwrap();
+    assert_eq!(got, start);
+    let mut frame = expected;
+    assert_eq!(
+        framing::decode_sealed_frame::<HMsg>(&mut frame, &mut controller.opener),
+        Err(framing::FrameError::Auth(AuthError::Replayed {
+            counter: 1,
+            last: 1
+        }))
+    );
+    // A plain frame of the same message is refused after the handshake.
+    let mut plain = [0u8; 64];
+    let n = framing::encode(&start, &mut plain).unwrap();
+    assert_eq!(
+        framing::decode_sealed_frame::<HMsg>(&mut plain[..n], &mut controller.opener),
+        Err(framing::FrameError::Auth(AuthError::Truncated))
+    );
 }

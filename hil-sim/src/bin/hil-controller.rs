@@ -45,6 +45,10 @@ struct Args {
     /// Seed of the fault schedule.
     #[arg(long, default_value_t = 1)]
     fault_seed: u64,
+    /// The link key file (`smoothrl keygen FILE`); without it the link is unauthenticated
+    /// and only a loopback host may be used.
+    #[arg(long)]
+    key: Option<std::path::PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -55,6 +59,13 @@ fn main() -> ExitCode {
         CanMode::Fd
     };
     let mut config = ControllerConfig::s1(&args.host, &args.iface);
+    config.key = match hil_sim::host_core::session::key_or_public(args.key.as_deref()) {
+        Ok(key) => key,
+        Err(e) => {
+            eprintln!("hil-controller: --key: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     config.output = match args.output {
         Output::Frame => OutputStage::Frame(mode),
         Output::Servo => OutputStage::Servo {

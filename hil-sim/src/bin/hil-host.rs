@@ -40,9 +40,13 @@ struct Args {
     /// Skip the move to each task's start pose.
     #[arg(long)]
     no_reset: bool,
-    /// Seconds to wait for the controller.
+    /// Seconds to wait for the controller (at the start, and after a lost session).
     #[arg(long, default_value_t = 60.0)]
     accept_timeout_s: f64,
+    /// The link key file (`smoothrl keygen FILE`); without it the link is unauthenticated
+    /// and only a loopback address may be used.
+    #[arg(long)]
+    key: Option<std::path::PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -65,6 +69,13 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
+    let key = match session::key_or_public(args.key.as_deref()) {
+        Ok(key) => key,
+        Err(e) => {
+            eprintln!("hil-host: --key: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     let mut latency = LatencyModel::S1;
     if let Some(p) = args.overrun_probability {
         latency.overrun_probability = p;
@@ -80,6 +91,7 @@ fn main() -> ExitCode {
             !args.no_reset,
         ),
         accept_timeout: Duration::from_secs_f64(args.accept_timeout_s.max(0.0)),
+        key,
     };
     let world = SimWorld::new(kind);
     let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);

@@ -30,12 +30,15 @@ use crate::stage::S1Event;
 use core::fmt;
 use firmware_core::{Counters, Instant as ExecInstant, Issued, Phase};
 use firmware_core::{RejectReason, SetupError};
+use host_core::session::key::{KeyError, check_unauthenticated, random_nonce};
 use host_core::session::link::{Link, LinkCounters, LinkError};
+use protocol::auth::{hello_tag, verify_hello_tag};
 use protocol::can::{CanFrame, CanMode};
 use protocol::framing::S1_HOST_FRAME_MAX;
 use protocol::{
-    ControllerMessage, HandshakeError, Hello, HostMessage, Limits, LoopConfig, PROTOCOL_VERSION,
-    S1ControllerMessage, S1HostMessage, Telemetry, check_reply,
+    ControllerMessage, HandshakeError, Hello, HelloReply, HostMessage, Key, Limits, LoopConfig,
+    PROTOCOL_VERSION, Role, S1ControllerMessage, S1HostMessage, SessionKeys, Telemetry,
+    check_reply,
 };
 use std::net::TcpStream;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -115,6 +118,8 @@ pub struct ControllerConfig {
     pub version: u16,
     /// Faults injected between the controller and the bus.
     pub faults: Option<FaultPlan>,
+    /// The link key ([`Key::PUBLIC`]: unauthenticated, loopback only).
+    pub key: Key,
     /// How long to keep trying to connect.
     pub connect_timeout: Duration,
     /// How long to wait for the handshake reply.
@@ -142,6 +147,7 @@ impl ControllerConfig {
             limits: s1_limits(),
             version: PROTOCOL_VERSION,
             faults: None,
+            key: Key::PUBLIC,
             connect_timeout: Duration::from_secs(10),
             handshake_timeout: Duration::from_secs(5),
             feedback_timeout: Duration::from_secs(10),
@@ -172,6 +178,8 @@ pub enum ControllerError {
     NoHandshake(&'static str),
     /// The link failed during the handshake.
     Link(LinkError),
+    /// No random nonce, or no key for a host that is not on loopback.
+    Key(KeyError),
     /// The CAN interface could not be opened.
     Open {
         /// Interface name.
@@ -201,6 +209,7 @@ impl fmt::Display for ControllerError {
             Self::Handshake(e) => write!(f, "the host refused the handshake: {e:?}"),
             Self::NoHandshake(what) => write!(f, "handshake: {what}"),
             Self::Link(e) => write!(f, "{e}"),
+            Self::Key(e) => write!(f, "{e}"),
             Self::Open { iface, source } => write!(
                 f,
                 "cannot open CAN interface {iface}: {source} (does it exist and is it up? \
@@ -376,34 +385,76 @@ fn connect(config: &ControllerConfig) -> Result<TcpStream, ControllerError> {
 
 type HostLink = Link<S1HostMessage, S1_HOST_FRAME_MAX>;
 
-/// Connects to the host and handshakes: the link, once the host accepted.
+/// Connects to the host and handshakes: the link, once the host accepted and proved the
+/// key. Without a key ([`Key::PUBLIC`]) only a loopback host is allowed.
 fn connect_to_host(config: &ControllerConfig) -> Result<HostLink, ControllerError> {
+    check_unauthenticated("controller", &config.host, &config.key).map_err(ControllerError::Key)?;
     let stream = connect(config)?;
     let mut link = HostLink::new(stream).map_err(|e| ControllerError::Link(e.into()))?;
     handshake(config, &mut link)?;
     Ok(link)
 }
 
-fn handshake(config: &ControllerConfig, link: &mut HostLink) -> Result<u16, ControllerError> {
-    let hello: S1ControllerMessage = ControllerMessage::Hello(Hello {
-        version: config.version,
-        config: config.loop_config,
-        limits: config.limits,
-    });
-    link.send(&hello).map_err(ControllerError::Link)?;
-    match link.recv_timeout(config.handshake_timeout) {
-        Ok(Some(HostMessage::HelloReply(reply))) => {
-            check_reply(&reply).map_err(ControllerError::Handshake)
-        }
-        Ok(Some(_)) => Err(ControllerError::NoHandshake(
-            "the host sent something before its HelloReply",
-        )),
-        Ok(None) => Err(ControllerError::NoHandshake("no HelloReply in time")),
+/// The next host message of the handshake, or why there is none.
+fn handshake_message(
+    link: &mut HostLink,
+    timeout: Duration,
+    what: &'static str,
+) -> Result<S1HostMessage, ControllerError> {
+    match link.recv_timeout(timeout) {
+        Ok(Some(msg)) => Ok(msg),
+        Ok(None) => Err(ControllerError::NoHandshake(what)),
         Err(LinkError::Closed) => Err(ControllerError::NoHandshake(
-            "the host closed the connection without a HelloReply",
+            "the host closed the connection during the handshake",
         )),
         Err(e) => Err(ControllerError::Link(e)),
     }
+}
+
+/// `Hello` with a fresh nonce; the host's `HelloReply` with its nonce; our `Auth` tag; the
+/// host's `Auth` tag, checked: a host without the key is refused
+/// ([`HandshakeError::Unauthenticated`]). Then the link is sealed both ways.
+fn handshake(config: &ControllerConfig, link: &mut HostLink) -> Result<u16, ControllerError> {
+    let deadline = Instant::now() + config.handshake_timeout;
+    let left = || deadline.saturating_duration_since(Instant::now());
+    let hello = Hello {
+        version: config.version,
+        config: config.loop_config,
+        limits: config.limits,
+        nonce: random_nonce().map_err(ControllerError::Key)?,
+    };
+    let msg: S1ControllerMessage = ControllerMessage::Hello(hello);
+    link.send(&msg).map_err(ControllerError::Link)?;
+    let (version, host_nonce) = match handshake_message(link, left(), "no HelloReply in time")? {
+        HostMessage::HelloReply(reply) => {
+            check_reply(&reply).map_err(ControllerError::Handshake)?
+        }
+        _ => {
+            return Err(ControllerError::NoHandshake(
+                "the host sent something before its HelloReply",
+            ));
+        }
+    };
+    let tag = hello_tag(&config.key, Role::Controller, &hello, &host_nonce);
+    let msg: S1ControllerMessage = ControllerMessage::Auth(tag);
+    link.send(&msg).map_err(ControllerError::Link)?;
+    match handshake_message(link, left(), "no Auth from the host in time")? {
+        HostMessage::Auth(tag)
+            if verify_hello_tag(&config.key, Role::Host, &hello, &host_nonce, &tag) => {}
+        HostMessage::HelloReply(HelloReply::Rejected(e)) => {
+            return Err(ControllerError::Handshake(e));
+        }
+        _ => {
+            return Err(ControllerError::Handshake(HandshakeError::Unauthenticated));
+        }
+    }
+    link.authenticate(SessionKeys::new(
+        &config.key,
+        Role::Controller,
+        &hello.nonce,
+        &host_nonce,
+    ));
+    Ok(version)
 }
 
 /// Microseconds from `origin` to now.
@@ -625,8 +676,8 @@ impl<'a> DeadlineLoop<'a> {
             }
             HostMessage::Chunk(c) => frames.on_chunk(&c),
             HostMessage::EpisodeEnd(e) => frames.end_episode(&e),
-            // A second reply is harmless; the handshake is over.
-            HostMessage::HelloReply(_) => Ok(()),
+            // A second reply or proof is harmless; the handshake is over.
+            HostMessage::HelloReply(_) | HostMessage::Auth(_) => Ok(()),
         };
         if let Err(reason) = outcome {
             self.report.refused.push(reason);

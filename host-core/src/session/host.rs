@@ -17,6 +17,7 @@
 //! What the host saw becomes an [`EpisodeSummary`], and its [`EpisodeSummary::log`] is the
 //! learner's [`EpisodeLog`].
 
+use super::key::{KeyError, check_unauthenticated, random_nonce};
 use super::link::{Link, LinkCounters, LinkError};
 use super::{RESET_EPISODE_BASE, min_jerk};
 use crate::Action;
@@ -26,14 +27,18 @@ use crate::episode::{DecisionEntry, EpisodeInfo, EpisodeLog};
 use crate::operator::Operator;
 use crate::policy::BasePolicy;
 use core::fmt;
+use protocol::auth::{hello_tag, verify_hello_tag};
 use protocol::framing::S1_CONTROLLER_FRAME_MAX;
 use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
 use protocol::{
     Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, Fault, FaultKind, HandshakeError, Hello,
-    HelloReply, HostMessage, Intervention, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
-    S1ControllerMessage, S1ExecReport, S1HostMessage, Telemetry, answer_hello,
+    HelloReply, HostMessage, Intervention, Key, LoopConfig, Outcome, Role, S1Chunk, S1ChunkRequest,
+    S1ControllerMessage, S1ExecReport, S1HostMessage, SessionKeys, Telemetry, answer_hello,
 };
-use std::net::{SocketAddr, TcpListener};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 /// The line [`listen`] prints on stdout once it listens (followed by the address).
@@ -60,6 +65,25 @@ pub enum HostError {
     Link(LinkError),
     /// The controller went quiet for longer than the silence timeout.
     Silent(Duration),
+    /// The key, or the loopback rule of a link without one.
+    Key(KeyError),
+}
+
+impl HostError {
+    /// Whether this error is the peer's doing (a failed handshake, a lost or silent link):
+    /// a server drops that connection and listens on.
+    pub fn is_peer_fault(&self) -> bool {
+        matches!(
+            self,
+            Self::Handshake(_) | Self::NoHello(_) | Self::Link(_) | Self::Silent(_)
+        )
+    }
+}
+
+impl From<KeyError> for HostError {
+    fn from(e: KeyError) -> Self {
+        Self::Key(e)
+    }
 }
 
 impl fmt::Display for HostError {
@@ -71,6 +95,7 @@ impl fmt::Display for HostError {
             Self::NoHello(what) => write!(f, "handshake: {what}"),
             Self::Link(e) => write!(f, "{e}"),
             Self::Silent(d) => write!(f, "the controller sent nothing for {d:?}"),
+            Self::Key(e) => write!(f, "{e}"),
         }
     }
 }
@@ -174,19 +199,29 @@ pub struct HostSession {
     pub silence_timeout: Duration,
 }
 
-/// Waits up to `timeout` for a controller on `listener`, reads its `Hello` and answers it
-/// for `config`. A refused handshake is sent to the controller and returned as
-/// [`HostError::Handshake`].
+/// How long a connected peer has for the whole handshake (`Hello`, then `Auth`).
+pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Waits up to `timeout` for a controller on `listener` and runs the handshake with it
+/// ([`handshake`], within [`HANDSHAKE_TIMEOUT`]).
 pub fn accept(
     listener: &TcpListener,
     config: &LoopConfig,
+    key: &Key,
     timeout: Duration,
 ) -> Result<HostSession, HostError> {
+    let (stream, peer) = accept_stream(listener, Instant::now() + timeout)?;
+    handshake(stream, peer, config, key, HANDSHAKE_TIMEOUT)
+}
+
+fn accept_stream(
+    listener: &TcpListener,
+    deadline: Instant,
+) -> Result<(TcpStream, SocketAddr), HostError> {
     listener.set_nonblocking(true).map_err(HostError::Io)?;
-    let deadline = Instant::now() + timeout;
-    let (stream, peer) = loop {
+    loop {
         match listener.accept() {
-            Ok(s) => break s,
+            Ok(s) => return Ok(s),
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
                 if Instant::now() > deadline {
                     return Err(HostError::AcceptTimeout);
@@ -195,9 +230,25 @@ pub fn accept(
             }
             Err(e) => return Err(HostError::Io(e)),
         }
-    };
+    }
+}
+
+/// The host's handshake on a fresh connection, all of it within `timeout`: reads `Hello`,
+/// answers it for `config` with a fresh nonce, checks the controller's `Auth` tag for
+/// `key` and sends its own. A refused handshake (`Unauthenticated` included) is sent to
+/// the controller and returned as [`HostError::Handshake`]; nothing the peer sent goes
+/// anywhere else. From then on every frame of the link is sealed.
+pub fn handshake(
+    stream: TcpStream,
+    peer: SocketAddr,
+    config: &LoopConfig,
+    key: &Key,
+    timeout: Duration,
+) -> Result<HostSession, HostError> {
+    let deadline = Instant::now() + timeout;
+    let left = || deadline.saturating_duration_since(Instant::now());
     let mut link = ControllerLink::new(stream).map_err(HostError::Io)?;
-    let hello = match link.recv_timeout(timeout)? {
+    let hello = match link.recv_timeout(left())? {
         Some(ControllerMessage::Hello(h)) => h,
         Some(_) => {
             return Err(HostError::NoHello(
@@ -206,17 +257,220 @@ pub fn accept(
         }
         None => return Err(HostError::NoHello("no Hello in time")),
     };
-    let reply = answer_hello(&hello, config);
+    let nonce = random_nonce()?;
+    let reply = answer_hello(&hello, config, nonce);
     let msg: S1HostMessage = HostMessage::HelloReply(reply);
     link.send(&msg)?;
-    match reply {
-        HelloReply::Accepted { .. } => Ok(HostSession {
-            link,
-            hello,
-            peer: Some(peer),
+    if let HelloReply::Rejected(e) = reply {
+        return Err(HostError::Handshake(e));
+    }
+    let tag = match link.recv_timeout(left())? {
+        Some(ControllerMessage::Auth(tag)) => tag,
+        Some(_) => {
+            return Err(HostError::NoHello(
+                "the controller's second message is not Auth",
+            ));
+        }
+        None => return Err(HostError::NoHello("no Auth in time")),
+    };
+    if !verify_hello_tag(key, Role::Controller, &hello, &nonce, &tag) {
+        let refusal: S1HostMessage =
+            HostMessage::HelloReply(HelloReply::Rejected(HandshakeError::Unauthenticated));
+        // The peer may be gone already; the refusal is a courtesy.
+        let _ = link.send(&refusal);
+        return Err(HostError::Handshake(HandshakeError::Unauthenticated));
+    }
+    let proof: S1HostMessage = HostMessage::Auth(hello_tag(key, Role::Host, &hello, &nonce));
+    link.send(&proof)?;
+    link.authenticate(SessionKeys::new(key, Role::Host, &hello.nonce, &nonce));
+    Ok(HostSession {
+        link,
+        hello,
+        peer: Some(peer),
+        silence_timeout: Duration::from_secs(5),
+    })
+}
+
+/// What a [`Server`] did with the peers that connected.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct PeerCounters {
+    /// Sessions that completed the handshake.
+    pub sessions: u64,
+    /// Connections whose handshake failed (version, configuration, no `Hello` or `Auth`
+    /// in time, a broken link).
+    pub refused: u64,
+    /// Connections refused because their `Auth` tag did not verify (no key, wrong key).
+    pub unauthenticated: u64,
+    /// Connections answered `Rejected(Busy)` while a session ran.
+    pub busy: u64,
+    /// Sessions that ended with a lost or silent link.
+    pub lost: u64,
+}
+
+/// Answers every connection with `Rejected(Busy)` and closes it, while a session runs.
+struct BusyRefuser {
+    stop: Arc<AtomicBool>,
+    thread: JoinHandle<()>,
+}
+
+/// At most this many busy refusals per second; connections beyond wait in the backlog
+/// or are dropped by the kernel.
+const BUSY_REFUSALS_PER_S: u32 = 50;
+
+impl BusyRefuser {
+    fn start(listener: &TcpListener, count: Arc<AtomicU64>) -> std::io::Result<Self> {
+        let listener = listener.try_clone()?;
+        listener.set_nonblocking(true)?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = Arc::clone(&stop);
+        let mut frame =
+            vec![0u8; protocol::framing::max_frame_len(protocol::framing::HELLO_REPLY_MAX + 1)];
+        let busy: S1HostMessage =
+            HostMessage::HelloReply(HelloReply::Rejected(HandshakeError::Busy));
+        let len = protocol::encode(&busy, &mut frame).unwrap_or(0);
+        frame.truncate(len);
+        let thread = std::thread::spawn(move || {
+            let pause = Duration::from_secs(1) / BUSY_REFUSALS_PER_S;
+            while !flag.load(Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((stream, _)) => {
+                        refuse(stream, &frame);
+                        count.fetch_add(1, Ordering::Relaxed);
+                        std::thread::sleep(pause);
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(5)),
+                }
+            }
+        });
+        Ok(Self { stop, thread })
+    }
+
+    fn stop(self) {
+        self.stop.store(true, Ordering::Relaxed);
+        let _ = self.thread.join();
+    }
+}
+
+/// Sends the refusal (without waiting on a peer that does not read) and closes.
+fn refuse(stream: TcpStream, frame: &[u8]) {
+    use std::io::Write;
+    let mut stream = stream;
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
+    let _ = stream.write_all(frame);
+    let _ = stream.flush();
+    let _ = stream.shutdown(std::net::Shutdown::Write);
+    // Lets the reply leave before the socket closes (a close with unread input would
+    // reset the connection); bounded.
+    let _ = stream.set_read_timeout(Some(Duration::from_millis(50)));
+    let mut sink = [0u8; 512];
+    let _ = std::io::Read::read(&mut stream, &mut sink);
+}
+
+/// A host that outlives bad peers: it listens on, one controller session at a time. A
+/// connection whose handshake fails (wrong or no key included) is counted and dropped;
+/// while a session runs, further connections get `Rejected(Busy)`; a session whose link is
+/// lost or silent ends and the next controller is awaited.
+pub struct Server {
+    listener: TcpListener,
+    loop_config: LoopConfig,
+    key: Key,
+    /// Deadline of each connection's handshake.
+    pub handshake_timeout: Duration,
+    /// Silence timeout of each session ([`HostSession::silence_timeout`]).
+    pub silence_timeout: Duration,
+    peers: PeerCounters,
+    busy: Arc<AtomicU64>,
+    refuser: Option<BusyRefuser>,
+}
+
+impl Server {
+    /// Listens on `addr` ([`listen`]) for controllers of `loop_config` holding `key`.
+    /// With [`Key::PUBLIC`] (no key file) only a loopback address is allowed, and the
+    /// server says on stderr that the link is unauthenticated.
+    pub fn bind(addr: &str, loop_config: LoopConfig, key: Key) -> Result<Self, HostError> {
+        check_unauthenticated("host", addr, &key)?;
+        let listener = listen(addr)?;
+        Ok(Self {
+            listener,
+            loop_config,
+            key,
+            handshake_timeout: HANDSHAKE_TIMEOUT,
             silence_timeout: Duration::from_secs(5),
-        }),
-        HelloReply::Rejected(e) => Err(HostError::Handshake(e)),
+            peers: PeerCounters::default(),
+            busy: Arc::new(AtomicU64::new(0)),
+            refuser: None,
+        })
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> Result<SocketAddr, HostError> {
+        self.listener.local_addr().map_err(HostError::Io)
+    }
+
+    /// The next controller that completes the handshake within `timeout` (failed
+    /// handshakes are counted and the wait goes on). Ends the busy refusals of the
+    /// previous session, and starts those of the new one.
+    pub fn next_session(&mut self, timeout: Duration) -> Result<HostSession, HostError> {
+        self.stop_refusing();
+        let deadline = Instant::now() + timeout;
+        loop {
+            let (stream, peer) = accept_stream(&self.listener, deadline)?;
+            match handshake(
+                stream,
+                peer,
+                &self.loop_config,
+                &self.key,
+                self.handshake_timeout,
+            ) {
+                Ok(mut session) => {
+                    session.silence_timeout = self.silence_timeout;
+                    self.peers.sessions += 1;
+                    self.refuser = Some(
+                        BusyRefuser::start(&self.listener, Arc::clone(&self.busy))
+                            .map_err(HostError::Io)?,
+                    );
+                    return Ok(session);
+                }
+                Err(HostError::Handshake(HandshakeError::Unauthenticated)) => {
+                    self.peers.unauthenticated += 1;
+                    eprintln!("host: refused {peer}: it does not hold the link key");
+                }
+                Err(e) if e.is_peer_fault() => {
+                    self.peers.refused += 1;
+                    eprintln!("host: refused {peer}: {e}");
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The current session ended with a lost or silent link: counts it and stops the busy
+    /// refusals, so the next controller can connect.
+    pub fn session_lost(&mut self, error: &HostError) {
+        self.peers.lost += 1;
+        eprintln!("host: session lost: {error}; listening on");
+        self.stop_refusing();
+    }
+
+    /// What happened to the peers so far.
+    pub fn peers(&self) -> PeerCounters {
+        PeerCounters {
+            busy: self.busy.load(Ordering::Relaxed),
+            ..self.peers.clone()
+        }
+    }
+
+    fn stop_refusing(&mut self) {
+        if let Some(r) = self.refuser.take() {
+            r.stop();
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.stop_refusing();
     }
 }
 
@@ -597,8 +851,10 @@ impl EpisodeDrive {
 pub struct HostReport {
     /// Every episode, in order.
     pub episodes: Vec<EpisodeSummary>,
-    /// The link's counters at the end.
+    /// The link's counters, summed over every session.
     pub link: LinkCounters,
+    /// What the server did with the peers that connected.
+    pub peers: PeerCounters,
 }
 
 impl HostReport {
@@ -631,13 +887,21 @@ impl fmt::Display for HostReport {
         let sum = |g: fn(&EpisodeSummary) -> u32| -> u32 { self.episodes.iter().map(g).sum() };
         writeln!(
             f,
-            "host: {}/{} succeeded; late {}, fallback {}, safe stops {}; link: {} bad frames",
+            "host: {}/{} succeeded; late {}, fallback {}, safe stops {}; link: {} bad frames, \
+             {} refused by authentication; peers: {} sessions, {} lost, {} unauthenticated, \
+             {} refused, {} busy",
             self.successes(),
             self.episodes.len(),
             sum(|e| e.late),
             sum(|e| e.fallback),
             sum(|e| u32::from(e.safe_stopped())),
-            self.link.bad_frames
+            self.link.bad_frames,
+            self.link.auth_rejected,
+            self.peers.sessions,
+            self.peers.lost,
+            self.peers.unauthenticated,
+            self.peers.refused,
+            self.peers.busy,
         )
     }
 }

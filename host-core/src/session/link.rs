@@ -5,10 +5,16 @@
 //! (bad COBS, bad CRC, undecodable message, overlong) is counted in
 //! [`LinkCounters::bad_frames`] and skipped: the decoder resynchronises at the next `00`, so
 //! the frame after it is decoded as usual (`protocol/WIRE.md` §2).
+//!
+//! Once the handshake has proven the key ([`Link::authenticate`]), every frame sent carries
+//! a counter and a MAC, and every frame received must too: one whose tag does not verify
+//! (forged, altered, sent without the key) or whose counter is not above the last accepted
+//! one (replayed, reordered) is counted in [`LinkCounters::auth_rejected`] and dropped
+//! before it is decoded, so nothing of it is ever delivered.
 
 use core::fmt;
-use protocol::framing::FrameError;
-use protocol::{FrameDecoder, encode};
+use protocol::framing::{FrameError, decode_message, encode_sealed};
+use protocol::{AuthError, FrameDecoder, SessionKeys, encode};
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 use std::io::{ErrorKind, Read, Write};
@@ -31,6 +37,29 @@ pub struct LinkCounters {
     pub empty_frames: u64,
     /// The last decoding error, for diagnostics.
     pub last_error: Option<FrameError>,
+    /// Frames refused by the authentication (bad tag, replayed or reordered counter),
+    /// dropped unread.
+    pub auth_rejected: u64,
+    /// The last authentication refusal.
+    pub last_auth_error: Option<AuthError>,
+}
+
+impl LinkCounters {
+    /// Adds `other`'s counts to these (the last errors become `other`'s, where it has one).
+    pub fn add(&mut self, other: &LinkCounters) {
+        self.messages_in = self.messages_in.saturating_add(other.messages_in);
+        self.messages_out = self.messages_out.saturating_add(other.messages_out);
+        self.bytes_in = self.bytes_in.saturating_add(other.bytes_in);
+        self.bad_frames = self.bad_frames.saturating_add(other.bad_frames);
+        self.empty_frames = self.empty_frames.saturating_add(other.empty_frames);
+        self.auth_rejected = self.auth_rejected.saturating_add(other.auth_rejected);
+        if other.last_error.is_some() {
+            self.last_error.clone_from(&other.last_error);
+        }
+        if other.last_auth_error.is_some() {
+            self.last_auth_error = other.last_auth_error;
+        }
+    }
 }
 
 /// Why the link stopped working.
@@ -83,6 +112,7 @@ pub struct Link<In, const MAX: usize> {
     out: Vec<u8>,
     counters: LinkCounters,
     closed: bool,
+    keys: Option<Box<SessionKeys>>,
     _in: PhantomData<fn() -> In>,
 }
 
@@ -104,13 +134,29 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
             ],
             counters: LinkCounters::default(),
             closed: false,
+            keys: None,
             _in: PhantomData,
         })
     }
 
-    /// Sends one message as one frame.
+    /// From now on every frame sent is sealed with `keys`, and every frame received must
+    /// open with them (the handshake's last step on both sides).
+    pub fn authenticate(&mut self, keys: SessionKeys) {
+        self.keys = Some(Box::new(keys));
+    }
+
+    /// Whether [`Self::authenticate`] was called.
+    pub fn is_authenticated(&self) -> bool {
+        self.keys.is_some()
+    }
+
+    /// Sends one message as one frame (sealed once authenticated).
     pub fn send<T: Serialize>(&mut self, msg: &T) -> Result<(), LinkError> {
-        let len = encode(msg, &mut self.out).map_err(LinkError::Encode)?;
+        let len = match self.keys.as_mut() {
+            Some(keys) => encode_sealed(msg, &mut keys.sealer, &mut self.out),
+            None => encode(msg, &mut self.out),
+        }
+        .map_err(LinkError::Encode)?;
         let frame = self
             .out
             .get(..len)
@@ -202,8 +248,16 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
     fn decode_pending(&mut self) -> Option<In> {
         while self.pos < self.pending.len() {
             let input = self.pending.get(self.pos..).unwrap_or_default();
-            let (outcome, rest) = self.decoder.feed::<In>(input);
+            let (outcome, rest) = self.decoder.feed_raw(input);
             self.pos += input.len() - rest.len();
+            let outcome = outcome.map(|body| match self.keys.as_mut() {
+                Some(keys) => keys
+                    .opener
+                    .open(body?)
+                    .map_err(FrameError::Auth)
+                    .and_then(decode_message::<In>),
+                None => decode_message::<In>(body?),
+            });
             match outcome {
                 None => {}
                 Some(Ok(msg)) => {
@@ -211,6 +265,10 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
                     return Some(msg);
                 }
                 Some(Err(FrameError::Empty)) => self.counters.empty_frames += 1,
+                Some(Err(FrameError::Auth(e))) => {
+                    self.counters.auth_rejected += 1;
+                    self.counters.last_auth_error = Some(e);
+                }
                 Some(Err(e)) => {
                     self.counters.bad_frames += 1;
                     self.counters.last_error = Some(e);

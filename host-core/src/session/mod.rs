@@ -18,18 +18,23 @@
 //!   start pose with a short reset episode (a minimum-jerk move from the measured pose).
 
 pub mod host;
+pub mod key;
 pub mod link;
 
 pub use host::{
-    ControllerLink, EpisodeSpec, EpisodeSummary, HostError, HostReport, HostSession,
-    LISTENING_LINE, RESET_FRAMES, accept, issued_frames, listen,
+    ControllerLink, EpisodeSpec, EpisodeSummary, HANDSHAKE_TIMEOUT, HostError, HostReport,
+    HostSession, LISTENING_LINE, PeerCounters, RESET_FRAMES, Server, accept, handshake,
+    issued_frames, listen,
+};
+pub use key::{
+    KeyError, check_unauthenticated, key_or_public, random_nonce, read_key, write_new_key,
 };
 pub use link::{Link, LinkCounters, LinkError};
 
 use crate::actor::Actor;
 use crate::operator::Operator;
 use crate::policy::BasePolicy;
-use protocol::LoopConfig;
+use protocol::{Key, LoopConfig};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -51,12 +56,16 @@ pub struct ServeConfig {
     pub loop_config: LoopConfig,
     /// The episodes, in order.
     pub episodes: Vec<EpisodeSpec>,
-    /// How long to wait for a controller.
+    /// How long to wait for a controller (at the start, and after a lost session).
     pub accept_timeout: Duration,
+    /// The link key ([`Key::PUBLIC`]: unauthenticated, loopback only).
+    pub key: Key,
 }
 
-/// Listens on `config.listen` (printing [`LISTENING_LINE`] and the address), accepts one
-/// controller and runs `config.episodes` through the pipeline with the same actor.
+/// Listens on `config.listen` (printing [`LISTENING_LINE`] and the address) and runs
+/// `config.episodes` through the pipeline with the same actor, on one controller session
+/// at a time ([`Server`]): a peer whose handshake fails is dropped and the server listens
+/// on; an episode whose link is lost or silent is run again on the next session.
 /// `shutdown` stops it between episodes.
 pub fn serve(
     config: &ServeConfig,
@@ -65,17 +74,38 @@ pub fn serve(
     operator: &mut dyn Operator,
     shutdown: &AtomicBool,
 ) -> Result<HostReport, HostError> {
-    let listener = listen(&config.listen)?;
-    let mut session = accept(&listener, &config.loop_config, config.accept_timeout)?;
+    let mut server = Server::bind(&config.listen, config.loop_config, config.key.clone())?;
     let mut episodes = Vec::new();
-    for spec in &config.episodes {
+    let mut link = LinkCounters::default();
+    let mut session: Option<HostSession> = None;
+    let mut specs = config.episodes.iter().peekable();
+    while let Some(spec) = specs.peek() {
         if shutdown.load(Ordering::Relaxed) {
             break;
         }
-        episodes.push(session.run_episode(spec, policy, actor, operator)?);
+        let current = match session.as_mut() {
+            Some(s) => s,
+            None => session.insert(server.next_session(config.accept_timeout)?),
+        };
+        match current.run_episode(spec, policy, actor, operator) {
+            Ok(summary) => {
+                episodes.push(summary);
+                specs.next();
+            }
+            Err(e) if e.is_peer_fault() => {
+                link.add(current.link_counters());
+                session = None;
+                server.session_lost(&e);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    if let Some(s) = &session {
+        link.add(s.link_counters());
     }
     Ok(HostReport {
         episodes,
-        link: session.link_counters().clone(),
+        link,
+        peers: server.peers(),
     })
 }
