@@ -1,0 +1,383 @@
+//! The host's link against hostile peers, over real sockets on 127.0.0.1: a peer without
+//! the key, a replayed, forged or unsealed frame, a silent or garbage-sending peer, a
+//! second controller while one is served, and a session that drops mid-episode. Every
+//! wait is bounded (a few seconds at most).
+
+// In a test a failed unwrap is a failed test, with its location.
+#![allow(clippy::unwrap_used)]
+
+use host_core::scripted::ScriptedPolicy;
+use host_core::session::{self, EpisodeSpec, Link, PeerCounters, ServeConfig, Server};
+use host_core::{
+    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, ZeroActor,
+};
+use protocol::auth::hello_tag;
+use protocol::framing::{S1_HOST_FRAME_MAX, encode_sealed};
+use protocol::s1::{ACTION_DIMS, BUDGET, STATE_DIMS};
+use protocol::{
+    Action, AuthError, ChunkRequest, ControllerMessage, EpisodeEnd, HandshakeError, Hello,
+    HelloReply, HostMessage, Key, Limits, LoopConfig, Nonce, Outcome, PROTOCOL_VERSION, Role,
+    S1ChunkRequest, S1ControllerMessage, S1HostMessage, SessionKeys, State, encode,
+};
+use std::net::{SocketAddr, TcpStream};
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+const WAIT: Duration = Duration::from_secs(5);
+
+type HostLink = Link<S1HostMessage, S1_HOST_FRAME_MAX>;
+
+/// A base policy that counts what reaches it.
+#[derive(Default)]
+struct Counting {
+    inner: ScriptedPolicy,
+    seen: Vec<u32>,
+}
+
+impl BasePolicy for Counting {
+    fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
+        self.seen.push(request.seq);
+        self.inner.infer(request)
+    }
+}
+
+fn limits() -> Limits<ACTION_DIMS> {
+    let all = |x: f32| Action([x; ACTION_DIMS]);
+    Limits {
+        position_min: all(-3.0),
+        position_max: all(3.0),
+        velocity_max: all(10.0),
+        acceleration_max: all(100.0),
+        jerk_max: all(1000.0),
+    }
+}
+
+fn spec(episode: u32) -> EpisodeSpec {
+    EpisodeSpec {
+        info: EpisodeInfo {
+            episode,
+            configuration: 0,
+            seed: 1,
+            phase: EpisodePhase::Online,
+        },
+        max_frames: 300,
+        start_pose: None,
+    }
+}
+
+fn request(episode: u32, seq: u32) -> S1ControllerMessage {
+    ControllerMessage::ChunkRequest(ChunkRequest {
+        episode,
+        seq,
+        frame: seq * BUDGET as u32,
+        state: State([0.0; STATE_DIMS]),
+        committed: [Action::ZERO; BUDGET],
+    })
+}
+
+/// A hand-made controller: its own copy of the session keys seals frames to raw bytes, so
+/// the test can replay and forge them.
+struct Fake {
+    link: HostLink,
+    keys: Option<SessionKeys>,
+}
+
+impl Fake {
+    /// Connects and runs the controller's handshake with `key`; the host's verdict.
+    fn connect(addr: SocketAddr, key: &Key) -> (Self, Result<(), HandshakeError>) {
+        let mut link = HostLink::new(TcpStream::connect(addr).unwrap()).unwrap();
+        let hello = Hello {
+            version: PROTOCOL_VERSION,
+            config: LoopConfig::S1,
+            limits: limits(),
+            nonce: Nonce([0x11; 16]),
+        };
+        let msg: S1ControllerMessage = ControllerMessage::Hello(hello);
+        link.send(&msg).unwrap();
+        let reply = link.recv_timeout(WAIT).unwrap();
+        let nonce = match reply {
+            Some(HostMessage::HelloReply(HelloReply::Accepted { nonce, .. })) => nonce,
+            Some(HostMessage::HelloReply(HelloReply::Rejected(e))) => {
+                return (Self { link, keys: None }, Err(e));
+            }
+            other => panic!("{other:?}"),
+        };
+        let auth: S1ControllerMessage =
+            ControllerMessage::Auth(hello_tag(key, Role::Controller, &hello, &nonce));
+        link.send(&auth).unwrap();
+        let verdict = match link.recv_timeout(WAIT).unwrap() {
+            Some(HostMessage::Auth(_)) => Ok(()),
+            Some(HostMessage::HelloReply(HelloReply::Rejected(e))) => Err(e),
+            other => panic!("{other:?}"),
+        };
+        let keys = SessionKeys::new(key, Role::Controller, &hello.nonce, &nonce);
+        // The link opens the host's frames; this copy seals ours.
+        link.authenticate(keys.clone());
+        (
+            Self {
+                link,
+                keys: Some(keys),
+            },
+            verdict,
+        )
+    }
+
+    /// `msg` sealed with the session keys, as raw bytes.
+    fn sealed(&mut self, msg: &S1ControllerMessage) -> Vec<u8> {
+        let mut out = vec![0u8; 8192];
+        let n = encode_sealed(msg, &mut self.keys.as_mut().unwrap().sealer, &mut out).unwrap();
+        out.truncate(n);
+        out
+    }
+
+    fn send_raw(&mut self, bytes: &[u8]) {
+        // The host may have closed the connection already: that is the point.
+        let _ = self.link.send_raw(bytes);
+    }
+
+    /// Waits for the host's next message of `kind`.
+    fn expect(&mut self, what: fn(&S1HostMessage) -> bool) -> S1HostMessage {
+        loop {
+            match self.link.recv_timeout(WAIT).unwrap() {
+                Some(m) if what(&m) => return m,
+                Some(_) => {}
+                None => panic!("nothing from the host in time"),
+            }
+        }
+    }
+}
+
+#[test]
+fn a_peer_without_the_key_and_replayed_or_forged_frames_never_reach_the_pipeline() {
+    let key = Key::from_bytes([0x5c; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    server.handshake_timeout = Duration::from_secs(2);
+    let addr = server.local_addr().unwrap();
+    let host = std::thread::spawn(move || {
+        let mut session = server.next_session(WAIT).unwrap();
+        let mut policy = Counting::default();
+        let summary = session
+            .run_episode(&spec(3), &mut policy, &mut ZeroActor, &mut NoOperator)
+            .unwrap();
+        (
+            summary,
+            policy.seen,
+            session.link_counters().clone(),
+            server.peers(),
+        )
+    });
+
+    // No key (the public one), then a wrong key: both refused at the handshake; what they
+    // send after it goes nowhere.
+    for wrong in [Key::PUBLIC, Key::from_bytes([0x5d; 32])] {
+        let (mut intruder, verdict) = Fake::connect(addr, &wrong);
+        assert_eq!(verdict, Err(HandshakeError::Unauthenticated));
+        let forged = intruder.sealed(&request(3, 0));
+        intruder.send_raw(&forged);
+        let mut plain = vec![0u8; 8192];
+        let n = encode(&request(3, 0), &mut plain).unwrap();
+        intruder.send_raw(&plain[..n]);
+    }
+
+    // The controller with the key.
+    let (mut good, verdict) = Fake::connect(addr, &key);
+    assert_eq!(verdict, Ok(()));
+    good.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 3));
+    let first = good.sealed(&request(3, 0));
+    good.send_raw(&first);
+    good.expect(|m| matches!(m, HostMessage::Chunk(c) if c.seq == 0));
+    // Replayed: the same bytes again.
+    good.send_raw(&first);
+    // Forged: a well-formed frame with a higher counter, tagged with another key.
+    let mut forger = SessionKeys::new(
+        &Key::PUBLIC,
+        Role::Controller,
+        &Nonce([0x11; 16]),
+        &Nonce([0; 16]),
+    );
+    let mut forged = vec![0u8; 8192];
+    let n = encode_sealed(&request(3, 1), &mut forger.sealer, &mut forged).unwrap();
+    good.send_raw(&forged[..n]);
+    // Altered: a genuine sealed frame with one payload byte changed (CRC recomputed, so
+    // only the MAC can catch it).
+    let genuine = good.sealed(&request(3, 1));
+    let mut body = genuine.clone();
+    let len = body.len() - 1;
+    let decoded = cobs::decode_in_place(&mut body[..len]).unwrap();
+    let mut payload = body[..decoded - 4].to_vec();
+    payload[2] ^= 0x01;
+    let crc = protocol::framing::crc32(&payload);
+    payload.extend_from_slice(&crc.to_le_bytes());
+    let mut altered = vec![0u8; payload.len() + payload.len() / 254 + 2];
+    let m = cobs::encode(&payload, &mut altered);
+    altered.truncate(m);
+    altered.push(0);
+    good.send_raw(&altered);
+    // Unsealed: a plain frame after the handshake.
+    let mut plain = vec![0u8; 8192];
+    let n = encode(&request(3, 1), &mut plain).unwrap();
+    good.send_raw(&plain[..n]);
+    // The controller ends the episode (sealed, counter after the altered frame's).
+    let end = good.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
+        episode: 3,
+        frame: BUDGET as u32,
+        outcome: Outcome::Aborted,
+    }));
+    good.send_raw(&end);
+
+    let (summary, seen, link, peers) = host.join().unwrap();
+    assert_eq!(
+        seen,
+        vec![0],
+        "only the genuine request reached the base policy"
+    );
+    assert_eq!(summary.requests.len(), 1);
+    assert_eq!(summary.decisions.len(), 1);
+    assert_eq!(summary.outcome, Outcome::Aborted);
+    assert_eq!(link.auth_rejected, 4, "replayed, forged, altered, unsealed");
+    assert!(matches!(link.last_auth_error, Some(AuthError::BadTag)));
+    assert_eq!(
+        peers,
+        PeerCounters {
+            sessions: 1,
+            unauthenticated: 2,
+            ..PeerCounters::default()
+        }
+    );
+}
+
+#[test]
+fn a_replay_is_a_typed_error_with_the_counters() {
+    let key = Key::from_bytes([0x33; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let addr = server.local_addr().unwrap();
+    let host = std::thread::spawn(move || {
+        let mut session = server.next_session(WAIT).unwrap();
+        let first = session.link().recv_timeout(WAIT).unwrap();
+        let second = session
+            .link()
+            .recv_timeout(Duration::from_millis(300))
+            .unwrap();
+        (first, second, session.link_counters().clone())
+    });
+    let (mut good, verdict) = Fake::connect(addr, &key);
+    assert_eq!(verdict, Ok(()));
+    let frame = good.sealed(&request(1, 0));
+    good.send_raw(&frame);
+    good.send_raw(&frame);
+    let (first, second, link) = host.join().unwrap();
+    assert_eq!(first, Some(request(1, 0)));
+    assert_eq!(second, None);
+    assert_eq!(link.auth_rejected, 1);
+    assert_eq!(
+        link.last_auth_error,
+        Some(AuthError::Replayed {
+            counter: 1,
+            last: 1
+        })
+    );
+}
+
+/// A free port on loopback (bound and released; `serve` binds it again at once).
+fn free_port() -> SocketAddr {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+}
+
+fn connect_retrying(addr: SocketAddr) -> TcpStream {
+    for _ in 0..200 {
+        if let Ok(s) = TcpStream::connect(addr) {
+            return s;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    panic!("no server at {addr}");
+}
+
+#[test]
+fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
+    let addr = free_port();
+    let config = ServeConfig {
+        listen: addr.to_string(),
+        loop_config: LoopConfig::S1,
+        episodes: vec![spec(1)],
+        accept_timeout: WAIT,
+        key: Key::PUBLIC,
+    };
+    let host = std::thread::spawn(move || {
+        let mut policy = Counting::default();
+        let report = session::serve(
+            &config,
+            &mut policy,
+            &mut ZeroActor,
+            &mut NoOperator,
+            &AtomicBool::new(false),
+        )
+        .unwrap();
+        (report, policy.seen)
+    });
+    // Silent: connects and sends nothing (the handshake deadline, 2 s, drops it).
+    let silent = connect_retrying(addr);
+    // Garbage instead of a Hello.
+    {
+        let mut garbage = HostLink::new(connect_retrying(addr)).unwrap();
+        garbage
+            .send_raw(&[0x05, 0x01, 0x02, 0x03, 0x04, 0x00])
+            .unwrap();
+        let mut plain = vec![0u8; 8192];
+        let n = encode(&request(1, 0), &mut plain).unwrap();
+        garbage.send_raw(&plain[..n]).unwrap();
+    }
+    // A controller that starts the episode and then drops the connection.
+    let (mut lost, verdict) = Fake::connect(addr, &Key::PUBLIC);
+    assert_eq!(verdict, Ok(()));
+    lost.expect(|m| matches!(m, HostMessage::EpisodeStart(_)));
+    // A second controller meanwhile: refused as busy, with a reply, not a reset.
+    let (_, busy) = Fake::connect(addr, &Key::PUBLIC);
+    assert_eq!(busy, Err(HandshakeError::Busy));
+    let frame = lost.sealed(&request(1, 0));
+    lost.send_raw(&frame);
+    lost.expect(|m| matches!(m, HostMessage::Chunk(_)));
+    drop(lost);
+    // The next controller gets the episode again, from its start (until the host has seen
+    // the connection go, it may still be refused as busy).
+    let mut next = None;
+    for _ in 0..100 {
+        match Fake::connect(addr, &Key::PUBLIC) {
+            (fake, Ok(())) => {
+                next = Some(fake);
+                break;
+            }
+            (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
+            (_, Err(e)) => panic!("{e:?}"),
+        }
+    }
+    let mut next = next.unwrap();
+    next.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 1));
+    let frame = next.sealed(&request(1, 0));
+    next.send_raw(&frame);
+    let end = next.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
+        episode: 1,
+        frame: 0,
+        outcome: Outcome::Aborted,
+    }));
+    next.send_raw(&end);
+    let (report, seen) = host.join().unwrap();
+    drop(silent);
+    assert_eq!(report.episodes.len(), 1);
+    assert_eq!(report.episodes[0].requests.len(), 1);
+    assert_eq!(seen, vec![0, 0], "once per session");
+    assert!(report.peers.busy >= 1, "{:?}", report.peers);
+    assert_eq!(
+        report.peers,
+        PeerCounters {
+            sessions: 2,
+            refused: 2,
+            unauthenticated: 0,
+            busy: report.peers.busy,
+            lost: 1,
+        }
+    );
+}
