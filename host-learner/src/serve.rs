@@ -18,9 +18,11 @@
 use crate::episode::{NetActor, PolicyNet, transitions_from_log};
 use crate::learner::{EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore, Shapes};
 use crate::train::{RunError, load_learner, policy_of};
-use host_core::session::{self, EpisodeSpec, EpisodeSummary, HostError, HostReport};
+use host_core::session::{
+    EpisodeSpec, EpisodeSummary, HostError, HostReport, HostSession, LinkCounters, Server,
+};
 use host_core::{BasePolicy, Operator};
-use protocol::LoopConfig;
+use protocol::{Key, LoopConfig};
 use std::path::PathBuf;
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -50,8 +52,10 @@ pub struct ServeOptions {
     pub episodes: Vec<EpisodeSpec>,
     /// Seed of a new learner.
     pub seed: u64,
-    /// How long to wait for the controller.
+    /// How long to wait for the controller (at the start, and after a lost session).
     pub accept_timeout: Duration,
+    /// The link key ([`Key::PUBLIC`]: unauthenticated, loopback only).
+    pub key: Key,
     /// A checkpoint folder or learner file whose actor is served (`None`: base policy).
     pub checkpoint: Option<PathBuf>,
     /// Learn from the episodes (`None`: serve the actor as it is).
@@ -178,23 +182,45 @@ pub fn serve(
         }
         None => None,
     };
-    let listener = session::listen(&options.listen)?;
-    let mut session = session::accept(&listener, &options.loop_config, options.accept_timeout)?;
+    // One controller session at a time; a peer that fails the handshake (no key, wrong
+    // key) is dropped and nothing it sent reaches the pipeline or the replay; an episode
+    // whose link is lost is run again on the next session, and never stored.
+    let mut server = Server::bind(&options.listen, options.loop_config, options.key.clone())?;
+    let mut link = LinkCounters::default();
+    let mut session: Option<HostSession> = None;
     let total = options.episodes.len();
     let mut episodes = Vec::new();
-    for spec in &options.episodes {
+    let mut specs = options.episodes.iter().peekable();
+    while let Some(&spec) = specs.peek() {
         if shutdown.load(Ordering::Relaxed) {
             break;
         }
+        let current = match session.as_mut() {
+            Some(s) => s,
+            None => session.insert(server.next_session(options.accept_timeout)?),
+        };
         let mut line = format!(
             "serve: episode {}/{total} ({} #{}): ",
             spec.info.episode, options.task, spec.info.configuration,
         );
-        let summary = match learning.as_mut() {
+        let net = match learning.as_ref() {
+            Some(l) => l.actor()?.map(Rc::new),
+            None => fixed.clone(),
+        };
+        let mut actor = NetActor::new(net, None);
+        let summary = match current.run_episode(spec, policy, &mut actor, operator) {
+            Ok(summary) => summary,
+            Err(e) if e.is_peer_fault() => {
+                link.add(current.link_counters());
+                session = None;
+                server.session_lost(&e);
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        specs.next();
+        match learning.as_mut() {
             Some(l) => {
-                let net: Option<PolicyNet> = l.actor()?;
-                let mut actor = NetActor::new(net.map(Rc::new), None);
-                let summary = session.run_episode(spec, policy, &mut actor, operator)?;
                 l.append(&options.task, spec, &summary)?;
                 let c = l.learner.counters();
                 line.push_str(&format!(
@@ -205,20 +231,18 @@ pub fn serve(
                     c.critic_steps,
                     c.actor_steps
                 ));
-                summary
             }
-            None => {
-                let mut actor = NetActor::new(fixed.clone(), None);
-                let summary = session.run_episode(spec, policy, &mut actor, operator)?;
-                line.push_str(&format!("{:?}", summary.outcome));
-                summary
-            }
-        };
+            None => line.push_str(&format!("{:?}", summary.outcome)),
+        }
         println!("{line}");
         episodes.push(summary);
     }
+    if let Some(s) = &session {
+        link.add(s.link_counters());
+    }
     Ok(HostReport {
         episodes,
-        link: session.link_counters().clone(),
+        link,
+        peers: server.peers(),
     })
 }

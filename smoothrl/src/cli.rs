@@ -143,6 +143,29 @@ pub struct ServeArgs {
     /// Run folder with `--learn` [default: runs/<task>-serve-seed<seed>].
     #[arg(long, requires = "learn")]
     pub out: Option<PathBuf>,
+    /// The link key file (`smoothrl keygen FILE`); without it the link is unauthenticated
+    /// and only a loopback address may be used.
+    #[arg(long)]
+    pub key: Option<PathBuf>,
+}
+
+/// `smoothrl keygen`.
+#[derive(Debug, Args)]
+pub struct KeygenArgs {
+    /// The key file to create (mode 0600; an existing file is never overwritten).
+    pub file: PathBuf,
+}
+
+/// `smoothrl keygen FILE`: a new random link key for `serve --key` and `hil-controller
+/// --key`.
+pub fn keygen(args: &KeygenArgs) -> anyhow::Result<()> {
+    hil_sim::host_core::session::write_new_key(&args.file)?;
+    println!(
+        "smoothrl keygen: wrote a new link key to {} (mode 0600); give the same file to \
+         the controller",
+        args.file.display()
+    );
+    Ok(())
 }
 
 fn task_name(task: Task) -> &'static str {
@@ -349,6 +372,8 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     } else {
         None
     };
+    let key = hil_sim::host_core::session::key_or_public(args.key.as_deref())
+        .map_err(|e| anyhow::anyhow!("--key: {e}"))?;
     let mut latency = LatencyModel::S1;
     if let Some(p) = args.overrun_probability {
         if !(0.0..=1.0).contains(&p) {
@@ -365,6 +390,7 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         episodes: episode_specs(&tasks, episodes, args.seed, args.max_frames, !args.no_reset),
         seed: args.seed,
         accept_timeout,
+        key,
         checkpoint: args.checkpoint.clone(),
     };
     println!(

@@ -3,7 +3,7 @@
 use clap::{Parser, Subcommand};
 mod cli;
 
-use cli::{EvalArgs, ServeArgs, TrainArgs, eval, serve, train};
+use cli::{EvalArgs, KeygenArgs, ServeArgs, TrainArgs, eval, keygen, serve, train};
 use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
@@ -22,6 +22,8 @@ enum Command {
     Eval(EvalArgs),
     /// Serve the actor (or the base policy) to a real-time controller process over TCP.
     Serve(ServeArgs),
+    /// Write a new random link key to FILE (mode 0600; never overwrites).
+    Keygen(KeygenArgs),
 }
 
 fn main() -> ExitCode {
@@ -40,6 +42,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Serve(args)) => serve(&args),
+        Some(Command::Keygen(args)) => keygen(&args),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());
