@@ -381,3 +381,83 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
         }
     );
 }
+
+#[test]
+fn bad_values_and_out_of_sequence_steps_are_refused_at_the_boundary() {
+    use host_core::session::PeerValueError;
+    use protocol::{ClampCounts, ExecReport, ReportFlags};
+    let key = Key::from_bytes([0x21; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let addr = server.local_addr().unwrap();
+    let host = std::thread::spawn(move || {
+        let mut session = server.next_session(WAIT).unwrap();
+        let mut policy = Counting::default();
+        let summary = session
+            .run_episode(&spec(2), &mut policy, &mut ZeroActor, &mut NoOperator)
+            .unwrap();
+        (summary, policy.seen)
+    });
+    let (mut good, verdict) = Fake::connect(addr, &key);
+    assert_eq!(verdict, Ok(()));
+    good.expect(|m| matches!(m, HostMessage::EpisodeStart(_)));
+    let with = |f: fn(&mut S1ChunkRequest)| {
+        let ControllerMessage::ChunkRequest(mut r) = request(2, 0) else {
+            unreachable!()
+        };
+        f(&mut r);
+        ControllerMessage::ChunkRequest(r)
+    };
+    let report = |seq: u32, x: f32| {
+        ControllerMessage::ExecReport(ExecReport {
+            episode: 2,
+            seq,
+            issued: [Action([x; ACTION_DIMS]); BUDGET],
+            clamps: ClampCounts::default(),
+            flags: ReportFlags::default(),
+        })
+    };
+    let bad: [S1ControllerMessage; 6] = [
+        with(|r| r.state.0[4] = f32::NAN),
+        with(|r| r.state.0[0] = f32::INFINITY),
+        with(|r| r.committed[1].0[3] = 1.0e9),
+        with(|r| r.seq = 5),
+        with(|r| r.frame = 7),
+        // A report before its request.
+        report(0, 0.0),
+    ];
+    for msg in &bad {
+        let frame = good.sealed(msg);
+        good.send_raw(&frame);
+    }
+    for msg in [
+        request(2, 0),
+        request(2, 0),
+        report(0, f32::NAN),
+        request(2, 1),
+        report(0, 0.5),
+        report(0, 0.5),
+        ControllerMessage::EpisodeEnd(EpisodeEnd {
+            episode: 2,
+            frame: 2 * BUDGET as u32,
+            outcome: Outcome::Aborted,
+        }),
+    ] {
+        let frame = good.sealed(&msg);
+        good.send_raw(&frame);
+    }
+    let (summary, seen) = host.join().unwrap();
+    assert_eq!(seen, vec![0, 1], "only the two good requests reached the base policy");
+    assert_eq!(summary.requests.len(), 2);
+    assert_eq!(summary.decisions.len(), 2);
+    assert_eq!(summary.rejected_requests, 6);
+    assert_eq!(summary.reports.len(), 1);
+    assert_eq!(summary.reports[0].issued[0].0[0], 0.5);
+    assert_eq!(summary.rejected_reports, 3);
+    assert_eq!(
+        summary.last_rejection,
+        Some(PeerValueError::Sequence {
+            expected: 1,
+            got: 0
+        })
+    );
+}

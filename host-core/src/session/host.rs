@@ -32,8 +32,9 @@ use protocol::framing::S1_CONTROLLER_FRAME_MAX;
 use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
 use protocol::{
     Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, Fault, FaultKind, HandshakeError, Hello,
-    HelloReply, HostMessage, Intervention, Key, LoopConfig, Outcome, Role, S1Chunk, S1ChunkRequest,
-    S1ControllerMessage, S1ExecReport, S1HostMessage, SessionKeys, Telemetry, answer_hello,
+    HelloReply, HostMessage, Intervention, Key, Limits, LoopConfig, Outcome, Role, S1Chunk,
+    S1ChunkRequest, S1ControllerMessage, S1ExecReport, S1HostMessage, SessionKeys, Telemetry,
+    answer_hello,
 };
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
@@ -155,6 +156,13 @@ pub struct EpisodeSummary {
     pub committed_mismatches: u32,
     /// Windows missing between two reports.
     pub report_gaps: u32,
+    /// Requests refused at the boundary ([`PeerValueError`]): never passed to the pipeline
+    /// or logged.
+    pub rejected_requests: u32,
+    /// Reports refused at the boundary: never watched or logged.
+    pub rejected_reports: u32,
+    /// The last refusal of a request or report.
+    pub last_rejection: Option<PeerValueError>,
     /// Frames of the reset move before the episode (0: none).
     pub reset_frames: u32,
     /// Wall time of the episode (reset not included).
@@ -562,7 +570,7 @@ impl Driver for ResetDriver {
         for (i, f) in frames.iter_mut().enumerate() {
             *f = match request.committed.get(i) {
                 Some(c) => *c,
-                None => self.plan(request.frame + i as u32),
+                None => self.plan(request.frame.saturating_add(i as u32)),
             };
         }
         let chunk = Chunk {
@@ -668,6 +676,7 @@ impl HostSession {
         let start: S1HostMessage = HostMessage::EpisodeStart(EpisodeStart { episode });
         self.link.send(&start)?;
         let mut drive = EpisodeDrive::new(episode);
+        drive.limits = Some(self.hello.limits);
         let mut last_heard = Instant::now();
         while drive.decided.is_none() {
             let wait = drive.send_due(&mut self.link, Instant::now())?;
@@ -730,6 +739,70 @@ struct EpisodeDrive {
     /// The first episode frame not yet confirmed issued.
     next_frame: u32,
     decided: Option<Outcome>,
+    /// The limits the controller announced (actions beyond them are refused).
+    limits: Option<Limits<ACTION_DIMS>>,
+    /// The decision step the next request must have.
+    next_request: u32,
+    /// The step of the last report accepted.
+    last_report: Option<u32>,
+}
+
+/// Largest |state value| accepted from a controller.
+pub const STATE_ABS_MAX: f32 = 1.0e6;
+
+/// Why a controller's request or report was refused before anything used it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeerValueError {
+    /// A NaN or an infinity in its state or actions.
+    NonFinite,
+    /// A state value beyond [`STATE_ABS_MAX`], or an action beyond the announced position
+    /// limits (with a margin of 5 % of the range).
+    OutOfRange,
+    /// A request whose step is not the next one, or a report whose step is not above the
+    /// last.
+    Sequence {
+        /// The step expected (for a report: the lowest accepted).
+        expected: u32,
+        /// The step received.
+        got: u32,
+    },
+    /// A request whose frame is not its step times the budget.
+    Frame {
+        /// The frame expected.
+        expected: u32,
+        /// The frame received.
+        got: u32,
+    },
+}
+
+impl fmt::Display for PeerValueError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::NonFinite => f.write_str("non-finite value"),
+            Self::OutOfRange => f.write_str("value out of range"),
+            Self::Sequence { expected, got } => write!(f, "step {got}, expected {expected}"),
+            Self::Frame { expected, got } => write!(f, "frame {got}, expected {expected}"),
+        }
+    }
+}
+
+fn actions_ok(
+    actions: &[Action],
+    limits: Option<&Limits<ACTION_DIMS>>,
+) -> Result<(), PeerValueError> {
+    if !actions.iter().all(Action::is_finite) {
+        return Err(PeerValueError::NonFinite);
+    }
+    let Some(l) = limits else { return Ok(()) };
+    for a in actions {
+        for ((x, lo), hi) in a.0.iter().zip(&l.position_min.0).zip(&l.position_max.0) {
+            let margin = 0.05 * (hi - lo) + 1.0e-3;
+            if *x < lo - margin || *x > hi + margin {
+                return Err(PeerValueError::OutOfRange);
+            }
+        }
+    }
+    Ok(())
 }
 
 impl EpisodeDrive {
@@ -753,8 +826,14 @@ impl EpisodeDrive {
                 committed_mismatches: 0,
                 report_gaps: 0,
                 reset_frames: 0,
+                rejected_requests: 0,
+                rejected_reports: 0,
+                last_rejection: None,
                 wall: Duration::ZERO,
             },
+            limits: None,
+            next_request: 0,
+            last_report: None,
             queue: Vec::new(),
             hold: None,
             next_frame: 0,
@@ -781,14 +860,78 @@ impl EpisodeDrive {
             .min(Duration::from_millis(20)))
     }
 
+    /// Whether `r` is the next request, with sane values.
+    fn check_request(&self, r: &S1ChunkRequest) -> Result<(), PeerValueError> {
+        if r.seq != self.next_request {
+            return Err(PeerValueError::Sequence {
+                expected: self.next_request,
+                got: r.seq,
+            });
+        }
+        let frame = r.seq.checked_mul(BUDGET as u32);
+        if frame != Some(r.frame) {
+            return Err(PeerValueError::Frame {
+                expected: frame.unwrap_or(u32::MAX),
+                got: r.frame,
+            });
+        }
+        if !r.state.0.iter().all(|x| x.is_finite()) {
+            return Err(PeerValueError::NonFinite);
+        }
+        if r.state.0.iter().any(|x| x.abs() > STATE_ABS_MAX) {
+            return Err(PeerValueError::OutOfRange);
+        }
+        actions_ok(&r.committed, self.limits.as_ref())
+    }
+
+    /// Whether `rep` comes after the last report, with sane values.
+    fn check_report(&self, rep: &S1ExecReport) -> Result<(), PeerValueError> {
+        if let Some(last) = self.last_report
+            && rep.seq <= last
+        {
+            return Err(PeerValueError::Sequence {
+                expected: last.saturating_add(1),
+                got: rep.seq,
+            });
+        }
+        // A report is about a window the controller asked a chunk for.
+        if rep.seq >= self.next_request {
+            return Err(PeerValueError::Sequence {
+                expected: self.next_request.saturating_sub(1),
+                got: rep.seq,
+            });
+        }
+        actions_ok(&rep.issued, self.limits.as_ref())
+    }
+
     fn on_message(&mut self, msg: S1ControllerMessage, driver: &mut dyn Driver) {
         let episode = self.summary.episode;
         match msg {
             ControllerMessage::ChunkRequest(r) if r.episode == episode => {
-                self.on_request(r, driver);
+                match self.check_request(&r) {
+                    Ok(()) => {
+                        self.next_request = self.next_request.saturating_add(1);
+                        self.on_request(r, driver);
+                    }
+                    Err(e) => {
+                        self.summary.rejected_requests =
+                            self.summary.rejected_requests.saturating_add(1);
+                        self.summary.last_rejection = Some(e);
+                    }
+                }
             }
             ControllerMessage::ExecReport(rep) if rep.episode == episode => {
-                self.on_report(rep, driver);
+                match self.check_report(&rep) {
+                    Ok(()) => {
+                        self.last_report = Some(rep.seq);
+                        self.on_report(rep, driver);
+                    }
+                    Err(e) => {
+                        self.summary.rejected_reports =
+                            self.summary.rejected_reports.saturating_add(1);
+                        self.summary.last_rejection = Some(e);
+                    }
+                }
             }
             ControllerMessage::Fault(f) if f.episode == episode => self.summary.faults.push(f),
             ControllerMessage::EpisodeEnd(e) if e.episode == episode => {
@@ -817,26 +960,26 @@ impl EpisodeDrive {
             && prev.seq.checked_add(1) == Some(r.seq)
             && prev.issued != r.committed
         {
-            s.committed_mismatches += 1;
+            s.committed_mismatches = s.committed_mismatches.saturating_add(1);
         }
         s.requests.push(r);
         match driver.answer(&r) {
             Some((chunk, d)) => self.queue.push((Instant::now() + d, chunk, d)),
-            None => s.withheld += 1,
+            None => s.withheld = s.withheld.saturating_add(1),
         }
     }
 
     fn on_report(&mut self, rep: S1ExecReport, driver: &mut dyn Driver) {
         let n = BUDGET as u32;
         let s = &mut self.summary;
-        s.late += u32::from(rep.flags.late);
-        s.fallback += u32::from(rep.flags.fallback);
-        s.rejected += u32::from(rep.flags.rejected);
+        s.late = s.late.saturating_add(u32::from(rep.flags.late));
+        s.fallback = s.fallback.saturating_add(u32::from(rep.flags.fallback));
+        s.rejected = s.rejected.saturating_add(u32::from(rep.flags.rejected));
         // A window beyond the frame counter's range cannot be one of ours.
         let first = rep.seq.checked_add(1).and_then(|k| k.checked_mul(n));
         if let (None, Some(first)) = (self.decided, first) {
             if first > self.next_frame {
-                s.report_gaps += (first - self.next_frame) / n;
+                s.report_gaps = s.report_gaps.saturating_add((first - self.next_frame) / n);
             }
             if first >= self.next_frame {
                 self.decided = driver.on_frames(first, &rep.issued);
