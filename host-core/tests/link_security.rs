@@ -446,7 +446,11 @@ fn bad_values_and_out_of_sequence_steps_are_refused_at_the_boundary() {
         good.send_raw(&frame);
     }
     let (summary, seen) = host.join().unwrap();
-    assert_eq!(seen, vec![0, 1], "only the two good requests reached the base policy");
+    assert_eq!(
+        seen,
+        vec![0, 1],
+        "only the two good requests reached the base policy"
+    );
     assert_eq!(summary.requests.len(), 2);
     assert_eq!(summary.decisions.len(), 2);
     assert_eq!(summary.rejected_requests, 6);

@@ -2,9 +2,12 @@
 //! controller (the firmware-core executor with the motor nodes on the in-process bus, so
 //! no vcan is needed) over loopback TCP, and refuses bad input with a clear error.
 
-use hil_sim::host_core::session::LISTENING_LINE;
+use hil_sim::host_core::session::{LISTENING_LINE, key_or_public};
 use hil_sim::protocol::can::CanMode;
-use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
+use hil_sim::protocol::{HandshakeError, Key};
+use hil_sim::realtime::controller::{
+    self, BusBackend, ControllerConfig, ControllerError, OutputStage,
+};
 use hil_sim::sim_loop::s1_motor_config;
 use host_learner::learner::ReplayStore;
 use host_learner::learner::Shapes;
@@ -44,6 +47,17 @@ fn tiny_checkpoint(dir: &Path) -> PathBuf {
 /// Runs `smoothrl serve ARGS` against an in-process real-time controller; returns its
 /// stdout once it has exited successfully.
 fn serve_with_controller(args: &[&str], extra: &[&Path]) -> String {
+    serve_with_controllers(args, extra, None, &[])
+}
+
+/// As [`serve_with_controller`], the controller holding the key in `key`; before it, one
+/// controller per key of `intruders` connects and must be refused.
+fn serve_with_controllers(
+    args: &[&str],
+    extra: &[&Path],
+    key: Option<&Path>,
+    intruders: &[Key],
+) -> String {
     let mut child = smoothrl()
         .arg("serve")
         .args(args)
@@ -72,8 +86,24 @@ fn serve_with_controller(args: &[&str], extra: &[&Path]) -> String {
     let config = ControllerConfig {
         bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
         output: OutputStage::Frame(CanMode::Classic),
+        key: key_or_public(key).expect("key"),
         ..ControllerConfig::s1(&addr, "unused")
     };
+    for wrong in intruders {
+        let intruder = ControllerConfig {
+            key: wrong.clone(),
+            ..config.clone()
+        };
+        let refused = controller::run(&intruder, &AtomicBool::new(false));
+        assert!(
+            matches!(
+                refused,
+                Err(ControllerError::Handshake(HandshakeError::Unauthenticated))
+            ),
+            "{:?}",
+            refused.err()
+        );
+    }
     let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
     stdout.read_to_string(&mut text).expect("stdout");
     let status = child.wait().expect("serve exits");
@@ -223,4 +253,80 @@ fn serve_refuses_bad_input_with_a_clear_error() {
             "{args:?}: {stderr}"
         );
     }
+}
+
+#[test]
+fn keygen_writes_a_private_key_once_and_serve_refuses_a_shared_one() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let key = dir.path().join("link.key");
+    let run = |args: &[&str], file: &Path| {
+        smoothrl()
+            .args(args)
+            .arg(file)
+            .current_dir(dir.path())
+            .output()
+            .expect("smoothrl runs")
+    };
+    assert!(run(&["keygen"], &key).status.success());
+    let again = run(&["keygen"], &key);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("never overwritten"));
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&key).expect("key").permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o644)).expect("chmod");
+        let shared = run(&["serve", "--task", "toss", "--key"], &key);
+        assert!(!shared.status.success());
+        let stderr = String::from_utf8_lossy(&shared.stderr);
+        assert!(stderr.contains("group or others"), "{stderr}");
+    }
+    // Without a key, only loopback.
+    let open = smoothrl()
+        .args(["serve", "--task", "toss", "--listen", "0.0.0.0:0"])
+        .args(["--accept-timeout-s", "1"])
+        .output()
+        .expect("serve runs");
+    assert!(!open.status.success());
+    let stderr = String::from_utf8_lossy(&open.stderr);
+    assert!(stderr.contains("loopback"), "{stderr}");
+}
+
+/// `serve --learn --key`: controllers without the key (none, a wrong one) are refused at
+/// the handshake and the server listens on; only the keyed controller's episode enters
+/// the replay.
+#[test]
+fn serve_learn_stores_nothing_from_peers_without_the_key() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let key = dir.path().join("link.key");
+    let made = smoothrl().arg("keygen").arg(&key).output().expect("keygen");
+    assert!(made.status.success());
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let out = dir.path().join("rt");
+    let text = serve_with_controllers(
+        &["--task", "toss", "--configuration", "1", "--episodes", "1"],
+        &[
+            Path::new("--max-frames"),
+            Path::new("24"),
+            Path::new("--learn"),
+            Path::new("--config"),
+            &config,
+            Path::new("--out"),
+            &out,
+            Path::new("--key"),
+            &key,
+        ],
+        Some(&key),
+        &[Key::PUBLIC, Key::from_bytes([0x77; 32])],
+    );
+    assert!(text.contains("2 unauthenticated"), "{text}");
+    assert!(text.contains("1 sessions"), "{text}");
+    let replay = ReplayStore::open_reader(
+        &out.join("replay.sqlite"),
+        &Shapes::s1(hil_sim::base_policy::TOKEN_DIMS),
+    )
+    .expect("replay");
+    assert_eq!(replay.episodes().expect("episodes").len(), 1);
 }

@@ -397,8 +397,7 @@ impl Server {
     /// With [`Key::PUBLIC`] (no key file) only a loopback address is allowed, and the
     /// server says on stderr that the link is unauthenticated.
     pub fn bind(addr: &str, loop_config: LoopConfig, key: Key) -> Result<Self, HostError> {
-        check_unauthenticated("host", addr, &key)?;
-        let listener = listen(addr)?;
+        let listener = listen_with(addr, Some(&key))?;
         Ok(Self {
             listener,
             loop_config,
@@ -1052,8 +1051,17 @@ impl fmt::Display for HostReport {
 /// Binds `addr` and prints [`LISTENING_LINE`] and the bound address on stdout (port 0
 /// picks a free one), so a caller that starts the host can find it.
 pub fn listen(addr: &str) -> Result<TcpListener, HostError> {
+    listen_with(addr, None)
+}
+
+/// As [`listen`]; with `Some(key)` and the key [`Key::PUBLIC`], the bound address must be
+/// loopback ([`check_unauthenticated`]), else nothing is printed and the socket is closed.
+fn listen_with(addr: &str, key: Option<&Key>) -> Result<TcpListener, HostError> {
     let listener = TcpListener::bind(addr).map_err(HostError::Io)?;
     let bound = listener.local_addr().map_err(HostError::Io)?;
+    if let Some(key) = key {
+        check_unauthenticated("host", &bound.to_string(), key)?;
+    }
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     let _ = writeln!(out, "{LISTENING_LINE} {bound}");

@@ -9,7 +9,10 @@
 //!
 //! * **Link** ([`link`]): TCP with the `protocol` framing. The controller connects and
 //!   sends `Hello`; the host answers with `protocol::answer_hello`; anything but `Accepted`
-//!   ends the connection with a typed error on both sides. Then the host sends
+//!   ends the connection with a typed error on both sides. Both then prove the pre-shared
+//!   key ([`key`]; `Auth` messages binding both nonces), and every later frame carries a
+//!   MAC and a counter (`protocol/WIRE.md` §3, §5). [`Server`] listens on after a bad or
+//!   lost peer and refuses a second controller as `Busy`. Then the host sends
 //!   `EpisodeStart`, `Chunk` and `EpisodeEnd`; the controller sends `ChunkRequest`,
 //!   `ExecReport`, `Fault`, `EpisodeEnd` (safe stop) and `Telemetry`.
 //! * **Episodes** ([`host`]): each request goes through the one decision pipeline
