@@ -336,6 +336,8 @@ impl SessionKeys {
 
 #[cfg(test)]
 mod tests {
+    // In a test a failed unwrap is a failed test, with its location.
+    #![allow(clippy::unwrap_used)]
     use super::*;
 
     fn nonces() -> (Nonce, Nonce) {
