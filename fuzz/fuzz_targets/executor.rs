@@ -17,6 +17,7 @@
 use firmware_core::{Event, Executor, Instant, Phase};
 use libfuzzer_sys::arbitrary::{Result, Unstructured};
 use libfuzzer_sys::fuzz_target;
+use protocol::Nonce;
 use protocol::framing::{self, FrameDecoder, host_payload_max, max_frame_len};
 use protocol::{
     Action, Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, HelloReply, HostMessage,
@@ -347,6 +348,8 @@ fn dispatch(exec: &mut Exec, checker: &mut Checker, msg: Host) {
         HostMessage::HelloReply(r) => {
             let _ = check_reply(&r);
         }
+        // The executor never sees handshake tags: the link consumes them.
+        HostMessage::Auth(_) => {}
     }
 }
 
@@ -476,6 +479,7 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
             })),
             12 => Some(Host::HelloReply(HelloReply::Accepted {
                 version: u.arbitrary()?,
+                nonce: Nonce(u.arbitrary()?),
             })),
             // Line noise between frames.
             _ => {

@@ -6,6 +6,7 @@
 
 use libfuzzer_sys::arbitrary::{Result, Unstructured};
 use libfuzzer_sys::fuzz_target;
+use protocol::Nonce;
 use protocol::{
     Action, ControllerMessage, HandshakeError, Hello, HelloReply, HostMessage, Limits, LoopConfig,
     PROTOCOL_VERSION, answer_hello, check_reply,
@@ -86,6 +87,7 @@ fn handshake<const D: usize>(u: &mut Unstructured<'_>) -> Result<()> {
         version: near_u16(u, PROTOCOL_VERSION)?,
         config,
         limits: limits::<D>(u)?,
+        nonce: Nonce(u.arbitrary()?),
     };
     // The host reads what the controller sent.
     let ControllerMessage::Hello(hello) =
@@ -93,7 +95,8 @@ fn handshake<const D: usize>(u: &mut Unstructured<'_>) -> Result<()> {
     else {
         panic!("a Hello decodes as a Hello");
     };
-    let reply = answer_hello(&hello, &host);
+    let host_nonce = Nonce(u.arbitrary()?);
+    let reply = answer_hello(&hello, &host, host_nonce);
 
     let expected = if hello.version != PROTOCOL_VERSION {
         Err(HandshakeError::VersionMismatch {
@@ -111,7 +114,13 @@ fn handshake<const D: usize>(u: &mut Unstructured<'_>) -> Result<()> {
         Ok(PROTOCOL_VERSION)
     };
     match expected {
-        Ok(version) => assert_eq!(reply, HelloReply::Accepted { version }),
+        Ok(version) => assert_eq!(
+            reply,
+            HelloReply::Accepted {
+                version,
+                nonce: host_nonce
+            }
+        ),
         Err(e) => assert_eq!(reply, HelloReply::Rejected(e)),
     }
     if let HelloReply::Accepted { .. } = reply {
@@ -127,12 +136,13 @@ fn handshake<const D: usize>(u: &mut Unstructured<'_>) -> Result<()> {
         panic!("a HelloReply decodes as a HelloReply");
     };
     assert_eq!(read, reply);
-    assert_eq!(check_reply(&read), expected);
+    assert_eq!(check_reply(&read), expected.map(|v| (v, host_nonce)));
 
     // Any reply at all, as a controller may receive from a foreign host.
     let other = match u.int_in_range(0u8..=3)? {
         0 | 1 => HelloReply::Accepted {
             version: near_u16(u, PROTOCOL_VERSION)?,
+            nonce: Nonce(u.arbitrary()?),
         },
         2 => HelloReply::Rejected(HandshakeError::VersionMismatch {
             host: u.arbitrary()?,
@@ -148,10 +158,10 @@ fn handshake<const D: usize>(u: &mut Unstructured<'_>) -> Result<()> {
     };
     let read = check_reply(&other);
     match other {
-        HelloReply::Accepted { version } if version == PROTOCOL_VERSION => {
-            assert_eq!(read, Ok(version))
+        HelloReply::Accepted { version, nonce } if version == PROTOCOL_VERSION => {
+            assert_eq!(read, Ok((version, nonce)))
         }
-        HelloReply::Accepted { version } => assert_eq!(
+        HelloReply::Accepted { version, .. } => assert_eq!(
             read,
             Err(HandshakeError::VersionMismatch {
                 host: version,

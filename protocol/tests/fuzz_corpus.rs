@@ -67,6 +67,7 @@ fn host_messages() -> Vec<(&'static str, S1HostMessage)> {
             "host-hello-accepted",
             H::HelloReply(HelloReply::Accepted {
                 version: PROTOCOL_VERSION,
+                nonce: Nonce([0xA5; 16]),
             }),
         ),
         (
@@ -115,6 +116,7 @@ fn host_messages() -> Vec<(&'static str, S1HostMessage)> {
                 outcome: Outcome::Failure,
             }),
         ),
+        ("host-auth", H::Auth(Tag([0x3C; 16]))),
         (
             "host-episode-end-aborted",
             H::EpisodeEnd(EpisodeEnd {
@@ -150,6 +152,7 @@ fn controller_messages() -> Vec<(&'static str, S1ControllerMessage)> {
                 version: PROTOCOL_VERSION,
                 config: LoopConfig::S1,
                 limits: limits(),
+                nonce: Nonce([0x5A; 16]),
             }),
         ),
         (
@@ -215,6 +218,7 @@ fn controller_messages() -> Vec<(&'static str, S1ControllerMessage)> {
             C::Fault(fault(FaultKind::TailExhausted)),
         ),
         ("controller-fault-bus", C::Fault(fault(FaultKind::BusFault))),
+        ("controller-auth", C::Auth(Tag([0xC3; 16]))),
         (
             "controller-fault-host-lost",
             C::Fault(fault(FaultKind::HostLost)),
@@ -320,9 +324,10 @@ fn host_kind(msg: &S1HostMessage) -> usize {
         HostMessage::EpisodeStart(_) => 1,
         HostMessage::Chunk(_) => 2,
         HostMessage::EpisodeEnd(_) => 3,
+        HostMessage::Auth(_) => 4,
     }
 }
-const HOST_KINDS: usize = 4;
+const HOST_KINDS: usize = 5;
 
 fn controller_kind(msg: &S1ControllerMessage) -> usize {
     match msg {
@@ -332,10 +337,11 @@ fn controller_kind(msg: &S1ControllerMessage) -> usize {
         ControllerMessage::EpisodeEnd(_) => 3,
         ControllerMessage::Telemetry(_) => 4,
         ControllerMessage::Fault(_) => 5,
-        ControllerMessage::Lateness(_) => 6,
+        ControllerMessage::Auth(_) => 6,
+        ControllerMessage::Lateness(_) => 7,
     }
 }
-const CONTROLLER_KINDS: usize = 7;
+const CONTROLLER_KINDS: usize = 8;
 
 #[test]
 fn every_message_kind_has_a_seed() {

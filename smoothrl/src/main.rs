@@ -3,7 +3,9 @@
 use clap::{Parser, Subcommand};
 mod cli;
 
-use cli::{EvalArgs, ReplayCommand, ServeArgs, TrainArgs, eval, replay, serve, train};
+use cli::{
+    EvalArgs, KeygenArgs, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, replay, serve, train,
+};
 use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
@@ -25,6 +27,8 @@ enum Command {
     /// Inspect a run's replay store.
     #[command(subcommand)]
     Replay(ReplayCommand),
+    /// Write a new random link key to FILE (mode 0600; never overwrites).
+    Keygen(KeygenArgs),
 }
 
 fn main() -> ExitCode {
@@ -61,6 +65,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Serve(args)) => serve(&args),
         Some(Command::Replay(command)) => replay(&command),
+        Some(Command::Keygen(args)) => keygen(&args),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

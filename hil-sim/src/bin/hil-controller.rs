@@ -52,6 +52,10 @@ struct Args {
     /// Do not lock memory or ask for SCHED_FIFO.
     #[arg(long)]
     no_realtime: bool,
+    /// The link key file (`smoothrl keygen FILE`); without it the link is unauthenticated
+    /// and only a loopback host may be used.
+    #[arg(long)]
+    key: Option<std::path::PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -66,6 +70,13 @@ fn main() -> ExitCode {
     if args.in_process {
         config.bus = BusBackend::InProcess(s1_motor_config(mode));
     }
+    config.key = match hil_sim::host_core::session::key_or_public(args.key.as_deref()) {
+        Ok(key) => key,
+        Err(e) => {
+            eprintln!("hil-controller: --key: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     config.output = match args.output {
         Output::Frame => OutputStage::Frame(mode),
         Output::Servo => OutputStage::Servo {
