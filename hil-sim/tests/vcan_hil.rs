@@ -216,7 +216,14 @@ fn toss(max_frames: u32) -> EpisodeSpec {
 /// The simulated base policy and the watching operator of one world of [`TOSS`].
 fn on_time() -> (PlantPolicy, PlantWatcher) {
     let world = SimWorld::new(TOSS.kind);
+    // Inferences well inside the 200 ms budget: the micro-VM emulates its CPU, and the
+    // request's and the chunk's trips over the authenticated link take tens of
+    // milliseconds there, which S1's latencies of up to 199 ms leave no room for.
     let policy = PlantPolicy::new(world.clone()).with_latency(LatencyModel {
+        mean_ms: 90.0,
+        sd_ms: 10.0,
+        min_ms: 60.0,
+        max_on_time_ms: 120.0,
         overrun_probability: 0.0,
         ..LatencyModel::S1
     });
