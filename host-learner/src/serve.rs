@@ -18,14 +18,12 @@
 use crate::episode::{NetActor, PolicyNet, transitions_from_log};
 use crate::learner::{EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore, Shapes};
 use crate::train::{RunError, load_checkpoint, policy_of};
-use host_core::session::{
-    EpisodeSpec, EpisodeSummary, HostError, HostReport, HostSession, LinkCounters, Server,
-};
+use host_core::session::{EpisodeSpec, EpisodeSummary, HostError, HostReport, SessionRunner};
 use host_core::{BasePolicy, Operator};
 use protocol::{Key, LoopConfig};
 use std::path::PathBuf;
 use std::rc::Rc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 /// Learning from the real-time episodes.
@@ -195,20 +193,15 @@ pub fn serve(
     // One controller session at a time; a peer that fails the handshake (no key, wrong
     // key) is dropped and nothing it sent reaches the pipeline or the replay; an episode
     // whose link is lost is run again on the next session, and never stored.
-    let mut server = Server::bind(&options.listen, options.loop_config, options.key.clone())?;
-    let mut link = LinkCounters::default();
-    let mut session: Option<HostSession> = None;
+    let mut runner = SessionRunner::bind(
+        &options.listen,
+        options.loop_config,
+        options.key.clone(),
+        options.accept_timeout,
+    )?;
     let total = options.episodes.len();
     let mut episodes = Vec::new();
-    let mut specs = options.episodes.iter().peekable();
-    while let Some(&spec) = specs.peek() {
-        if shutdown.load(Ordering::Relaxed) {
-            break;
-        }
-        let current = match session.as_mut() {
-            Some(s) => s,
-            None => session.insert(server.next_session(options.accept_timeout)?),
-        };
+    for spec in &options.episodes {
         let mut line = format!(
             "serve: episode {}/{total} ({} #{}): ",
             spec.info.episode, options.task, spec.info.configuration,
@@ -218,17 +211,10 @@ pub fn serve(
             None => fixed.clone(),
         };
         let mut actor = NetActor::new(net, None);
-        let summary = match current.run_episode(spec, policy, &mut actor, operator) {
-            Ok(summary) => summary,
-            Err(e) if e.is_peer_fault() => {
-                link.add(current.link_counters());
-                session = None;
-                server.session_lost(&e);
-                continue;
-            }
-            Err(e) => return Err(e.into()),
+        let Some(summary) = runner.run_episode(spec, policy, &mut actor, operator, shutdown)?
+        else {
+            break;
         };
-        specs.next();
         match learning.as_mut() {
             Some(l) => {
                 l.append(&options.task, spec, &summary)?;
@@ -247,12 +233,5 @@ pub fn serve(
         println!("{line}");
         episodes.push(summary);
     }
-    if let Some(s) = &session {
-        link.add(s.link_counters());
-    }
-    Ok(HostReport {
-        episodes,
-        link,
-        peers: server.peers(),
-    })
+    Ok(runner.report(episodes))
 }

@@ -65,11 +65,80 @@ pub struct ServeConfig {
     pub key: Key,
 }
 
+/// Episodes on one controller session at a time ([`Server`]): a peer whose handshake
+/// fails is dropped and the server listens on; an episode whose link is lost or silent is
+/// run again on the next session.
+pub struct SessionRunner {
+    server: Server,
+    session: Option<HostSession>,
+    link: LinkCounters,
+    accept_timeout: Duration,
+}
+
+impl SessionRunner {
+    /// Listens on `listen` (printing [`LISTENING_LINE`] and the address).
+    pub fn bind(
+        listen: &str,
+        loop_config: LoopConfig,
+        key: Key,
+        accept_timeout: Duration,
+    ) -> Result<Self, HostError> {
+        Ok(Self {
+            server: Server::bind(listen, loop_config, key)?,
+            session: None,
+            link: LinkCounters::default(),
+            accept_timeout,
+        })
+    }
+
+    /// Runs `spec` until a session completes it (`None`: `shutdown` was set before an
+    /// attempt).
+    pub fn run_episode(
+        &mut self,
+        spec: &EpisodeSpec,
+        policy: &mut dyn BasePolicy,
+        actor: &mut dyn Actor,
+        operator: &mut dyn Operator,
+        shutdown: &AtomicBool,
+    ) -> Result<Option<EpisodeSummary>, HostError> {
+        loop {
+            if shutdown.load(Ordering::Relaxed) {
+                return Ok(None);
+            }
+            let current = match self.session.as_mut() {
+                Some(s) => s,
+                None => self
+                    .session
+                    .insert(self.server.next_session(self.accept_timeout)?),
+            };
+            match current.run_episode(spec, policy, actor, operator) {
+                Ok(summary) => return Ok(Some(summary)),
+                Err(e) if e.is_peer_fault() => {
+                    self.link.add(current.link_counters());
+                    self.session = None;
+                    self.server.session_lost(&e);
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// What the run did: `episodes`, the links' and the peers' counters.
+    pub fn report(mut self, episodes: Vec<EpisodeSummary>) -> HostReport {
+        if let Some(s) = self.session.take() {
+            self.link.add(s.link_counters());
+        }
+        HostReport {
+            episodes,
+            link: self.link,
+            peers: self.server.peers(),
+        }
+    }
+}
+
 /// Listens on `config.listen` (printing [`LISTENING_LINE`] and the address) and runs
 /// `config.episodes` through the pipeline with the same actor, on one controller session
-/// at a time ([`Server`]): a peer whose handshake fails is dropped and the server listens
-/// on; an episode whose link is lost or silent is run again on the next session.
-/// `shutdown` stops it between episodes.
+/// at a time ([`SessionRunner`]). `shutdown` stops it between episodes.
 pub fn serve(
     config: &ServeConfig,
     policy: &mut dyn BasePolicy,
@@ -77,38 +146,18 @@ pub fn serve(
     operator: &mut dyn Operator,
     shutdown: &AtomicBool,
 ) -> Result<HostReport, HostError> {
-    let mut server = Server::bind(&config.listen, config.loop_config, config.key.clone())?;
+    let mut runner = SessionRunner::bind(
+        &config.listen,
+        config.loop_config,
+        config.key.clone(),
+        config.accept_timeout,
+    )?;
     let mut episodes = Vec::new();
-    let mut link = LinkCounters::default();
-    let mut session: Option<HostSession> = None;
-    let mut specs = config.episodes.iter().peekable();
-    while let Some(spec) = specs.peek() {
-        if shutdown.load(Ordering::Relaxed) {
-            break;
-        }
-        let current = match session.as_mut() {
-            Some(s) => s,
-            None => session.insert(server.next_session(config.accept_timeout)?),
-        };
-        match current.run_episode(spec, policy, actor, operator) {
-            Ok(summary) => {
-                episodes.push(summary);
-                specs.next();
-            }
-            Err(e) if e.is_peer_fault() => {
-                link.add(current.link_counters());
-                session = None;
-                server.session_lost(&e);
-            }
-            Err(e) => return Err(e),
+    for spec in &config.episodes {
+        match runner.run_episode(spec, policy, actor, operator, shutdown)? {
+            Some(summary) => episodes.push(summary),
+            None => break,
         }
     }
-    if let Some(s) = &session {
-        link.add(s.link_counters());
-    }
-    Ok(HostReport {
-        episodes,
-        link,
-        peers: server.peers(),
-    })
+    Ok(runner.report(episodes))
 }
