@@ -9,7 +9,7 @@
 //! 2. at each frame start, [`ControllerSide::sample_velocity`]: the end-effector velocities
 //!    from the measured pose's difference over the last frame ([`VelocityEstimate`]);
 //! 3. [`ControllerSide::proprio_state`]: the state the controller measures (pose and
-//!    velocities, [`crate::realtime::proprio_state`]);
+//!    velocities, [`crate::layout::proprio_state`]);
 //! 4. [`ControllerSide::tick`]: the frame-rate or servo executor ticks with that state and
 //!    its setpoint frames go on the bus ([`StageExecutor::tick`]).
 //!
@@ -233,7 +233,7 @@ impl ControllerSide {
 
     /// What the controller measures: pose and velocities; every other dim zero.
     pub(crate) fn proprio_state(&self) -> State {
-        crate::realtime::proprio_state(self.feedback.measured(), self.velocity.velocity())
+        crate::layout::proprio_state(self.feedback.measured(), self.velocity.velocity())
     }
 
     /// One tick of the output stage with `state` (see [`StageExecutor::tick`]).

@@ -78,6 +78,22 @@ pub const TASK_ONE_HOT: usize = 60;
 /// State dim of episode progress.
 pub const PROGRESS: usize = 63;
 
+/// State dims the controller fills in from its own measurements: poses and velocities.
+pub const PROPRIO_DIMS: core::ops::Range<usize> = 0..OBS_BASE;
+
+/// The controller's state: measured poses (`0..31`) and effector velocities (`31..40`);
+/// everything the controller cannot measure is zero.
+pub fn proprio_state(measured: &[f32; ACTION_DIMS], velocity: &[f32; VELOCITY_DIMS]) -> State {
+    let mut s = [0.0f32; STATE_DIMS];
+    s[..ACTION_DIMS].copy_from_slice(measured);
+    for e in Effector::ALL {
+        let b = e.velocity_base();
+        let v = 3 * e as usize;
+        s[b..b + 3].copy_from_slice(&velocity[v..v + 3]);
+    }
+    protocol::State(s)
+}
+
 /// What the robot itself measures of `state`: the poses and velocities (dims
 /// `0..OBS_BASE`); the scene, progress flags, task one-hot and episode progress are zero.
 pub fn proprio_only(state: &State) -> State {

@@ -42,24 +42,6 @@ pub mod controller;
 pub mod rt;
 pub mod world;
 
-use crate::layout::{ACTION_DIMS, Effector, OBS_BASE, STATE_DIMS, State};
 pub use host_core::session::RESET_EPISODE_BASE;
 
-/// State dims the controller fills in from its own measurements: poses and velocities.
-pub const PROPRIO_DIMS: core::ops::Range<usize> = 0..OBS_BASE;
-
-/// The controller's state: measured poses (`0..31`) and effector velocities (`31..40`);
-/// everything the controller cannot measure is zero.
-pub fn proprio_state(
-    measured: &[f32; ACTION_DIMS],
-    velocity: &[f32; protocol::s1::VELOCITY_DIMS],
-) -> State {
-    let mut s = [0.0f32; STATE_DIMS];
-    s[..ACTION_DIMS].copy_from_slice(measured);
-    for e in Effector::ALL {
-        let b = e.velocity_base();
-        let v = 3 * e as usize;
-        s[b..b + 3].copy_from_slice(&velocity[v..v + 3]);
-    }
-    protocol::State(s)
-}
+pub use crate::layout::{PROPRIO_DIMS, proprio_state};
