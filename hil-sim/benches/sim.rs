@@ -19,10 +19,7 @@ use hil_sim::tasks::{TaskConfig, TaskKind};
 use std::hint::black_box;
 
 fn config(seed: u64) -> TaskConfig {
-    TaskConfig {
-        kind: TaskKind::Toss,
-        index: (seed % 18) as usize,
-    }
+    TaskConfig::new(TaskKind::Toss, (seed % 18) as usize)
 }
 
 fn sim_loop(seed: u64, stack: &StackConfig) -> SimLoop<'static> {

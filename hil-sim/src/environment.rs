@@ -2,14 +2,19 @@
 //! ([`SimLoop`]: executor, CAN frames, motor nodes, plant) in simulated time.
 //!
 //! Training episodes cycle through the task's configurations (the evaluation set's, as in
-//! the paper); their seeds and the evaluation seed derive from the run seed with
-//! SplitMix64, so a run seed reproduces every episode.
+//! the paper), each reset with its poses varied around the nominal ones as a person
+//! resetting the scene by hand leaves them. The evaluation set is the nominal
+//! configurations; the held-out set is the same configurations varied from seeds that no
+//! training episode uses. Every seed derives from the run seed with SplitMix64, so a run
+//! seed reproduces every episode.
 
 use crate::base_policy::TOKEN_DIMS;
 use crate::episode::ExecutionMode;
 use crate::sim_loop::SimLoop;
 use crate::tasks::{TaskConfig, TaskKind, episode_seed};
-use host_core::{Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator};
+use host_core::{
+    Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator, Reset,
+};
 
 /// One task of the simulator, run in process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,11 +57,39 @@ pub fn eval_seed(seed: u64) -> u64 {
     splitmix(seed ^ 0x4556_414C_5345_4544)
 }
 
-/// Training episode `index` (1-based) of run `seed`: its configuration and episode seed.
+/// The seed the held-out episodes of run `seed` derive from (unrelated to the training
+/// episodes' and the nominal evaluation's).
+pub fn held_out_seed(seed: u64) -> u64 {
+    splitmix(seed ^ 0x484F_4C44_4F55_5421)
+}
+
+/// Training episode `index` (1-based) of run `seed`: its configuration (reset varied) and
+/// episode seed.
 pub fn training_episode(task: TaskKind, seed: u64, index: u32) -> (TaskConfig, u64) {
     let configs = TaskConfig::eval_set(task);
     let config = configs[(index as usize).saturating_sub(1) % configs.len()];
-    (config, splitmix(splitmix(seed) ^ u64::from(index)))
+    (
+        config.with_reset(Reset::Varied),
+        splitmix(splitmix(seed) ^ u64::from(index)),
+    )
+}
+
+/// One evaluation episode per configuration of `kind`, seeded from `set_seed`, reset as
+/// `reset`.
+fn evaluation_episodes(kind: TaskKind, set_seed: u64, reset: Reset) -> Vec<EpisodeInfo> {
+    TaskConfig::eval_set(kind)
+        .into_iter()
+        .map(|config| {
+            let seed = episode_seed(set_seed, config);
+            EpisodeInfo {
+                episode: (seed & 0xFFFF_FFFF) as u32,
+                configuration: config.index as u32,
+                seed,
+                phase: EpisodePhase::Evaluation,
+                reset,
+            }
+        })
+        .collect()
 }
 
 impl Environment for SimEnvironment {
@@ -75,23 +108,16 @@ impl Environment for SimEnvironment {
             configuration: config.index as u32,
             seed,
             phase: EpisodePhase::Online,
+            reset: config.reset,
         }
     }
 
     fn evaluation_set(&self, run_seed: u64) -> Vec<EpisodeInfo> {
-        let es = eval_seed(run_seed);
-        TaskConfig::eval_set(self.kind)
-            .into_iter()
-            .map(|config| {
-                let seed = episode_seed(es, config);
-                EpisodeInfo {
-                    episode: (seed & 0xFFFF_FFFF) as u32,
-                    configuration: config.index as u32,
-                    seed,
-                    phase: EpisodePhase::Evaluation,
-                }
-            })
-            .collect()
+        evaluation_episodes(self.kind, eval_seed(run_seed), Reset::Nominal)
+    }
+
+    fn held_out_set(&self, run_seed: u64) -> Vec<EpisodeInfo> {
+        evaluation_episodes(self.kind, held_out_seed(run_seed), Reset::Varied)
     }
 
     fn run_episode(
@@ -104,10 +130,7 @@ impl Environment for SimEnvironment {
         if index >= self.kind.eval_size() {
             return Err(EnvError::UnknownConfiguration(episode.configuration));
         }
-        let config = TaskConfig {
-            kind: self.kind,
-            index,
-        };
+        let config = TaskConfig::new(self.kind, index).with_reset(episode.reset);
         let record = SimLoop::new(config, episode.seed, self.mode)
             .with_phase(episode.phase)
             .with_actor(actor)

@@ -27,10 +27,8 @@ impl OracleActor {
 impl Actor for OracleActor {
     fn begin(&mut self, episode: &EpisodeInfo) {
         // The oracle is privileged: it sees the episode's scene as the loop builds it.
-        let config = TaskConfig {
-            kind: self.kind,
-            index: episode.configuration as usize,
-        };
+        let config =
+            TaskConfig::new(self.kind, episode.configuration as usize).with_reset(episode.reset);
         let task = Task::new(config, &mut SimRng::new(episode.seed, Stream::Task));
         let mut policy = SimBasePolicy::new(self.kind, episode.seed);
         policy.see(&task.observe());

@@ -75,6 +75,7 @@ impl<'a> ReferenceLoop<'a> {
                 configuration: config.index as u32,
                 seed,
                 phase: EpisodePhase::Online,
+                reset: config.reset,
             },
             begun: false,
             clock: FrameClock::S1,

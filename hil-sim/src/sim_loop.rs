@@ -455,6 +455,7 @@ impl<'a> SimLoop<'a> {
                 configuration: config.index as u32,
                 seed,
                 phase: EpisodePhase::Online,
+                reset: config.reset,
             },
             clock: FrameClock::S1,
             policy,

@@ -8,7 +8,7 @@
 use hil_sim::base_policy::LatencyModel;
 use hil_sim::host_core::session::link::Link;
 use hil_sim::host_core::session::{self as host, EpisodeSpec, EpisodeSummary, HostError};
-use hil_sim::host_core::{EpisodeInfo, EpisodePhase, ZeroActor};
+use hil_sim::host_core::{EpisodeInfo, EpisodePhase, Reset, ZeroActor};
 use hil_sim::layout::BUDGET;
 use hil_sim::protocol::can::CanMode;
 use hil_sim::protocol::framing::S1_HOST_FRAME_MAX;
@@ -171,10 +171,7 @@ fn short_episode(output: OutputStage, garbage: bool) {
         session.link().send_raw(&[0x05, 0xaa, 0xbb, 0x00]).unwrap();
         session.link().send_raw(&[0x02, 0x00]).unwrap();
     }
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 0,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 0);
     let world = SimWorld::new(config.kind);
     let mut policy = PlantPolicy::new(world.clone()).with_latency(LatencyModel {
         overrun_probability: 0.0,
@@ -189,6 +186,7 @@ fn short_episode(output: OutputStage, garbage: bool) {
             configuration: config.index as u32,
             seed: 11,
             phase: EpisodePhase::Online,
+            reset: Reset::Nominal,
         },
         max_frames: 48.min(task.episode_frames()),
         start_pose: Some(task.hold_action()),

@@ -117,7 +117,7 @@ fn assert_same(a: &EpisodeRecord, b: &EpisodeRecord) {
 fn a_seed_reproduces_an_episode_bit_for_bit() {
     for mode in [ExecutionMode::Asynchronous, ExecutionMode::Synchronous] {
         for kind in TaskKind::ALL {
-            let config = TaskConfig { kind, index: 1 };
+            let config = TaskConfig::new(kind, 1);
             let a = run_episode(config, 42, mode);
             let b = run_episode(config, 42, mode);
             assert_same(&a, &b);
@@ -126,10 +126,7 @@ fn a_seed_reproduces_an_episode_bit_for_bit() {
         }
     }
     let with_operator = |seed| {
-        let config = TaskConfig {
-            kind: TaskKind::Toss,
-            index: 4,
-        };
+        let config = TaskConfig::new(TaskKind::Toss, 4);
         let op = SimOperator::new(config.kind, OperatorConfig::new(InterventionMode::Residual));
         ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous)
             .with_operator(op)
@@ -140,10 +137,7 @@ fn a_seed_reproduces_an_episode_bit_for_bit() {
 
 #[test]
 fn chunks_continue_the_committed_region_smoothly() {
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 7,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 7);
     let record = run_episode(config, 5, ExecutionMode::Asynchronous);
     for (request, chunk) in record.requests.iter().zip(record.chunks.iter()) {
         assert_eq!(chunk.first_frame, request.frame);
@@ -171,10 +165,7 @@ fn chunks_continue_the_committed_region_smoothly() {
 #[test]
 fn operator_interventions_set_flags_and_change_the_issued_actions() {
     // Toss configuration 5 fails with the base policy alone (far right bin, object 0).
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 5,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 5);
     let seed = 11;
     let base = run_episode(config, seed, ExecutionMode::Asynchronous);
     assert_eq!(base.outcome, Outcome::Failure);
@@ -227,10 +218,9 @@ fn operator_interventions_set_flags_and_change_the_issued_actions() {
         assert!(differs, "{mode:?}: the issued actions did not change");
     }
     // An operator who never steps in changes nothing (its randomness is its own stream).
-    let idle = SimOperator::new(
-        config.kind,
-        OperatorConfig::new(InterventionMode::Residual).with_rate(0.0),
-    );
+    let mut never = OperatorConfig::new(InterventionMode::Residual);
+    never.person.visible_deviation = f64::INFINITY;
+    let idle = SimOperator::new(config.kind, never);
     let same = ReferenceLoop::new(config, seed, ExecutionMode::Asynchronous)
         .with_operator(idle)
         .run();
@@ -240,10 +230,7 @@ fn operator_interventions_set_flags_and_change_the_issued_actions() {
 #[test]
 fn a_late_chunk_falls_back_to_the_tail_and_an_exhausted_tail_aborts() {
     // Every inference overruns: the hold before the first chunk runs out after H frames.
-    let config = TaskConfig {
-        kind: TaskKind::BoxOpen,
-        index: 0,
-    };
+    let config = TaskConfig::new(TaskKind::BoxOpen, 0);
     let record = ReferenceLoop::new(config, 3, ExecutionMode::Asynchronous)
         .with_latency(LatencyModel::ALWAYS_LATE)
         .run();
@@ -262,10 +249,7 @@ fn a_late_chunk_falls_back_to_the_tail_and_an_exhausted_tail_aborts() {
     // previous chunk's tail and is reported as a fallback.
     let mut found = false;
     'search: for seed in 0..60 {
-        let config = TaskConfig {
-            kind: TaskKind::Toss,
-            index: (seed % 18) as usize,
-        };
+        let config = TaskConfig::new(TaskKind::Toss, (seed % 18) as usize);
         let record = run_episode(config, seed, ExecutionMode::Asynchronous);
         for d in record.decisions.iter().skip(1) {
             let k = d.seq as usize;
@@ -286,10 +270,7 @@ fn a_late_chunk_falls_back_to_the_tail_and_an_exhausted_tail_aborts() {
 
 #[test]
 fn synchronous_execution_pauses_at_every_boundary_and_jerks() {
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 7,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 7);
     let a = run_episode(config, 2, ExecutionMode::Asynchronous);
     let s = run_episode(config, 2, ExecutionMode::Synchronous);
     assert_eq!(a.smoothness.pauses, 0);

@@ -95,10 +95,7 @@ fn asynchronous_toss_beats_synchronous_toss_on_the_real_executor() {
     );
 
     // The synchronous robot holds at every chunk boundary and is never late.
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 7,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 7);
     let a = SimLoop::new(config, 2, ExecutionMode::Asynchronous).run_full();
     let s = SimLoop::new(config, 2, ExecutionMode::Synchronous).run_full();
     assert_eq!(a.record.smoothness.pauses, 0);
@@ -172,7 +169,7 @@ fn a_seed_reproduces_an_episode_and_its_bus_traffic_bit_for_bit() {
                 if n > 0 && kind != TaskKind::Toss {
                     continue;
                 }
-                let config = TaskConfig { kind, index: 1 };
+                let config = TaskConfig::new(kind, 1);
                 let run = |seed| {
                     let lp = SimLoop::with_stack_config(config, seed, mode, stack.clone())
                         .expect("valid stack");
@@ -205,7 +202,7 @@ fn a_seed_reproduces_an_episode_and_its_bus_traffic_bit_for_bit() {
 fn reports_are_what_the_bus_carried_and_what_the_next_request_committed() {
     for kind in TaskKind::ALL {
         for index in [0, 3] {
-            let config = TaskConfig { kind, index };
+            let config = TaskConfig::new(kind, index);
             let lp = SimLoop::with_stack_config(config, 7, ExecutionMode::Asynchronous, roomy())
                 .expect("valid stack");
             let (episode, frames) = run_watched(lp);
@@ -242,10 +239,7 @@ fn reports_are_what_the_bus_carried_and_what_the_next_request_committed() {
 
     // The servo stage: the reports carry the frame-rate setpoints, the bus the
     // interpolation of them on CAN FD, at the servo rate.
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 2,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 2);
     let stack = StackConfig {
         bus: roomy().bus,
         ..StackConfig::s1_servo(20)
@@ -299,7 +293,7 @@ fn dropped_and_corrupted_frames_are_survived_and_counted() {
             ..FaultRates::NONE
         });
     for kind in TaskKind::ALL {
-        let config = TaskConfig { kind, index: 0 };
+        let config = TaskConfig::new(kind, 0);
         let lp = SimLoop::new(config, 3, ExecutionMode::Asynchronous)
             .with_faults(faults.clone())
             .expect("valid plan");
@@ -343,10 +337,7 @@ fn dropped_and_corrupted_frames_are_survived_and_counted() {
 
 #[test]
 fn a_forced_overrun_falls_back_to_the_tail_and_is_flagged() {
-    let config = TaskConfig {
-        kind: TaskKind::Toss,
-        index: 4,
-    };
+    let config = TaskConfig::new(TaskKind::Toss, 4);
     let late_seq = 5;
     let episode = SimLoop::new(config, 1, ExecutionMode::Asynchronous)
         .with_latency_override(move |seq, drawn| {
@@ -398,10 +389,7 @@ fn a_forced_overrun_falls_back_to_the_tail_and_is_flagged() {
 
 #[test]
 fn a_host_that_never_answers_in_time_runs_the_tail_out_into_a_safe_stop() {
-    let config = TaskConfig {
-        kind: TaskKind::BoxOpen,
-        index: 0,
-    };
+    let config = TaskConfig::new(TaskKind::BoxOpen, 0);
     // Every answer overruns the budget, except the first one.
     let episode = SimLoop::new(config, 3, ExecutionMode::Asynchronous)
         .with_latency(LatencyModel::ALWAYS_LATE)
@@ -472,10 +460,7 @@ fn the_learner_state_is_proprioception_only_and_the_scene_reaches_it_through_the
     // Toss #0 and #2: the same object, bins at different distances. Nothing the
     // controller measures differs at the first decision; what the cameras see does.
     let run = |index| {
-        let config = TaskConfig {
-            kind: TaskKind::Toss,
-            index,
-        };
+        let config = TaskConfig::new(TaskKind::Toss, index);
         SimLoop::new(config, 21, ExecutionMode::Asynchronous).run()
     };
     let (near, far) = (run(0), run(2));

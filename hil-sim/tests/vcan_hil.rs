@@ -12,7 +12,7 @@
 
 use hil_sim::base_policy::LatencyModel;
 use hil_sim::host_core::session::{self as host, EpisodeSpec, EpisodeSummary, issued_frames};
-use hil_sim::host_core::{EpisodeInfo, EpisodePhase, ZeroActor};
+use hil_sim::host_core::{EpisodeInfo, EpisodePhase, Reset, ZeroActor};
 use hil_sim::layout::{ACTION_DIMS, BUDGET};
 use hil_sim::motors::process::READY_LINE as MOTORS_READY;
 use hil_sim::protocol::{FaultKind, Key, LoopConfig, Outcome};
@@ -191,10 +191,7 @@ fn run_episode(
     summary
 }
 
-const TOSS: TaskConfig = TaskConfig {
-    kind: TaskKind::Toss,
-    index: 0,
-};
+const TOSS: TaskConfig = TaskConfig::new(TaskKind::Toss, 0);
 
 /// Episode 1 of toss #0 from seed 5, at most `max_frames` frames, reset to its start pose
 /// first.
@@ -207,6 +204,7 @@ fn toss(max_frames: u32) -> EpisodeSpec {
             configuration: TOSS.index as u32,
             seed,
             phase: EpisodePhase::Online,
+            reset: Reset::Nominal,
         },
         max_frames: max_frames.min(task.episode_frames()),
         start_pose: Some(task.hold_action()),

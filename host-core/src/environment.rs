@@ -40,6 +40,13 @@ pub trait Environment {
     /// The evaluation set of a run seeded `run_seed`: the same episodes at every point.
     fn evaluation_set(&self, run_seed: u64) -> Vec<EpisodeInfo>;
 
+    /// A second evaluation set of run `run_seed` that is never trained on: the same
+    /// configurations with varied resets drawn from seeds no training episode uses (empty:
+    /// the environment has none).
+    fn held_out_set(&self, _run_seed: u64) -> Vec<EpisodeInfo> {
+        Vec::new()
+    }
+
     /// Runs `episode` with `actor` in the loop and `operator` watching.
     fn run_episode(
         &mut self,

@@ -22,6 +22,17 @@ pub enum EpisodePhase {
     Evaluation,
 }
 
+/// How the scene is set up at reset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Reset {
+    /// Exactly the configuration's nominal poses (the evaluation set).
+    #[default]
+    Nominal,
+    /// The nominal poses jittered from the episode's seed, as a person resetting the
+    /// scene by hand leaves them (training episodes and the held-out evaluation set).
+    Varied,
+}
+
 /// Which episode to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct EpisodeInfo {
@@ -33,6 +44,8 @@ pub struct EpisodeInfo {
     pub seed: u64,
     /// Why it runs.
     pub phase: EpisodePhase,
+    /// How its scene is set up.
+    pub reset: Reset,
 }
 
 /// One decision step as the host saw it.

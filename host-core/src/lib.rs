@@ -37,7 +37,9 @@ pub mod session;
 pub use actor::{Actor, ActorError, DecisionInput, ResidualChunk, ZeroActor};
 pub use decision::{Decided, decide};
 pub use environment::{EnvError, Environment};
-pub use episode::{ArmSmoothness, DecisionEntry, EpisodeInfo, EpisodeLog, EpisodePhase, LogError};
+pub use episode::{
+    ArmSmoothness, DecisionEntry, EpisodeInfo, EpisodeLog, EpisodePhase, LogError, Reset,
+};
 pub use operator::{NoOperator, Operator};
 pub use policy::{BasePolicy, Inference, PolicyError};
 pub use protocol;

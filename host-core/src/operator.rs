@@ -25,6 +25,10 @@ pub trait Operator {
     fn watch(&mut self, _first: u32, _issued: &[Action]) -> Option<Outcome> {
         None
     }
+
+    /// `episode` ended with `outcome` (a person keeps track of how the recent episodes
+    /// went; a training loop calls this after every training episode).
+    fn end(&mut self, _episode: &EpisodeInfo, _outcome: Outcome) {}
 }
 
 /// Nobody at the robot: never intervenes, never decides (the episode runs to its length).
@@ -47,5 +51,8 @@ impl<T: Operator + ?Sized> Operator for &mut T {
     }
     fn watch(&mut self, first: u32, issued: &[Action]) -> Option<Outcome> {
         (**self).watch(first, issued)
+    }
+    fn end(&mut self, episode: &EpisodeInfo, outcome: Outcome) {
+        (**self).end(episode, outcome)
     }
 }

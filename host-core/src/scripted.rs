@@ -13,7 +13,7 @@ use crate::Action;
 use crate::actor::Actor;
 use crate::decision::decide;
 use crate::environment::{EnvError, Environment};
-use crate::episode::{EpisodeInfo, EpisodeLog, EpisodePhase};
+use crate::episode::{EpisodeInfo, EpisodeLog, EpisodePhase, Reset};
 use crate::operator::Operator;
 use crate::policy::{BasePolicy, Inference, PolicyError};
 use core::time::Duration;
@@ -96,6 +96,7 @@ impl ScriptedEnvironment {
             configuration: index % Self::CONFIGURATIONS,
             seed: mixed,
             phase,
+            reset: Reset::Nominal,
         }
     }
 }

@@ -9,7 +9,7 @@
 use host_core::scripted::ScriptedPolicy;
 use host_core::session::{self, EpisodeSpec, Link, PeerCounters, ServeConfig, Server};
 use host_core::{
-    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, ZeroActor,
+    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, Reset, ZeroActor,
 };
 use protocol::auth::hello_tag;
 use protocol::framing::{S1_HOST_FRAME_MAX, encode_sealed};
@@ -59,6 +59,7 @@ fn spec(episode: u32) -> EpisodeSpec {
             configuration: 0,
             seed: 1,
             phase: EpisodePhase::Online,
+            reset: Reset::Nominal,
         },
         max_frames: 300,
         start_pose: None,

@@ -42,10 +42,8 @@ impl SimWorld {
         if inner.as_ref().is_some_and(|(e, _)| *e == episode.episode) {
             return;
         }
-        let config = TaskConfig {
-            kind: self.kind,
-            index: episode.configuration as usize,
-        };
+        let config =
+            TaskConfig::new(self.kind, episode.configuration as usize).with_reset(episode.reset);
         let task = Task::new(config, &mut SimRng::new(episode.seed, Stream::Task));
         *inner = Some((episode.episode, task));
     }
@@ -177,6 +175,7 @@ pub fn episode_specs(
                     configuration: config.index as u32,
                     seed,
                     phase: EpisodePhase::Online,
+                    reset: config.reset,
                 },
                 max_frames: max_frames.map_or(length, |m| m.min(length)),
                 start_pose: reset.then(|| task.hold_action()),

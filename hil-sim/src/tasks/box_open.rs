@@ -20,7 +20,7 @@
 //! Episode: 180 frames (6 s).
 
 use super::{
-    ArmPlan, Failure, HOME, Plant, Skill, StepOutcome, TABLE_Z, TaskKind, TaskStatus,
+    ArmPlan, Failure, HOME, Plant, Reset, Skill, StepOutcome, TABLE_Z, TaskKind, TaskStatus,
     compose_state, gripper_crossing, initial_action, outcome_of, step_body,
 };
 use crate::body::{Body, BodyParams};
@@ -58,6 +58,8 @@ pub const CUT_DEPTH: f64 = 0.002;
 pub const PRESS_TOLERANCE: f64 = 0.002;
 /// Standard deviation of the blade's in-hand pose across the seam, m.
 pub const IN_HAND_SIGMA: f64 = 0.00006;
+/// Varied resets: standard deviation of the box's placement on the table (x, y), m.
+pub const RESET_BOX_SIGMA: f64 = 0.005;
 /// Base policy: leftward blade bias, m.
 pub const LEFT_BIAS: f64 = 0.00082;
 /// Base policy: extra leftward bias per 6 cm the box is further left, m.
@@ -95,6 +97,16 @@ impl Scene {
             s[0], s[1], s[2], self.width, tip[0], tip[1], tip[2], left[0], left[1], left[2], 0.0,
             0.0,
         ]
+    }
+
+    /// The scene as a person resets it by hand: the box placed around this one's pose
+    /// (the seam's height is the box's, unchanged).
+    pub fn varied(&self, rng: &mut SimRng) -> Self {
+        let mut s = *self;
+        for k in 0..2 {
+            s.seam[k] += rng.gauss(RESET_BOX_SIGMA);
+        }
+        s
     }
 
     pub(crate) fn perceived(&self, rng: &mut SimRng) -> Self {
@@ -167,6 +179,7 @@ enum Blade {
 #[derive(Debug, Clone, PartialEq)]
 pub struct BoxOpen {
     index: usize,
+    reset: Reset,
     scene: Scene,
     body: Body,
     blade_in_hand: [f64; 3],
@@ -179,14 +192,19 @@ pub struct BoxOpen {
 
 impl BoxOpen {
     /// Configuration `index`; `rng` draws the blade's in-hand pose.
-    pub fn new(index: usize, params: BodyParams, rng: &mut SimRng) -> Self {
+    pub fn new(index: usize, reset: Reset, params: BodyParams, rng: &mut SimRng) -> Self {
+        let scene = match reset {
+            Reset::Nominal => Scene::of(index),
+            Reset::Varied => Scene::of(index).varied(rng),
+        };
         let initial = initial_action([0.0; 3], [0.0; 3], [0.0, 1.0]);
         let body = Body::new(params, HOME, &initial);
         let blade_in_hand = add3(BLADE_OFFSET, [0.0, rng.gauss(IN_HAND_SIGMA), 0.0]);
         let tip_z = add3(body.world(Effector::Right), blade_in_hand)[2];
         Self {
             index,
-            scene: Scene::of(index),
+            reset,
+            scene,
             body,
             blade_in_hand,
             blade: Blade::Above,
@@ -200,6 +218,11 @@ impl BoxOpen {
     /// Configuration index.
     pub fn index(&self) -> usize {
         self.index
+    }
+
+    /// How the scene was reset.
+    pub fn reset(&self) -> Reset {
+        self.reset
     }
 
     /// The true scene.

@@ -23,6 +23,7 @@ use crate::layout::{
 };
 use crate::rng::SimRng;
 use crate::trajectory::Path;
+pub use host_core::Reset;
 use protocol::Outcome;
 
 /// Home (world, metres) of the left arm, right arm and torso effectors: action offset zero.
@@ -111,20 +112,37 @@ impl TaskKind {
     }
 }
 
-/// One configuration of a task's evaluation set.
+/// One configuration of a task's evaluation set, and how its scene is reset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct TaskConfig {
     /// The task.
     pub kind: TaskKind,
     /// Index in the evaluation set, `0..kind.eval_size()`.
     pub index: usize,
+    /// Nominal poses, or poses varied around them from the episode's seed.
+    pub reset: Reset,
 }
 
 impl TaskConfig {
+    /// Configuration `index` of `kind` with its nominal poses.
+    pub const fn new(kind: TaskKind, index: usize) -> Self {
+        Self {
+            kind,
+            index,
+            reset: Reset::Nominal,
+        }
+    }
+
+    /// The same configuration reset as `reset`.
+    pub const fn with_reset(mut self, reset: Reset) -> Self {
+        self.reset = reset;
+        self
+    }
+
     /// The evaluation set of `kind`, in order.
     pub fn eval_set(kind: TaskKind) -> Vec<Self> {
         (0..kind.eval_size())
-            .map(|index| Self { kind, index })
+            .map(|index| Self::new(kind, index))
             .collect()
     }
 
@@ -132,7 +150,7 @@ impl TaskConfig {
     /// `None`; `Err` carries the set's size when `index` is not in it.
     pub fn selection(kind: TaskKind, index: Option<usize>) -> Result<Vec<Self>, usize> {
         match index {
-            Some(index) if index < kind.eval_size() => Ok(vec![Self { kind, index }]),
+            Some(index) if index < kind.eval_size() => Ok(vec![Self::new(kind, index)]),
             Some(_) => Err(kind.eval_size()),
             None => Ok(Self::eval_set(kind)),
         }
@@ -228,7 +246,7 @@ pub enum Scene {
 }
 
 impl Scene {
-    /// The scene of an evaluation configuration.
+    /// The nominal scene of an evaluation configuration.
     pub fn of(config: TaskConfig) -> Self {
         match config.kind {
             TaskKind::Toss => Self::Toss(toss::Scene::of(config.index)),
@@ -265,6 +283,26 @@ impl Scene {
             Self::Toss(s) => Self::Toss(s.perceived(rng)),
             Self::PenCap(s) => Self::PenCap(s.perceived(rng)),
             Self::BoxOpen(s) => Self::BoxOpen(s.perceived(rng)),
+        }
+    }
+
+    /// The scene with every world position it holds (objects, bins, caps, seams) passed
+    /// through `f`: what a person who misjudges positions perceives.
+    pub fn map_points(&self, mut f: impl FnMut([f64; 3]) -> [f64; 3]) -> Self {
+        match *self {
+            Self::Toss(mut s) => {
+                s.object = f(s.object);
+                s.bin = f(s.bin);
+                Self::Toss(s)
+            }
+            Self::PenCap(mut s) => {
+                s.cap = f(s.cap);
+                Self::PenCap(s)
+            }
+            Self::BoxOpen(mut s) => {
+                s.seam = f(s.seam);
+                Self::BoxOpen(s)
+            }
         }
     }
 
@@ -391,33 +429,28 @@ pub enum Task {
 }
 
 impl Task {
-    /// Resets configuration `config`; `rng` draws the per-episode physical variation (the
-    /// in-hand grasp pose, which is set by hand at reset and not enumerated).
+    /// Resets configuration `config`; `rng` draws the per-episode physical variation: the
+    /// in-hand grasp pose, which is set by hand at reset and not enumerated, and, for a
+    /// [`Reset::Varied`] configuration, the scene's poses around the nominal ones (drawn
+    /// first, so a nominal reset draws exactly what it always did).
     pub fn new(config: TaskConfig, rng: &mut SimRng) -> Self {
         let params = BodyParams::S1;
+        let (index, reset) = (config.index, config.reset);
         match config.kind {
-            TaskKind::Toss => Self::Toss(toss::Toss::new(config.index, params, rng)),
-            TaskKind::PenCap => Self::PenCap(pen_cap::PenCap::new(config.index, params, rng)),
-            TaskKind::BoxOpen => Self::BoxOpen(box_open::BoxOpen::new(config.index, params, rng)),
+            TaskKind::Toss => Self::Toss(toss::Toss::new(index, reset, params, rng)),
+            TaskKind::PenCap => Self::PenCap(pen_cap::PenCap::new(index, reset, params, rng)),
+            TaskKind::BoxOpen => Self::BoxOpen(box_open::BoxOpen::new(index, reset, params, rng)),
         }
     }
 
     /// The configuration.
     pub fn config(&self) -> TaskConfig {
-        match self {
-            Self::Toss(t) => TaskConfig {
-                kind: TaskKind::Toss,
-                index: t.index(),
-            },
-            Self::PenCap(t) => TaskConfig {
-                kind: TaskKind::PenCap,
-                index: t.index(),
-            },
-            Self::BoxOpen(t) => TaskConfig {
-                kind: TaskKind::BoxOpen,
-                index: t.index(),
-            },
-        }
+        let (kind, index, reset) = match self {
+            Self::Toss(t) => (TaskKind::Toss, t.index(), t.reset()),
+            Self::PenCap(t) => (TaskKind::PenCap, t.index(), t.reset()),
+            Self::BoxOpen(t) => (TaskKind::BoxOpen, t.index(), t.reset()),
+        };
+        TaskConfig::new(kind, index).with_reset(reset)
     }
 
     /// Which task.

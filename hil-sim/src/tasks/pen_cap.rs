@@ -22,7 +22,7 @@
 //! Episode: 150 frames (5 s).
 
 use super::{
-    ArmPlan, Failure, HOME, Plant, Skill, StepOutcome, TABLE_Z, TaskKind, TaskStatus,
+    ArmPlan, Failure, HOME, Plant, Reset, Skill, StepOutcome, TABLE_Z, TaskKind, TaskStatus,
     compose_state, gripper_crossing, initial_action, outcome_of, step_body,
 };
 use crate::body::{Body, BodyParams};
@@ -72,6 +72,10 @@ pub const CENTRING_RANGE: f64 = 0.015;
 pub const PAD_HALF_LENGTH: f64 = 0.012;
 /// Standard deviation of the pen's in-hand pose across the axis, m.
 pub const IN_HAND_SIGMA: f64 = 0.0008;
+/// Varied resets: standard deviation of the cap's placement on the table (x, y), m.
+pub const RESET_CAP_SIGMA: f64 = 0.003;
+/// Varied resets: standard deviation of each hand's start offset from its state's, m.
+pub const RESET_HAND_SIGMA: f64 = 0.01;
 /// Base policy: fraction of the cap's and the meeting point's variation it adapts to.
 pub const ADAPTATION: f64 = 0.3;
 
@@ -110,6 +114,20 @@ impl Scene {
         [
             c[0], c[1], c[2], l[0], l[1], l[2], r[0], r[1], r[2], tip[0], tip[1], tip[2],
         ]
+    }
+
+    /// The scene as a person resets it by hand: cap and both hand starts jittered
+    /// around this one's (the cap stays on the table).
+    pub fn varied(&self, rng: &mut SimRng) -> Self {
+        let mut s = *self;
+        for k in 0..2 {
+            s.cap[k] += rng.gauss(RESET_CAP_SIGMA);
+        }
+        for k in 0..3 {
+            s.left_start[k] += rng.gauss(RESET_HAND_SIGMA);
+            s.right_start[k] += rng.gauss(RESET_HAND_SIGMA);
+        }
+        s
     }
 
     pub(crate) fn perceived(&self, rng: &mut SimRng) -> Self {
@@ -194,6 +212,7 @@ enum Cap {
 #[derive(Debug, Clone, PartialEq)]
 pub struct PenCap {
     index: usize,
+    reset: Reset,
     scene: Scene,
     body: Body,
     pen_in_hand: [f64; 3],
@@ -207,8 +226,11 @@ pub struct PenCap {
 
 impl PenCap {
     /// Configuration `index`; `rng` draws the pen's in-hand pose.
-    pub fn new(index: usize, params: BodyParams, rng: &mut SimRng) -> Self {
-        let scene = Scene::of(index);
+    pub fn new(index: usize, reset: Reset, params: BodyParams, rng: &mut SimRng) -> Self {
+        let scene = match reset {
+            Reset::Nominal => Scene::of(index),
+            Reset::Varied => Scene::of(index).varied(rng),
+        };
         let initial = initial_action(scene.left_start, scene.right_start, [1.0, 0.0]);
         let pen_in_hand = add3(
             PEN_OFFSET,
@@ -216,6 +238,7 @@ impl PenCap {
         );
         Self {
             index,
+            reset,
             scene,
             body: Body::new(params, HOME, &initial),
             pen_in_hand,
@@ -230,6 +253,11 @@ impl PenCap {
     /// Configuration index.
     pub fn index(&self) -> usize {
         self.index
+    }
+
+    /// How the scene was reset.
+    pub fn reset(&self) -> Reset {
+        self.reset
     }
 
     /// The true scene.

@@ -26,8 +26,8 @@
 //! Episode: 126 frames (4.2 s); the object leaves at frame 97 and lands by frame 116.
 
 use super::{
-    ArmPlan, Failure, GRAVITY, HOME, Plant, Skill, StepOutcome, TABLE_Z, TaskKind, TaskStatus,
-    compose_state, gripper_crossing, initial_action, outcome_of, step_body,
+    ArmPlan, Failure, GRAVITY, HOME, Plant, Reset, Skill, StepOutcome, TABLE_Z, TaskKind,
+    TaskStatus, compose_state, gripper_crossing, initial_action, outcome_of, step_body,
 };
 use crate::body::{Body, BodyParams, gripper_open_delay};
 use crate::layout::{Action, Effector, RIGHT_GRIPPER, State};
@@ -76,6 +76,13 @@ pub const RELEASE_COMMAND: u32 = 96;
 /// Frames of the gripper's opening ramp.
 pub const RELEASE_RAMP: u32 = 2;
 
+/// Varied resets: standard deviation of the object's placement on the table (x, y), m.
+pub const RESET_OBJECT_SIGMA: f64 = 0.01;
+/// Varied resets: standard deviation of the bin's placement on the floor (x, y), m.
+pub const RESET_BIN_SIGMA: f64 = 0.02;
+/// Varied resets: standard deviation of the right hand's start offset from home, m.
+pub const RESET_HAND_SIGMA: f64 = 0.01;
+
 /// Base policy: fraction by which the release speed regresses toward the mid bin's.
 pub const SPEED_REGRESSION: f64 = 0.14;
 /// Base policy: relative release-speed error common to every bin (it throws short).
@@ -94,13 +101,15 @@ pub fn capture_half_extent() -> [f64; 2] {
     ]
 }
 
-/// What the cameras see: where the object and the bin are.
+/// What the cameras see: where the object and the bin are, and where the hand starts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scene {
     /// Object centre (world).
     pub object: [f64; 3],
     /// Bin opening centre (world).
     pub bin: [f64; 3],
+    /// The right hand's start, as an offset from home (zero in every nominal scene).
+    pub hand_start: [f64; 3],
 }
 
 impl Scene {
@@ -117,13 +126,29 @@ impl Scene {
                 RELEASE_POINT[1] + distance * bearing.sin(),
                 BIN_HEIGHT,
             ],
+            hand_start: [0.0; 3],
         }
+    }
+
+    /// The scene as a person resets it by hand: object, bin and hand start jittered around
+    /// this one's (heights stay: the object rests on the table, the bin on the floor).
+    pub fn varied(&self, rng: &mut SimRng) -> Self {
+        let mut s = *self;
+        for k in 0..2 {
+            s.object[k] += rng.gauss(RESET_OBJECT_SIGMA);
+            s.bin[k] += rng.gauss(RESET_BIN_SIGMA);
+        }
+        for h in s.hand_start.iter_mut() {
+            *h += rng.gauss(RESET_HAND_SIGMA);
+        }
+        s
     }
 
     pub(crate) fn from_obs(obs: &[f64; 12]) -> Self {
         Self {
             object: [obs[0], obs[1], obs[2]],
             bin: [obs[3], obs[4], obs[5]],
+            hand_start: [obs[9], obs[10], obs[11]],
         }
     }
 
@@ -131,8 +156,9 @@ impl Scene {
         let o = self.object;
         let b = self.bin;
         let n = object_now;
+        let h = self.hand_start;
         [
-            o[0], o[1], o[2], b[0], b[1], b[2], n[0], n[1], n[2], 0.0, 0.0, 0.0,
+            o[0], o[1], o[2], b[0], b[1], b[2], n[0], n[1], n[2], h[0], h[1], h[2],
         ]
     }
 
@@ -217,7 +243,7 @@ impl Scene {
         let s_release = profile.distance((release_frame - f64::from(SWING_START)) / params.rate_hz);
         let start = sub3(sub3(RELEASE_POINT, scale3(dir, s_release)), home);
         let grasp = sub3(self.object, home);
-        let right = Path::start([0.0; 3])
+        let right = Path::start(self.hand_start)
             .hold_until(6.0)
             .move_to(30.0, add3(grasp, [0.0, 0.0, 0.10]))
             .move_to(42.0, grasp)
@@ -340,6 +366,7 @@ pub fn landing_error(scene: &Scene, p: [f64; 3], v: [f64; 3]) -> Option<([f64; 2
 #[derive(Debug, Clone, PartialEq)]
 pub struct Toss {
     index: usize,
+    reset: Reset,
     scene: Scene,
     body: Body,
     object: Object,
@@ -350,12 +377,17 @@ pub struct Toss {
 }
 
 impl Toss {
-    /// Configuration `index` at rest at home.
-    pub fn new(index: usize, params: BodyParams, _rng: &mut SimRng) -> Self {
-        let initial = initial_action([0.0; 3], [0.0; 3], [0.0, 0.0]);
+    /// Configuration `index` at rest, reset as `reset` (`rng` draws a varied scene).
+    pub fn new(index: usize, reset: Reset, params: BodyParams, rng: &mut SimRng) -> Self {
+        let scene = match reset {
+            Reset::Nominal => Scene::of(index),
+            Reset::Varied => Scene::of(index).varied(rng),
+        };
+        let initial = initial_action([0.0; 3], scene.hand_start, [0.0, 0.0]);
         Self {
             index,
-            scene: Scene::of(index),
+            reset,
+            scene,
             body: Body::new(params, HOME, &initial),
             object: Object::OnTable,
             status: TaskStatus::Running,
@@ -368,6 +400,11 @@ impl Toss {
     /// Configuration index.
     pub fn index(&self) -> usize {
         self.index
+    }
+
+    /// How the scene was reset.
+    pub fn reset(&self) -> Reset {
+        self.reset
     }
 
     /// The true scene.
