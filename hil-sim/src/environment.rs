@@ -16,11 +16,43 @@ use host_core::{
     Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator, Reset,
 };
 
+/// How the simulator runs training episodes (the `[simulator]` table of a run's TOML file).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimulatorSettings {
+    /// Execution of the seed and online episodes; evaluation is always asynchronous, as
+    /// deployed. `"synchronous"` is the `sync` ablation.
+    pub training_execution: TrainingExecution,
+}
+
+/// Execution of training episodes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainingExecution {
+    /// The robot keeps executing while the next chunk is inferred (as deployed).
+    #[default]
+    Asynchronous,
+    /// The robot pauses at every chunk boundary until the chunk arrives.
+    Synchronous,
+}
+
+impl SimulatorSettings {
+    /// The environment of `kind` these settings describe.
+    pub fn environment(&self, kind: TaskKind) -> SimEnvironment {
+        let mode = match self.training_execution {
+            TrainingExecution::Asynchronous => ExecutionMode::Asynchronous,
+            TrainingExecution::Synchronous => ExecutionMode::Synchronous,
+        };
+        SimEnvironment::new(kind).with_training_mode(mode)
+    }
+}
+
 /// One task of the simulator, run in process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SimEnvironment {
     kind: TaskKind,
     mode: ExecutionMode,
+    training_mode: ExecutionMode,
 }
 
 impl SimEnvironment {
@@ -29,12 +61,21 @@ impl SimEnvironment {
         Self {
             kind,
             mode: ExecutionMode::Asynchronous,
+            training_mode: ExecutionMode::Asynchronous,
         }
     }
 
-    /// The same episodes in `mode` (the synchronous baseline).
+    /// The same episodes, training and evaluation, in `mode` (the synchronous baseline).
     pub fn with_mode(mut self, mode: ExecutionMode) -> Self {
         self.mode = mode;
+        self.training_mode = mode;
+        self
+    }
+
+    /// Training episodes (seed and online) in `mode`, evaluation as before: the `sync`
+    /// ablation trains with pauses at chunk boundaries and is evaluated as deployed.
+    pub fn with_training_mode(mut self, mode: ExecutionMode) -> Self {
+        self.training_mode = mode;
         self
     }
 
@@ -131,7 +172,11 @@ impl Environment for SimEnvironment {
             return Err(EnvError::UnknownConfiguration(episode.configuration));
         }
         let config = TaskConfig::new(self.kind, index).with_reset(episode.reset);
-        let record = SimLoop::new(config, episode.seed, self.mode)
+        let mode = match episode.phase {
+            EpisodePhase::Evaluation => self.mode,
+            EpisodePhase::Seed | EpisodePhase::Online => self.training_mode,
+        };
+        let record = SimLoop::new(config, episode.seed, mode)
             .with_phase(episode.phase)
             .with_actor(actor)
             .with_operator(operator)

@@ -114,6 +114,15 @@ impl Environment for ScriptedEnvironment {
         Self::info(run_seed, index, EpisodePhase::Online)
     }
 
+    fn held_out_set(&self, run_seed: u64) -> Vec<EpisodeInfo> {
+        (0..Self::CONFIGURATIONS)
+            .map(|c| EpisodeInfo {
+                reset: Reset::Varied,
+                ..Self::info(run_seed ^ 0x4845_4C44, 2000 + c, EpisodePhase::Evaluation)
+            })
+            .collect()
+    }
+
     fn evaluation_set(&self, run_seed: u64) -> Vec<EpisodeInfo> {
         (0..Self::CONFIGURATIONS)
             .map(|c| Self::info(!run_seed, 1000 + c, EpisodePhase::Evaluation))

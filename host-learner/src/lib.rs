@@ -8,6 +8,7 @@ pub mod episode;
 pub mod learner;
 pub mod report;
 pub mod serve;
+pub mod study;
 pub mod train;
 
 pub use device::{DeviceChoice, libtorch_summary};

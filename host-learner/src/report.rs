@@ -1,8 +1,9 @@
 //! Run reports: `report.json`, `report.csv`, a learning-curve PNG and a terminal table.
 //!
 //! The JSON shape is the contract tools read:
-//! `{"task", "seed", "checkpoints": [{"episodes", "successes", "trials", "success_rate"}],
-//! "smoothness": {"rms_acc", "rms_jerk"}}`.
+//! `{"task", "seed", "checkpoints": [{"episodes", "successes", "trials", "success_rate",
+//! "held_out_successes", "held_out_trials", "rms_acc", "rms_jerk"}], "smoothness":
+//! {"rms_acc", "rms_jerk"}, "training": [{"first", "last", "successes", "intervened"}]}`.
 
 use anyhow::{Context, Result, bail};
 use plotters::prelude::*;
@@ -24,22 +25,84 @@ pub struct CheckpointResult {
     pub trials: u32,
     /// `successes / trials`.
     pub success_rate: f64,
+    /// Successful episodes of the held-out set (varied resets, never trained on).
+    #[serde(default)]
+    pub held_out_successes: u32,
+    /// Episodes of the held-out set (0: the environment has none).
+    #[serde(default)]
+    pub held_out_trials: u32,
+    /// RMS end-effector acceleration over the evaluation set, m/s².
+    #[serde(default)]
+    pub rms_acc: f64,
+    /// RMS end-effector jerk over the evaluation set, m/s³.
+    #[serde(default)]
+    pub rms_jerk: f64,
 }
 
 impl CheckpointResult {
     /// A result with its rate computed.
     pub fn new(episodes: u32, successes: u32, trials: u32) -> Self {
-        let success_rate = if trials == 0 {
-            0.0
-        } else {
-            f64::from(successes) / f64::from(trials)
-        };
         Self {
             episodes,
             successes,
             trials,
-            success_rate,
+            success_rate: rate(successes, trials),
+            held_out_successes: 0,
+            held_out_trials: 0,
+            rms_acc: 0.0,
+            rms_jerk: 0.0,
         }
+    }
+
+    /// The held-out set's success rate (`None`: there was none).
+    pub fn held_out_rate(&self) -> Option<f64> {
+        (self.held_out_trials > 0).then(|| rate(self.held_out_successes, self.held_out_trials))
+    }
+}
+
+fn rate(successes: u32, trials: u32) -> f64 {
+    if trials == 0 {
+        0.0
+    } else {
+        f64::from(successes) / f64::from(trials)
+    }
+}
+
+/// Training episodes `first..=last` (1-based, seed episodes included): how many
+/// succeeded and in how many the operator intervened.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrainingBlock {
+    /// First episode of the block.
+    pub first: u32,
+    /// Last episode of the block.
+    pub last: u32,
+    /// Successful episodes.
+    pub successes: u32,
+    /// Episodes with at least one intervened chunk.
+    pub intervened: u32,
+}
+
+impl TrainingBlock {
+    /// Episodes in the block.
+    pub fn episodes(&self) -> u32 {
+        self.last + 1 - self.first
+    }
+
+    /// Blocks of `size` episodes from `(success, intervened)` per episode, in order.
+    pub fn blocks(episodes: &[(bool, bool)], size: usize) -> Vec<Self> {
+        episodes
+            .chunks(size.max(1))
+            .enumerate()
+            .map(|(k, block)| {
+                let first = (k * size.max(1)) as u32 + 1;
+                Self {
+                    first,
+                    last: first + block.len() as u32 - 1,
+                    successes: block.iter().filter(|e| e.0).count() as u32,
+                    intervened: block.iter().filter(|e| e.1).count() as u32,
+                }
+            })
+            .collect()
     }
 }
 
@@ -63,6 +126,9 @@ pub struct Report {
     pub checkpoints: Vec<CheckpointResult>,
     /// Smoothness of the last evaluation.
     pub smoothness: Smoothness,
+    /// Training success and intervention per 10 training episodes.
+    #[serde(default)]
+    pub training: Vec<TrainingBlock>,
 }
 
 /// The files [`Report::write`] produced.
@@ -99,20 +165,24 @@ impl Report {
 
     /// One row per checkpoint; the smoothness repeats on every row so each row stands alone.
     pub fn to_csv(&self) -> String {
-        let mut csv =
-            String::from("task,seed,episodes,successes,trials,success_rate,rms_acc,rms_jerk\n");
+        let mut csv = String::from(
+            "task,seed,episodes,successes,trials,success_rate,held_out_successes,\
+             held_out_trials,rms_acc,rms_jerk\n",
+        );
         for point in &self.checkpoints {
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{:.4},{:.6},{:.6}",
+                "{},{},{},{},{},{:.4},{},{},{:.6},{:.6}",
                 self.task,
                 self.seed,
                 point.episodes,
                 point.successes,
                 point.trials,
                 point.success_rate,
-                self.smoothness.rms_acc,
-                self.smoothness.rms_jerk
+                point.held_out_successes,
+                point.held_out_trials,
+                point.rms_acc,
+                point.rms_jerk
             );
         }
         csv
@@ -121,20 +191,40 @@ impl Report {
     /// The final table for the terminal.
     pub fn table(&self) -> String {
         let mut table = format!("{} (seed {})\n", self.task, self.seed);
-        table.push_str("  episodes  successes  success rate\n");
+        table.push_str("  episodes  successes  success rate  held-out (varied resets)\n");
         for point in &self.checkpoints {
             let label = if point.episodes == 0 {
                 "base".to_owned()
             } else {
                 point.episodes.to_string()
             };
+            let held_out = point.held_out_rate().map_or(String::new(), |r| {
+                format!(
+                    "  {:>4} / {:<4} {:>6.1} %",
+                    point.held_out_successes,
+                    point.held_out_trials,
+                    100.0 * r
+                )
+            });
             let _ = writeln!(
                 table,
-                "  {label:>8}  {:>4} / {:<4} {:>8.1} %",
+                "  {label:>8}  {:>4} / {:<4} {:>8.1} %{held_out}",
                 point.successes,
                 point.trials,
                 100.0 * point.success_rate
             );
+        }
+        if !self.training.is_empty() {
+            table.push_str("  training episodes: success / operator intervened, per block\n  ");
+            for (k, b) in self.training.iter().enumerate() {
+                let sep = if k > 0 && k % 5 == 0 { "\n  " } else { " " };
+                let _ = write!(
+                    table,
+                    "{sep}{}-{}: {}/{}",
+                    b.first, b.last, b.successes, b.intervened
+                );
+            }
+            table.push('\n');
         }
         let _ = write!(
             table,
@@ -194,6 +284,27 @@ impl Report {
                         .map(|&(x, y)| Circle::new((x, y), 4, BLUE.filled())),
                 )
                 .map_err(plot_error)?;
+            let held_out: Vec<(u32, f64)> = self
+                .checkpoints
+                .iter()
+                .filter_map(|p| p.held_out_rate().map(|r| (p.episodes, 100.0 * r)))
+                .collect();
+            if !held_out.is_empty() {
+                let orange = RGBColor(230, 120, 20);
+                chart
+                    .draw_series(LineSeries::new(
+                        held_out.iter().copied(),
+                        orange.stroke_width(2),
+                    ))
+                    .map_err(plot_error)?;
+                chart
+                    .draw_series(
+                        held_out
+                            .iter()
+                            .map(|&(x, y)| TriangleMarker::new((x, y), 5, orange.filled())),
+                    )
+                    .map_err(plot_error)?;
+            }
             root.present().map_err(plot_error)?;
         }
         fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
@@ -209,7 +320,7 @@ const FONT_CANDIDATES: &[&str] = &[
 ];
 
 /// Plotters draws text with `ab_glyph`, which needs a font given to it once.
-fn register_font() -> Result<()> {
+pub(crate) fn register_font() -> Result<()> {
     static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
     REGISTERED
         .get_or_init(|| {
@@ -233,7 +344,7 @@ fn plot_error<E: std::fmt::Debug>(error: E) -> anyhow::Error {
     anyhow::anyhow!("drawing the learning curve: {error:?}")
 }
 
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     let partial = path.with_extension("partial");
     fs::write(&partial, bytes).with_context(|| format!("writing {}", partial.display()))?;
     fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
@@ -254,13 +365,46 @@ mod tests {
             checkpoints: vec![
                 CheckpointResult::new(0, 7, 18),
                 CheckpointResult::new(150, 14, 18),
-                CheckpointResult::new(250, 17, 18),
+                CheckpointResult {
+                    held_out_successes: 15,
+                    held_out_trials: 18,
+                    ..CheckpointResult::new(250, 17, 18)
+                },
             ],
             smoothness: Smoothness {
                 rms_acc: 1.25,
                 rms_jerk: 30.5,
             },
+            training: TrainingBlock::blocks(&[(true, true), (false, false), (true, false)], 2),
         }
+    }
+
+    #[test]
+    fn training_blocks_count_successes_and_interventions_per_block() {
+        let blocks = sample().training;
+        assert_eq!(blocks.len(), 2);
+        assert_eq!((blocks[0].first, blocks[0].last), (1, 2));
+        assert_eq!((blocks[0].successes, blocks[0].intervened), (1, 1));
+        assert_eq!(
+            (blocks[1].first, blocks[1].last, blocks[1].episodes()),
+            (3, 3, 1)
+        );
+        assert_eq!((blocks[1].successes, blocks[1].intervened), (1, 0));
+        let table = sample().table();
+        assert!(
+            table.contains("1-2: 1/1") && table.contains("3-3: 1/0"),
+            "{table}"
+        );
+        assert!(table.contains("15 / 18"), "held-out column: {table}");
+    }
+
+    #[test]
+    fn a_report_without_the_newer_fields_still_reads() {
+        let old = r#"{"task":"toss","seed":1,"checkpoints":[{"episodes":0,"successes":7,
+            "trials":18,"success_rate":0.3889}],"smoothness":{"rms_acc":1.0,"rms_jerk":2.0}}"#;
+        let report: Report = serde_json::from_str(old).expect("old report");
+        assert!(report.training.is_empty());
+        assert_eq!(report.checkpoints[0].held_out_rate(), None);
     }
 
     #[test]

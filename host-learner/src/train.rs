@@ -38,8 +38,9 @@ use crate::learner::{
     Counters, EpisodeId, EpisodeMeta, Learner, LearnerConfig, LearnerError, LearnerRng,
     ReplayStore, Shapes,
 };
-use crate::report::{CheckpointResult, Report, Smoothness};
-use host_core::{EnvError, Environment, EpisodePhase, NoOperator, Operator};
+use crate::report::{CheckpointResult, Report, Smoothness, TrainingBlock};
+use host_core::{EnvError, Environment, EpisodeInfo, EpisodePhase, NoOperator, Operator};
+use protocol::Outcome;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -217,6 +218,12 @@ pub struct EvalPoint {
     pub rms_acc: f64,
     /// RMS end-effector jerk over the arms, m/s³.
     pub rms_jerk: f64,
+    /// Successful episodes of the held-out set.
+    #[serde(default)]
+    pub held_out_successes: u32,
+    /// Episodes of the held-out set (0: the environment has none).
+    #[serde(default)]
+    pub held_out_trials: u32,
 }
 
 /// What a finished run returns.
@@ -281,18 +288,26 @@ pub fn evaluate(
     observer: &mut dyn Observer,
 ) -> RunResult<EvalPoint> {
     let set = env.evaluation_set(seed);
+    let held_out = env.held_out_set(seed);
+    let total = set.len() + held_out.len();
     let mut successes = 0;
+    let mut held_out_successes = 0;
     let (mut acc, mut jerk) = (0.0, 0.0);
-    for (i, info) in set.iter().enumerate() {
-        observer.evaluating(episodes, i, set.len());
+    for (i, info) in set.iter().chain(held_out.iter()).enumerate() {
+        observer.evaluating(episodes, i, total);
         let mut actor = NetActor::new(net.map(Rc::clone), None);
         let log = env.run_episode(info, &mut actor, &mut NoOperator)?;
         log.check()
             .map_err(|e| RunError::Learner(LearnerError::Record(e.to_string())))?;
-        successes += u32::from(log.succeeded());
-        let s = log.smoothness.unwrap_or_default();
-        acc += s.rms_acc * s.rms_acc;
-        jerk += s.rms_jerk * s.rms_jerk;
+        if i < set.len() {
+            successes += u32::from(log.succeeded());
+            // Smoothness on the nominal set: the same episodes at every point.
+            let s = log.smoothness.unwrap_or_default();
+            acc += s.rms_acc * s.rms_acc;
+            jerk += s.rms_jerk * s.rms_jerk;
+        } else {
+            held_out_successes += u32::from(log.succeeded());
+        }
     }
     let n = set.len().max(1) as f64;
     Ok(EvalPoint {
@@ -301,23 +316,36 @@ pub fn evaluate(
         trials: set.len() as u32,
         rms_acc: (acc / n).sqrt(),
         rms_jerk: (jerk / n).sqrt(),
+        held_out_successes,
+        held_out_trials: held_out.len() as u32,
     })
 }
 
-/// The report of `points`.
-pub fn report_of(task: &str, seed: u64, points: &[EvalPoint]) -> Report {
+/// Training episodes per block of the report's training curve.
+pub const TRAINING_BLOCK: usize = 10;
+
+/// The report of `points`, with the training curve of `training` (per training episode:
+/// succeeded, operator intervened).
+pub fn report_of(task: &str, seed: u64, points: &[EvalPoint], training: &[(bool, bool)]) -> Report {
     let last = points.last();
     Report {
         task: task.to_owned(),
         seed,
         checkpoints: points
             .iter()
-            .map(|p| CheckpointResult::new(p.episodes, p.successes, p.trials))
+            .map(|p| CheckpointResult {
+                held_out_successes: p.held_out_successes,
+                held_out_trials: p.held_out_trials,
+                rms_acc: p.rms_acc,
+                rms_jerk: p.rms_jerk,
+                ..CheckpointResult::new(p.episodes, p.successes, p.trials)
+            })
             .collect(),
         smoothness: Smoothness {
             rms_acc: last.map_or(0.0, |p| p.rms_acc),
             rms_jerk: last.map_or(0.0, |p| p.rms_jerk),
         },
+        training: TrainingBlock::blocks(training, TRAINING_BLOCK),
     }
 }
 
@@ -818,9 +846,16 @@ async fn run(
         evaluations.push(point);
         link.checkpoint(ckpt.clone(), run_state(&evaluations))
             .await?;
-        write_report(options, &task, &evaluations)?;
+        write_report(options, &task, &evaluations, &replay)?;
     }
 
+    // The person remembers how the episodes already in the replay went (a resumed run's
+    // operator decides as the uninterrupted run's would).
+    for (k, record) in replay.episodes()?.iter().enumerate() {
+        let index = k as u32 + 1;
+        let info = training_info(env, options.seed, index, rollout.config.seed_episodes);
+        operator.end(&info, record.outcome);
+    }
     observer.start(trained_through, options.episodes);
     for index in trained_through + 1..=options.episodes {
         let (id, success) = match stored.get(index as usize - 1) {
@@ -856,7 +891,7 @@ async fn run(
             evaluations.push(point);
             link.checkpoint(ckpt.clone(), run_state(&evaluations))
                 .await?;
-            write_report(options, &task, &evaluations)?;
+            write_report(options, &task, &evaluations, &replay)?;
         }
         tokio::task::yield_now().await;
     }
@@ -868,7 +903,7 @@ async fn run(
         }
     };
     link.finish()?;
-    let report = write_report(options, &task, &evaluations)?;
+    let report = write_report(options, &task, &evaluations, &replay)?;
     Ok(RunSummary {
         report,
         counters,
@@ -998,6 +1033,17 @@ fn open_replay(
     Ok((replay, stored))
 }
 
+/// Training episode `index` of run `seed`, phased as seeding or online.
+fn training_info(env: &dyn Environment, seed: u64, index: u32, seed_episodes: u32) -> EpisodeInfo {
+    let mut info = env.training_episode(seed, index);
+    info.phase = if index > seed_episodes {
+        EpisodePhase::Online
+    } else {
+        EpisodePhase::Seed
+    };
+    info
+}
+
 /// Process 1's own state: its copy of the actor and what it needs to run an episode.
 struct Rollout {
     net: Rc<PolicyNet>,
@@ -1021,12 +1067,7 @@ impl Rollout {
     ) -> RunResult<(EpisodeId, bool)> {
         let config = &self.config;
         let online = index > config.seed_episodes;
-        let mut info = env.training_episode(self.seed, index);
-        info.phase = if online {
-            EpisodePhase::Online
-        } else {
-            EpisodePhase::Seed
-        };
+        let info = training_info(env, self.seed, index, config.seed_episodes);
         let mut actor = if online {
             link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
                 .await?;
@@ -1046,6 +1087,7 @@ impl Rollout {
         };
         let log = env.run_episode(&info, &mut actor, operator)?;
         drop(actor);
+        operator.end(&info, log.outcome);
         let (transitions, interventions) =
             transitions_from_log(&log, &self.shapes, self.config.gamma)?;
         let id = replay.begin_episode(&EpisodeMeta {
@@ -1070,10 +1112,20 @@ impl Rollout {
     }
 }
 
-fn write_report(options: &RunOptions, task: &str, points: &[EvalPoint]) -> RunResult<Report> {
+fn write_report(
+    options: &RunOptions,
+    task: &str,
+    points: &[EvalPoint],
+    replay: &ReplayStore,
+) -> RunResult<Report> {
     let mut points = points.to_vec();
     points.sort_by_key(|p| p.episodes);
-    let report = report_of(task, options.seed, &points);
+    let training: Vec<(bool, bool)> = replay
+        .episodes()?
+        .iter()
+        .map(|e| (e.outcome == Outcome::Success, e.interventions > 0))
+        .collect();
+    let report = report_of(task, options.seed, &points, &training);
     report.write(&options.out).map_err(RunError::Report)?;
     Ok(report)
 }

@@ -4,9 +4,9 @@
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use hil_sim::base_policy::{LatencyModel, TOKEN_DIMS};
-use hil_sim::environment::SimEnvironment;
+use hil_sim::environment::{SimEnvironment, SimulatorSettings, TrainingExecution};
 use hil_sim::host_core::{NoOperator, Operator};
-use hil_sim::operator::OperatorSettings;
+use hil_sim::operator::{InterventionChoice, OperatorSettings};
 use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use host_learner::device::DeviceChoice;
@@ -76,7 +76,11 @@ pub struct TrainArgs {
     /// libtorch intra-op threads (0: libtorch's default).
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
-    /// Output folder [default: runs/<task>-seed<seed>].
+    /// A named change to the method (each is also a config key).
+    #[arg(long, value_enum, default_value_t = Ablation::Default)]
+    pub ablation: Ablation,
+    /// Output folder [default: runs/<task>-seed<seed>, with `-<ablation>` appended for an
+    /// ablation].
     #[arg(long)]
     pub out: Option<PathBuf>,
 }
@@ -288,12 +292,25 @@ fn writable_out(dir: &Path) -> Result<(), RunError> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     set_threads(args.threads);
     let device = args.device.resolve()?;
-    let (config, operator) = match &args.config {
+    let run_config = match &args.config {
         Some(path) => load_run_config(path)?,
-        None => (LearnerConfig::default(), OperatorSettings::default()),
+        None => RunConfig::default(),
     };
+    let RunConfig {
+        learner: config,
+        operator,
+        simulator,
+    } = args.ablation.apply(run_config);
     let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from(format!("runs/{}-seed{}", task_name(args.task), args.seed))
+        let suffix = match args.ablation {
+            Ablation::Default => String::new(),
+            a => format!("-{}", a.name()),
+        };
+        PathBuf::from(format!(
+            "runs/{}-seed{}{suffix}",
+            task_name(args.task),
+            args.seed
+        ))
     });
     let mut eval_at = args.eval_at.clone();
     eval_at.sort_unstable();
@@ -311,9 +328,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     train::validate(&options)?;
     writable_out(&out)?;
     println!(
-        "smoothrl train: task {}, seed {}, {} episodes, evaluation at 0,{}, device {}, {} -> {}",
+        "smoothrl train: task {}, seed {}, ablation {}, {} episodes, evaluation at 0,{}, \
+         device {}, {} -> {}",
         task_name(args.task),
         args.seed,
+        args.ablation.name(),
         args.episodes,
         options
             .eval_at
@@ -329,7 +348,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         },
         out.display()
     );
-    let mut env = SimEnvironment::new(args.task.kind());
+    let mut env = simulator.environment(args.task.kind());
     let mut sim_operator = operator.operator(args.task.kind());
     let operator: &mut dyn Operator = match sim_operator.as_mut() {
         Some(op) => op,
@@ -380,7 +399,7 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     })?;
     let learn = if args.learn {
         let config = match &args.config {
-            Some(path) => load_run_config(path)?.0,
+            Some(path) => load_run_config(path)?.learner,
             None => LearnerConfig::default(),
         };
         let out = args.out.clone().unwrap_or_else(|| {
@@ -520,7 +539,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     progress.done();
     let point = point?;
     progress.evaluated(&point);
-    let report: Report = report_of(args.task.kind().name(), args.seed, &[point]);
+    let report: Report = report_of(args.task.kind().name(), args.seed, &[point], &[]);
     report
         .write(&out)
         .with_context(|| format!("writing the report into {}", out.display()))?;
@@ -528,13 +547,72 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A run's configuration: the learner's, the simulated operator's and the simulator's.
+#[derive(Debug, Clone, Default)]
+pub struct RunConfig {
+    /// Learner hyper-parameters (top-level keys).
+    pub learner: LearnerConfig,
+    /// The simulated operator (`[operator]`).
+    pub operator: OperatorSettings,
+    /// The simulator (`[simulator]`).
+    pub simulator: SimulatorSettings,
+}
+
+/// A named change to the default method (`--ablation`), each the same as a config key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Ablation {
+    /// The method as configured.
+    Default,
+    /// Train with synchronous execution, evaluate asynchronously
+    /// (`[simulator] training_execution = "synchronous"`).
+    Sync,
+    /// No value term in the actor loss (`w_q = 0`).
+    BcOnly,
+    /// No smoothness penalty (`w_smooth = 0`).
+    NoSmooth,
+    /// Nobody intervenes (`[operator] intervention = "none"`).
+    NoOperator,
+}
+
+impl Ablation {
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Default => "default",
+            Self::Sync => "sync",
+            Self::BcOnly => "bc-only",
+            Self::NoSmooth => "no-smooth",
+            Self::NoOperator => "no-operator",
+        }
+    }
+
+    /// `config` with this ablation applied.
+    pub fn apply(self, mut config: RunConfig) -> RunConfig {
+        match self {
+            Self::Default => {}
+            Self::Sync => config.simulator.training_execution = TrainingExecution::Synchronous,
+            Self::BcOnly => config.learner.w_q = 0.0,
+            Self::NoSmooth => config.learner.w_smooth = 0.0,
+            Self::NoOperator => config.operator.intervention = InterventionChoice::None,
+        }
+        config
+    }
+}
+
 /// Reads a run's TOML file: learner keys at the top level, the simulated operator's in an
-/// `[operator]` table (both optional; unknown keys are an error).
-pub fn load_run_config(path: &Path) -> anyhow::Result<(LearnerConfig, OperatorSettings)> {
+/// `[operator]` table and the simulator's in a `[simulator]` table (all optional; unknown
+/// keys are an error).
+pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut table: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let simulator = match table.remove("simulator") {
+        Some(value) => value
+            .try_into()
+            .with_context(|| format!("{}: [simulator]", path.display()))?,
+        None => SimulatorSettings::default(),
+    };
     let operator = match table.remove("operator") {
         Some(value) => {
             let settings: OperatorSettings = value
@@ -548,5 +626,9 @@ pub fn load_run_config(path: &Path) -> anyhow::Result<(LearnerConfig, OperatorSe
     let learner = LearnerConfig::from_toml_str(&toml::to_string(&table)?)
         .with_context(|| format!("{}", path.display()))?;
     learner.validate()?;
-    Ok((learner, operator))
+    Ok(RunConfig {
+        learner,
+        operator,
+        simulator,
+    })
 }

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 mod cli;
+mod study;
 
 use cli::{
     EvalArgs, KeygenArgs, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, replay, serve, train,
@@ -29,6 +30,8 @@ enum Command {
     Replay(ReplayCommand),
     /// Write a new random link key to FILE (mode 0600; never overwrites).
     Keygen(KeygenArgs),
+    /// Train every (task, seed, condition), resumably, and pool them with intervals.
+    Study(study::StudyArgs),
 }
 
 fn main() -> ExitCode {
@@ -66,6 +69,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Serve(args)) => serve(&args),
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Keygen(args)) => keygen(&args),
+        Some(Command::Study(args)) => study::study(&args),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

@@ -60,6 +60,8 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
     assert_eq!(episodes, [0, 4, 6]);
     for p in points {
         assert_eq!(p["trials"], 18);
+        // The held-out set: the same 18 configurations, varied resets.
+        assert_eq!(p["held_out_trials"], 18);
         let rate = p["success_rate"].as_f64().expect("rate");
         let expected = p["successes"].as_f64().expect("successes") / 18.0;
         assert!((rate - expected).abs() < 1e-9);
@@ -243,6 +245,74 @@ fn bad_input_gives_a_clear_error_and_a_non_zero_exit() {
             .arg(&out),
         "no checkpoint",
     );
+    fails_with(
+        train(&["--task", "toss", "--ablation", "no-critic"])
+            .arg("--out")
+            .arg(&out),
+        "invalid value 'no-critic'",
+    );
+    std::fs::write(&bad, "[simulator]\ntraining_execution = \"sometimes\"\n").expect("write");
+    fails_with(
+        train(&["--task", "toss", "--config"])
+            .arg(&bad)
+            .arg("--out")
+            .arg(&out),
+        "[simulator]",
+    );
+}
+
+#[test]
+fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = tiny_config(dir.path());
+    let out = dir.path().join("study");
+    let study = |episodes: &str| {
+        let mut cmd = smoothrl();
+        cmd.args(["study", "--tasks", "toss", "--seeds", "0..2"])
+            .args(["--ablations", "default,bc-only", "--jobs", "2"])
+            .args(["--episodes", episodes, "--eval-at", "4", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out);
+        cmd
+    };
+    let output = run(&mut study("4"));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(stdout.contains("0 done, 4 to run"), "{stdout}");
+    for run in [
+        "default/seed0",
+        "default/seed1",
+        "bc-only/seed0",
+        "bc-only/seed1",
+    ] {
+        let report = report_json(&out.join("toss").join(run));
+        assert_eq!(report["checkpoints"][1]["episodes"], 4, "{run}");
+    }
+    let table = std::fs::read_to_string(out.join("table.md")).expect("table.md");
+    assert!(table.contains("| toss | default | 2 | 4 |"), "{table}");
+    assert!(table.contains("| toss | bc-only | 4 |"), "the gap: {table}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("study.json")).expect("study.json"))
+            .expect("json");
+    assert_eq!(summary["conditions"].as_array().map(Vec::len), Some(2));
+    assert!(out.join("curves-toss.png").is_file() && out.join("training-toss.png").is_file());
+
+    // Again: nothing to run, the same pooled table.
+    let output = run(&mut study("4"));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout}");
+    assert!(stdout.contains("4 done, 0 to run"), "{stdout}");
+    assert_eq!(
+        std::fs::read_to_string(out.join("table.md")).expect("table.md"),
+        table
+    );
+    // Another plan is not mixed into this folder.
+    fails_with(&mut study("5"), "planned with other episodes");
 }
 
 fn complete_episodes(out: &Path) -> u64 {

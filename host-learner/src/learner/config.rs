@@ -58,6 +58,9 @@ pub struct LearnerConfig {
     /// gradient of a critic still learning, and toss stays at the base policy's rate
     /// through 150 episodes; at 10 the actor takes the corrections up.
     pub w_bc: f64,
+    /// Weight of the value term `−Q` (1 in the paper; 0 is the `bc-only` ablation: the
+    /// actor learns from the BC anchor and the smoothness penalty alone).
+    pub w_q: f64,
     /// Overall weight of the smoothness penalty (Eq. 5).
     pub w_smooth: f64,
     /// Relative weights `w_k` of `‖Δ^k a‖²` for k = 1 (velocity), 2 (acceleration),
@@ -100,6 +103,7 @@ impl Default for LearnerConfig {
             target_noise: 0.2,
             target_noise_clip: 0.5,
             w_bc: 10.0,
+            w_q: 1.0,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,
@@ -186,6 +190,7 @@ impl LearnerConfig {
         non_negative("target_noise", self.target_noise)?;
         non_negative("target_noise_clip", self.target_noise_clip)?;
         non_negative("w_bc", self.w_bc)?;
+        non_negative("w_q", self.w_q)?;
         non_negative("w_smooth", self.w_smooth)?;
         non_negative("exploration_noise", self.exploration_noise)?;
         for w in self.w_k {

@@ -117,7 +117,7 @@ fn per_sample_sq_norm(x: &Tensor) -> Tensor {
 /// The actor loss and its terms (for logging).
 #[derive(Debug)]
 pub struct ActorLoss {
-    /// `−Q + w_bc·BC + w_smooth·Σ_k w_k·S_k`: what is minimised.
+    /// `−w_q·Q + w_bc·BC + w_smooth·Σ_k w_k·S_k`: what is minimised.
     pub total: Tensor,
     /// The value term `Q` (ensemble mean).
     pub q: Tensor,
@@ -130,6 +130,8 @@ pub struct ActorLoss {
 /// Weights of the actor loss.
 #[derive(Debug, Clone, Copy)]
 pub struct ActorWeights {
+    /// `w_q`, the value term's weight.
+    pub q: f64,
     /// `w_bc`.
     pub bc: f64,
     /// `w_smooth`.
@@ -159,7 +161,7 @@ pub fn actor_loss(
         &executed_sequence(&batch.committed, chunk, budget),
         weights.orders,
     );
-    let total = -&q + &bc * weights.bc + &smooth * weights.smooth;
+    let total = -&q * weights.q + &bc * weights.bc + &smooth * weights.smooth;
     ActorLoss {
         total,
         q,
@@ -224,6 +226,7 @@ mod tests {
         let n = 2;
         let chunk = randn(&[4, 2 * n, 2]).set_requires_grad(true);
         let weights = ActorWeights {
+            q: 1.0,
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],
@@ -234,6 +237,42 @@ mod tests {
         // d/da of w_bc · mean_B Σ (a − a_target)² is 2 w_bc (a − a_target) / B.
         let want = (chunk.narrow(1, 0, n) - batch.target.narrow(1, 0, n)) * (2.0 * 0.7 / 4.0);
         assert!(max_abs(&(grad - want)) < 1e-6);
+    }
+
+    #[test]
+    fn without_the_value_term_the_actor_loss_ignores_the_critics() {
+        tch::manual_seed(3);
+        let mut learner = tiny_learner();
+        let shapes = tiny_shapes();
+        let batch = Batch::synthetic(&shapes, 4, learner.rng_mut(), Device::Cpu);
+        let n = 2;
+        let bc_only = ActorWeights {
+            q: 0.0,
+            bc: 0.7,
+            smooth: 3.0,
+            orders: [1.0, 1.0, 1.0],
+        };
+        let chunk = randn(&[4, 2 * n, 2]).set_requires_grad(true);
+        let loss = actor_loss(learner.critics(), &batch, &chunk, n, bc_only);
+        loss.total.backward();
+        let got = chunk.grad();
+        let plain = chunk.detach().set_requires_grad(true);
+        let direct = bc_term(&plain, &batch.target) * 0.7
+            + smoothness_term(&executed_sequence(&batch.committed, &plain, n), [1.0; 3]) * 3.0;
+        direct.backward();
+        assert!(max_abs(&(got - plain.grad())) < 1e-6);
+        // With it, the execution region's gradient differs: the critics pull on it.
+        let with_q = chunk.detach().set_requires_grad(true);
+        actor_loss(
+            learner.critics(),
+            &batch,
+            &with_q,
+            n,
+            ActorWeights { q: 1.0, ..bc_only },
+        )
+        .total
+        .backward();
+        assert!(max_abs(&(with_q.grad().narrow(1, n, n) - plain.grad().narrow(1, n, n))) > 1e-6);
     }
 
     #[test]

@@ -337,7 +337,8 @@ impl Learner {
             &losses::executed_sequence(&batch.committed, &chunk, n),
             weights.orders,
         );
-        let value_term = (&executed * (value_grad * (-1.0 / members as f64))).sum(Kind::Float);
+        let value_term =
+            (&executed * (value_grad * (-weights.q / members as f64))).sum(Kind::Float);
         let surrogate = &bc * weights.bc + &smooth * weights.smooth + value_term;
         let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
         let step = self.actor_opt.begin_step();
@@ -351,7 +352,7 @@ impl Learner {
             smooth.double_value(&[]),
         );
         ActorStats {
-            loss: -q + bc * weights.bc + smooth * weights.smooth,
+            loss: -q * weights.q + bc * weights.bc + smooth * weights.smooth,
             q,
             bc,
             smooth,
@@ -361,6 +362,7 @@ impl Learner {
     /// The actor loss's weights from the configuration.
     pub fn actor_weights(&self) -> ActorWeights {
         ActorWeights {
+            q: self.config.w_q,
             bc: self.config.w_bc,
             smooth: self.config.w_smooth,
             orders: self.config.w_k,

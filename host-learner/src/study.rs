@@ -1,0 +1,720 @@
+//! A multi-seed study: the reports of many runs, pooled per task, condition and checkpoint,
+//! with 95 % intervals, written as `study.json`, `table.md` and plots.
+//!
+//! Two intervals are given for every mean success rate, because they answer different
+//! questions:
+//!
+//! * **Wilson** on the pooled trials (every evaluation episode of every seed): how well
+//!   the rate is known if the seeds were one long run. It ignores seed-to-seed variation.
+//! * **Bootstrap across seeds** (the seeds' own rates resampled with replacement): how
+//!   well the mean over training runs is known. With few seeds it is the honest one.
+//!
+//! A gap between two conditions is the difference of their seed means, with a bootstrap
+//! interval that resamples each condition's seeds independently.
+
+use crate::report::{CheckpointResult, Report};
+use anyhow::{Context, Result};
+use plotters::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// z for a two-sided 95 % interval.
+const Z95: f64 = 1.959_964;
+/// Bootstrap resamples per interval.
+const RESAMPLES: usize = 4000;
+/// Seed of the bootstrap's generator (the intervals are reproducible).
+const BOOTSTRAP_SEED: u64 = 0x5EED_B007;
+
+/// A lower and an upper bound.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    /// Lower bound.
+    pub lo: f64,
+    /// Upper bound.
+    pub hi: f64,
+}
+
+/// The Wilson score interval (95 %) of `successes` in `trials` (`[0, 1]` for no trials).
+pub fn wilson(successes: u32, trials: u32) -> Interval {
+    if trials == 0 {
+        return Interval { lo: 0.0, hi: 1.0 };
+    }
+    let n = f64::from(trials);
+    let p = f64::from(successes.min(trials)) / n;
+    let z2 = Z95 * Z95;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = Z95 / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    Interval {
+        lo: (centre - half).max(0.0),
+        hi: (centre + half).min(1.0),
+    }
+}
+
+fn mean(xs: &[f64]) -> f64 {
+    if xs.is_empty() {
+        0.0
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
+}
+
+/// The 2.5 % and 97.5 % quantiles of `draws` (sorted in place).
+fn percentile_interval(draws: &mut [f64]) -> Interval {
+    draws.sort_by(f64::total_cmp);
+    let at = |q: f64| draws[((draws.len() - 1) as f64 * q).round() as usize];
+    Interval {
+        lo: at(0.025),
+        hi: at(0.975),
+    }
+}
+
+fn resample_mean(xs: &[f64], rng: &mut ChaCha8Rng) -> f64 {
+    let sum: f64 = (0..xs.len()).map(|_| xs[rng.gen_range(0..xs.len())]).sum();
+    sum / xs.len() as f64
+}
+
+/// Percentile bootstrap interval (95 %) of the mean of `xs` (`None` for no values).
+pub fn bootstrap_mean(xs: &[f64]) -> Option<Interval> {
+    if xs.is_empty() {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(BOOTSTRAP_SEED);
+    let mut draws: Vec<f64> = (0..RESAMPLES)
+        .map(|_| resample_mean(xs, &mut rng))
+        .collect();
+    Some(percentile_interval(&mut draws))
+}
+
+/// Percentile bootstrap interval (95 %) of `mean(a) − mean(b)`, each resampled on its own.
+pub fn bootstrap_gap(a: &[f64], b: &[f64]) -> Option<Interval> {
+    if a.is_empty() || b.is_empty() {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(BOOTSTRAP_SEED ^ 1);
+    let mut draws: Vec<f64> = (0..RESAMPLES)
+        .map(|_| resample_mean(a, &mut rng) - resample_mean(b, &mut rng))
+        .collect();
+    Some(percentile_interval(&mut draws))
+}
+
+/// One finished run of the study.
+#[derive(Debug, Clone)]
+pub struct StudyRun {
+    /// Task.
+    pub task: String,
+    /// Condition (`default` or an ablation's name).
+    pub condition: String,
+    /// Run seed.
+    pub seed: u64,
+    /// Its report.
+    pub report: Report,
+}
+
+/// Success on one evaluation set at one checkpoint, over the seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Pooled {
+    /// Mean of the seeds' success rates.
+    pub mean: f64,
+    /// Successes over every seed's trials.
+    pub successes: u32,
+    /// Trials over every seed.
+    pub trials: u32,
+    /// Wilson interval of the pooled trials.
+    pub wilson: Interval,
+    /// Bootstrap interval of the mean across seeds.
+    pub bootstrap: Interval,
+    /// Each seed's rate, in seed order.
+    pub per_seed: Vec<f64>,
+}
+
+impl Pooled {
+    fn of(rates: &[(u32, u32)]) -> Option<Self> {
+        let per_seed: Vec<f64> = rates
+            .iter()
+            .filter(|(_, t)| *t > 0)
+            .map(|&(s, t)| f64::from(s) / f64::from(t))
+            .collect();
+        let bootstrap = bootstrap_mean(&per_seed)?;
+        let successes = rates.iter().map(|r| r.0).sum();
+        let trials = rates.iter().map(|r| r.1).sum();
+        Some(Self {
+            mean: mean(&per_seed),
+            successes,
+            trials,
+            wilson: wilson(successes, trials),
+            bootstrap,
+            per_seed,
+        })
+    }
+}
+
+/// One checkpoint of one (task, condition).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointSummary {
+    /// Cumulative episodes (0: the base policy).
+    pub episodes: u32,
+    /// Seeds that reached it.
+    pub seeds: usize,
+    /// The nominal evaluation set.
+    pub nominal: Pooled,
+    /// The held-out set (varied resets), where the runs had one.
+    pub held_out: Option<Pooled>,
+    /// Mean RMS end-effector acceleration on the nominal set, m/s².
+    pub rms_acc: f64,
+    /// Mean RMS end-effector jerk on the nominal set, m/s³.
+    pub rms_jerk: f64,
+}
+
+/// Training episodes `first..=last`, over the seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    /// First episode.
+    pub first: u32,
+    /// Last episode.
+    pub last: u32,
+    /// Mean training success rate.
+    pub success_rate: f64,
+    /// Mean fraction of episodes the operator intervened in.
+    pub intervention_rate: f64,
+}
+
+/// One (task, condition).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ConditionSummary {
+    /// Task.
+    pub task: String,
+    /// Condition.
+    pub condition: String,
+    /// Seeds of the runs.
+    pub seeds: Vec<u64>,
+    /// Per checkpoint, in episode order.
+    pub checkpoints: Vec<CheckpointSummary>,
+    /// Training curve per block of 10 episodes.
+    pub training: Vec<TrainingSummary>,
+}
+
+/// The default method against another condition at the last common checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Gap {
+    /// Task.
+    pub task: String,
+    /// The condition compared with `default`.
+    pub condition: String,
+    /// Checkpoint (cumulative episodes).
+    pub episodes: u32,
+    /// `mean(default) − mean(condition)` on the nominal set.
+    pub gap: f64,
+    /// Its bootstrap interval.
+    pub interval: Interval,
+}
+
+/// `study.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StudySummary {
+    /// Per (task, condition).
+    pub conditions: Vec<ConditionSummary>,
+    /// The default method against each other condition.
+    pub gaps: Vec<Gap>,
+}
+
+/// The condition every gap is measured from.
+pub const DEFAULT_CONDITION: &str = "default";
+
+/// Pools `runs` per task and condition.
+pub fn summarise(runs: &[StudyRun]) -> StudySummary {
+    let mut groups: BTreeMap<(String, String), Vec<&StudyRun>> = BTreeMap::new();
+    for run in runs {
+        groups
+            .entry((run.task.clone(), run.condition.clone()))
+            .or_default()
+            .push(run);
+    }
+    let mut conditions = Vec::new();
+    for ((task, condition), mut group) in groups {
+        group.sort_by_key(|r| r.seed);
+        let mut at: BTreeMap<u32, Vec<&CheckpointResult>> = BTreeMap::new();
+        for run in &group {
+            for c in &run.report.checkpoints {
+                at.entry(c.episodes).or_default().push(c);
+            }
+        }
+        let checkpoints = at
+            .into_iter()
+            .filter_map(|(episodes, points)| {
+                let nominal: Vec<(u32, u32)> =
+                    points.iter().map(|c| (c.successes, c.trials)).collect();
+                let held: Vec<(u32, u32)> = points
+                    .iter()
+                    .filter(|c| c.held_out_trials > 0)
+                    .map(|c| (c.held_out_successes, c.held_out_trials))
+                    .collect();
+                Some(CheckpointSummary {
+                    episodes,
+                    seeds: points.len(),
+                    nominal: Pooled::of(&nominal)?,
+                    held_out: Pooled::of(&held),
+                    rms_acc: mean(&points.iter().map(|c| c.rms_acc).collect::<Vec<_>>()),
+                    rms_jerk: mean(&points.iter().map(|c| c.rms_jerk).collect::<Vec<_>>()),
+                })
+            })
+            .collect();
+        let mut blocks: BTreeMap<(u32, u32), Vec<(f64, f64)>> = BTreeMap::new();
+        for run in &group {
+            for b in &run.report.training {
+                let n = f64::from(b.episodes().max(1));
+                blocks
+                    .entry((b.first, b.last))
+                    .or_default()
+                    .push((f64::from(b.successes) / n, f64::from(b.intervened) / n));
+            }
+        }
+        let training = blocks
+            .into_iter()
+            .map(|((first, last), v)| TrainingSummary {
+                first,
+                last,
+                success_rate: mean(&v.iter().map(|x| x.0).collect::<Vec<_>>()),
+                intervention_rate: mean(&v.iter().map(|x| x.1).collect::<Vec<_>>()),
+            })
+            .collect();
+        conditions.push(ConditionSummary {
+            seeds: group.iter().map(|r| r.seed).collect(),
+            task,
+            condition,
+            checkpoints,
+            training,
+        });
+    }
+    let gaps = gaps_of(&conditions);
+    StudySummary { conditions, gaps }
+}
+
+fn gaps_of(conditions: &[ConditionSummary]) -> Vec<Gap> {
+    let mut gaps = Vec::new();
+    for default in conditions
+        .iter()
+        .filter(|c| c.condition == DEFAULT_CONDITION)
+    {
+        for other in conditions
+            .iter()
+            .filter(|c| c.task == default.task && c.condition != DEFAULT_CONDITION)
+        {
+            // The last checkpoint both reached.
+            let common = default.checkpoints.iter().rev().find_map(|d| {
+                let o = other
+                    .checkpoints
+                    .iter()
+                    .find(|o| o.episodes == d.episodes)?;
+                Some((d, o))
+            });
+            let Some((d, o)) = common else { continue };
+            let Some(interval) = bootstrap_gap(&d.nominal.per_seed, &o.nominal.per_seed) else {
+                continue;
+            };
+            gaps.push(Gap {
+                task: default.task.clone(),
+                condition: other.condition.clone(),
+                episodes: d.episodes,
+                gap: d.nominal.mean - o.nominal.mean,
+                interval,
+            });
+        }
+    }
+    gaps
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1}", 100.0 * x)
+}
+
+fn pooled_cell(p: &Pooled) -> String {
+    format!(
+        "{} [{}, {}] / [{}, {}]",
+        pct(p.mean),
+        pct(p.bootstrap.lo),
+        pct(p.bootstrap.hi),
+        pct(p.wilson.lo),
+        pct(p.wilson.hi)
+    )
+}
+
+impl StudySummary {
+    /// `table.md`: per task and condition, the mean success per checkpoint with both
+    /// intervals, then the gaps and the smoothness of base and tuned policies.
+    pub fn table(&self) -> String {
+        let mut t = String::new();
+        let _ = writeln!(
+            t,
+            "Success rate, % (mean over seeds [bootstrap 95 % across seeds] / [Wilson 95 % \
+             on pooled trials]).\n"
+        );
+        let _ = writeln!(
+            t,
+            "| task | condition | seeds | episodes | nominal | held-out (varied resets) |"
+        );
+        let _ = writeln!(t, "|---|---|---|---|---|---|");
+        for c in &self.conditions {
+            for p in &c.checkpoints {
+                let label = if p.episodes == 0 {
+                    "base".to_owned()
+                } else {
+                    p.episodes.to_string()
+                };
+                let held = p.held_out.as_ref().map_or("—".to_owned(), pooled_cell);
+                let _ = writeln!(
+                    t,
+                    "| {} | {} | {} | {label} | {} | {held} |",
+                    c.task,
+                    c.condition,
+                    p.seeds,
+                    pooled_cell(&p.nominal)
+                );
+            }
+        }
+        if !self.gaps.is_empty() {
+            let _ = writeln!(
+                t,
+                "\nDefault method minus each condition, nominal set, points of success rate \
+                 [bootstrap 95 %].\n"
+            );
+            let _ = writeln!(t, "| task | condition | episodes | gap |");
+            let _ = writeln!(t, "|---|---|---|---|");
+            for g in &self.gaps {
+                let _ = writeln!(
+                    t,
+                    "| {} | {} | {} | {} [{}, {}] |",
+                    g.task,
+                    g.condition,
+                    g.episodes,
+                    pct(g.gap),
+                    pct(g.interval.lo),
+                    pct(g.interval.hi)
+                );
+            }
+        }
+        let _ = writeln!(
+            t,
+            "\nSmoothness on the nominal set, right and left end effectors (RMS, mean over \
+             seeds): base policy against the last checkpoint.\n"
+        );
+        let _ = writeln!(
+            t,
+            "| task | condition | acc base | acc tuned | change | jerk base | jerk tuned | change |"
+        );
+        let _ = writeln!(t, "|---|---|---|---|---|---|---|---|");
+        for c in &self.conditions {
+            let (Some(base), Some(last)) = (c.checkpoints.first(), c.checkpoints.last()) else {
+                continue;
+            };
+            if base.episodes != 0 || last.episodes == 0 {
+                continue;
+            }
+            let change = |a: f64, b: f64| {
+                if a > 0.0 {
+                    format!("{:+.0} %", 100.0 * (b - a) / a)
+                } else {
+                    "—".into()
+                }
+            };
+            let _ = writeln!(
+                t,
+                "| {} | {} | {:.3} | {:.3} | {} | {:.2} | {:.2} | {} |",
+                c.task,
+                c.condition,
+                base.rms_acc,
+                last.rms_acc,
+                change(base.rms_acc, last.rms_acc),
+                base.rms_jerk,
+                last.rms_jerk,
+                change(base.rms_jerk, last.rms_jerk)
+            );
+        }
+        t
+    }
+
+    /// Writes `study.json`, `table.md`, `curves-<task>.png` and `training-<task>.png`
+    /// into `dir`; returns the paths written.
+    pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let mut written = Vec::new();
+        let json = dir.join("study.json");
+        crate::report::write_atomically(&json, serde_json::to_string_pretty(self)?.as_bytes())?;
+        written.push(json);
+        let table = dir.join("table.md");
+        crate::report::write_atomically(&table, self.table().as_bytes())?;
+        written.push(table);
+        let mut tasks: Vec<&str> = self.conditions.iter().map(|c| c.task.as_str()).collect();
+        tasks.dedup();
+        for task in tasks {
+            let path = dir.join(format!("curves-{task}.png"));
+            self.plot_curves(task, &path)?;
+            written.push(path);
+            let path = dir.join(format!("training-{task}.png"));
+            self.plot_training(task, &path)?;
+            written.push(path);
+        }
+        Ok(written)
+    }
+
+    /// Learning curves of `task`: mean nominal success per condition with its bootstrap
+    /// band.
+    fn plot_curves(&self, task: &str, path: &Path) -> Result<()> {
+        crate::report::register_font()?;
+        let partial = path.with_extension("partial.png");
+        {
+            let root = BitMapBackend::new(&partial, (900, 540)).into_drawing_area();
+            root.fill(&WHITE).map_err(plot_error)?;
+            let conditions: Vec<&ConditionSummary> =
+                self.conditions.iter().filter(|c| c.task == task).collect();
+            let max = conditions
+                .iter()
+                .flat_map(|c| c.checkpoints.iter().map(|p| p.episodes))
+                .max()
+                .unwrap_or(1)
+                .max(1);
+            let mut chart = ChartBuilder::on(&root)
+                .caption(
+                    format!("{task}: success on the nominal set (bootstrap 95 % bands)"),
+                    ("sans-serif", 22),
+                )
+                .margin(15)
+                .x_label_area_size(45)
+                .y_label_area_size(55)
+                .build_cartesian_2d(0u32..max + max / 20 + 1, 0f64..100f64)
+                .map_err(plot_error)?;
+            chart
+                .configure_mesh()
+                .x_desc("cumulative episodes (seed episodes included)")
+                .y_desc("success rate, %")
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(plot_error)?;
+            for (k, c) in conditions.iter().enumerate() {
+                let colour = Palette99::pick(k).to_rgba();
+                let mut band: Vec<(u32, f64)> = c
+                    .checkpoints
+                    .iter()
+                    .map(|p| (p.episodes, 100.0 * p.nominal.bootstrap.hi))
+                    .collect();
+                band.extend(
+                    c.checkpoints
+                        .iter()
+                        .rev()
+                        .map(|p| (p.episodes, 100.0 * p.nominal.bootstrap.lo)),
+                );
+                chart
+                    .draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15))))
+                    .map_err(plot_error)?;
+                let line: Vec<(u32, f64)> = c
+                    .checkpoints
+                    .iter()
+                    .map(|p| (p.episodes, 100.0 * p.nominal.mean))
+                    .collect();
+                chart
+                    .draw_series(LineSeries::new(line, colour.stroke_width(2)))
+                    .map_err(plot_error)?
+                    .label(format!("{} ({} seeds)", c.condition, c.seeds.len()))
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                    });
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()
+                .map_err(plot_error)?;
+            root.present().map_err(plot_error)?;
+        }
+        std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
+    }
+
+    /// Training success and intervention rate per 10 episodes of `task`'s default method.
+    fn plot_training(&self, task: &str, path: &Path) -> Result<()> {
+        crate::report::register_font()?;
+        let partial = path.with_extension("partial.png");
+        {
+            let root = BitMapBackend::new(&partial, (900, 540)).into_drawing_area();
+            root.fill(&WHITE).map_err(plot_error)?;
+            let conditions: Vec<&ConditionSummary> =
+                self.conditions.iter().filter(|c| c.task == task).collect();
+            let max = conditions
+                .iter()
+                .flat_map(|c| c.training.iter().map(|b| b.last))
+                .max()
+                .unwrap_or(1)
+                .max(1);
+            let mut chart = ChartBuilder::on(&root)
+                .caption(
+                    format!(
+                        "{task}: training episodes per 10 (solid: success, dashed: intervened)"
+                    ),
+                    ("sans-serif", 20),
+                )
+                .margin(15)
+                .x_label_area_size(45)
+                .y_label_area_size(55)
+                .build_cartesian_2d(0u32..max + 1, 0f64..100f64)
+                .map_err(plot_error)?;
+            chart
+                .configure_mesh()
+                .x_desc("training episode")
+                .y_desc("% of episodes in the block")
+                .label_style(("sans-serif", 14))
+                .draw()
+                .map_err(plot_error)?;
+            for (k, c) in conditions.iter().enumerate() {
+                let colour = Palette99::pick(k).to_rgba();
+                let mid = |b: &TrainingSummary| (b.first + b.last) / 2;
+                chart
+                    .draw_series(LineSeries::new(
+                        c.training
+                            .iter()
+                            .map(|b| (mid(b), 100.0 * b.success_rate))
+                            .collect::<Vec<_>>(),
+                        colour.stroke_width(2),
+                    ))
+                    .map_err(plot_error)?
+                    .label(c.condition.clone())
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                    });
+                chart
+                    .draw_series(DashedLineSeries::new(
+                        c.training
+                            .iter()
+                            .map(|b| (mid(b), 100.0 * b.intervention_rate))
+                            .collect::<Vec<_>>(),
+                        6,
+                        4,
+                        colour.stroke_width(1),
+                    ))
+                    .map_err(plot_error)?;
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::UpperLeft)
+                .draw()
+                .map_err(plot_error)?;
+            root.present().map_err(plot_error)?;
+        }
+        std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("drawing the plot: {e:?}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::{Smoothness, TrainingBlock};
+
+    #[test]
+    fn wilson_matches_the_textbook_values() {
+        // 7 of 18: Wilson 95 % is about [0.203, 0.614].
+        let i = wilson(7, 18);
+        assert!(
+            (i.lo - 0.2029).abs() < 1e-3 && (i.hi - 0.6139).abs() < 1e-3,
+            "{i:?}"
+        );
+        // All successes: the upper bound is 1, the lower bound below it.
+        let all = wilson(18, 18);
+        assert_eq!(all.hi, 1.0);
+        assert!((all.lo - 0.8241).abs() < 1e-3, "{all:?}");
+        assert_eq!(wilson(0, 0), Interval { lo: 0.0, hi: 1.0 });
+    }
+
+    #[test]
+    fn bootstrap_intervals_contain_the_mean_and_shrink_to_a_point_without_spread() {
+        let xs = [0.8, 0.9, 1.0, 0.85, 0.95];
+        let i = bootstrap_mean(&xs).expect("values");
+        assert!(
+            i.lo < 0.9 && 0.9 < i.hi && i.lo >= 0.8 && i.hi <= 1.0,
+            "{i:?}"
+        );
+        assert_eq!(
+            bootstrap_mean(&[0.5; 4]),
+            Some(Interval { lo: 0.5, hi: 0.5 })
+        );
+        assert_eq!(bootstrap_mean(&[]), None);
+        let g = bootstrap_gap(&[0.9, 0.95, 1.0], &[0.5, 0.55, 0.6]).expect("gap");
+        assert!(g.lo > 0.3 && g.hi < 0.5, "{g:?}");
+    }
+
+    fn run(task: &str, condition: &str, seed: u64, rates: &[(u32, u32)]) -> StudyRun {
+        let checkpoints = rates
+            .iter()
+            .zip([0u32, 150, 250])
+            .map(|(&(s, t), e)| CheckpointResult {
+                held_out_successes: s.saturating_sub(1),
+                held_out_trials: t,
+                rms_acc: if e == 0 { 2.0 } else { 1.0 },
+                rms_jerk: if e == 0 { 40.0 } else { 20.0 },
+                ..CheckpointResult::new(e, s, t)
+            })
+            .collect();
+        StudyRun {
+            task: task.into(),
+            condition: condition.into(),
+            seed,
+            report: Report {
+                task: task.into(),
+                seed,
+                checkpoints,
+                smoothness: Smoothness::default(),
+                training: TrainingBlock::blocks(&[(true, true), (false, true), (true, false)], 10),
+            },
+        }
+    }
+
+    #[test]
+    fn a_study_pools_per_condition_and_states_the_gap_with_its_interval() {
+        let runs = vec![
+            run("toss", "default", 0, &[(7, 18), (17, 18), (18, 18)]),
+            run("toss", "default", 1, &[(8, 18), (16, 18), (17, 18)]),
+            run("toss", "bc-only", 0, &[(7, 18), (12, 18), (12, 18)]),
+            run("toss", "bc-only", 1, &[(8, 18), (10, 18), (11, 18)]),
+        ];
+        let study = summarise(&runs);
+        assert_eq!(study.conditions.len(), 2);
+        let default = study
+            .conditions
+            .iter()
+            .find(|c| c.condition == "default")
+            .expect("default");
+        let last = default.checkpoints.last().expect("checkpoint");
+        assert_eq!((last.episodes, last.seeds), (250, 2));
+        assert_eq!((last.nominal.successes, last.nominal.trials), (35, 36));
+        assert!((last.nominal.mean - 35.0 / 36.0).abs() < 1e-12);
+        assert_eq!(last.held_out.as_ref().map(|h| h.successes), Some(33));
+        assert_eq!(default.training[0].first, 1);
+        assert!((default.training[0].intervention_rate - 2.0 / 3.0).abs() < 1e-12);
+        let gap = &study.gaps[0];
+        assert_eq!((gap.condition.as_str(), gap.episodes), ("bc-only", 250));
+        assert!((gap.gap - (35.0 / 36.0 - 23.0 / 36.0)).abs() < 1e-12);
+        assert!(gap.interval.lo > 0.0 && gap.interval.lo <= gap.gap && gap.gap <= gap.interval.hi);
+        let table = study.table();
+        assert!(
+            table.contains("| toss | default | 2 | 250 | 97.2"),
+            "{table}"
+        );
+        assert!(table.contains("| toss | bc-only | 250 |"), "{table}");
+        assert!(table.contains("-50 %"), "smoothness change: {table}");
+        let dir = tempfile::tempdir().expect("temp dir");
+        let files = study.write(dir.path()).expect("write");
+        assert_eq!(files.len(), 4);
+        let back: StudySummary =
+            serde_json::from_str(&std::fs::read_to_string(&files[0]).expect("json"))
+                .expect("parse");
+        assert_eq!(back, study);
+    }
+}
