@@ -61,6 +61,14 @@ pub struct LearnerConfig {
     /// Weight of the value term `−Q` (1 in the paper; 0 is the `bc-only` ablation: the
     /// actor learns from the BC anchor and the smoothness penalty alone).
     pub w_q: f64,
+    /// The BC anchor as a per-frame mean squared error over the execution and committed
+    /// frames and the trainable dims (the paper's "MSE"), rather than their sum: it
+    /// divides the term by `2n × trainable dims` (240 on S1), so a `w_bc` of order one
+    /// lets the value term lead.
+    pub bc_per_frame: bool,
+    /// Scale the value term by `1 / mean |Q|` of the batch (detached), as TD3+BC does, so
+    /// `w_q` weighs it against BC whatever the return's scale.
+    pub q_normalised: bool,
     /// Overall weight of the smoothness penalty (Eq. 5).
     pub w_smooth: f64,
     /// Relative weights `w_k` of `‖Δ^k a‖²` for k = 1 (velocity), 2 (acceleration),
@@ -104,6 +112,8 @@ impl Default for LearnerConfig {
             target_noise_clip: 0.5,
             w_bc: 10.0,
             w_q: 1.0,
+            bc_per_frame: false,
+            q_normalised: false,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,

@@ -76,10 +76,29 @@ pub fn q_term(
     chunk: &Tensor,
     budget: i64,
 ) -> Tensor {
+    q_values(critics, z, state, committed, chunk, budget).mean(Kind::Float)
+}
+
+/// Every critic's `Q` for every sample, before [`q_term`]'s mean.
+pub fn q_values(
+    critics: &CriticEnsemble,
+    z: &Tensor,
+    state: &Tensor,
+    committed: &Tensor,
+    chunk: &Tensor,
+    budget: i64,
+) -> Tensor {
     let executed = chunk.narrow(1, budget, budget);
-    critics
-        .forward(z, state, &committed.detach(), &executed)
-        .mean(Kind::Float)
+    critics.forward(z, state, &committed.detach(), &executed)
+}
+
+/// TD3+BC's normaliser: `mean |Q|` of a batch, detached, kept away from zero.
+pub fn q_scale(mean_abs_q: f64) -> f64 {
+    if mean_abs_q.is_finite() {
+        mean_abs_q.max(1e-6)
+    } else {
+        1.0
+    }
 }
 
 /// `‖a − a_target‖²` over `[0, 2n)`.
@@ -132,6 +151,8 @@ pub struct ActorLoss {
 pub struct ActorWeights {
     /// `w_q`, the value term's weight.
     pub q: f64,
+    /// Scale the value term by `1 / mean |Q|` (detached).
+    pub q_normalised: bool,
     /// `w_bc`.
     pub bc: f64,
     /// `w_smooth`.
@@ -148,7 +169,7 @@ pub fn actor_loss(
     budget: i64,
     weights: ActorWeights,
 ) -> ActorLoss {
-    let q = q_term(
+    let values = q_values(
         critics,
         &batch.z,
         &batch.state,
@@ -156,12 +177,18 @@ pub fn actor_loss(
         chunk,
         budget,
     );
+    let q = values.mean(Kind::Float);
     let bc = bc_term(chunk, &batch.target);
     let smooth = smoothness_term(
         &executed_sequence(&batch.committed, chunk, budget),
         weights.orders,
     );
-    let total = -&q * weights.q + &bc * weights.bc + &smooth * weights.smooth;
+    let q_weight = if weights.q_normalised {
+        weights.q / q_scale(values.abs().mean(Kind::Float).double_value(&[]))
+    } else {
+        weights.q
+    };
+    let total = -&q * q_weight + &bc * weights.bc + &smooth * weights.smooth;
     ActorLoss {
         total,
         q,
@@ -227,6 +254,7 @@ mod tests {
         let chunk = randn(&[4, 2 * n, 2]).set_requires_grad(true);
         let weights = ActorWeights {
             q: 1.0,
+            q_normalised: false,
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],
@@ -248,6 +276,7 @@ mod tests {
         let n = 2;
         let bc_only = ActorWeights {
             q: 0.0,
+            q_normalised: false,
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],

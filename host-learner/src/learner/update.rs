@@ -318,27 +318,33 @@ impl Learner {
         let members = critics.members();
         let mut value_grad = varying.zeros_like();
         let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
+        let mut abs_sum = Tensor::zeros([], (Kind::Float, self.device));
         for i in 0..members {
-            let q = critics
-                .member(i, false)
-                .forward_split(&fixed, &varying)
-                .mean(Kind::Float);
+            let values = critics.member(i, false).forward_split(&fixed, &varying);
+            let q = values.mean(Kind::Float);
             let grad = Tensor::run_backward(&[&q], &[&varying], false, false);
             tch::no_grad(|| {
                 for g in &grad {
                     value_grad += g;
                 }
                 q_sum += q.detach();
+                if weights.q_normalised {
+                    abs_sum += values.detach().abs().mean(Kind::Float);
+                }
             });
         }
         let q = q_sum / members as f64;
+        let q_weight = if weights.q_normalised {
+            weights.q / losses::q_scale(abs_sum.double_value(&[]) / members as f64)
+        } else {
+            weights.q
+        };
         let bc = losses::bc_term(&chunk, &batch.target);
         let smooth = losses::smoothness_term(
             &losses::executed_sequence(&batch.committed, &chunk, n),
             weights.orders,
         );
-        let value_term =
-            (&executed * (value_grad * (-weights.q / members as f64))).sum(Kind::Float);
+        let value_term = (&executed * (value_grad * (-q_weight / members as f64))).sum(Kind::Float);
         let surrogate = &bc * weights.bc + &smooth * weights.smooth + value_term;
         let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
         let step = self.actor_opt.begin_step();
@@ -352,7 +358,7 @@ impl Learner {
             smooth.double_value(&[]),
         );
         ActorStats {
-            loss: -q * weights.q + bc * weights.bc + smooth * weights.smooth,
+            loss: -q * q_weight + bc * weights.bc + smooth * weights.smooth,
             q,
             bc,
             smooth,
@@ -361,9 +367,15 @@ impl Learner {
 
     /// The actor loss's weights from the configuration.
     pub fn actor_weights(&self) -> ActorWeights {
+        let frames_dims = (2 * self.shapes.budget * self.shapes.trainable_dims.len()).max(1);
         ActorWeights {
             q: self.config.w_q,
-            bc: self.config.w_bc,
+            q_normalised: self.config.q_normalised,
+            bc: if self.config.bc_per_frame {
+                self.config.w_bc / frames_dims as f64
+            } else {
+                self.config.w_bc
+            },
             smooth: self.config.w_smooth,
             orders: self.config.w_k,
         }
@@ -682,11 +694,15 @@ mod tests {
     /// A learner whose LayerNorm gains and shifts are away from 1 and 0 and whose actor's
     /// residual is sizeable, so every part of the math shows in the gradients.
     fn perturbed_learner() -> (Learner, Batch) {
+        perturbed_learner_with(tiny_config())
+    }
+
+    fn perturbed_learner_with(config: LearnerConfig) -> (Learner, Batch) {
         // 128 units: the 128 × 128 weight rows are updated row by row as each member's
         // backward ends, the smaller tensors staged (see `Slot`); both paths are checked.
         let config = LearnerConfig {
             hidden_width: 128,
-            ..tiny_config()
+            ..config
         };
         assert_eq!(128 * 128, Slot::ROW_UPDATE_MIN);
         let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
@@ -766,8 +782,31 @@ mod tests {
 
     #[test]
     fn actor_step_gradients_equal_autograd_through_eq_5() {
-        let (mut fast, batch) = perturbed_learner();
-        let (mut plain, _) = perturbed_learner();
+        actor_step_matches_autograd(tiny_config());
+    }
+
+    #[test]
+    fn actor_step_with_per_frame_bc_and_normalised_q_equals_autograd() {
+        let config = LearnerConfig {
+            bc_per_frame: true,
+            q_normalised: true,
+            w_q: 2.5,
+            ..tiny_config()
+        };
+        actor_step_matches_autograd(config.clone());
+        // Each option changes the step.
+        let (mut with, batch) = perturbed_learner_with(config.clone());
+        let (mut without, _) = perturbed_learner_with(tiny_config());
+        let (a, b) = (with.actor_step(&batch), without.actor_step(&batch));
+        assert!((a.loss - b.loss).abs() > 1e-6, "{a:?} vs {b:?}");
+        let weights = with.actor_weights();
+        let frames_dims = 2 * with.shapes.budget * with.shapes.trainable_dims.len();
+        assert!((weights.bc * frames_dims as f64 - config.w_bc).abs() < 1e-12);
+    }
+
+    fn actor_step_matches_autograd(config: LearnerConfig) {
+        let (mut fast, batch) = perturbed_learner_with(config.clone());
+        let (mut plain, _) = perturbed_learner_with(config);
         // Eq. 5 the direct way: the batched actor and critics, critics frozen, one backward.
         plain.critic_vs.freeze();
         plain.actor_opt.zero_grad();
