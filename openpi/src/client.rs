@@ -1,0 +1,509 @@
+//! [`OpenpiPolicy`]: an openpi policy server as the host's [`BasePolicy`].
+
+use crate::config::ClientConfig;
+use crate::connection::Connection;
+use crate::error::OpenpiError;
+use crate::msgpack::{Dtype, NdArray, get, unpack};
+use host_core::{BasePolicy, EpisodeInfo, Inference, PolicyError};
+use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON, STATE_DIMS};
+use protocol::{Action, Chunk, Intervention, S1ChunkRequest};
+use rmpv::Value;
+use std::time::{Duration, Instant};
+
+/// Requests left unanswered after which the server counts as not answering and the
+/// connection is dropped (and reopened with backoff).
+pub const MAX_STALE: u32 = 3;
+
+/// What happened so far, one counter per outcome.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Counters {
+    /// Requests sent.
+    pub requests: u64,
+    /// Replies used (on time and well-formed).
+    pub ok: u64,
+    /// Requests whose reply missed the deadline.
+    pub late: u64,
+    /// Late replies read afterwards and discarded.
+    pub discarded_late: u64,
+    /// Connections opened.
+    pub connects: u64,
+    /// Connection attempts that failed.
+    pub connect_failures: u64,
+    /// Requests refused while waiting to reconnect.
+    pub backoff_refusals: u64,
+    /// Connections lost (closed, reset, I/O error, unresponsive server).
+    pub connection_losses: u64,
+    /// Text frames (server errors).
+    pub server_errors: u64,
+    /// Replies without the actions key.
+    pub missing_actions: u64,
+    /// Actions or token that are not numpy arrays, or malformed numpy values.
+    pub not_arrays: u64,
+    /// Actions or token of a non-float dtype.
+    pub wrong_dtype: u64,
+    /// Actions or token of the wrong shape.
+    pub wrong_shape: u64,
+    /// Actions or token with NaN or infinity.
+    pub non_finite: u64,
+    /// Replies that are not msgpack maps.
+    pub malformed: u64,
+    /// Reply frames over the size cap.
+    pub too_large: u64,
+}
+
+/// Timing the server reported with its last reply (openpi's `server_timing`).
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct ServerTiming {
+    /// The policy's inference time, ms.
+    pub infer_ms: Option<f64>,
+    /// The server's whole previous request, ms.
+    pub prev_total_ms: Option<f64>,
+}
+
+/// An openpi policy server (websocket, msgpack-numpy) as a [`BasePolicy`].
+///
+/// Every request has [`ClientConfig::deadline_ms`] to be answered: a later reply is
+/// reported as an error (the controller then runs its late-chunk path: the previous
+/// chunk's tail, then a safe stop) and discarded when it comes. A lost connection is
+/// reopened on a later request, after a backoff that doubles from `reconnect_min_ms` to
+/// `reconnect_max_ms`. Every unusable reply is a typed [`OpenpiError`] (kept as
+/// [`OpenpiPolicy::last_error`]) and a counter; the next request goes on normally.
+pub struct OpenpiPolicy {
+    config: ClientConfig,
+    conn: Option<Connection>,
+    metadata: Option<Value>,
+    counters: Counters,
+    last_error: Option<OpenpiError>,
+    backoff: Duration,
+    next_attempt: Option<Instant>,
+    episode: Option<EpisodeInfo>,
+    camera: Vec<(String, Value)>,
+    token_dims: Option<usize>,
+    timing: ServerTiming,
+}
+
+impl OpenpiPolicy {
+    /// A client for `config` (validated); it connects on the first use.
+    pub fn new(config: ClientConfig) -> Result<Self, OpenpiError> {
+        config
+            .validate()
+            .map_err(|e| OpenpiError::Config(e.to_string()))?;
+        let backoff = Duration::from_millis(config.reconnect_min_ms);
+        Ok(Self {
+            config,
+            conn: None,
+            metadata: None,
+            counters: Counters::default(),
+            last_error: None,
+            backoff,
+            next_attempt: None,
+            episode: None,
+            camera: Vec::new(),
+            token_dims: None,
+            timing: ServerTiming::default(),
+        })
+    }
+
+    /// Connects now (if not connected) and returns the server's metadata.
+    pub fn connect(&mut self) -> Result<&Value, OpenpiError> {
+        self.ensure_connected()?;
+        Ok(self.metadata.get_or_insert(Value::Map(Vec::new())))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ClientConfig {
+        &self.config
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The last error, if any.
+    pub fn last_error(&self) -> Option<&OpenpiError> {
+        self.last_error.as_ref()
+    }
+
+    /// The metadata of the current (or last) connection.
+    pub fn metadata(&self) -> Option<&Value> {
+        self.metadata.as_ref()
+    }
+
+    /// The token width the server's replies carry, once one arrived (0: no token).
+    pub fn token_dims(&self) -> Option<usize> {
+        self.token_dims
+    }
+
+    /// The server's timing of the last reply.
+    pub fn server_timing(&self) -> ServerTiming {
+        self.timing
+    }
+
+    /// Gives the next requests what the cameras show: `value` under `key` (replacing a
+    /// configured zero-filled image of that key). It goes to the policy server only.
+    pub fn see(&mut self, key: &str, value: Value) {
+        match self.camera.iter_mut().find(|(k, _)| k == key) {
+            Some(slot) => slot.1 = value,
+            None => self.camera.push((key.to_owned(), value)),
+        }
+    }
+
+    /// The request map for `request`, as it is sent.
+    pub fn request_value(&self, request: &S1ChunkRequest) -> Value {
+        build_request(&self.config, request, self.episode.as_ref(), &self.camera)
+    }
+
+    fn ensure_connected(&mut self) -> Result<(), OpenpiError> {
+        if self.conn.is_some() {
+            return Ok(());
+        }
+        if let Some(at) = self.next_attempt {
+            let now = Instant::now();
+            if now < at {
+                self.counters.backoff_refusals += 1;
+                return Err(OpenpiError::Backoff {
+                    wait_ms: u64::try_from((at - now).as_millis()).unwrap_or(u64::MAX),
+                });
+            }
+        }
+        let timeout = Duration::from_millis(self.config.connect_timeout_ms);
+        match Connection::open(&self.config.url, timeout, self.config.max_reply_bytes) {
+            Ok((conn, metadata)) => {
+                self.counters.connects += 1;
+                self.conn = Some(conn);
+                self.metadata = Some(metadata);
+                self.next_attempt = None;
+                self.backoff = Duration::from_millis(self.config.reconnect_min_ms);
+                Ok(())
+            }
+            Err(e) => {
+                self.counters.connect_failures += 1;
+                self.schedule_reconnect();
+                Err(e)
+            }
+        }
+    }
+
+    fn schedule_reconnect(&mut self) {
+        self.next_attempt = Some(Instant::now() + self.backoff);
+        let max = Duration::from_millis(self.config.reconnect_max_ms);
+        self.backoff = self.backoff.saturating_mul(2).min(max);
+    }
+
+    fn drop_connection(&mut self) {
+        if let Some(conn) = self.conn.take() {
+            conn.close();
+        }
+        self.counters.connection_losses += 1;
+        self.schedule_reconnect();
+    }
+
+    /// One inference, with the typed error.
+    pub fn try_infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, OpenpiError> {
+        let started = Instant::now();
+        let result = self.exchange(request, started);
+        match &result {
+            Ok(_) => self.counters.ok += 1,
+            Err(e) => {
+                self.count(e);
+                self.last_error = Some(e.clone());
+            }
+        }
+        result
+    }
+
+    fn exchange(
+        &mut self,
+        request: &S1ChunkRequest,
+        started: Instant,
+    ) -> Result<Inference, OpenpiError> {
+        let deadline_ms = self.config.deadline_ms;
+        let deadline = started + Duration::from_millis(deadline_ms);
+        self.ensure_connected()?;
+        let value = self.request_value(request);
+        let Some(conn) = self.conn.as_mut() else {
+            return Err(OpenpiError::Io("not connected".to_owned()));
+        };
+        if conn.stale() >= MAX_STALE {
+            let owed = conn.stale();
+            self.drop_connection();
+            return Err(OpenpiError::Unresponsive(owed));
+        }
+        if let Err(e) = conn.send(&value) {
+            self.drop_connection();
+            return Err(e);
+        }
+        self.counters.requests += 1;
+        let received = conn.recv(deadline);
+        let bytes = match received {
+            Ok((bytes, stats)) => {
+                self.counters.discarded_late += u64::from(stats.discarded);
+                bytes
+            }
+            Err(OpenpiError::Late { .. }) => return Err(OpenpiError::Late { deadline_ms }),
+            Err(e) => {
+                // A text frame (openpi closes after it), a close, or a broken socket: this
+                // connection is done.
+                self.drop_connection();
+                return Err(e);
+            }
+        };
+        let latency = started.elapsed();
+        let reply = unpack(&bytes).map_err(|e| OpenpiError::Malformed(e.to_string()))?;
+        let Value::Map(fields) = &reply else {
+            return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
+        };
+        self.timing = server_timing(fields);
+        let reference = read_actions(&self.config, fields, request)?;
+        let token = read_token(&self.config, fields)?;
+        match self.token_dims {
+            Some(k) if k != token.len() => {
+                return Err(OpenpiError::WrongShape {
+                    key: self.config.reply.token_key.clone(),
+                    shape: vec![token.len()],
+                    expected: format!("[{k}] as in the earlier replies"),
+                });
+            }
+            Some(_) => {}
+            None => self.token_dims = Some(token.len()),
+        }
+        Ok(Inference {
+            reference,
+            token,
+            latency,
+        })
+    }
+
+    fn count(&mut self, e: &OpenpiError) {
+        let c = &mut self.counters;
+        match e {
+            OpenpiError::Late { .. } => c.late += 1,
+            OpenpiError::Server { .. } => c.server_errors += 1,
+            OpenpiError::MissingActions { .. } => c.missing_actions += 1,
+            OpenpiError::NotAnArray { .. } | OpenpiError::BadArray { .. } => c.not_arrays += 1,
+            OpenpiError::WrongDtype { .. } => c.wrong_dtype += 1,
+            OpenpiError::WrongShape { .. } => c.wrong_shape += 1,
+            OpenpiError::NonFinite { .. } => c.non_finite += 1,
+            OpenpiError::Malformed(_) => c.malformed += 1,
+            OpenpiError::TooLarge { .. } => c.too_large += 1,
+            // Connection outcomes are counted where they happen.
+            OpenpiError::Config(_)
+            | OpenpiError::Connect { .. }
+            | OpenpiError::Backoff { .. }
+            | OpenpiError::Metadata(_)
+            | OpenpiError::Closed { .. }
+            | OpenpiError::Unresponsive(_)
+            | OpenpiError::Io(_) => {}
+        }
+    }
+}
+
+impl BasePolicy for OpenpiPolicy {
+    /// Remembers the episode (its seed goes with `s1_fields`) and connects if needed, so the
+    /// first request's deadline is not spent on the connection.
+    fn begin(&mut self, episode: &EpisodeInfo) {
+        self.episode = Some(*episode);
+        if let Err(e) = self.ensure_connected() {
+            self.last_error = Some(e);
+        }
+    }
+
+    fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
+        self.try_infer(request).map_err(PolicyError::from)
+    }
+}
+
+/// The request map for `request` under `config`: the state, the configured images
+/// (`camera` frames where given, zeros elsewhere), the prompt, the S1 fields and any
+/// other camera values, in that order.
+pub fn build_request(
+    config: &ClientConfig,
+    request: &S1ChunkRequest,
+    episode: Option<&EpisodeInfo>,
+    camera: &[(String, Value)],
+) -> Value {
+    let r = &config.request;
+    let state: Vec<f32> = if r.state_dims.is_empty() {
+        request.state.0.to_vec()
+    } else {
+        r.state_dims
+            .iter()
+            .map(|&d| request.state.0.get(d).copied().unwrap_or(0.0))
+            .collect()
+    };
+    let mut map = Vec::new();
+    if let Ok(a) = NdArray::from_f32(vec![state.len()], &state) {
+        map.push((Value::from(r.state_key.as_str()), a.to_value()));
+    }
+    let seen = |key: &str| {
+        camera
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v.clone())
+    };
+    for image in &r.images {
+        let value = seen(&image.key).or_else(|| {
+            NdArray::zeros(Dtype::U8, image.shape.clone())
+                .ok()
+                .map(|a| a.to_value())
+        });
+        if let Some(v) = value {
+            map.push((Value::from(image.key.as_str()), v));
+        }
+    }
+    if let Some(prompt) = &r.prompt {
+        map.push((
+            Value::from(r.prompt_key.as_str()),
+            Value::from(prompt.as_str()),
+        ));
+    }
+    if r.s1_fields {
+        let committed: Vec<f32> = request.committed.iter().flat_map(|a| a.0).collect();
+        map.push((Value::from("s1/episode"), Value::from(request.episode)));
+        map.push((Value::from("s1/seq"), Value::from(request.seq)));
+        map.push((Value::from("s1/frame"), Value::from(request.frame)));
+        let seed = episode.map_or(u64::from(request.episode), |e| e.seed);
+        map.push((Value::from("s1/seed"), Value::from(seed)));
+        if let Ok(a) = NdArray::from_f32(vec![BUDGET, ACTION_DIMS], &committed) {
+            map.push((Value::from("s1/committed"), a.to_value()));
+        }
+    }
+    for (key, value) in camera {
+        if !r.images.iter().any(|i| &i.key == key) {
+            map.push((Value::from(key.as_str()), value.clone()));
+        }
+    }
+    Value::Map(map)
+}
+
+/// A float array under `key`, checked: a numpy array, of a float dtype, all finite.
+fn float_array(fields: &[(Value, Value)], key: &str) -> Result<Option<NdArray>, OpenpiError> {
+    let Some(value) = get(fields, key) else {
+        return Ok(None);
+    };
+    let array = NdArray::from_value(value)
+        .map_err(|error| OpenpiError::BadArray {
+            key: key.to_owned(),
+            error,
+        })?
+        .ok_or_else(|| OpenpiError::NotAnArray {
+            key: key.to_owned(),
+        })?;
+    Ok(Some(array))
+}
+
+fn finite_f32(array: &NdArray, key: &str) -> Result<Vec<f32>, OpenpiError> {
+    let values = array.to_f32().ok_or_else(|| OpenpiError::WrongDtype {
+        key: key.to_owned(),
+        dtype: array.dtype().as_numpy(),
+    })?;
+    if let Some(index) = values.iter().position(|x| !x.is_finite()) {
+        return Err(OpenpiError::NonFinite {
+            key: key.to_owned(),
+            index,
+        });
+    }
+    Ok(values)
+}
+
+/// The S1 chunk from the reply's actions: rows are frames from the request's frame, mapped
+/// per dim (`scale * reply[map[d]] + offset`), the committed region kept if configured.
+fn read_actions(
+    config: &ClientConfig,
+    fields: &[(Value, Value)],
+    request: &S1ChunkRequest,
+) -> Result<protocol::S1Chunk, OpenpiError> {
+    let reply = &config.reply;
+    let key = reply.actions_key.as_str();
+    let array = float_array(fields, key)?.ok_or_else(|| OpenpiError::MissingActions {
+        key: key.to_owned(),
+    })?;
+    let shape = array.shape().to_vec();
+    let expected = || format!("[H >= {}, {}]", reply.min_frames, reply.action_dims);
+    let (rows, cols) = match shape.as_slice() {
+        &[h, d] if d == reply.action_dims && h >= reply.min_frames => (h, d),
+        _ => {
+            return Err(OpenpiError::WrongShape {
+                key: key.to_owned(),
+                shape,
+                expected: expected(),
+            });
+        }
+    };
+    let values = finite_f32(&array, key)?;
+    let held = request.committed[BUDGET - 1];
+    let mut frames = [Action::<ACTION_DIMS>::ZERO; HORIZON];
+    for (i, frame) in frames.iter_mut().enumerate() {
+        if reply.keep_committed && i < BUDGET {
+            *frame = request.committed[i];
+            continue;
+        }
+        let row = i.min(rows - 1);
+        for (d, x) in frame.0.iter_mut().enumerate() {
+            *x = match config.column(d) {
+                Some(c) => {
+                    let v = values.get(row * cols + c).copied().unwrap_or(f32::NAN);
+                    let scale = reply.scale.get(d).copied().unwrap_or(1.0);
+                    let offset = reply.offset.get(d).copied().unwrap_or(0.0);
+                    scale * v + offset
+                }
+                None => held.0[d],
+            };
+            if !x.is_finite() {
+                return Err(OpenpiError::NonFinite {
+                    key: key.to_owned(),
+                    index: row * cols + config.column(d).unwrap_or(0),
+                });
+            }
+        }
+    }
+    Ok(Chunk {
+        episode: request.episode,
+        seq: request.seq,
+        first_frame: request.frame,
+        frames,
+        intervention: Intervention::None,
+    })
+}
+
+/// The RL token (flattened), empty where none is configured or sent.
+fn read_token(config: &ClientConfig, fields: &[(Value, Value)]) -> Result<Vec<f32>, OpenpiError> {
+    let key = config.reply.token_key.as_str();
+    if key.is_empty() {
+        return Ok(Vec::new());
+    }
+    match float_array(fields, key)? {
+        Some(a) if a.shape().len() == 1 || a.shape().iter().filter(|&&n| n != 1).count() <= 1 => {
+            finite_f32(&a, key)
+        }
+        Some(a) => Err(OpenpiError::WrongShape {
+            key: key.to_owned(),
+            shape: a.shape().to_vec(),
+            expected: "a vector [K]".to_owned(),
+        }),
+        None => Ok(Vec::new()),
+    }
+}
+
+fn server_timing(fields: &[(Value, Value)]) -> ServerTiming {
+    let Some(Value::Map(t)) = get(fields, "server_timing") else {
+        return ServerTiming::default();
+    };
+    let num = |k| get(t, k).and_then(Value::as_f64).filter(|x| x.is_finite());
+    ServerTiming {
+        infer_ms: num("infer_ms"),
+        prev_total_ms: num("prev_total_ms"),
+    }
+}
+
+/// An all-zero S1 request (state, committed actions) for probing a server.
+pub fn zero_request() -> S1ChunkRequest {
+    S1ChunkRequest {
+        episode: 0,
+        seq: 0,
+        frame: 0,
+        state: protocol::State([0.0; STATE_DIMS]),
+        committed: [Action::ZERO; BUDGET],
+    }
+}
