@@ -7,6 +7,10 @@
 //! 3. `can-utils` (`candump`) for the vcan tests' bus logs.
 //! 4. python `cantools` in `.deps/python`: the vcan tests decode `candump` logs with the
 //!    shipped DBC.
+//! 5. python `openpi-client` and `openpi-server` (with numpy, msgpack, websockets) in
+//!    `.deps/python-openpi`: the `openpi` crate's golden and interoperability tests run
+//!    openpi's own msgpack-numpy and policy server. A folder of their own, so their
+//!    dependencies never replace the versions `cantools` was installed with.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
@@ -44,6 +48,7 @@ pub fn run(root: &Path) -> Result<Environment> {
     // The VM chroots into this host's root, so the host's can-utils serve both cases.
     ensure_can_utils()?;
     ensure_cantools(root)?;
+    ensure_openpi_python(root)?;
     let fuzzer = ensure_fuzzer()?;
     say("setup: done");
     Ok(Environment { vm, fuzzer })
@@ -93,6 +98,46 @@ fn ensure_cantools(root: &Path) -> Result<()> {
             "cantools: `python3 -m pip install --target {} cantools` failed; the vcan tests \
              decode candump logs with it",
             target.display()
+        );
+    }
+    Ok(())
+}
+
+/// The PyPI packages of openpi's client and server, pinned: the `openpi` crate's tests
+/// check its wire format against them.
+pub const OPENPI_PACKAGES: [&str; 2] = ["openpi-client==0.1.2", "openpi-server==0.1.0"];
+
+/// Python `openpi_client` and `openpi_server` under `.deps/python-openpi` (the `openpi`
+/// crate's tests set `PYTHONPATH` to it), installed with pip when missing.
+fn ensure_openpi_python(root: &Path) -> Result<()> {
+    let target = root.join(".deps/python-openpi");
+    if target.join("openpi_client").is_dir() && target.join("openpi_server").is_dir() {
+        say(format!("openpi-client, openpi-server: {} found", target.display()));
+        return Ok(());
+    }
+    say(format!(
+        "openpi-client, openpi-server: installing from PyPI into {}",
+        target.display()
+    ));
+    let ok = status(
+        Command::new("python3")
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--no-input",
+                "--disable-pip-version-check",
+            ])
+            .args(["--no-warn-script-location", "--quiet", "--target"])
+            .arg(&target)
+            .args(OPENPI_PACKAGES),
+    )?;
+    if !ok {
+        bail!(
+            "openpi: `python3 -m pip install --target {} {}` failed; the openpi crate's \
+             golden and interoperability tests need them",
+            target.display(),
+            OPENPI_PACKAGES.join(" ")
         );
     }
     Ok(())
