@@ -7,6 +7,8 @@
 
 #![allow(clippy::unwrap_used)]
 
+mod support;
+
 use host_core::EpisodeInfo;
 use openpi::ClientConfig;
 use openpi::client::build_request;
@@ -14,8 +16,8 @@ use openpi::config::ImageKey;
 use openpi::msgpack::{Dtype, NdArray, NpScalar, get, pack, unpack};
 use openpi::rmpv::Value;
 use protocol::s1::{ACTION_DIMS, BUDGET};
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
+use support::openpi_python;
 
 fn golden(name: &str) -> Vec<u8> {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -155,39 +157,6 @@ fn openpi_arrays_and_scalars_of_every_dtype_decode() {
     assert_eq!(s("scalar_f4").value.as_f64(), Some(2.5));
     assert_eq!(s("scalar_i8").value.as_i64(), Some(-7));
     assert_eq!(s("scalar_b").value, Value::Boolean(true));
-}
-
-/// `python3` with openpi's packages on its path, or why not. `Err` fails the test unless
-/// `OPENPI_PYTHON_SKIP=1`, which makes it a loud skip.
-fn openpi_python() -> Option<Command> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let path = std::env::var_os("OPENPI_PYTHONPATH")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".deps/python-openpi"));
-    let mut probe = Command::new("python3");
-    probe
-        .env("PYTHONPATH", &path)
-        .args(["-c", "import openpi_client.msgpack_numpy, openpi_server"]);
-    let why = match probe.output() {
-        Ok(o) if o.status.success() => {
-            let mut c = Command::new("python3");
-            c.env("PYTHONPATH", &path);
-            return Some(c);
-        }
-        Ok(o) => String::from_utf8_lossy(&o.stderr).into_owned(),
-        Err(e) => format!("python3: {e}"),
-    };
-    let text = format!(
-        "openpi's python packages are not importable from {} ({}). Run `cargo xtask setup` \
-         (it installs them there) or set OPENPI_PYTHONPATH.",
-        path.display(),
-        why.trim()
-    );
-    if std::env::var("OPENPI_PYTHON_SKIP").as_deref() == Ok("1") {
-        eprintln!("\n*** SKIPPED (OPENPI_PYTHON_SKIP=1): {text}\n");
-        return None;
-    }
-    panic!("{text}");
 }
 
 #[test]

@@ -6,6 +6,8 @@
 use openpi::msgpack::{NdArray, get, pack, unpack};
 use openpi::rmpv::Value;
 use std::net::{SocketAddr, TcpListener};
+use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -149,4 +151,37 @@ pub fn reply(shape: &[usize], fill: f32, token: usize) -> Vec<(Value, Value)> {
 /// `reply` packed.
 pub fn reply_bytes(shape: &[usize], fill: f32, token: usize) -> Vec<u8> {
     pack(&Value::Map(reply(shape, fill, token)))
+}
+
+/// `python3` with openpi's packages on its path, or why not. `Err` fails the test unless
+/// `OPENPI_PYTHON_SKIP=1`, which makes it a loud skip.
+pub fn openpi_python() -> Option<Command> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let path = std::env::var_os("OPENPI_PYTHONPATH")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".deps/python-openpi"));
+    let mut probe = Command::new("python3");
+    probe
+        .env("PYTHONPATH", &path)
+        .args(["-c", "import openpi_client.msgpack_numpy, openpi_server"]);
+    let why = match probe.output() {
+        Ok(o) if o.status.success() => {
+            let mut c = Command::new("python3");
+            c.env("PYTHONPATH", &path);
+            return Some(c);
+        }
+        Ok(o) => String::from_utf8_lossy(&o.stderr).into_owned(),
+        Err(e) => format!("python3: {e}"),
+    };
+    let text = format!(
+        "openpi's python packages are not importable from {} ({}). Run `cargo xtask setup` \
+         (it installs them there) or set OPENPI_PYTHONPATH.",
+        path.display(),
+        why.trim()
+    );
+    if std::env::var("OPENPI_PYTHON_SKIP").as_deref() == Ok("1") {
+        eprintln!("\n*** SKIPPED (OPENPI_PYTHON_SKIP=1): {text}\n");
+        return None;
+    }
+    panic!("{text}");
 }
