@@ -23,6 +23,8 @@
 //!   without CAN or limits: the yardstick the real stack is compared against.
 //! * [`sim_loop`]: the loop everything uses: the same episode on the real stack, with the
 //!   `firmware-core` executor, CAN frames, the motor nodes and the plant in one process.
+//! * [`policy_server`]: the simulated base policy behind openpi's websocket protocol
+//!   (the `hil-policy-server` binary), for the openpi client.
 //! * [`realtime`]: the real-time mode: the controller (`hil-controller`) and the host
 //!   (`hil-host`) as processes over TCP, the motor nodes (`hil-motors`) over SocketCAN.
 //!
@@ -41,6 +43,7 @@ pub mod metrics;
 pub mod motors;
 pub mod operator;
 pub mod oracle;
+pub mod policy_server;
 pub mod realtime;
 pub mod reference_loop;
 pub mod rng;
