@@ -7,7 +7,7 @@
 
 use crate::base_policy::TOKEN_DIMS;
 use crate::episode::ExecutionMode;
-use crate::sim_loop::SimLoop;
+use crate::sim_loop::{CameraPolicy, SimLoop};
 use crate::tasks::{TaskConfig, TaskKind, episode_seed};
 use host_core::{Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator};
 
@@ -36,6 +36,33 @@ impl SimEnvironment {
     /// The task.
     pub fn kind(&self) -> TaskKind {
         self.kind
+    }
+
+    /// Runs `episode` as [`Environment::run_episode`] does, with `policy` as the base
+    /// policy instead of the simulated one where given (a policy server's client).
+    pub fn run_with_policy(
+        &self,
+        episode: &EpisodeInfo,
+        actor: &mut dyn Actor,
+        operator: &mut dyn Operator,
+        policy: Option<&mut dyn CameraPolicy>,
+    ) -> Result<EpisodeLog, EnvError> {
+        let index = episode.configuration as usize;
+        if index >= self.kind.eval_size() {
+            return Err(EnvError::UnknownConfiguration(episode.configuration));
+        }
+        let config = TaskConfig {
+            kind: self.kind,
+            index,
+        };
+        let mut episode_loop = SimLoop::new(config, episode.seed, self.mode)
+            .with_phase(episode.phase)
+            .with_actor(actor)
+            .with_operator(operator);
+        if let Some(policy) = policy {
+            episode_loop = episode_loop.with_base_policy(policy);
+        }
+        Ok(episode_loop.run().log(*episode))
     }
 }
 
@@ -100,19 +127,6 @@ impl Environment for SimEnvironment {
         actor: &mut dyn Actor,
         operator: &mut dyn Operator,
     ) -> Result<EpisodeLog, EnvError> {
-        let index = episode.configuration as usize;
-        if index >= self.kind.eval_size() {
-            return Err(EnvError::UnknownConfiguration(episode.configuration));
-        }
-        let config = TaskConfig {
-            kind: self.kind,
-            index,
-        };
-        let record = SimLoop::new(config, episode.seed, self.mode)
-            .with_phase(episode.phase)
-            .with_actor(actor)
-            .with_operator(operator)
-            .run();
-        Ok(record.log(*episode))
+        self.run_with_policy(episode, actor, operator, None)
     }
 }

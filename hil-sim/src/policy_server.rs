@@ -21,8 +21,15 @@
 //! `server_timing`. The drawn latency is realised as a real wait before the reply.
 
 use crate::base_policy::{LatencyModel, SimBasePolicy};
+use crate::environment::SimEnvironment;
 use crate::layout::{OBS_BASE, OBS_DIMS, State};
+use crate::sim_loop::CameraPolicy;
 use crate::tasks::TaskKind;
+use host_core::{
+    Actor, BasePolicy, EnvError, Environment, EpisodeInfo, EpisodeLog, Inference, Operator,
+    PolicyError,
+};
+use openpi::OpenpiPolicy;
 use openpi::msgpack::{NdArray, get};
 use openpi::rmpv::Value;
 use openpi::server::ServedPolicy;
@@ -163,6 +170,75 @@ impl ServedPolicy for ServedSimPolicy {
                 )]),
             ),
         ])
+    }
+}
+
+/// An openpi client as the simulator's base policy: the simulated cameras' picture goes
+/// with each request as `observation/scene` (to the server only).
+pub struct ServerPolicy<'p>(pub &'p mut OpenpiPolicy);
+
+impl BasePolicy for ServerPolicy<'_> {
+    fn begin(&mut self, episode: &EpisodeInfo) {
+        self.0.begin(episode);
+    }
+
+    fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
+        self.0.infer(request)
+    }
+}
+
+impl CameraPolicy for ServerPolicy<'_> {
+    fn see(&mut self, observed: &State) {
+        self.0.see(SCENE_KEY, scene_value(observed));
+    }
+}
+
+/// A simulated task whose base policy is behind a policy server (`hil-policy-server`, or
+/// any server of the protocol that reads `observation/scene`): the same episodes as
+/// [`SimEnvironment`], each request answered by the server within the client's deadline.
+pub struct ServedEnvironment {
+    env: SimEnvironment,
+    policy: OpenpiPolicy,
+}
+
+impl ServedEnvironment {
+    /// `env`'s episodes with `policy` as the base policy.
+    pub fn new(env: SimEnvironment, policy: OpenpiPolicy) -> Self {
+        Self { env, policy }
+    }
+
+    /// The client (its counters, last error and metadata).
+    pub fn policy(&self) -> &OpenpiPolicy {
+        &self.policy
+    }
+}
+
+impl Environment for ServedEnvironment {
+    fn task(&self) -> &str {
+        self.env.task()
+    }
+
+    fn token_dims(&self) -> usize {
+        self.env.token_dims()
+    }
+
+    fn training_episode(&self, run_seed: u64, index: u32) -> EpisodeInfo {
+        self.env.training_episode(run_seed, index)
+    }
+
+    fn evaluation_set(&self, run_seed: u64) -> Vec<EpisodeInfo> {
+        self.env.evaluation_set(run_seed)
+    }
+
+    fn run_episode(
+        &mut self,
+        episode: &EpisodeInfo,
+        actor: &mut dyn Actor,
+        operator: &mut dyn Operator,
+    ) -> Result<EpisodeLog, EnvError> {
+        let mut policy = ServerPolicy(&mut self.policy);
+        self.env
+            .run_with_policy(episode, actor, operator, Some(&mut policy))
     }
 }
 

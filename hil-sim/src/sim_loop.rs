@@ -70,7 +70,9 @@ use crate::tasks::{Plant, Task, TaskConfig, TaskKind};
 use core::fmt;
 use firmware_core::{Counters, Event, Instant, Issued, RejectReason, S1Executor, SetupError};
 use firmware_core::{Phase, Source};
-use host_core::{Actor, EpisodeInfo, EpisodePhase, NoOperator, Operator, ZeroActor, decide};
+use host_core::{
+    Actor, BasePolicy, EpisodeInfo, EpisodePhase, NoOperator, Operator, ZeroActor, decide,
+};
 use protocol::can::{CanFrame, CanMode};
 use protocol::{
     EpisodeEnd, EpisodeStart, Fault, Limits, LoopConfig, Outcome, S1Chunk, S1ChunkRequest,
@@ -377,6 +379,44 @@ impl Stack {
     }
 }
 
+/// A base policy that can be shown what the simulated cameras see: the task observation
+/// (the simulated policy perceives the scene from it; a policy server's client sends it
+/// with the request). The actor and the critic never see it.
+pub trait CameraPolicy: BasePolicy {
+    /// The cameras show `observed` for the next request.
+    fn see(&mut self, observed: &State);
+}
+
+impl CameraPolicy for SimBasePolicy {
+    fn see(&mut self, observed: &State) {
+        SimBasePolicy::see(self, observed);
+    }
+}
+
+/// A borrowed CameraPolicy is one too.
+impl<T: CameraPolicy + ?Sized> CameraPolicy for &mut T {
+    fn see(&mut self, observed: &State) {
+        (**self).see(observed);
+    }
+}
+
+/// The policy a [`SimLoop`] asks.
+// One per loop, never moved in a hot path: the simulated policy stays inline.
+#[allow(clippy::large_enum_variant)]
+enum LoopPolicy<'a> {
+    Sim(SimBasePolicy),
+    Other(Box<dyn CameraPolicy + 'a>),
+}
+
+impl LoopPolicy<'_> {
+    fn camera(&mut self) -> &mut dyn CameraPolicy {
+        match self {
+            Self::Sim(p) => p,
+            Self::Other(p) => &mut **p,
+        }
+    }
+}
+
 /// A chunk on its way from the host.
 struct InFlight {
     arrival: Micros,
@@ -397,7 +437,7 @@ pub struct SimLoop<'a> {
     info: EpisodeInfo,
     clock: FrameClock,
     task: Task,
-    policy: SimBasePolicy,
+    policy: LoopPolicy<'a>,
     actor: Box<dyn Actor + 'a>,
     operator: Box<dyn Operator + 'a>,
     latency_override: Option<LatencyOverride>,
@@ -444,7 +484,7 @@ impl<'a> SimLoop<'a> {
     ) -> Result<Self, StackError> {
         let mut task_rng = SimRng::new(seed, Stream::Task);
         let task = Task::new(config, &mut task_rng);
-        let policy = SimBasePolicy::new(config.kind, seed);
+        let policy = LoopPolicy::Sim(SimBasePolicy::new(config.kind, seed));
         let hold = task.hold_action();
         let initial_state = task.observe();
         let built = Stack::new(&stack, &hold)?;
@@ -511,9 +551,22 @@ impl<'a> SimLoop<'a> {
         self.with_stack(stack)
     }
 
-    /// Uses `latency` for the base policy's inference times.
+    /// Uses `latency` for the simulated base policy's inference times (no effect on a
+    /// policy given by [`Self::with_base_policy`]).
     pub fn with_latency(mut self, latency: LatencyModel) -> Self {
-        self.policy = self.policy.with_latency(latency);
+        if let LoopPolicy::Sim(p) = &mut self.policy {
+            *p = p.clone().with_latency(latency);
+        }
+        self
+    }
+
+    /// Asks `policy` instead of the simulated base policy (a policy server's client, say).
+    /// It is shown the task observation at every request, as the simulated policy's cameras
+    /// are, and begins the episode now. Its reported latency is realised in simulated time;
+    /// a request it gives no chunk for gets none (the executor's late-chunk path).
+    pub fn with_base_policy(mut self, mut policy: impl CameraPolicy + 'a) -> Self {
+        policy.begin(&self.info);
+        self.policy = LoopPolicy::Other(Box::new(policy));
         self
     }
 
@@ -757,9 +810,10 @@ impl<'a> SimLoop<'a> {
             self.action_frame = f + 1;
             if f >= BUDGET as u32 && f.is_multiple_of(BUDGET as u32) {
                 // The handover of chunk f/n - 1 was due at this frame.
-                let due = (f / BUDGET as u32 - 1) as usize;
+                // By seq: a policy that gave no chunk for a request left no decision.
+                let due = f / BUDGET as u32 - 1;
                 let on_time = self.stack.controller.frames().source() == Source::Chunk;
-                if let Some(d) = self.record.decisions.get_mut(due) {
+                if let Some(d) = self.record.decisions.iter_mut().find(|d| d.seq == due) {
                     d.late = !on_time;
                 }
             }
@@ -789,14 +843,11 @@ impl<'a> SimLoop<'a> {
         self.windows
             .push(self.record.frames.len() + 1..self.record.frames.len() + 1);
         // The policy's cameras see the scene as it is now.
-        self.policy.see(&self.task.observe());
-        // The simulated policy always answers.
-        let Ok(decided) = decide(
-            &mut self.policy,
-            &mut *self.actor,
-            &mut *self.operator,
-            request,
-        ) else {
+        let observed = self.task.observe();
+        let policy = self.policy.camera();
+        policy.see(&observed);
+        // The simulated policy always answers; another one may not (no chunk, no decision).
+        let Ok(decided) = decide(policy, &mut *self.actor, &mut *self.operator, request) else {
             return;
         };
         let entry = decided.entry;

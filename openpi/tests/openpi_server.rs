@@ -197,3 +197,96 @@ fn a_policy_that_raises_surfaces_its_traceback_and_the_episode_safe_stops() {
     assert_eq!(stop, None);
     assert!(accepted >= 8, "{accepted}");
 }
+
+/// A Rust policy behind this crate's server: actions from `observation/state[0]`, an
+/// error text for the prompt "raise".
+struct EchoPolicy;
+
+impl openpi::server::ServedPolicy for EchoPolicy {
+    fn infer(
+        &mut self,
+        observation: &openpi::rmpv::Value,
+    ) -> Result<Vec<(openpi::rmpv::Value, openpi::rmpv::Value)>, String> {
+        use openpi::msgpack::{NdArray, get};
+        use openpi::rmpv::Value;
+        let Value::Map(m) = observation else {
+            return Err("not a map".to_owned());
+        };
+        if get(m, "prompt").and_then(Value::as_str) == Some("raise") {
+            return Err("Traceback: the echo policy failed on purpose".to_owned());
+        }
+        let state = get(m, "observation/state")
+            .and_then(|v| NdArray::from_value(v).ok().flatten())
+            .and_then(|a| a.to_f32())
+            .ok_or("no observation/state")?;
+        let actions = NdArray::from_f32(vec![32, 31], &vec![state[0]; 32 * 31]).unwrap();
+        Ok(vec![(Value::from("actions"), actions.to_value())])
+    }
+}
+
+#[test]
+fn openpis_client_talks_to_this_crates_server() {
+    let Some(mut python) = support::openpi_python() else {
+        return;
+    };
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let metadata = openpi::rmpv::Value::Map(vec![(
+        openpi::rmpv::Value::from("name"),
+        openpi::rmpv::Value::from("echo"),
+    )]);
+    let s = stop.clone();
+    let server =
+        std::thread::spawn(move || openpi::server::serve(listener, metadata, || EchoPolicy, s));
+    let script = r#"
+import json, sys, urllib.request
+import numpy as np
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+port = int(sys.argv[1])
+health = urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz").status
+client = WebsocketClientPolicy("127.0.0.1", port)
+reply = client.infer({"observation/state": np.full(64, 0.75, dtype=np.float32)})
+second = client.infer({"observation/state": np.full(64, 0.5, dtype=np.float32)})
+try:
+    client.infer({"observation/state": np.zeros(64, dtype=np.float32), "prompt": "raise"})
+    error = None
+except RuntimeError as e:
+    error = str(e)
+print(json.dumps({
+    "health": health,
+    "metadata": client.get_server_metadata(),
+    "dtype": reply["actions"].dtype.str,
+    "shape": list(reply["actions"].shape),
+    "value": float(second["actions"][3, 4]),
+    "timing": sorted(second["server_timing"].keys()),
+    "error": error,
+}))
+"#;
+    let out = python
+        .args(["-c", script, &port.to_string()])
+        .output()
+        .unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    server.join().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(seen["health"], 200);
+    assert_eq!(seen["metadata"], serde_json::json!({"name": "echo"}));
+    assert_eq!(seen["dtype"], "<f4");
+    assert_eq!(seen["shape"], serde_json::json!([32, 31]));
+    assert_eq!(seen["value"], 0.5);
+    assert_eq!(
+        seen["timing"],
+        serde_json::json!(["infer_ms", "prev_total_ms"])
+    );
+    let error = seen["error"].as_str().unwrap();
+    assert!(
+        error.contains("Error in inference server") && error.contains("failed on purpose"),
+        "{error}"
+    );
+}

@@ -79,6 +79,15 @@ pub struct TrainArgs {
     /// Output folder [default: runs/<task>-seed<seed>].
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// An openpi policy server as the base policy (`ws://HOST:PORT`, such as
+    /// `hil-policy-server --task toss`) instead of the in-process simulated one; the
+    /// simulated cameras' picture goes to it as `observation/scene`.
+    #[arg(long)]
+    pub base_policy: Option<String>,
+    /// The openpi client configuration with `--base-policy` (TOML, `openpi/README.md`);
+    /// its `url` is replaced by `--base-policy`.
+    #[arg(long, requires = "base_policy")]
+    pub policy_config: Option<PathBuf>,
 }
 
 /// `smoothrl eval`.
@@ -165,6 +174,38 @@ pub struct ServeArgs {
     /// and only a loopback address may be used.
     #[arg(long)]
     pub key: Option<PathBuf>,
+}
+
+/// `smoothrl policy`.
+#[derive(Debug, Subcommand)]
+pub enum PolicyCommand {
+    /// Connect to an openpi policy server, send requests and print one JSON line:
+    /// `{"metadata", "action_shape", "rl_token_dims", "latency_ms": {"p50", "p99"}}`. On a
+    /// server error, prints the server's text and exits non-zero.
+    Probe(ProbeArgs),
+}
+
+/// `smoothrl policy probe`.
+#[derive(Debug, Args)]
+pub struct ProbeArgs {
+    /// The server, `ws://HOST:PORT`.
+    #[arg(long)]
+    pub url: String,
+    /// Requests to send.
+    #[arg(long, default_value_t = 5)]
+    pub requests: usize,
+    /// A request of your own (JSON; numpy arrays as `{"__ndarray__": true, "dtype": "<f4",
+    /// "shape": [..], "data": [..]}`) instead of the zero-filled one the client
+    /// configuration's mapping builds.
+    #[arg(long)]
+    pub request: Option<PathBuf>,
+    /// The client configuration (TOML, `openpi/README.md`); its `url` is replaced by
+    /// `--url`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seconds to wait for each reply (the probe measures, so it waits past the budget).
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
 }
 
 /// `smoothrl keygen`.
@@ -329,15 +370,46 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         },
         out.display()
     );
-    let mut env = SimEnvironment::new(args.task.kind());
+    let mut sim_env = SimEnvironment::new(args.task.kind());
+    let mut served = match &args.base_policy {
+        Some(url) => Some(served_environment(
+            sim_env,
+            url,
+            args.policy_config.as_deref(),
+        )?),
+        None => None,
+    };
+    let env: &mut dyn hil_sim::host_core::Environment = match served.as_mut() {
+        Some(served) => served,
+        None => &mut sim_env,
+    };
     let mut sim_operator = operator.operator(args.task.kind());
     let operator: &mut dyn Operator = match sim_operator.as_mut() {
         Some(op) => op,
         None => &mut NoOperator,
     };
     let mut progress = Progress::new();
-    let summary = train::train(&options, &mut env, operator, &mut progress);
+    let summary = train::train(&options, env, operator, &mut progress);
     progress.done();
+    if let Some(served) = &served {
+        let c = served.policy().counters();
+        println!(
+            "base policy server: {} requests, {} used, {} late, {} server errors, {} \
+             unusable replies, {} connection losses",
+            c.requests,
+            c.ok,
+            c.late,
+            c.server_errors,
+            c.missing_actions
+                + c.not_arrays
+                + c.wrong_dtype
+                + c.wrong_shape
+                + c.non_finite
+                + c.malformed
+                + c.too_large,
+            c.connection_losses
+        );
+    }
     let summary = summary?;
     println!("{}", summary.report.table());
     let wall = summary.wall.as_secs_f64();
@@ -549,4 +621,82 @@ pub fn load_run_config(path: &Path) -> anyhow::Result<(LearnerConfig, OperatorSe
         .with_context(|| format!("{}", path.display()))?;
     learner.validate()?;
     Ok((learner, operator))
+}
+
+/// The simulated task with its base policy behind the openpi server at `url`: probes it
+/// once and says what it serves, the RL token's width included (0: the actor and critic
+/// get zeros in its place).
+fn served_environment(
+    env: SimEnvironment,
+    url: &str,
+    config: Option<&Path>,
+) -> anyhow::Result<hil_sim::policy_server::ServedEnvironment> {
+    let mut config = client_config(config)?;
+    config.url = url.to_owned();
+    config.validate()?;
+    let report = openpi::probe::probe(&config, 1, None, Duration::from_secs(10))
+        .with_context(|| format!("--base-policy {url}"))?;
+    let token = match report.rl_token_dims {
+        0 => format!(
+            "no RL token (`{}`): token dims 0, the actor and critic get zeros in its place",
+            config.reply.token_key
+        ),
+        k if k == TOKEN_DIMS => format!("an RL token of {k} dims"),
+        k => format!(
+            "an RL token of {k} dims ({} used, the rest zero)",
+            k.min(TOKEN_DIMS)
+        ),
+    };
+    println!(
+        "base policy: openpi server {url}, metadata {}, actions {:?}, {token}; deadline {} ms",
+        report.metadata, report.action_shape, config.deadline_ms
+    );
+    let policy = openpi::OpenpiPolicy::new(config)?;
+    Ok(hil_sim::policy_server::ServedEnvironment::new(env, policy))
+}
+
+/// The openpi client configuration: `path`'s TOML, or the S1 default.
+fn client_config(path: Option<&Path>) -> anyhow::Result<openpi::ClientConfig> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            openpi::ClientConfig::from_toml_str(&text)
+                .with_context(|| format!("{}", path.display()))
+        }
+        None => Ok(openpi::ClientConfig::default()),
+    }
+}
+
+/// `smoothrl policy ...`.
+pub fn policy(command: &PolicyCommand) -> anyhow::Result<()> {
+    let PolicyCommand::Probe(args) = command;
+    let mut config = client_config(args.config.as_deref())?;
+    config.url = args.url.clone();
+    config.validate()?;
+    let timeout = Duration::try_from_secs_f64(args.timeout_s)
+        .map_err(|_| anyhow::anyhow!("--timeout-s {}: not a duration", args.timeout_s))?;
+    let request = match &args.request {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let json: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("parsing {}", path.display()))?;
+            let value = openpi::probe::from_json(&json)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            Some(value)
+        }
+        None => None,
+    };
+    match openpi::probe::probe(&config, args.requests, request.as_ref(), timeout) {
+        Ok(report) => {
+            println!("{}", report.to_json());
+            Ok(())
+        }
+        Err(openpi::OpenpiError::Server { text }) => {
+            println!("{text}");
+            anyhow::bail!("the policy server at {} failed (its text above)", args.url)
+        }
+        Err(e) => Err(anyhow::anyhow!("probing {}: {e}", args.url)),
+    }
 }

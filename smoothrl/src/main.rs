@@ -4,7 +4,8 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 use cli::{
-    EvalArgs, KeygenArgs, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, replay, serve, train,
+    EvalArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, policy,
+    replay, serve, train,
 };
 use std::process::ExitCode;
 
@@ -29,6 +30,9 @@ enum Command {
     Replay(ReplayCommand),
     /// Write a new random link key to FILE (mode 0600; never overwrites).
     Keygen(KeygenArgs),
+    /// Talk to an openpi policy server.
+    #[command(subcommand)]
+    Policy(PolicyCommand),
 }
 
 fn main() -> ExitCode {
@@ -66,6 +70,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Serve(args)) => serve(&args),
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Keygen(args)) => keygen(&args),
+        Some(Command::Policy(command)) => policy(&command),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

@@ -968,8 +968,11 @@ impl EpisodeDrive {
             s.committed_mismatches = s.committed_mismatches.saturating_add(1);
         }
         s.requests.push(r);
+        // The latency counts from the request: a policy that blocks for its inference (a
+        // policy server's client) has already spent it when it returns.
+        let asked = Instant::now();
         match driver.answer(&r) {
-            Some((chunk, d)) => self.queue.push((Instant::now() + d, chunk, d)),
+            Some((chunk, d)) => self.queue.push((asked + d, chunk, d)),
             None => s.withheld = s.withheld.saturating_add(1),
         }
     }
