@@ -23,8 +23,22 @@ pub struct ProbeReport {
 }
 
 impl ProbeReport {
-    /// The one-line JSON the probe command prints: metadata, action shape, token width,
-    /// and the p50 and p99 round trip (nearest rank).
+    /// The line the probe command prints: [`Self::to_json`] with its keys in the documented
+    /// order (`metadata`, `action_shape`, `rl_token_dims`, `latency_ms`).
+    pub fn to_json_line(&self) -> String {
+        let j = self.to_json();
+        let part = |k: &str| serde_json::to_string(&j[k]).unwrap_or_default();
+        format!(
+            "{{\"metadata\": {}, \"action_shape\": {}, \"rl_token_dims\": {}, \"latency_ms\": {}}}",
+            part("metadata"),
+            part("action_shape"),
+            part("rl_token_dims"),
+            part("latency_ms")
+        )
+    }
+
+    /// The probe's summary as JSON: metadata, action shape, token width, and the p50 and
+    /// p99 round trip (nearest rank).
     pub fn to_json(&self) -> serde_json::Value {
         json!({
             "metadata": self.metadata,
@@ -237,6 +251,26 @@ fn json_array(map: &serde_json::Map<String, serde_json::Value>) -> Result<NdArra
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_line_has_the_documented_keys_in_order() {
+        let r = ProbeReport {
+            metadata: json!({"b": 1, "a": 2}),
+            action_shape: vec![32, 31],
+            rl_token_dims: 0,
+            latencies_ms: vec![1.0, 3.0],
+        };
+        let line = r.to_json_line();
+        assert!(line.starts_with("{\"metadata\": "), "{line}");
+        let order: Vec<_> = ["metadata", "action_shape", "rl_token_dims", "latency_ms"]
+            .iter()
+            .map(|k| line.find(&format!("\"{k}\"")).unwrap())
+            .collect();
+        assert!(order.windows(2).all(|w| w[0] < w[1]), "{line}");
+        let back: serde_json::Value = serde_json::from_str(&line).unwrap();
+        assert_eq!(back, r.to_json());
+        assert_eq!(back["latency_ms"], json!({"p50": 1.0, "p99": 3.0}));
+    }
 
     #[test]
     fn percentiles_are_nearest_rank() {

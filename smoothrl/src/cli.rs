@@ -690,7 +690,7 @@ pub fn policy(command: &PolicyCommand) -> anyhow::Result<()> {
     };
     match openpi::probe::probe(&config, args.requests, request.as_ref(), timeout) {
         Ok(report) => {
-            println!("{}", report.to_json());
+            println!("{}", report.to_json_line());
             Ok(())
         }
         Err(openpi::OpenpiError::Server { text }) => {

@@ -1,0 +1,139 @@
+//! `smoothrl policy probe` and `smoothrl train --base-policy` against the simulated base
+//! policy served over openpi's protocol (`hil-policy-server`'s policy, on a thread here).
+
+use hil_sim::base_policy::LatencyModel;
+use hil_sim::policy_server::ServedSimPolicy;
+use hil_sim::tasks::TaskKind;
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+
+const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
+                    seed_episodes = 3\ncritic_iterations_per_episode = 2\nactor_delay = 2\n";
+
+/// The simulated toss policy served on loopback until dropped.
+struct Server {
+    url: String,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn server(wait: bool) -> Server {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let url = format!("ws://{}", listener.local_addr().expect("addr"));
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let metadata = openpi::rmpv::Value::Map(vec![(
+        openpi::rmpv::Value::from("task"),
+        openpi::rmpv::Value::from("toss"),
+    )]);
+    let thread = std::thread::spawn(move || {
+        openpi::server::serve(
+            listener,
+            metadata,
+            move || ServedSimPolicy::new(TaskKind::Toss, LatencyModel::S1, wait),
+            s,
+        )
+    });
+    Server {
+        url,
+        stop,
+        thread: Some(thread),
+    }
+}
+
+fn smoothrl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
+}
+
+#[test]
+fn probe_prints_one_json_line_and_a_server_error_exits_non_zero() {
+    let server = server(true);
+    let out = smoothrl()
+        .args(["policy", "probe", "--url", &server.url, "--requests", "3"])
+        .output()
+        .expect("runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(stdout.lines().count(), 1, "{stdout}");
+    assert!(
+        stdout.starts_with("{\"metadata\": {\"task\":\"toss\"}, \"action_shape\": [32,31]"),
+        "{stdout}"
+    );
+    let line: serde_json::Value = serde_json::from_str(&stdout).expect("JSON");
+    assert_eq!(line["rl_token_dims"], 256);
+    // The drawn latency is a real wait: S1's 90-199 ms on time, some overruns.
+    let p50 = line["latency_ms"]["p50"].as_f64().expect("p50");
+    assert!((80.0..400.0).contains(&p50), "{p50}");
+
+    // A request without what the simulated policy needs: the server's text, exit 1.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let request = dir.path().join("request.json");
+    std::fs::write(&request, r#"{"prompt": "toss"}"#).expect("write");
+    let out = smoothrl()
+        .args(["policy", "probe", "--url", &server.url, "--request"])
+        .arg(&request)
+        .output()
+        .expect("runs");
+    assert!(!out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("request has no `observation/state`"),
+        "{stdout}"
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("failed (its text above)"));
+}
+
+#[test]
+fn train_runs_through_the_policy_server() {
+    let server = server(false);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let out_dir = dir.path().join("run");
+    let out = smoothrl()
+        .args([
+            "train",
+            "--task",
+            "toss",
+            "--seed",
+            "1",
+            "--episodes",
+            "4",
+            "--eval-at",
+            "4",
+        ])
+        .args(["--sync-updates", "--base-policy", &server.url, "--config"])
+        .arg(&config)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("base policy: openpi server"), "{stdout}");
+    assert!(stdout.contains("an RL token of 256 dims"), "{stdout}");
+    assert!(
+        stdout.contains(", 0 late, 0 server errors, 0 unusable replies"),
+        "{stdout}"
+    );
+    assert!(out_dir.join("report.json").is_file());
+}
