@@ -112,7 +112,10 @@ pub const OPENPI_PACKAGES: [&str; 2] = ["openpi-client==0.1.2", "openpi-server==
 fn ensure_openpi_python(root: &Path) -> Result<()> {
     let target = root.join(".deps/python-openpi");
     if target.join("openpi_client").is_dir() && target.join("openpi_server").is_dir() {
-        say(format!("openpi-client, openpi-server: {} found", target.display()));
+        say(format!(
+            "openpi-client, openpi-server: {} found",
+            target.display()
+        ));
         return Ok(());
     }
     say(format!(
