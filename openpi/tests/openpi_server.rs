@@ -1,5 +1,5 @@
-//! Interoperability with openpi's own `WebsocketPolicyServer` (the `openpi-server` PyPI
-//! package) serving a small Python policy (`tests/fixtures/fixture_policy_server.py`):
+//! Interoperability with the `WebsocketPolicyServer` of the `openpi-server` PyPI package
+//! (openpi's server protocol) serving a small Python policy (`tests/fixtures/fixture_policy_server.py`):
 //! the probe, inference through the client, and a policy that raises, whose traceback
 //! reaches the client while the controller's executor ends the episode in a safe stop.
 //! Needs openpi's python packages (see `tests/golden.rs`).

@@ -9,8 +9,8 @@
 //!    shipped DBC.
 //! 5. python `openpi-client` and `openpi-server` (with numpy, msgpack, websockets) in
 //!    `.deps/python-openpi`: the `openpi` crate's golden and interoperability tests run
-//!    openpi's own msgpack-numpy and policy server. A folder of their own, so their
-//!    dependencies never replace the versions `cantools` was installed with.
+//!    openpi's own msgpack-numpy and the packaged policy server. A folder of their own, so
+//!    their dependencies never replace the versions `cantools` was installed with.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
