@@ -250,13 +250,8 @@ impl OpenpiPolicy {
             }
         };
         let latency = started.elapsed();
-        let reply = unpack(&bytes).map_err(|e| OpenpiError::Malformed(e.to_string()))?;
-        let Value::Map(fields) = &reply else {
-            return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
-        };
-        self.timing = server_timing(fields);
-        let reference = read_actions(&self.config, fields, request)?;
-        let token = read_token(&self.config, fields)?;
+        let (reference, token, timing) = decode_reply(&self.config, &bytes, request)?;
+        self.timing = timing;
         match self.token_dims {
             Some(k) if k != token.len() => {
                 return Err(OpenpiError::WrongShape {
@@ -312,6 +307,23 @@ impl BasePolicy for OpenpiPolicy {
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
         self.try_infer(request).map_err(PolicyError::from)
     }
+}
+
+/// Decodes reply frame `bytes` for `request` as the client does every reply: the S1
+/// chunk (mapped and checked), the RL token (empty if none) and the server's timing.
+pub fn decode_reply(
+    config: &ClientConfig,
+    bytes: &[u8],
+    request: &S1ChunkRequest,
+) -> Result<(protocol::S1Chunk, Vec<f32>, ServerTiming), OpenpiError> {
+    let reply = unpack(bytes).map_err(|e| OpenpiError::Malformed(e.to_string()))?;
+    let Value::Map(fields) = &reply else {
+        return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
+    };
+    let timing = server_timing(fields);
+    let reference = read_actions(config, fields, request)?;
+    let token = read_token(config, fields)?;
+    Ok((reference, token, timing))
 }
 
 /// The request map for `request` under `config`: the state, the configured images
