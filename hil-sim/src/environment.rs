@@ -10,7 +10,7 @@
 
 use crate::base_policy::TOKEN_DIMS;
 use crate::episode::ExecutionMode;
-use crate::sim_loop::SimLoop;
+use crate::sim_loop::{CameraPolicy, SimLoop};
 use crate::tasks::{TaskConfig, TaskKind, episode_seed};
 use host_core::{
     Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator, Reset,
@@ -82,6 +82,34 @@ impl SimEnvironment {
     /// The task.
     pub fn kind(&self) -> TaskKind {
         self.kind
+    }
+
+    /// Runs `episode` as [`Environment::run_episode`] does, with `policy` as the base
+    /// policy instead of the simulated one where given (a policy server's client).
+    pub fn run_with_policy(
+        &self,
+        episode: &EpisodeInfo,
+        actor: &mut dyn Actor,
+        operator: &mut dyn Operator,
+        policy: Option<&mut dyn CameraPolicy>,
+    ) -> Result<EpisodeLog, EnvError> {
+        let index = episode.configuration as usize;
+        if index >= self.kind.eval_size() {
+            return Err(EnvError::UnknownConfiguration(episode.configuration));
+        }
+        let config = TaskConfig::new(self.kind, index).with_reset(episode.reset);
+        let mode = match episode.phase {
+            EpisodePhase::Evaluation => self.mode,
+            EpisodePhase::Seed | EpisodePhase::Online => self.training_mode,
+        };
+        let mut episode_loop = SimLoop::new(config, episode.seed, mode)
+            .with_phase(episode.phase)
+            .with_actor(actor)
+            .with_operator(operator);
+        if let Some(policy) = policy {
+            episode_loop = episode_loop.with_base_policy(policy);
+        }
+        Ok(episode_loop.run().log(*episode))
     }
 }
 
@@ -167,20 +195,6 @@ impl Environment for SimEnvironment {
         actor: &mut dyn Actor,
         operator: &mut dyn Operator,
     ) -> Result<EpisodeLog, EnvError> {
-        let index = episode.configuration as usize;
-        if index >= self.kind.eval_size() {
-            return Err(EnvError::UnknownConfiguration(episode.configuration));
-        }
-        let config = TaskConfig::new(self.kind, index).with_reset(episode.reset);
-        let mode = match episode.phase {
-            EpisodePhase::Evaluation => self.mode,
-            EpisodePhase::Seed | EpisodePhase::Online => self.training_mode,
-        };
-        let record = SimLoop::new(config, episode.seed, mode)
-            .with_phase(episode.phase)
-            .with_actor(actor)
-            .with_operator(operator)
-            .run();
-        Ok(record.log(*episode))
+        self.run_with_policy(episode, actor, operator, None)
     }
 }

@@ -5,7 +5,8 @@ mod cli;
 mod study;
 
 use cli::{
-    EvalArgs, KeygenArgs, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, replay, serve, train,
+    EvalArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, policy,
+    replay, serve, train,
 };
 use std::process::ExitCode;
 
@@ -32,6 +33,9 @@ enum Command {
     Keygen(KeygenArgs),
     /// Train every (task, seed, condition), resumably, and pool them with intervals.
     Study(study::StudyArgs),
+    /// Talk to an openpi policy server.
+    #[command(subcommand)]
+    Policy(PolicyCommand),
 }
 
 fn main() -> ExitCode {
@@ -70,6 +74,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Keygen(args)) => keygen(&args),
         Some(Command::Study(args)) => study::study(&args),
+        Some(Command::Policy(command)) => policy(&command),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());
