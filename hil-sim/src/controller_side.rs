@@ -20,7 +20,10 @@ use crate::bus::{BusError, CanBus, Micros};
 use crate::layout::{ACTION_DIMS, Action, Effector, POSITION_DIMS, State, VELOCITY_DIMS};
 use crate::stage::{S1Event, SetpointSender, StageExecutor, StageTick, TxCounters};
 use firmware_core::{Instant, S1Executor, SetupError};
-use protocol::can::{CanFrame, CanLayout, CanMode, NodeStatus, SeqClass, SequenceTracker};
+use protocol::can::{
+    CanFrame, CanLayout, CanMode, NodeStatus, SETPOINT_CLASSIC_BASE, SETPOINT_FD_BASE, SeqClass,
+    SequenceTracker,
+};
 use protocol::{Limits, LoopConfig};
 use std::collections::BTreeMap;
 
@@ -37,6 +40,12 @@ pub struct FeedbackCounters {
     pub repeated: u64,
     /// Frames whose status said a setpoint was lost or the node holds.
     pub setpoint_lost: u64,
+    /// Frames on the setpoint ids (`0x1xx`, `0x3xx`). The controller is their only sender
+    /// and never receives its own frames, so each one is another node sending setpoints:
+    /// a foreign or misconfigured node the motors may follow.
+    pub foreign_setpoints: u64,
+    /// Reads that found the bus off ([`BusError::BusOff`]).
+    pub bus_off: u64,
 }
 
 /// The latest measured pose of every dimension, from feedback frames.
@@ -91,13 +100,22 @@ impl FeedbackReader {
         loop {
             match bus.recv(now) {
                 Ok(Some(frame)) => self.on_frame(&frame),
-                Ok(None) | Err(BusError::BusOff) => return Ok(()),
+                Ok(None) => return Ok(()),
+                Err(BusError::BusOff) => {
+                    self.counters.bus_off = self.counters.bus_off.saturating_add(1);
+                    return Ok(());
+                }
                 Err(e) => return Err(e),
             }
         }
     }
 
     fn on_frame(&mut self, frame: &CanFrame) {
+        let base = frame.id & !0xFF;
+        if base == SETPOINT_CLASSIC_BASE || base == SETPOINT_FD_BASE {
+            self.counters.foreign_setpoints = self.counters.foreign_setpoints.saturating_add(1);
+            return;
+        }
         let Ok(fb) = self.layout.decode_feedback(frame) else {
             self.counters.decode_errors += 1;
             return;

@@ -266,3 +266,63 @@ fn a_short_episode_runs_in_real_time_at_the_servo_rate() {
         false,
     );
 }
+
+/// A bus-off window at the controller's CAN interface (the fault layer between it and the
+/// in-process bus) during an episode: the controller ends the episode itself, braking to
+/// a hold, and tells the host `Fault{BusFault}` and `EpisodeEnd{Aborted}`; the next
+/// episode, once the bus is back, runs as usual.
+#[test]
+fn a_bus_off_window_ends_the_episode_with_a_bus_fault_and_the_next_one_runs() {
+    use hil_sim::bus::{FaultPlan, FaultWindow};
+    use hil_sim::protocol::FaultKind;
+    let l = listener();
+    let mut config = controller_config(&l, OutputStage::Frame(CanMode::Classic));
+    // Bus time counts from the controller's start; the handshake and the first feedback
+    // take well under a second here, the episode starts right after.
+    config.faults =
+        Some(FaultPlan::none(3).with_window(FaultWindow::bus_off(1_500_000, 1_800_000)));
+    let c = spawn_controller(config);
+    let mut session =
+        host::accept(&l, &LoopConfig::S1, &Key::PUBLIC, Duration::from_secs(10)).unwrap();
+    let world = SimWorld::new(TaskKind::Toss);
+    let mut policy = PlantPolicy::new(world.clone()).with_latency(LatencyModel {
+        overrun_probability: 0.0,
+        ..LatencyModel::S1
+    });
+    let mut operator = hil_sim::host_core::NoOperator;
+    let spec = |episode: u32, max_frames: u32| EpisodeSpec {
+        info: EpisodeInfo {
+            episode,
+            configuration: 0,
+            seed: 11,
+            phase: EpisodePhase::Online,
+        },
+        max_frames,
+        start_pose: None,
+    };
+    let s = session
+        .run_episode(&spec(1, 300), &mut policy, &mut ZeroActor, &mut operator)
+        .unwrap();
+    assert_eq!(s.outcome, Outcome::Aborted, "{s:?}");
+    assert!(
+        s.faults.iter().any(|f| f.kind == FaultKind::BusFault),
+        "{:?}",
+        s.faults
+    );
+    assert_eq!(s.controller_end.map(|e| e.outcome), Some(Outcome::Aborted));
+    assert!(!s.safe_stopped(), "not a tail safe stop: {:?}", s.faults);
+    assert!(s.frames < 300, "{}", s.frames);
+    // The window ends 300 ms after it began: wait that out before the next episode.
+    std::thread::sleep(Duration::from_millis(400));
+    let next = session
+        .run_episode(&spec(2, 20), &mut policy, &mut ZeroActor, &mut operator)
+        .unwrap();
+    drop(session);
+    let report = c.join().unwrap().unwrap();
+    eprintln!("{report}");
+    assert_ne!(next.outcome, Outcome::Aborted, "{next:?}");
+    assert!(next.faults.is_empty(), "{:?}", next.faults);
+    assert_eq!(report.bus_fault_stops.bus_off, 1, "{report}");
+    assert_eq!(report.bus_fault_stops.total(), 1, "{report}");
+    assert!(report.can_send_errors > 0, "{report}");
+}

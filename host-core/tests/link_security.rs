@@ -7,7 +7,10 @@
 #![allow(clippy::unwrap_used)]
 
 use host_core::scripted::ScriptedPolicy;
-use host_core::session::{self, EpisodeSpec, Link, PeerCounters, ServeConfig, Server};
+use host_core::session::{
+    self, EpisodeSpec, HostError, Link, LinkError, MAX_AUTH_FAILURES, PeerCounters, ServeConfig,
+    Server,
+};
 use host_core::{
     BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, ZeroActor,
 };
@@ -378,6 +381,7 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
             unauthenticated: 0,
             busy: report.peers.busy,
             lost: 1,
+            forged: 0,
         }
     );
 }
@@ -464,4 +468,174 @@ fn bad_values_and_out_of_sequence_steps_are_refused_at_the_boundary() {
             got: 0
         })
     );
+}
+
+/// A frame sealed with keys the host never agreed to (a forger's), as raw bytes.
+fn forged(msg: &S1ControllerMessage) -> Vec<u8> {
+    let mut forger = SessionKeys::new(
+        &Key::from_bytes([0x77; 32]),
+        Role::Controller,
+        &Nonce([0x11; 16]),
+        &Nonce([0; 16]),
+    );
+    let mut out = vec![0u8; 8192];
+    let n = encode_sealed(msg, &mut forger.sealer, &mut out).unwrap();
+    out.truncate(n);
+    out
+}
+
+#[test]
+fn a_peer_that_keeps_forging_is_disconnected_after_the_bound_and_the_next_one_is_served() {
+    let key = Key::from_bytes([0x42; 32]);
+    let addr = free_port();
+    let config = ServeConfig {
+        listen: addr.to_string(),
+        loop_config: LoopConfig::S1,
+        episodes: vec![spec(4)],
+        accept_timeout: WAIT,
+        key: key.clone(),
+    };
+    let host = std::thread::spawn(move || {
+        let mut policy = Counting::default();
+        let report = session::serve(
+            &config,
+            &mut policy,
+            &mut ZeroActor,
+            &mut NoOperator,
+            &AtomicBool::new(false),
+        )
+        .unwrap();
+        (report, policy.seen)
+    });
+    // A session with the key, then a stream of forged frames on it: one below the bound
+    // keeps the session, the one that reaches it ends the session.
+    let mut forger = None;
+    for _ in 0..100 {
+        if let Ok(s) = TcpStream::connect(addr) {
+            drop(s);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    for _ in 0..100 {
+        match Fake::connect(addr, &key) {
+            (fake, Ok(())) => {
+                forger = Some(fake);
+                break;
+            }
+            (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
+            (_, Err(e)) => panic!("{e:?}"),
+        }
+    }
+    let mut forger = forger.unwrap();
+    forger.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 4));
+    let genuine = forger.sealed(&request(4, 0));
+    forger.send_raw(&genuine);
+    forger.expect(|m| matches!(m, HostMessage::Chunk(c) if c.seq == 0));
+    for _ in 0..MAX_AUTH_FAILURES {
+        forger.send_raw(&forged(&request(4, 1)));
+    }
+    // Sent after the bound: a genuine frame is not read any more.
+    let late = forger.sealed(&request(4, 1));
+    forger.send_raw(&late);
+    // The host shuts the connection: the fake sees it closed within the wait.
+    let deadline = std::time::Instant::now() + WAIT;
+    loop {
+        match forger.link.recv_timeout(Duration::from_millis(50)) {
+            Err(LinkError::Closed) => break,
+            Err(e) => panic!("{e}"),
+            Ok(_) => assert!(
+                std::time::Instant::now() < deadline,
+                "the host kept the forging peer"
+            ),
+        }
+    }
+    // The next controller gets the episode from its start and ends it.
+    let mut next = None;
+    for _ in 0..100 {
+        match Fake::connect(addr, &key) {
+            (fake, Ok(())) => {
+                next = Some(fake);
+                break;
+            }
+            (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
+            (_, Err(e)) => panic!("{e:?}"),
+        }
+    }
+    let mut next = next.unwrap();
+    next.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 4));
+    let frame = next.sealed(&request(4, 0));
+    next.send_raw(&frame);
+    let end = next.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
+        episode: 4,
+        frame: 0,
+        outcome: Outcome::Aborted,
+    }));
+    next.send_raw(&end);
+    let (report, seen) = host.join().unwrap();
+    assert_eq!(
+        seen,
+        vec![0, 0],
+        "the forged frames and the late one went nowhere"
+    );
+    assert_eq!(report.episodes.len(), 1);
+    assert_eq!(report.episodes[0].requests.len(), 1);
+    assert_eq!(report.peers.forged, 1, "{:?}", report.peers);
+    assert_eq!(report.peers.lost, 1, "{:?}", report.peers);
+    assert_eq!(report.peers.sessions, 2, "{:?}", report.peers);
+    assert_eq!(
+        report.link.auth_rejected, MAX_AUTH_FAILURES,
+        "counting stops at the bound"
+    );
+}
+
+#[test]
+fn forged_frames_below_the_bound_keep_the_session_and_the_bound_is_a_typed_error() {
+    let key = Key::from_bytes([0x43; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let addr = server.local_addr().unwrap();
+    let host = std::thread::spawn(move || {
+        let mut session = server.next_session(WAIT).unwrap();
+        let mut got = Vec::new();
+        let error = loop {
+            match session.link().recv_timeout(WAIT) {
+                Ok(Some(m)) => got.push(m),
+                Ok(None) => panic!("nothing in time"),
+                Err(e) => break e,
+            }
+        };
+        let counters = session.link_counters().clone();
+        // Every later call says the same; sending fails too.
+        let again = session.link().try_recv();
+        let send = session.link().send(&S1HostMessage::EpisodeEnd(EpisodeEnd {
+            episode: 1,
+            frame: 0,
+            outcome: Outcome::Aborted,
+        }));
+        let err = HostError::Link(error);
+        assert!(err.is_peer_fault());
+        (got, err, counters, again, send)
+    });
+    let (mut good, verdict) = Fake::connect(addr, &key);
+    assert_eq!(verdict, Ok(()));
+    // Forged frames interleaved with genuine ones: the genuine ones are delivered until
+    // the total reaches the bound.
+    for i in 0..MAX_AUTH_FAILURES - 1 {
+        good.send_raw(&forged(&request(1, 0)));
+        let frame = good.sealed(&request(1, i as u32));
+        good.send_raw(&frame);
+    }
+    good.send_raw(&forged(&request(1, 0)));
+    let frame = good.sealed(&request(1, 99));
+    good.send_raw(&frame);
+    let (got, err, counters, again, send) = host.join().unwrap();
+    assert_eq!(got.len() as u64, MAX_AUTH_FAILURES - 1, "{got:?}");
+    assert!(!got.contains(&request(1, 99)));
+    assert!(
+        matches!(err, HostError::Link(LinkError::Forged { rejected }) if rejected == MAX_AUTH_FAILURES),
+        "{err:?}"
+    );
+    assert_eq!(counters.auth_rejected, MAX_AUTH_FAILURES);
+    assert!(matches!(again, Err(LinkError::Forged { .. })), "{again:?}");
+    assert!(matches!(send, Err(LinkError::Forged { .. })), "{send:?}");
 }

@@ -17,6 +17,8 @@ const VCAN_TEST_TARGETS: &[(&str, &str)] = &[
     ("hil-sim", "vcan_motors_process"),
     // Controller and motor nodes as processes; needs `CARGO_BIN_EXE_hil-controller` too.
     ("hil-sim", "vcan_hil"),
+    // The fault campaign and the authenticated run of the three binaries.
+    ("hil-sim", "vcan_faults"),
 ];
 
 /// `cargo xtask train`: setup, then `smoothrl train --task toss --seed 0` (arguments after

@@ -20,7 +20,9 @@ pub use faults::{
     FaultWindow, FaultyBus,
 };
 pub use in_process::{BusConfig, BusEndpoint, InProcessBus};
-pub use socket::{ConvertError, SocketCanBus, from_socketcan, is_fd_id, to_socketcan};
+pub use socket::{
+    BusHealth, CAN_ERR_BUSOFF, ConvertError, SocketCanBus, from_socketcan, is_fd_id, to_socketcan,
+};
 
 use core::fmt;
 pub use protocol::can::CanFrame;
@@ -33,7 +35,8 @@ pub type Micros = u64;
 pub enum BusError {
     /// The operating system refused (SocketCAN).
     Io(std::io::Error),
-    /// The controller is bus-off: nothing can be sent or received now.
+    /// The controller is bus-off: nothing can be sent or received now (a fault window,
+    /// a bus-off error frame, or an interface that is down).
     BusOff,
     /// A frame that the backend cannot carry (or a received frame that is not a
     /// standard-id data frame).

@@ -6,7 +6,8 @@ use protocol::can::{
     CLASSIC_DATA_LEN, CanFrame, FD_MAX_DATA_LEN, FEEDBACK_FD_BASE, SETPOINT_FD_BASE,
 };
 use socketcan::{
-    CanAnyFrame, CanDataFrame, CanFdFrame, CanFdSocket, EmbeddedFrame, Frame, Socket, StandardId,
+    CanAnyFrame, CanDataFrame, CanFdFrame, CanFdSocket, EmbeddedFrame, Frame, Socket,
+    SocketOptions, StandardId,
 };
 use std::io::ErrorKind;
 use std::time::{Duration, Instant};
@@ -99,13 +100,35 @@ pub fn from_socketcan(frame: &CanAnyFrame) -> Result<CanFrame, ConvertError> {
     Ok(out)
 }
 
+/// The error class of a CAN error frame that says the controller went bus-off
+/// (`CAN_ERR_BUSOFF` of `linux/can/error.h`).
+pub const CAN_ERR_BUSOFF: u32 = 0x0000_0040;
+
+/// What a [`SocketCanBus`] saw of the bus's own state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct BusHealth {
+    /// Error frames received (any class; the socket asks the kernel for all of them).
+    pub error_frames: u64,
+    /// Error frames whose class says bus-off ([`CAN_ERR_BUSOFF`]).
+    pub bus_off_frames: u64,
+    /// Reads and writes refused because the interface is down (`ENETDOWN`: a driver
+    /// that went bus-off, or `ip link set down`).
+    pub net_down: u64,
+}
+
 /// A SocketCAN raw socket with CAN FD enabled (it carries classic frames too), in
-/// non-blocking mode.
+/// non-blocking mode, receiving the kernel's error frames too.
+///
+/// Bus-off reaches the owner as [`BusError::BusOff`]: a received error frame of class
+/// [`CAN_ERR_BUSOFF`], and a read or write the kernel refuses with `ENETDOWN` (what a
+/// driver does while it is bus-off, and what `vcan` does while the interface is down).
+/// Other error frames are counted ([`Self::health`]) and skipped.
 #[derive(Debug)]
 pub struct SocketCanBus {
     socket: CanFdSocket,
     iface: String,
     skipped: u64,
+    health: BusHealth,
 }
 
 impl SocketCanBus {
@@ -114,11 +137,28 @@ impl SocketCanBus {
     pub fn open(iface: &str) -> std::io::Result<Self> {
         let socket = CanFdSocket::open(iface)?;
         socket.set_nonblocking(true)?;
+        socket.set_error_filter_accept_all()?;
         Ok(Self {
             socket,
             iface: iface.to_owned(),
             skipped: 0,
+            health: BusHealth::default(),
         })
+    }
+
+    /// Error frames and refusals seen so far.
+    pub fn health(&self) -> BusHealth {
+        self.health
+    }
+
+    /// `e` as a bus error: `ENETDOWN` is bus-off (counted), anything else as it is.
+    fn io_error(&mut self, e: std::io::Error) -> BusError {
+        if e.raw_os_error() == Some(libc::ENETDOWN) {
+            self.health.net_down = self.health.net_down.saturating_add(1);
+            BusError::BusOff
+        } else {
+            BusError::Io(e)
+        }
     }
 
     /// The interface name.
@@ -150,23 +190,34 @@ impl SocketCanBus {
             }
             match self.socket.read_frame_timeout(left) {
                 Ok(any) => {
-                    if let Some(frame) = self.accept(&any) {
+                    if let Some(frame) = self.accept(&any)? {
                         return Ok(Some(frame));
                     }
                 }
                 Err(e) if matches!(e.kind(), ErrorKind::TimedOut | ErrorKind::WouldBlock) => {}
                 Err(e) if e.kind() == ErrorKind::Interrupted => {}
-                Err(e) => return Err(e.into()),
+                Err(e) => return Err(self.io_error(e)),
             }
         }
     }
 
-    fn accept(&mut self, any: &CanAnyFrame) -> Option<CanFrame> {
+    /// A data frame of the layout's kind; `None` for one skipped; bus-off for an error
+    /// frame that says so.
+    fn accept(&mut self, any: &CanAnyFrame) -> Result<Option<CanFrame>, BusError> {
+        if let CanAnyFrame::Error(e) = any {
+            self.health.error_frames = self.health.error_frames.saturating_add(1);
+            self.skipped = self.skipped.saturating_add(1);
+            if e.error_bits() & CAN_ERR_BUSOFF != 0 {
+                self.health.bus_off_frames = self.health.bus_off_frames.saturating_add(1);
+                return Err(BusError::BusOff);
+            }
+            return Ok(None);
+        }
         match from_socketcan(any) {
-            Ok(frame) => Some(frame),
+            Ok(frame) => Ok(Some(frame)),
             Err(_) => {
-                self.skipped += 1;
-                None
+                self.skipped = self.skipped.saturating_add(1);
+                Ok(None)
             }
         }
     }
@@ -175,13 +226,13 @@ impl SocketCanBus {
         loop {
             match self.socket.read_frame() {
                 Ok(any) => {
-                    if let Some(frame) = self.accept(&any) {
+                    if let Some(frame) = self.accept(&any)? {
                         return Ok(Some(frame));
                     }
                 }
                 Err(e) if e.kind() == ErrorKind::WouldBlock => return Ok(None),
                 Err(e) if e.kind() == ErrorKind::Interrupted => {}
-                Err(e) => return Err(e.into()),
+                Err(e) => return Err(self.io_error(e)),
             }
         }
     }
@@ -191,7 +242,10 @@ impl CanBus for SocketCanBus {
     /// Writes the frame now (`now` is not used: the kernel timestamps it).
     fn send(&mut self, _now: Micros, frame: &CanFrame) -> Result<(), BusError> {
         let any = to_socketcan(frame)?;
-        self.socket.write_frame(&any).map_err(BusError::Io)
+        match self.socket.write_frame(&any) {
+            Ok(()) => Ok(()),
+            Err(e) => Err(self.io_error(e)),
+        }
     }
 
     /// A frame already in the socket's receive queue, if any.

@@ -73,6 +73,9 @@ pub struct BankCounters {
     pub send_errors: u64,
     /// Feedback channels saturated by the fixed-point range.
     pub saturated: u64,
+    /// Servo ticks whose bus read found the bus off (the nodes go on: they hold once
+    /// setpoints stop coming, and their feedback sends are refused).
+    pub bus_off: u64,
 }
 
 /// One simulated node: its channels, their state and its sequence bookkeeping.
@@ -433,8 +436,16 @@ impl<B: CanBus, const D: usize> MotorNodes<B, D> {
     /// Runs one servo tick at [`Self::next_tick_at`].
     pub fn tick(&mut self) -> Result<(), BusError> {
         let now = self.next_tick_at();
-        while let Some(frame) = self.bus.recv(now)? {
-            self.dispatch(now, &frame);
+        loop {
+            match self.bus.recv(now) {
+                Ok(Some(frame)) => self.dispatch(now, &frame),
+                Ok(None) => break,
+                Err(BusError::BusOff) => {
+                    self.counters.bus_off = self.counters.bus_off.saturating_add(1);
+                    break;
+                }
+                Err(e) => return Err(e),
+            }
         }
         let dt = 1.0 / f64::from(self.config.servo_rate_hz);
         let timeout = self.config.setpoint_timeout;

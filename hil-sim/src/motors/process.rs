@@ -52,7 +52,7 @@ impl fmt::Display for ProcessReport {
         writeln!(
             f,
             "hil-motors: {:.1} s, {} ticks ({} skipped), {} frames in ({} other, {} undecodable), \
-             {} feedback frames out ({} refused)",
+             {} feedback frames out ({} refused), {} ticks found the bus off",
             self.elapsed.as_secs_f64(),
             b.ticks,
             self.skipped_ticks,
@@ -60,7 +60,8 @@ impl fmt::Display for ProcessReport {
             b.other_frames,
             b.decode_errors,
             b.feedback_sent,
-            b.send_errors
+            b.send_errors,
+            b.bus_off
         )?;
         for (id, c) in &self.nodes {
             writeln!(

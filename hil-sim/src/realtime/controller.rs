@@ -23,7 +23,16 @@
 //! first ([`super::rt`]); the ready line says what it got.
 //!
 //! If the host goes away the executor carries on with what it has (its tail, then a safe
-//! stop), and the run ends once it holds still.
+//! stop), and the run ends once it holds still. A host link whose frames keep failing
+//! authentication is dropped the same way ([`host_core::session::MAX_AUTH_FAILURES`]).
+//!
+//! **Bus faults.** While an episode runs, the loop watches the bus for what makes the
+//! measured state or the motors' setpoints untrustworthy ([`BusFaultCounts`]): frames on
+//! the setpoint ids from another sender, the bus off (a bus-off error frame, a refused
+//! read or write), or no feedback for [`ControllerConfig::feedback_silence`]. On the first
+//! one it ends the episode itself, braking to a hold inside the limits (the executor's end
+//! of episode), and tells the host `Fault{BusFault}` and `EpisodeEnd{Aborted}`. The next
+//! episode starts as usual once the host asks for it.
 
 use crate::bus::{
     BusConfig, BusEndpoint, BusError, CanBus, FaultPlan, FaultPlanError, FaultStats, FaultyBus,
@@ -44,9 +53,9 @@ use protocol::auth::{hello_tag, verify_hello_tag};
 use protocol::can::{CanFrame, CanMode};
 use protocol::framing::S1_HOST_FRAME_MAX;
 use protocol::{
-    ControllerMessage, HandshakeError, Hello, HelloReply, HostMessage, Key, Lateness, Limits,
-    LoopConfig, PROTOCOL_VERSION, Role, S1ControllerMessage, S1HostMessage, SessionKeys, Telemetry,
-    check_reply,
+    ControllerMessage, EpisodeEnd, Fault, FaultKind, HandshakeError, Hello, HelloReply,
+    HostMessage, Key, Lateness, Limits, LoopConfig, Outcome, PROTOCOL_VERSION, Role,
+    S1ControllerMessage, S1HostMessage, SessionKeys, Telemetry, check_reply,
 };
 use std::net::TcpStream;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -59,6 +68,40 @@ pub const READY_LINE: &str = "hil-controller: ready";
 
 /// A loop this many ticks late skips ahead instead of issuing a burst of stale ticks.
 const MAX_TICKS_BEHIND: u64 = 5;
+
+/// The default [`ControllerConfig::feedback_silence`]: 150 feedback periods at 600 Hz.
+/// Real feedback never pauses that long; the margin is for machines whose scheduler
+/// stalls a process for tens of milliseconds (an emulated VM's do).
+pub const DEFAULT_FEEDBACK_SILENCE: Duration = Duration::from_millis(250);
+
+/// Episodes the controller ended for a bus fault, by cause (the first cause seen in an
+/// episode counts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct BusFaultCounts {
+    /// Frames on the setpoint ids from another node.
+    pub foreign_setpoints: u64,
+    /// The bus was off: a bus-off error frame, or a read or write refused.
+    pub bus_off: u64,
+    /// No feedback for [`ControllerConfig::feedback_silence`].
+    pub feedback_silent: u64,
+}
+
+impl BusFaultCounts {
+    /// Episodes ended for any bus fault.
+    pub fn total(&self) -> u64 {
+        self.foreign_setpoints
+            .saturating_add(self.bus_off)
+            .saturating_add(self.feedback_silent)
+    }
+}
+
+/// Why the loop ends an episode for the bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BusFaultCause {
+    ForeignSetpoints,
+    BusOff,
+    FeedbackSilent,
+}
 
 /// How the controller drives the bus.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -141,6 +184,8 @@ pub struct ControllerConfig {
     /// Lock the process's memory and ask for `SCHED_FIFO` before the loop starts
     /// (`hil-controller` does; tests running the loop in their own process do not).
     pub realtime: bool,
+    /// An episode with no feedback frame for this long is ended as a bus fault.
+    pub feedback_silence: Duration,
 }
 
 impl ControllerConfig {
@@ -165,6 +210,7 @@ impl ControllerConfig {
             duration: None,
             telemetry_every: FRAME_RATE_HZ,
             realtime: false,
+            feedback_silence: DEFAULT_FEEDBACK_SILENCE,
         }
     }
 
@@ -271,6 +317,10 @@ pub struct ControllerReport {
     pub bus_faults: Option<FaultStats>,
     /// The host went away before the run ended.
     pub host_lost: bool,
+    /// The host link was dropped because its frames kept failing authentication.
+    pub host_forged: bool,
+    /// Episodes ended for a bus fault, by cause.
+    pub bus_fault_stops: BusFaultCounts,
     /// Tick lateness against the deadlines over the whole run.
     pub lateness: Lateness,
 }
@@ -295,16 +345,34 @@ impl fmt::Display for ControllerReport {
         )?;
         writeln!(
             f,
-            "  link: {} in, {} out, {} bad frames; CAN: {} setpoint frames out ({} refused), \
-             {} feedback frames in ({} lost){}",
+            "  link: {} in, {} out, {} bad frames, {} refused by authentication; CAN: {} \
+             setpoint frames out ({} refused), {} feedback frames in ({} lost){}{}",
             self.link.messages_in,
             self.link.messages_out,
             self.link.bad_frames,
+            self.link.auth_rejected,
             self.can_frames_sent,
             self.can_send_errors,
             self.feedback.frames,
             self.feedback.lost,
-            if self.host_lost { "; host lost" } else { "" }
+            if self.host_lost { "; host lost" } else { "" },
+            if self.host_forged {
+                " (dropped: forged frames)"
+            } else {
+                ""
+            }
+        )?;
+        let b = &self.bus_fault_stops;
+        writeln!(
+            f,
+            "  bus faults: {} episodes stopped ({} foreign setpoints, {} bus off, {} feedback \
+             silent); {} foreign setpoint frames, {} bus-off reads seen",
+            b.total(),
+            b.foreign_setpoints,
+            b.bus_off,
+            b.feedback_silent,
+            self.feedback.foreign_setpoints,
+            self.feedback.bus_off
         )?;
         writeln!(f, "  {}", LatenessLine(&self.lateness))
     }
@@ -572,6 +640,18 @@ struct DeadlineLoop<'a> {
     events: Vec<S1Event>,
     /// Each tick's lateness against its deadline.
     lateness: LatenessHistogram,
+    /// The bus counters at the last tick, for the bus-fault checks.
+    watch: BusWatch,
+}
+
+/// What the bus-fault checks compare with: the counters at the previous tick.
+struct BusWatch {
+    feedback_frames: u64,
+    foreign_setpoints: u64,
+    bus_off: u64,
+    tx_refused: u64,
+    /// Bus time of the last tick that read a feedback frame.
+    last_feedback_at: Micros,
 }
 
 impl<'a> DeadlineLoop<'a> {
@@ -607,7 +687,16 @@ impl<'a> DeadlineLoop<'a> {
                 can_send_errors: 0,
                 bus_faults: None,
                 host_lost: false,
+                host_forged: false,
+                bus_fault_stops: BusFaultCounts::default(),
                 lateness: Lateness::default(),
+            },
+            watch: BusWatch {
+                feedback_frames: 0,
+                foreign_setpoints: 0,
+                bus_off: 0,
+                tx_refused: 0,
+                last_feedback_at: micros_since(origin),
             },
             frames_in_episode: 0,
             was_running: false,
@@ -657,6 +746,7 @@ impl<'a> DeadlineLoop<'a> {
             .tick(self.can.link(), now, exec_now, &state, &mut self.events)
             .issued;
         self.send_events();
+        self.check_bus(now);
         // 5. Telemetry, and the end of a run without a host.
         Ok(self.end_tick(issued))
     }
@@ -691,8 +781,9 @@ impl<'a> DeadlineLoop<'a> {
             match self.link.try_recv() {
                 Ok(Some(msg)) => self.on_host_message(msg),
                 Ok(None) => break,
-                Err(_) => {
+                Err(e) => {
                     self.report.host_lost = true;
+                    self.report.host_forged = matches!(e, LinkError::Forged { .. });
                     break;
                 }
             }
@@ -714,6 +805,72 @@ impl<'a> DeadlineLoop<'a> {
         };
         if let Err(reason) = outcome {
             self.report.refused.push(reason);
+        }
+    }
+
+    /// Compares the bus counters with the previous tick's; a bus fault during an episode
+    /// ends it ([`Self::stop_for_bus`]).
+    fn check_bus(&mut self, now: Micros) {
+        let feedback = self.side.feedback_counters();
+        let tx_refused = self.side.tx_refused();
+        let w = &mut self.watch;
+        if feedback.frames != w.feedback_frames {
+            w.last_feedback_at = now;
+        }
+        let cause = if feedback.foreign_setpoints != w.foreign_setpoints {
+            Some(BusFaultCause::ForeignSetpoints)
+        } else if feedback.bus_off != w.bus_off || tx_refused != w.tx_refused {
+            Some(BusFaultCause::BusOff)
+        } else if Duration::from_micros(now.saturating_sub(w.last_feedback_at))
+            > self.config.feedback_silence
+        {
+            Some(BusFaultCause::FeedbackSilent)
+        } else {
+            None
+        };
+        w.feedback_frames = feedback.frames;
+        w.foreign_setpoints = feedback.foreign_setpoints;
+        w.bus_off = feedback.bus_off;
+        w.tx_refused = tx_refused;
+        if let Some(cause) = cause
+            && self.side.frames().phase() == Phase::Running
+        {
+            self.stop_for_bus(cause);
+        }
+    }
+
+    /// Ends the running episode for a bus fault: the executor brakes to a hold inside the
+    /// limits; the host hears `Fault{BusFault}` and `EpisodeEnd{Aborted}`.
+    fn stop_for_bus(&mut self, cause: BusFaultCause) {
+        let frames = self.side.frames_mut();
+        let episode = frames.episode();
+        let frame = frames.next_episode_frame();
+        let end = EpisodeEnd {
+            episode,
+            frame,
+            outcome: Outcome::Aborted,
+        };
+        if frames.end_episode(&end).is_err() {
+            return;
+        }
+        let counts = &mut self.report.bus_fault_stops;
+        let count = match cause {
+            BusFaultCause::ForeignSetpoints => &mut counts.foreign_setpoints,
+            BusFaultCause::BusOff => &mut counts.bus_off,
+            BusFaultCause::FeedbackSilent => &mut counts.feedback_silent,
+        };
+        *count = count.saturating_add(1);
+        if self.report.host_lost {
+            return;
+        }
+        let fault: S1ControllerMessage = ControllerMessage::Fault(Fault {
+            episode,
+            frame,
+            kind: FaultKind::BusFault,
+        });
+        let end: S1ControllerMessage = ControllerMessage::EpisodeEnd(end);
+        if self.link.send(&fault).is_err() || self.link.send(&end).is_err() {
+            self.report.host_lost = true;
         }
     }
 

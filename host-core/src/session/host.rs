@@ -316,6 +316,9 @@ pub struct PeerCounters {
     pub busy: u64,
     /// Sessions that ended with a lost or silent link.
     pub lost: u64,
+    /// Sessions dropped because the peer kept sending frames that failed authentication
+    /// ([`super::link::MAX_AUTH_FAILURES`]; counted in `lost` too).
+    pub forged: u64,
 }
 
 /// Answers every connection with `Rejected(Busy)` and closes it, while a session runs.
@@ -459,6 +462,9 @@ impl Server {
     /// refusals, so the next controller can connect.
     pub fn session_lost(&mut self, error: &HostError) {
         self.peers.lost += 1;
+        if matches!(error, HostError::Link(LinkError::Forged { .. })) {
+            self.peers.forged += 1;
+        }
         eprintln!("host: session lost: {error}; listening on");
         self.stop_refusing();
     }
@@ -1036,8 +1042,8 @@ impl fmt::Display for HostReport {
         writeln!(
             f,
             "host: {}/{} succeeded; late {}, fallback {}, safe stops {}; link: {} bad frames, \
-             {} refused by authentication; peers: {} sessions, {} lost, {} unauthenticated, \
-             {} refused, {} busy",
+             {} refused by authentication; peers: {} sessions, {} lost ({} for forged frames), \
+             {} unauthenticated, {} refused, {} busy",
             self.successes(),
             self.episodes.len(),
             sum(|e| e.late),
@@ -1047,6 +1053,7 @@ impl fmt::Display for HostReport {
             self.link.auth_rejected,
             self.peers.sessions,
             self.peers.lost,
+            self.peers.forged,
             self.peers.unauthenticated,
             self.peers.refused,
             self.peers.busy,

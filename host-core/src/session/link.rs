@@ -62,11 +62,23 @@ impl LinkCounters {
     }
 }
 
+/// Frames of one link that may fail authentication (bad tag, replayed or reordered
+/// counter) before the link is dropped with [`LinkError::Forged`]. A genuine peer on TCP
+/// never produces one; the bound leaves room for a few stray frames (a peer restarting
+/// mid-frame) while a forger gets at most this many tries per connection.
+pub const MAX_AUTH_FAILURES: u64 = 8;
+
 /// Why the link stopped working.
 #[derive(Debug)]
 pub enum LinkError {
     /// The peer closed the connection.
     Closed,
+    /// [`MAX_AUTH_FAILURES`] frames failed authentication: the link was shut down, and
+    /// nothing it received after the last genuine frame was delivered.
+    Forged {
+        /// Frames refused by the authentication on this link.
+        rejected: u64,
+    },
     /// A socket error.
     Io(std::io::Error),
     /// A message could not be encoded (a bug: every message fits the buffer).
@@ -77,6 +89,11 @@ impl fmt::Display for LinkError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Closed => f.write_str("the peer closed the connection"),
+            Self::Forged { rejected } => write!(
+                f,
+                "dropped the link after {rejected} frames failed authentication (forged, \
+                 altered or replayed)"
+            ),
             Self::Io(e) => write!(f, "link socket error: {e}"),
             Self::Encode(e) => write!(f, "encoding a message: {e}"),
         }
@@ -88,7 +105,7 @@ impl std::error::Error for LinkError {
         match self {
             Self::Io(e) => Some(e),
             Self::Encode(e) => Some(e),
-            Self::Closed => None,
+            Self::Closed | Self::Forged { .. } => None,
         }
     }
 }
@@ -112,6 +129,8 @@ pub struct Link<In, const MAX: usize> {
     out: Vec<u8>,
     counters: LinkCounters,
     closed: bool,
+    /// Set once [`MAX_AUTH_FAILURES`] frames failed authentication.
+    forged: bool,
     keys: Option<Box<SessionKeys>>,
     _in: PhantomData<fn() -> In>,
 }
@@ -134,6 +153,7 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
             ],
             counters: LinkCounters::default(),
             closed: false,
+            forged: false,
             keys: None,
             _in: PhantomData,
         })
@@ -152,6 +172,7 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
 
     /// Sends one message as one frame (sealed once authenticated).
     pub fn send<T: Serialize>(&mut self, msg: &T) -> Result<(), LinkError> {
+        self.check_forged()?;
         let len = match self.keys.as_mut() {
             Some(keys) => encode_sealed(msg, &mut keys.sealer, &mut self.out),
             None => encode(msg, &mut self.out),
@@ -174,9 +195,11 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
     /// The next message the stream has now, if any; never blocks.
     pub fn try_recv(&mut self) -> Result<Option<In>, LinkError> {
         loop {
+            self.check_forged()?;
             if let Some(msg) = self.decode_pending() {
                 return Ok(Some(msg));
             }
+            self.check_forged()?;
             if self.closed {
                 return Err(LinkError::Closed);
             }
@@ -210,6 +233,22 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
     /// Whether the peer closed the connection.
     pub fn is_closed(&self) -> bool {
         self.closed
+    }
+
+    /// Whether the link was dropped after [`MAX_AUTH_FAILURES`] failed authentications.
+    pub fn is_forged(&self) -> bool {
+        self.forged
+    }
+
+    /// [`LinkError::Forged`] once the link has given up on its peer.
+    fn check_forged(&self) -> Result<(), LinkError> {
+        if self.forged {
+            Err(LinkError::Forged {
+                rejected: self.counters.auth_rejected,
+            })
+        } else {
+            Ok(())
+        }
     }
 
     /// The stream.
@@ -266,8 +305,16 @@ impl<In: DeserializeOwned, const MAX: usize> Link<In, MAX> {
                 }
                 Some(Err(FrameError::Empty)) => self.counters.empty_frames += 1,
                 Some(Err(FrameError::Auth(e))) => {
-                    self.counters.auth_rejected += 1;
+                    self.counters.auth_rejected = self.counters.auth_rejected.saturating_add(1);
                     self.counters.last_auth_error = Some(e);
+                    if self.counters.auth_rejected >= MAX_AUTH_FAILURES {
+                        // Nothing more from this peer is read or delivered.
+                        self.forged = true;
+                        self.pending.clear();
+                        self.pos = 0;
+                        let _ = self.stream.shutdown(std::net::Shutdown::Both);
+                        return None;
+                    }
                 }
                 Some(Err(e)) => {
                     self.counters.bad_frames += 1;

@@ -11,8 +11,9 @@
 //!   sends `Hello`; the host answers with `protocol::answer_hello`; anything but `Accepted`
 //!   ends the connection with a typed error on both sides. Both then prove the pre-shared
 //!   key ([`key`]; `Auth` messages binding both nonces), and every later frame carries a
-//!   MAC and a counter (`protocol/WIRE.md` §3, §5). [`Server`] listens on after a bad or
-//!   lost peer and refuses a second controller as `Busy`. Then the host sends
+//!   MAC and a counter (`protocol/WIRE.md` §3, §5); a peer whose frames fail it
+//!   [`MAX_AUTH_FAILURES`] times is disconnected ([`LinkError::Forged`]). [`Server`]
+//!   listens on after a bad or lost peer and refuses a second controller as `Busy`. Then the host sends
 //!   `EpisodeStart`, `Chunk` and `EpisodeEnd`; the controller sends `ChunkRequest`,
 //!   `ExecReport`, `Fault`, `EpisodeEnd` (safe stop) and `Telemetry`.
 //! * **Episodes** ([`host`]): each request goes through the one decision pipeline
@@ -32,7 +33,7 @@ pub use host::{
 pub use key::{
     KeyError, check_unauthenticated, key_or_public, random_nonce, read_key, write_new_key,
 };
-pub use link::{Link, LinkCounters, LinkError};
+pub use link::{Link, LinkCounters, LinkError, MAX_AUTH_FAILURES};
 
 use crate::actor::Actor;
 use crate::operator::Operator;
@@ -89,6 +90,12 @@ impl SessionRunner {
             link: LinkCounters::default(),
             accept_timeout,
         })
+    }
+
+    /// The server (its handshake and silence timeouts apply to the sessions accepted from
+    /// now on).
+    pub fn server_mut(&mut self) -> &mut Server {
+        &mut self.server
     }
 
     /// Runs `spec` until a session completes it (`None`: `shutdown` was set before an
