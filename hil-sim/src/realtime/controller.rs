@@ -23,7 +23,9 @@
 //! first ([`super::rt`]); the ready line says what it got.
 //!
 //! If the host goes away the executor carries on with what it has (its tail, then a safe
-//! stop), and the run ends once it holds still. A host link whose frames keep failing
+//! stop), and the run ends once it holds still; an episode that has no chunk left to run
+//! (holding for its first one), or that still runs [`HOST_LOST_FRAMES`] frames after the
+//! host went, is ended by the controller itself (braking to a hold). A host link whose frames keep failing
 //! authentication is dropped the same way ([`host_core::session::MAX_AUTH_FAILURES`]).
 //!
 //! **Bus faults.** While an episode runs, the loop watches the bus for what makes the
@@ -45,7 +47,7 @@ use crate::motors::{MotorConfig, MotorError, MotorNodes, S1_SERVO_RATIO};
 use crate::sim_loop::s1_limits;
 use crate::stage::S1Event;
 use core::fmt;
-use firmware_core::{Counters, Instant as ExecInstant, Issued, Phase};
+use firmware_core::{Counters, Instant as ExecInstant, Issued, Phase, Source};
 use firmware_core::{RejectReason, SetupError};
 use host_core::session::key::{KeyError, check_unauthenticated, random_nonce};
 use host_core::session::link::{Link, LinkCounters, LinkError};
@@ -73,6 +75,10 @@ const MAX_TICKS_BEHIND: u64 = 5;
 /// Real feedback never pauses that long; the margin is for machines whose scheduler
 /// stalls a process for tens of milliseconds (an emulated VM's do).
 pub const DEFAULT_FEEDBACK_SILENCE: Duration = Duration::from_millis(250);
+
+/// Frames an episode may go on after the host went before the controller ends it: twice
+/// the chunk horizon, longer than any tail lasts.
+pub const HOST_LOST_FRAMES: u32 = 2 * protocol::s1::HORIZON as u32;
 
 /// Episodes the controller ended for a bus fault, by cause (the first cause seen in an
 /// episode counts).
@@ -321,6 +327,9 @@ pub struct ControllerReport {
     pub host_forged: bool,
     /// Episodes ended for a bus fault, by cause.
     pub bus_fault_stops: BusFaultCounts,
+    /// Episodes the controller ended because the host was gone and nothing was left to
+    /// run (holding for a first chunk, or [`HOST_LOST_FRAMES`] after the host went).
+    pub host_lost_stops: u64,
     /// Tick lateness against the deadlines over the whole run.
     pub lateness: Lateness,
 }
@@ -366,13 +375,15 @@ impl fmt::Display for ControllerReport {
         writeln!(
             f,
             "  bus faults: {} episodes stopped ({} foreign setpoints, {} bus off, {} feedback \
-             silent); {} foreign setpoint frames, {} bus-off reads seen",
+             silent); {} foreign setpoint frames, {} bus-off reads seen; {} episodes stopped \
+             without a host",
             b.total(),
             b.foreign_setpoints,
             b.bus_off,
             b.feedback_silent,
             self.feedback.foreign_setpoints,
-            self.feedback.bus_off
+            self.feedback.bus_off,
+            self.host_lost_stops
         )?;
         writeln!(f, "  {}", LatenessLine(&self.lateness))
     }
@@ -642,6 +653,8 @@ struct DeadlineLoop<'a> {
     lateness: LatenessHistogram,
     /// The bus counters at the last tick, for the bus-fault checks.
     watch: BusWatch,
+    /// Episode frames issued since the host went.
+    frames_without_host: u32,
 }
 
 /// What the bus-fault checks compare with: the counters at the previous tick.
@@ -689,6 +702,7 @@ impl<'a> DeadlineLoop<'a> {
                 host_lost: false,
                 host_forged: false,
                 bus_fault_stops: BusFaultCounts::default(),
+                host_lost_stops: 0,
                 lateness: Lateness::default(),
             },
             watch: BusWatch {
@@ -698,6 +712,7 @@ impl<'a> DeadlineLoop<'a> {
                 tx_refused: 0,
                 last_feedback_at: micros_since(origin),
             },
+            frames_without_host: 0,
             frames_in_episode: 0,
             was_running: false,
             last_issued: initial,
@@ -874,6 +889,19 @@ impl<'a> DeadlineLoop<'a> {
         }
     }
 
+    /// Ends the running episode, the host being gone: the executor brakes to a hold.
+    fn stop_without_host(&mut self) {
+        let frames = self.side.frames_mut();
+        let end = EpisodeEnd {
+            episode: frames.episode(),
+            frame: frames.next_episode_frame(),
+            outcome: Outcome::Aborted,
+        };
+        if frames.end_episode(&end).is_ok() {
+            self.report.host_lost_stops = self.report.host_lost_stops.saturating_add(1);
+        }
+    }
+
     /// Sends the tick's executor events to the host, while it is there.
     fn send_events(&mut self) {
         if self.report.host_lost {
@@ -916,6 +944,13 @@ impl<'a> DeadlineLoop<'a> {
     fn on_issued(&mut self, issued: &Issued<ACTION_DIMS>, running: bool) {
         if running {
             self.frames_in_episode += 1;
+            if self.report.host_lost {
+                self.frames_without_host = self.frames_without_host.saturating_add(1);
+                let holding = self.side.frames().source() == Source::Hold;
+                if holding || self.frames_without_host > HOST_LOST_FRAMES {
+                    self.stop_without_host();
+                }
+            }
         }
         let periodic = running
             && self.config.telemetry_every > 0
