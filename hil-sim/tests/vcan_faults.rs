@@ -133,14 +133,21 @@ fn episode(episode: u32, max_frames: u32) -> EpisodeSpec {
     spec
 }
 
-/// `hil-controller` on the frame-rate executor with classic frames, for the host at
+/// `hil-motors` with FD feedback at 300 Hz: half the S1 rate, and 5 frames a tick instead
+/// of 11 classic ones. Under emulation the full 6600 classic feedback frames a second load
+/// the CPU enough to make chunks late before any fault is injected.
+fn motors() -> Reaped {
+    start_motors_with(true, &["--servo-rate-hz", "300"])
+}
+
+/// `hil-controller` on the frame-rate executor with CAN FD setpoints, for the host at
 /// `host`, once it is ready (the host must be accepting meanwhile: `ready` is waited for
 /// by the caller).
 fn spawn_controller(host: &str, extra: &[&str]) -> (Reaped, mpsc::Receiver<String>) {
     let mut command = Command::new(env!("CARGO_BIN_EXE_hil-controller"));
     command
         .args(["--host", host, "--iface", &iface(), "--duration-s", "90"])
-        .args(["--output", "frame", "--classic"])
+        .args(["--output", "frame"])
         .args(extra);
     spawn_lines(command)
 }
@@ -213,12 +220,17 @@ impl Rig {
         .expect("controller handshake");
         wait_ready(&lines);
         session.silence_timeout = Duration::from_secs(15);
-        let (policy, watcher) = quick();
+        let (mut policy, watcher) = quick();
+        let mut operator = Timed::new(watcher);
+        // A warm-up episode (see `serve_one`): its outcome does not matter.
+        session
+            .run_episode(&episode(99, 15), &mut policy, &mut ZeroActor, &mut operator)
+            .expect("warm-up episode");
         Self {
             controller,
             lines,
             session,
-            operator: Timed::new(watcher),
+            operator,
             policy,
         }
     }
@@ -290,12 +302,11 @@ fn check_log(s: &EpisodeSummary) {
     assert_eq!(log.reports.len(), s.reports.len());
     let limits = s1_limits();
     for (frame, a) in issued_frames(s) {
-        for d in 0..ACTION_DIMS {
+        for (d, &x) in a.iter().enumerate() {
             let (lo, hi) = (limits.position_min.0[d], limits.position_max.0[d]);
             assert!(
-                a[d] >= lo - 1e-4 && a[d] <= hi + 1e-4,
-                "frame {frame} dim {d} = {} outside [{lo}, {hi}]",
-                a[d]
+                x >= lo - 1e-4 && x <= hi + 1e-4,
+                "frame {frame} dim {d} = {x} outside [{lo}, {hi}]"
             );
         }
     }
@@ -369,7 +380,7 @@ impl Observer {
         bus.socket()
             .set_filters(&[
                 CanFilter::new(0, 0x7FF),
-                CanFilter::new(feedback_id(1, 0, CanMode::Classic), 0x7FF),
+                CanFilter::new(feedback_id(1, 0, CanMode::Fd), 0x7FF),
             ])
             .expect("filters");
         let mut bus = bus;
@@ -427,11 +438,11 @@ fn after<T: Send + 'static>(inject: impl FnOnce() -> T + Send + 'static) -> Join
 #[test]
 #[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn foreign_setpoints_stop_the_episode_and_never_reach_the_log() {
-    let motors = start_motors(false);
-    let candump = start_setpoint_candump();
+    let motors = motors();
+    let candump = start_fd_setpoint_candump();
     let mut rig = Rig::start();
     // The foreign node: three ticks of setpoints at the middle of every range, on the
-    // classic setpoint ids, from its own raw socket.
+    // FD setpoint ids, from its own raw socket.
     let limits = s1_limits();
     let mut foreign = [0f32; ACTION_DIMS];
     for (d, v) in foreign.iter_mut().enumerate() {
@@ -442,7 +453,7 @@ fn foreign_setpoints_stop_the_episode_and_never_reach_the_log() {
         let at = Instant::now();
         for seq in 0..3u8 {
             CanLayout::S1
-                .pack_setpoints_with(0x80 + seq, &foreign, CanMode::Classic, |f| {
+                .pack_setpoints_with(0x80 + seq, &foreign, CanMode::Fd, |f| {
                     hil_sim::bus::CanBus::send(&mut bus, 0, &f).unwrap();
                 })
                 .unwrap();
@@ -483,8 +494,8 @@ fn foreign_setpoints_stop_the_episode_and_never_reach_the_log() {
 #[test]
 #[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn error_frames_are_counted_and_skipped_without_stopping_the_episode() {
-    let motors = start_motors(false);
-    let candump = start_setpoint_candump();
+    let motors = motors();
+    let candump = start_fd_setpoint_candump();
     let observer = Observer::start();
     let mut rig = Rig::start();
     // Error frames of two classes, 20 of them over half a second, from a raw socket:
@@ -523,8 +534,8 @@ fn error_frames_are_counted_and_skipped_without_stopping_the_episode() {
 #[test]
 #[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn a_babbling_node_at_full_rate_leaves_setpoints_in_limits() {
-    let motors = start_motors(false);
-    let candump = start_setpoint_candump();
+    let motors = motors();
+    let candump = start_fd_setpoint_candump();
     let observer = Observer::start();
     let mut rig = Rig::start();
     let babble = Duration::from_secs(3);
@@ -602,7 +613,7 @@ fn a_babbling_node_at_full_rate_leaves_setpoints_in_limits() {
 #[test]
 #[ignore = "needs vcan0 and root (`ip link`): run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn bus_off_stops_the_episode_the_motors_hold_and_the_next_episode_runs() {
-    let mut motors = start_motors(false);
+    let mut motors = motors();
     let observer = Observer::start();
     let mut rig = Rig::start();
     let down_for = Duration::from_millis(300);
@@ -688,8 +699,8 @@ fn start_host(extra: &[&str]) -> (Reaped, mpsc::Receiver<String>, String) {
 #[test]
 #[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn the_host_killed_mid_episode_leaves_the_controller_in_a_safe_stop() {
-    let motors = start_motors(false);
-    let candump = start_setpoint_candump();
+    let motors = motors();
+    let candump = start_fd_setpoint_candump();
     let (mut host, _host_lines, addr) =
         start_host(&["--episodes", "1", "--max-frames", "900", "--no-reset"]);
     let (mut controller, lines) = spawn_controller(&addr, &[]);
@@ -786,8 +797,8 @@ fn free_port() -> SocketAddr {
 #[test]
 #[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn the_controller_killed_and_restarted_reruns_the_episode_from_its_start() {
-    let motors = start_motors(false);
-    let candump = start_setpoint_candump();
+    let motors = motors();
+    let candump = start_fd_setpoint_candump();
     let observer = Observer::start();
     let addr = free_port();
     let (tx, started) = mpsc::channel();
@@ -881,8 +892,8 @@ fn proxy(target: SocketAddr, blackhole: Arc<AtomicBool>) -> SocketAddr {
 #[test]
 #[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
 fn link_loss_safe_stops_the_controller_and_the_host_reruns_the_episode() {
-    let motors = start_motors(false);
-    let candump = start_setpoint_candump();
+    let motors = motors();
+    let candump = start_fd_setpoint_candump();
     let host_addr = free_port();
     let (tx, started) = mpsc::channel();
     let host = serve_one(host_addr, episode(1, 90), tx);
@@ -947,13 +958,13 @@ fn an_authenticated_run_of_the_three_binaries_with_a_key_file() {
     write_new_key(&key).unwrap();
     write_new_key(&other).unwrap();
     let key = key.to_str().unwrap().to_owned();
-    let motors = start_motors(false);
+    let motors = motors();
     let (mut host, host_lines, addr) =
         start_host(&["--episodes", "2", "--max-frames", "45", "--key", &key]);
     // A controller with another key is refused and exits with the reason.
     let refused = Command::new(env!("CARGO_BIN_EXE_hil-controller"))
         .args(["--host", &addr, "--iface", &iface(), "--duration-s", "30"])
-        .args(["--output", "frame", "--classic", "--key"])
+        .args(["--output", "frame", "--key"])
         .arg(&other)
         .output()
         .unwrap();

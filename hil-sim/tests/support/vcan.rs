@@ -72,8 +72,14 @@ pub fn spawn_lines(mut command: Command) -> (Reaped, mpsc::Receiver<String>) {
 
 /// `hil-motors` with the S1 actuator dynamics, once it listens.
 pub fn start_motors(fd: bool) -> Reaped {
+    start_motors_with(fd, &[])
+}
+
+/// [`start_motors`] with more arguments for `hil-motors`.
+pub fn start_motors_with(fd: bool, extra: &[&str]) -> Reaped {
     let mut command = Command::new(env!("CARGO_BIN_EXE_hil-motors"));
-    command.args(["--iface", &iface(), "--duration-s", "60"]);
+    command.args(["--iface", &iface(), "--duration-s", "120"]);
+    command.args(extra);
     if fd {
         command.arg("--fd");
     }
@@ -110,8 +116,17 @@ pub fn start_candump() -> Candump {
 /// `candump -L` of the classic setpoint ids only (`0x1xx`): under emulation a full log of
 /// the 600 Hz feedback makes candump drop frames. Stopped with SIGINT by [`Candump::stop`].
 pub fn start_setpoint_candump() -> Candump {
+    start_candump_filtered("100:700")
+}
+
+/// `candump -L` of the FD setpoint ids only (`0x3xx`); see [`start_setpoint_candump`].
+pub fn start_fd_setpoint_candump() -> Candump {
+    start_candump_filtered("300:700")
+}
+
+fn start_candump_filtered(filter: &str) -> Candump {
     let mut command = Command::new("candump");
-    command.args(["-L", &format!("{},100:700", iface())]);
+    command.args(["-L", &format!("{},{filter}", iface())]);
     let (child, rx) = spawn_lines(command);
     // No traffic passes the filter before the controller runs: give candump time to bind.
     std::thread::sleep(Duration::from_secs(2));
