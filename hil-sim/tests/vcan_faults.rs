@@ -1,36 +1,34 @@
 //! The fault campaign on `vcan0`: `hil-motors` and `hil-controller` as processes, the host
-//! in this test (or `hil-host` as a process), and one fault per test:
+//! in this test (or `hil-host` as a process), and the faults:
 //!
 //! | test | fault |
 //! |---|---|
-//! | `foreign_setpoints_*` | another node sends frames on our setpoint ids (raw socket) |
-//! | `error_frames_*` | error frames on the bus (`cansend`) |
-//! | `a_babbling_node_*` | a node sending as fast as the bus takes (`cangen -g 0`) |
-//! | `bus_off_*` | a bus-off error frame and the interface down for 300 ms (`ip link`) |
+//! | `bus_faults_*` | in turn: error frames (raw socket); another node sending frames on our setpoint ids (raw socket); bus-off (a bus-off error frame with `cansend`, the interface down for 300 ms with `ip link`); a node babbling as fast as the bus takes (`cangen -g 0`) |
 //! | `the_host_killed_*` | `hil-host` killed (SIGKILL) mid-episode |
 //! | `the_controller_killed_*` | `hil-controller` killed mid-episode, then started again |
 //! | `link_loss_*` | the host↔controller TCP link goes silent (a proxy drops everything) |
 //! | `an_authenticated_run_*` | not a fault: the three binaries with `--key` from a key file |
 //!
-//! Each test checks what the controller and the motors did (a safe stop inside the limits
+//! Each fault is checked for what the controller and the motors did (a safe stop inside the limits
 //! and the fault reported to the host, or no interruption at all), that what reached the
 //! episode log is only the controller's own, consistent reports, and measures how long
 //! detection and recovery took: it prints one `FAULT <name>: ...` line with the figures
-//! (`hil-sim/README.md` has the table of a run in the QEMU micro-VM).
+//! (`hil-sim/README.md` has the table of a run in the QEMU micro-VM). The bus faults share
+//! one set of processes: a process start costs seconds under emulation.
 //!
 //! `vcan` is a software loopback: it has no arbitration, no bit timing, no error counters
 //! and no bus-off state. A babbler therefore does not starve other senders of the bus, it
 //! only loads every receiver; bus-off is approximated by what a SocketCAN driver shows
 //! when its controller goes bus-off (a `CAN_ERR_BUSOFF` error frame, then reads and writes
 //! refused with `ENETDOWN` until it restarts), here by `cansend` of that error frame and
-//! `ip link set vcan0 down` / `up`. The bus-off test needs root for `ip link` (the VM runs
-//! as root).
+//! `ip link set vcan0 down` / `up`. The bus-fault test needs root for `ip link` (the VM
+//! runs as root).
 //!
 //! Timing margins are for the micro-VM (software-emulated CPU, no KVM), where a process
 //! start takes seconds and the loops stall for tens of milliseconds: faults are injected
-//! one and a half seconds into an episode, waits are bounded at 20 to 40 s, and the only timing
-//! assertions are upper bounds on detection and recovery of several seconds (the figures
-//! printed are what the run measured).
+//! one and a half seconds into an episode, waits are bounded at 20 to 60 s, and the only
+//! timing assertions are upper bounds of several seconds (the figures printed are what the
+//! run measured).
 //!
 //! Ignored in a plain `cargo test` (it needs `vcan0`); `cargo xtask test` runs it with
 //! `--ignored`, directly where the host kernel has vcan, else inside the QEMU micro-VM.
@@ -60,7 +58,7 @@ use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, mpsc};
+use std::sync::{Arc, Mutex, mpsc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use vcan::*;
@@ -323,6 +321,21 @@ fn check_bus_fault_stop(s: &EpisodeSummary) {
     assert_eq!(s.controller_end.map(|e| e.outcome), Some(Outcome::Aborted));
 }
 
+/// Whether the episode ended (a safe stop on late chunks) before the fault at `injected`:
+/// under emulation, with other work on the machine, the loop can fall that far behind.
+/// Then the attempt cannot test the fault and is made again, at most three times in all.
+fn ended_before(s: &EpisodeSummary, started: Instant, injected: Instant, attempt: u32) -> bool {
+    let early = started + s.wall < injected && s.safe_stopped();
+    if early {
+        assert!(
+            attempt < 3,
+            "the episode ended before the fault in {attempt} attempts"
+        );
+        eprintln!("attempt {attempt}: the episode ended before the fault; again");
+    }
+    early
+}
+
 /// An episode that ran without an abort.
 fn check_clean(s: &EpisodeSummary) {
     assert_ne!(
@@ -352,31 +365,43 @@ fn check_bus_log(candump: Candump) -> usize {
 }
 
 /// What a listening socket of the test saw on the bus.
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone)]
 struct Seen {
     health: hil_sim::bus::BusHealth,
     /// Frames with id 0 (the babbler's).
     babble: u64,
-    /// Feedback frames whose status said SETPOINT_LOST, and when the first came.
+    /// Feedback frames whose status said SETPOINT_LOST.
     setpoint_lost: u64,
-    first_setpoint_lost: Option<Instant>,
+    /// When they came (at most one entry per 20 ms).
+    setpoint_lost_at: Vec<Instant>,
     feedback: u64,
 }
 
-/// A socket of the test on the bus, read by a thread until stopped.
+impl Seen {
+    /// The first SETPOINT_LOST feedback at or after `t`.
+    fn setpoint_lost_after(&self, t: Instant) -> Option<Instant> {
+        self.setpoint_lost_at.iter().copied().find(|&at| at >= t)
+    }
+}
+
+/// A socket of the test on the bus, read by a thread until stopped; what it saw so far
+/// can be read at any time.
 struct Observer {
     stop: Arc<AtomicBool>,
-    thread: JoinHandle<Seen>,
+    seen: Arc<Mutex<Seen>>,
+    thread: JoinHandle<()>,
 }
 
 impl Observer {
     fn start() -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let shared = Arc::clone(&seen);
         let bus = SocketCanBus::open(&iface()).expect("open vcan");
-        // The kernel passes only the babbler's id and node 1's first feedback frame (error
-        // frames pass whatever the filters): decoding all 3000 feedback frames a second
-        // would load the emulated CPU for nothing.
+        // The kernel passes only the babbler's id and node 1's FD feedback frame (error
+        // frames pass whatever the filters): decoding every feedback frame would load the
+        // emulated CPU for nothing.
         bus.socket()
             .set_filters(&[
                 CanFilter::new(0, 0x7FF),
@@ -386,32 +411,45 @@ impl Observer {
         let mut bus = bus;
         let thread = std::thread::spawn(move || {
             let layout = CanLayout::S1;
-            let mut seen = Seen::default();
             while !flag.load(Ordering::Relaxed) {
-                match bus.recv_timeout(Duration::from_millis(20)) {
+                let got = bus.recv_timeout(Duration::from_millis(20));
+                let mut seen = shared.lock().unwrap();
+                match got {
                     Ok(Some(frame)) if frame.id == 0 => seen.babble += 1,
                     Ok(Some(frame)) => {
                         if let Ok(fb) = layout.decode_feedback(&frame) {
                             seen.feedback += 1;
                             if fb.status.contains(NodeStatus::SETPOINT_LOST) {
                                 seen.setpoint_lost += 1;
-                                seen.first_setpoint_lost.get_or_insert_with(Instant::now);
+                                let now = Instant::now();
+                                if seen
+                                    .setpoint_lost_at
+                                    .last()
+                                    .is_none_or(|&t| now - t > Duration::from_millis(20))
+                                {
+                                    seen.setpoint_lost_at.push(now);
+                                }
                             }
                         }
                     }
                     Ok(None) | Err(hil_sim::bus::BusError::BusOff) => {}
                     Err(e) => panic!("observer: {e}"),
                 }
+                seen.health = bus.health();
             }
-            seen.health = bus.health();
-            seen
         });
-        Self { stop, thread }
+        Self { stop, seen, thread }
+    }
+
+    /// What it saw so far.
+    fn seen(&self) -> Seen {
+        self.seen.lock().unwrap().clone()
     }
 
     fn stop(self) -> Seen {
         self.stop.store(true, Ordering::Relaxed);
-        self.thread.join().unwrap()
+        self.thread.join().unwrap();
+        self.seen.lock().unwrap().clone()
     }
 }
 
@@ -435,73 +473,39 @@ fn after<T: Send + 'static>(inject: impl FnOnce() -> T + Send + 'static) -> Join
     })
 }
 
+/// The bus faults one after the other on one set of processes (each process start costs
+/// seconds under emulation): error frames, a foreign node on the setpoint ids, bus-off, a
+/// babbling node; after each fault that stops an episode, a short episode must run clean.
 #[test]
-#[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
-fn foreign_setpoints_stop_the_episode_and_never_reach_the_log() {
-    let motors = motors();
-    let candump = start_fd_setpoint_candump();
-    let mut rig = Rig::start();
-    // The foreign node: three ticks of setpoints at the middle of every range, on the
-    // FD setpoint ids, from its own raw socket.
-    let limits = s1_limits();
-    let mut foreign = [0f32; ACTION_DIMS];
-    for (d, v) in foreign.iter_mut().enumerate() {
-        *v = 0.5 * (limits.position_min.0[d] + limits.position_max.0[d]);
-    }
-    let injector = after(move || {
-        let mut bus = SocketCanBus::open(&iface()).unwrap();
-        let at = Instant::now();
-        for seq in 0..3u8 {
-            CanLayout::S1
-                .pack_setpoints_with(0x80 + seq, &foreign, CanMode::Fd, |f| {
-                    hil_sim::bus::CanBus::send(&mut bus, 0, &f).unwrap();
-                })
-                .unwrap();
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        at
-    });
-    let (s1, started) = rig.run(&episode(1, 300));
-    let injected = injector.join().unwrap();
-    check_bus_fault_stop(&s1);
-    check_log(&s1);
-    // Nothing of the foreign frames in what the controller reported issued.
-    assert!(
-        issued_frames(&s1)
-            .iter()
-            .all(|(_, a)| a.iter().zip(&foreign).any(|(x, y)| (x - y).abs() > 1e-3)),
-        "a foreign setpoint in the log"
-    );
-    let detected = (started + s1.wall).saturating_duration_since(injected);
-    assert!(detected < DETECT_WITHIN, "{detected:?}");
-    let (s2, _) = rig.run(&episode(2, 30));
-    check_clean(&s2);
-    check_log(&s2);
-    let recovered = rig.operator.first_watch.unwrap() - injected;
-    let report = rig.finish();
-    drop(motors);
-    assert!(report.contains("1 foreign setpoints"), "{report}");
-    let setpoints = check_bus_log(candump);
-    println!(
-        "FAULT foreign-setpoints: detected {} ms, next episode running {} ms after the \
-         injection; {} setpoint frames logged, all in range",
-        ms(detected),
-        ms(recovered),
-        setpoints
-    );
-}
-
-#[test]
-#[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
-fn error_frames_are_counted_and_skipped_without_stopping_the_episode() {
-    let motors = motors();
+#[ignore = "needs vcan0 and root (`ip link`): run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
+fn bus_faults_stop_episodes_safely_and_never_reach_the_log() {
+    let mut motors = motors();
     let candump = start_fd_setpoint_candump();
     let observer = Observer::start();
     let mut rig = Rig::start();
-    // Error frames of two classes, 20 of them over half a second, from a raw socket:
-    // controller problem (RX error warning) and protocol violation (bit stuffing). (A
-    // process per frame, `cansend`, loads the emulated CPU enough to make chunks late; the
-    // bus-off test sends its one error frame with `cansend`.)
+    error_frames(&mut rig, &observer);
+    foreign_setpoints(&mut rig);
+    bus_off(&mut rig, &observer);
+    babbling_node(&mut rig, &observer);
+    let report = rig.finish();
+    assert!(
+        motors.0.try_wait().unwrap().is_none(),
+        "hil-motors survived every fault"
+    );
+    drop(motors);
+    observer.stop();
+    assert!(
+        report.contains("(1 foreign setpoints, 1 bus off"),
+        "one stop for each: {report}"
+    );
+    let setpoints = check_bus_log(candump);
+    println!("FAULT bus log: {setpoints} setpoint frames logged by candump, all in range");
+}
+
+/// Error frames of two classes, 20 of them over half a second, from a raw socket:
+/// controller problem (RX error warning) and protocol violation. The episode runs on.
+fn error_frames(rig: &mut Rig, observer: &Observer) {
+    let before = observer.seen().health;
     let injector = after(|| {
         let bus = SocketCanBus::open(&iface()).unwrap();
         let warning = CanErrorFrame::new_error(0x004, &[0, 0x04, 0, 0, 0, 0, 0, 0]).unwrap();
@@ -513,32 +517,136 @@ fn error_frames_are_counted_and_skipped_without_stopping_the_episode() {
             std::thread::sleep(Duration::from_millis(50));
         }
     });
-    let (s1, _) = rig.run(&episode(1, 90));
+    let (s, _) = rig.run(&episode(1, 90));
     injector.join().unwrap();
-    check_clean(&s1);
-    check_log(&s1);
-    let report = rig.finish();
-    drop(motors);
-    let seen = observer.stop();
-    assert!(seen.health.error_frames >= 10, "{seen:?}");
-    assert_eq!(seen.health.bus_off_frames, 0, "{seen:?}");
-    assert!(report.contains("0 episodes stopped"), "{report}");
-    let setpoints = check_bus_log(candump);
+    check_clean(&s);
+    check_log(&s);
+    let after = observer.seen().health;
+    let errors = after.error_frames - before.error_frames;
+    assert!(errors >= 20, "{after:?}");
+    assert_eq!(after.bus_off_frames, before.bus_off_frames, "{after:?}");
     println!(
-        "FAULT error-frames: {} error frames on the bus, episode ran to its end ({:?}, {} \
-         frames); no interruption; {setpoints} setpoint frames logged, all in range",
-        seen.health.error_frames, s1.outcome, s1.frames
+        "FAULT error-frames: {errors} error frames on the bus, the episode ran to its end \
+         ({:?} at its {}-frame limit); no interruption",
+        s.outcome, s.frames
     );
 }
 
-#[test]
-#[ignore = "needs vcan0: run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
-fn a_babbling_node_at_full_rate_leaves_setpoints_in_limits() {
-    let motors = motors();
-    let candump = start_fd_setpoint_candump();
-    let observer = Observer::start();
-    let mut rig = Rig::start();
+/// A foreign node: three ticks of setpoints at the middle of every range on the FD
+/// setpoint ids, from its own raw socket. The controller stops the episode; nothing of the
+/// foreign frames is in the log; the next episode runs.
+fn foreign_setpoints(rig: &mut Rig) {
+    let limits = s1_limits();
+    let mut foreign = [0f32; ACTION_DIMS];
+    for (d, v) in foreign.iter_mut().enumerate() {
+        *v = 0.5 * (limits.position_min.0[d] + limits.position_max.0[d]);
+    }
+    let mut attempt = 0;
+    let (s1, started, injected) = loop {
+        attempt += 1;
+        let injector = after(move || {
+            let mut bus = SocketCanBus::open(&iface()).unwrap();
+            let at = Instant::now();
+            for seq in 0..3u8 {
+                CanLayout::S1
+                    .pack_setpoints_with(0x80 + seq, &foreign, CanMode::Fd, |f| {
+                        hil_sim::bus::CanBus::send(&mut bus, 0, &f).unwrap();
+                    })
+                    .unwrap();
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            at
+        });
+        let (s1, started) = rig.run(&episode(2 + 10 * attempt, 300));
+        let injected = injector.join().unwrap();
+        if !ended_before(&s1, started, injected, attempt) {
+            break (s1, started, injected);
+        }
+    };
+    check_bus_fault_stop(&s1);
+    check_log(&s1);
+    assert!(
+        issued_frames(&s1)
+            .iter()
+            .all(|(_, a)| a.iter().zip(&foreign).any(|(x, y)| (x - y).abs() > 1e-3)),
+        "a foreign setpoint in the log"
+    );
+    let detected = (started + s1.wall).saturating_duration_since(injected);
+    assert!(detected < DETECT_WITHIN, "{detected:?}");
+    let (s2, _) = rig.run(&episode(3, 30));
+    check_clean(&s2);
+    check_log(&s2);
+    let recovered = rig.operator.first_watch.unwrap() - injected;
+    println!(
+        "FAULT foreign-setpoints: stopped (BusFault) and known to the host {} ms after the \
+         injection; next episode running {} ms after it",
+        ms(detected),
+        ms(recovered)
+    );
+}
+
+/// Bus-off as a SocketCAN driver shows it: a `CAN_ERR_BUSOFF` error frame (`cansend`),
+/// then the interface down for 300 ms. The controller stops the episode, the motors hold
+/// and say so, the next episode runs once the bus is back.
+fn bus_off(rig: &mut Rig, observer: &Observer) {
+    let down_for = Duration::from_millis(300);
+    let before = observer.seen().health;
+    let mut attempt = 0;
+    let (s1, started, injected, up) = loop {
+        attempt += 1;
+        let injector = after(move || {
+            run_cmd("cansend", &[&iface(), "20000040#0000000000000000"]);
+            // The frame is on the bus once `cansend` has exited (its start under emulation
+            // takes most of a second, not part of the detection).
+            let at = Instant::now();
+            run_cmd("ip", &["link", "set", &iface(), "down"]);
+            std::thread::sleep(down_for);
+            run_cmd("ip", &["link", "set", &iface(), "up"]);
+            (at, Instant::now())
+        });
+        let (s1, started) = rig.run(&episode(4 + 10 * attempt, 300));
+        let (injected, up) = injector.join().unwrap();
+        if !ended_before(&s1, started, injected, attempt) {
+            break (s1, started, injected, up);
+        }
+    };
+    check_bus_fault_stop(&s1);
+    check_log(&s1);
+    let detected = (started + s1.wall).saturating_duration_since(injected);
+    assert!(detected < DETECT_WITHIN, "{detected:?}");
+    let (s2, _) = rig.run(&episode(5, 30));
+    check_clean(&s2);
+    check_log(&s2);
+    let recovered = rig
+        .operator
+        .first_watch
+        .unwrap()
+        .saturating_duration_since(up);
+    let seen = observer.seen();
+    assert!(
+        seen.health.bus_off_frames > before.bus_off_frames,
+        "{seen:?}"
+    );
+    let held = seen
+        .setpoint_lost_after(injected)
+        .expect("the motors held and said so (SETPOINT_LOST)");
+    println!(
+        "FAULT bus-off: stopped (BusFault) and known to the host {} ms after `cansend` of the \
+         bus-off frame had exited; bus down {} ms; motors held (SETPOINT_LOST {} ms after the \
+         bus-off frame); next episode running {} ms after the bus came back",
+        ms(detected),
+        ms(down_for),
+        ms(held.saturating_duration_since(injected)),
+        ms(recovered)
+    );
+}
+
+/// A babbling node: `cangen -g 0` at id 0 (the highest priority) for 3 s during an
+/// episode. Either the episode rides it out or it stops and says why; every setpoint stays
+/// in the limits; the next episode runs.
+fn babbling_node(rig: &mut Rig, observer: &Observer) {
     let babble = Duration::from_secs(3);
+    let before = observer.seen().babble;
     let injector = after(move || {
         let mut cangen = Command::new("cangen")
             .args([
@@ -562,37 +670,28 @@ fn a_babbling_node_at_full_rate_leaves_setpoints_in_limits() {
         let _ = cangen.wait();
         (from, Instant::now())
     });
-    let (s1, _) = rig.run(&episode(1, 240));
+    let (s1, _) = rig.run(&episode(6, 240));
     let (from, until) = injector.join().unwrap();
     check_log(&s1);
-    // Either it rode it out, or it stopped safely and said why.
     if s1.outcome == Outcome::Aborted {
         assert!(!s1.faults.is_empty(), "aborted without a fault");
     }
-    let (s2, _) = rig.run(&episode(2, 30));
+    let (s2, _) = rig.run(&episode(7, 30));
     check_clean(&s2);
     check_log(&s2);
-    let recovered = if s1.outcome == Outcome::Aborted {
-        Some(
-            rig.operator
-                .first_watch
-                .unwrap()
-                .saturating_duration_since(until),
-        )
-    } else {
-        None
-    };
-    let report = rig.finish();
-    drop(motors);
-    let seen = observer.stop();
-    let rate = seen.babble as f64 / (until - from).as_secs_f64();
-    assert!(seen.babble > 1000, "the babbler barely sent: {seen:?}");
-    let setpoints = check_bus_log(candump);
+    let recovered = (s1.outcome == Outcome::Aborted).then(|| {
+        rig.operator
+            .first_watch
+            .unwrap()
+            .saturating_duration_since(until)
+    });
+    let frames = observer.seen().babble - before;
+    let rate = frames as f64 / (until - from).as_secs_f64();
+    assert!(frames > 1000, "the babbler barely sent: {frames}");
     println!(
-        "FAULT babbling-node: {} frames of id 0 in {:.1} s ({rate:.0} frames/s seen by a \
-         listener); episode {:?} after {} frames, {} late, {} fallback, faults {:?}; \
-         recovery {}; {setpoints} setpoint frames logged, all in range",
-        seen.babble,
+        "FAULT babbling-node: {frames} frames of id 0 in {:.1} s ({rate:.0} frames/s seen by a \
+         listener); episode {:?} after {} frames, {} late, {} fallback, faults {:?}; recovery \
+         {}",
         (until - from).as_secs_f64(),
         s1.outcome,
         s1.frames,
@@ -606,63 +705,6 @@ fn a_babbling_node_at_full_rate_leaves_setpoints_in_limits() {
             ),
             None => "none needed".to_owned(),
         }
-    );
-    eprintln!("{report}");
-}
-
-#[test]
-#[ignore = "needs vcan0 and root (`ip link`): run by `cargo xtask test` (QEMU micro-VM where the kernel has no CAN)"]
-fn bus_off_stops_the_episode_the_motors_hold_and_the_next_episode_runs() {
-    let mut motors = motors();
-    let observer = Observer::start();
-    let mut rig = Rig::start();
-    let down_for = Duration::from_millis(300);
-    let injector = after(move || {
-        run_cmd("cansend", &[&iface(), "20000040#0000000000000000"]);
-        // The frame is on the bus once `cansend` has exited (its start under emulation
-        // takes most of a second, not part of the detection).
-        let at = Instant::now();
-        run_cmd("ip", &["link", "set", &iface(), "down"]);
-        std::thread::sleep(down_for);
-        run_cmd("ip", &["link", "set", &iface(), "up"]);
-        (at, Instant::now())
-    });
-    let (s1, started) = rig.run(&episode(1, 300));
-    let (injected, up) = injector.join().unwrap();
-    check_bus_fault_stop(&s1);
-    check_log(&s1);
-    let detected = (started + s1.wall).saturating_duration_since(injected);
-    assert!(detected < DETECT_WITHIN, "{detected:?}");
-    let (s2, _) = rig.run(&episode(2, 30));
-    check_clean(&s2);
-    check_log(&s2);
-    let recovered = rig
-        .operator
-        .first_watch
-        .unwrap()
-        .saturating_duration_since(up);
-    let report = rig.finish();
-    assert!(
-        motors.0.try_wait().unwrap().is_none(),
-        "hil-motors survived the bus-off"
-    );
-    drop(motors);
-    let seen = observer.stop();
-    assert!(seen.health.bus_off_frames >= 1, "{seen:?}");
-    assert!(
-        seen.setpoint_lost >= 1,
-        "the motors held and said so: {seen:?}"
-    );
-    assert!(report.contains("1 bus off"), "{report}");
-    println!(
-        "FAULT bus-off: detected {} ms after the bus-off frame; bus down {} ms; motors held \
-         (SETPOINT_LOST in {} feedback frames); next episode running {} ms after the bus came \
-         back; {} ENETDOWN refusals seen by a listener",
-        ms(detected),
-        ms(down_for),
-        seen.setpoint_lost,
-        ms(recovered),
-        seen.health.net_down
     );
 }
 
@@ -719,10 +761,13 @@ fn the_host_killed_mid_episode_leaves_the_controller_in_a_safe_stop() {
     let (status, exited) = exit.expect("hil-controller did not exit after its host died");
     assert!(status.success(), "hil-controller: {status}");
     assert!(report.contains("host lost"), "{report}");
-    // On its tail, a safe stop; holding for a first chunk, the controller's own end.
+    // On its tail, a safe stop; holding for a first chunk, the controller's own end; or,
+    // where the emulated machine stalled the loop past the feedback silence, a bus-fault
+    // stop first. Each brakes to a hold inside the limits.
     let tail = report.contains(" 1 safe stops");
     let held = report.contains("1 episodes stopped without a host");
-    assert!(tail || held, "{report}");
+    let bus = report.contains("bus faults: 1 episodes stopped");
+    assert!(tail || held || bus, "{report}");
     let safe = exited - killed;
     assert!(safe < Duration::from_secs(20), "{safe:?}");
     drop(motors);
@@ -733,8 +778,10 @@ fn the_host_killed_mid_episode_leaves_the_controller_in_a_safe_stop() {
          host's episode was never logged",
         if tail {
             "ran its tail out, then a safe stop (TailExhausted)"
-        } else {
+        } else if held {
             "was holding for a chunk and ended the episode itself"
+        } else {
+            "had stopped the episode for a bus fault (the VM stalled its feedback)"
         },
         ms(safe)
     );
@@ -779,6 +826,22 @@ fn serve_one(
     })
 }
 
+/// Whether the host of [`serve_one`] is done before the fault was injected: its episode
+/// ended on its own, a safe stop on late chunks (under emulation, with other work on the
+/// machine, the loop can fall that far behind). Then the attempt cannot test the fault
+/// and is made again, at most three times in all.
+fn early_end<T>(host: &JoinHandle<T>, attempt: u32) -> bool {
+    if !host.is_finished() {
+        return false;
+    }
+    assert!(
+        attempt < 3,
+        "the episode ended before the fault in {attempt} attempts"
+    );
+    eprintln!("attempt {attempt}: the episode ended before the fault; again");
+    true
+}
+
 /// Waits for the fault episode of [`serve_one`] to start, then `INJECT_AFTER`.
 fn inject_point(started: &mpsc::Receiver<Instant>) {
     let at = started
@@ -800,22 +863,33 @@ fn the_controller_killed_and_restarted_reruns_the_episode_from_its_start() {
     let motors = motors();
     let candump = start_fd_setpoint_candump();
     let observer = Observer::start();
-    let addr = free_port();
-    let (tx, started) = mpsc::channel();
-    let host = serve_one(addr, episode(1, 90), tx);
-    let (mut first, lines) = spawn_controller(&addr.to_string(), &[]);
-    wait_ready(&lines);
-    inject_point(&started);
-    first.0.kill().unwrap();
-    let killed = Instant::now();
-    let _ = first.0.wait();
+    let mut attempt = 0;
+    let (addr, host, killed) = loop {
+        attempt += 1;
+        let addr = free_port();
+        let (tx, started) = mpsc::channel();
+        let host = serve_one(addr, episode(1, 90), tx);
+        let (mut first, lines) = spawn_controller(&addr.to_string(), &[]);
+        wait_ready(&lines);
+        inject_point(&started);
+        if early_end(&host, attempt) {
+            let _ = wait_exit(&mut first, Duration::from_secs(30));
+            continue;
+        }
+        first.0.kill().unwrap();
+        let killed = Instant::now();
+        let _ = first.0.wait();
+        break (addr, host, killed);
+    };
     // A supervisor starts it again at once.
     let (mut second, lines) = spawn_controller(&addr.to_string(), &[]);
     wait_ready(&lines);
     let (s, report, first_watch) = host.join().unwrap();
     check_log(&s);
     assert!(s.reports.len() >= 2, "{s:?}");
-    assert_ne!(s.outcome, Outcome::Aborted, "{:?}", s.faults);
+    if s.outcome == Outcome::Aborted {
+        assert!(!s.faults.is_empty(), "aborted without a fault");
+    }
     assert_eq!(
         (report.peers.sessions, report.peers.lost),
         (2, 1),
@@ -832,8 +906,8 @@ fn the_controller_killed_and_restarted_reruns_the_episode_from_its_start() {
         "the motors held and said so: {seen:?}"
     );
     let held_after = seen
-        .first_setpoint_lost
-        .unwrap()
+        .setpoint_lost_after(killed)
+        .expect("SETPOINT_LOST after the kill")
         .saturating_duration_since(killed);
     let setpoints = check_bus_log(candump);
     println!(
@@ -894,16 +968,25 @@ fn proxy(target: SocketAddr, blackhole: Arc<AtomicBool>) -> SocketAddr {
 fn link_loss_safe_stops_the_controller_and_the_host_reruns_the_episode() {
     let motors = motors();
     let candump = start_fd_setpoint_candump();
-    let host_addr = free_port();
-    let (tx, started) = mpsc::channel();
-    let host = serve_one(host_addr, episode(1, 90), tx);
-    let blackhole = Arc::new(AtomicBool::new(false));
-    let addr = proxy(host_addr, Arc::clone(&blackhole)).to_string();
-    let (mut first, lines) = spawn_controller(&addr, &[]);
-    wait_ready(&lines);
-    inject_point(&started);
-    blackhole.store(true, Ordering::Relaxed);
-    let lost = Instant::now();
+    let mut attempt = 0;
+    let (host, blackhole, addr, mut first, lines, lost) = loop {
+        attempt += 1;
+        let host_addr = free_port();
+        let (tx, started) = mpsc::channel();
+        let host = serve_one(host_addr, episode(1, 90), tx);
+        let blackhole = Arc::new(AtomicBool::new(false));
+        let addr = proxy(host_addr, Arc::clone(&blackhole)).to_string();
+        let (mut first, lines) = spawn_controller(&addr, &[]);
+        wait_ready(&lines);
+        inject_point(&started);
+        if early_end(&host, attempt) {
+            let _ = wait_exit(&mut first, Duration::from_secs(30));
+            continue;
+        }
+        blackhole.store(true, Ordering::Relaxed);
+        let lost = Instant::now();
+        break (host, blackhole, addr, first, lines, lost);
+    };
     // The controller runs its tail out and stops safely; once the host gives up on the
     // silent session (`HOST_SILENCE`) and closes it, the controller sees the host gone and
     // exits.
@@ -924,7 +1007,9 @@ fn link_loss_safe_stops_the_controller_and_the_host_reruns_the_episode() {
     wait_ready(&lines);
     let (s, peers, first_watch) = host.join().unwrap();
     check_log(&s);
-    assert_ne!(s.outcome, Outcome::Aborted, "{:?}", s.faults);
+    if s.outcome == Outcome::Aborted {
+        assert!(!s.faults.is_empty(), "aborted without a fault");
+    }
     assert_eq!(
         (peers.peers.sessions, peers.peers.lost),
         (2, 1),

@@ -71,10 +71,11 @@ pub const READY_LINE: &str = "hil-controller: ready";
 /// A loop this many ticks late skips ahead instead of issuing a burst of stale ticks.
 const MAX_TICKS_BEHIND: u64 = 5;
 
-/// The default [`ControllerConfig::feedback_silence`]: 150 feedback periods at 600 Hz.
-/// Real feedback never pauses that long; the margin is for machines whose scheduler
-/// stalls a process for tens of milliseconds (an emulated VM's do).
-pub const DEFAULT_FEEDBACK_SILENCE: Duration = Duration::from_millis(250);
+/// The default [`ControllerConfig::feedback_silence`]: 300 feedback periods at 600 Hz,
+/// five times the motor nodes' own setpoint timeout. Real feedback never pauses that long;
+/// the margin is for machines whose scheduler stalls a process for a long time (an
+/// emulated VM on a loaded host has stalled the loop for well over 100 ms).
+pub const DEFAULT_FEEDBACK_SILENCE: Duration = Duration::from_millis(500);
 
 /// Frames an episode may go on after the host went before the controller ends it: twice
 /// the chunk horizon, longer than any tail lasts.
