@@ -623,20 +623,18 @@ fn bus_off(rig: &mut Rig, observer: &Observer) {
         .unwrap()
         .saturating_duration_since(up);
     let seen = observer.seen();
-    assert!(
-        seen.health.bus_off_frames > before.bus_off_frames,
-        "{seen:?}"
-    );
-    let held = seen
-        .setpoint_lost_after(injected)
-        .expect("the motors held and said so (SETPOINT_LOST)");
+    assert!(seen.health.bus_off_frames > before.bus_off_frames, "{seen:?}");
+    assert!(seen.health.net_down > before.net_down, "{seen:?}");
+    // The motor nodes hold after 100 ms without setpoints; with the interface down their
+    // feedback saying so cannot leave, and once it is up the controller's hold setpoints
+    // come at once: the hold is not visible on the bus here (the controller-kill test
+    // sees it).
     println!(
         "FAULT bus-off: stopped (BusFault) and known to the host {} ms after `cansend` of the \
-         bus-off frame had exited; bus down {} ms; motors held (SETPOINT_LOST {} ms after the \
-         bus-off frame); next episode running {} ms after the bus came back",
+         bus-off frame had exited; bus down {} ms; next episode running {} ms after the bus \
+         came back",
         ms(detected),
         ms(down_for),
-        ms(held.saturating_duration_since(injected)),
         ms(recovered)
     );
 }
