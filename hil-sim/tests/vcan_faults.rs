@@ -623,7 +623,10 @@ fn bus_off(rig: &mut Rig, observer: &Observer) {
         .unwrap()
         .saturating_duration_since(up);
     let seen = observer.seen();
-    assert!(seen.health.bus_off_frames > before.bus_off_frames, "{seen:?}");
+    assert!(
+        seen.health.bus_off_frames > before.bus_off_frames,
+        "{seen:?}"
+    );
     assert!(seen.health.net_down > before.net_down, "{seen:?}");
     // The motor nodes hold after 100 ms without setpoints; with the interface down their
     // feedback saying so cannot leave, and once it is up the controller's hold setpoints

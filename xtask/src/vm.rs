@@ -24,8 +24,10 @@ const MODULES: [&str; 5] = ["virtio_pci", "9pnet_virtio", "9p", "can-raw", "vcan
 /// Prefix of every line the guest writes for the host to parse.
 const MARKER: &str = "SMOOTHRL-VM:";
 
-/// How long a whole VM run may take under software emulation before it is an error.
-const VM_TIMEOUT: Duration = Duration::from_secs(900);
+/// How long a whole VM run may take under software emulation before it is an error. On a
+/// loaded 2-core machine the fault campaign (`hil-sim/tests/vcan_faults.rs`) took about 6
+/// minutes in the VM and `vcan_hil` about 3.
+const VM_TIMEOUT: Duration = Duration::from_secs(1500);
 
 /// A QEMU micro-VM able to run this host's test binaries against a real `vcan0`.
 pub struct MicroVm {

@@ -412,7 +412,8 @@ impl<B: CanBus, const D: usize> MotorNodes<B, D> {
     }
 
     /// Runs every servo tick due by `now`; returns how many ran. Only a failing bus
-    /// read is an error; refused feedback frames are counted.
+    /// read is an error (a bus-off read is counted in [`BankCounters::bus_off`]); refused
+    /// feedback frames are counted.
     pub fn advance_to(&mut self, now: Micros) -> Result<u64, BusError> {
         let mut ran = 0;
         while self.next_tick_at() <= now {
