@@ -6,6 +6,8 @@
 //! {"rms_acc", "rms_jerk"}, "training": [{"first", "last", "successes", "intervened"}]}`.
 
 use anyhow::{Context, Result, bail};
+use plotters::coord::Shift;
+use plotters::coord::types::{RangedCoordf64, RangedCoordu32};
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -236,36 +238,22 @@ impl Report {
 
     /// Success rate against cumulative episodes, as a PNG.
     fn plot(&self, path: &Path) -> Result<()> {
-        register_font()?;
-        // The image encoder picks the format from the extension: keep `.png` last.
-        let partial = path.with_extension("partial.png");
-        {
-            let root = BitMapBackend::new(&partial, (800, 500)).into_drawing_area();
-            root.fill(&WHITE).map_err(plot_error)?;
-            let max_episodes = self
-                .checkpoints
-                .iter()
-                .map(|p| p.episodes)
-                .max()
-                .unwrap_or(0)
-                .max(1);
-            let mut chart = ChartBuilder::on(&root)
-                .caption(
-                    format!("{}: success rate (seed {})", self.task, self.seed),
-                    ("sans-serif", 24),
-                )
-                .margin(15)
-                .x_label_area_size(45)
-                .y_label_area_size(55)
-                .build_cartesian_2d(0u32..max_episodes + max_episodes / 20 + 1, 0f64..100f64)
-                .map_err(plot_error)?;
-            chart
-                .configure_mesh()
-                .x_desc("cumulative episodes (seed episodes included)")
-                .y_desc("success rate, %")
-                .label_style(("sans-serif", 14))
-                .draw()
-                .map_err(plot_error)?;
+        let max_episodes = self
+            .checkpoints
+            .iter()
+            .map(|p| p.episodes)
+            .max()
+            .unwrap_or(0)
+            .max(1);
+        let caption = format!("{}: success rate (seed {})", self.task, self.seed);
+        write_png(path, (800, 500), |root| {
+            let mut chart = percent_chart(
+                root,
+                &caption,
+                max_episodes + max_episodes / 20 + 1,
+                "cumulative episodes (seed episodes included)",
+                "success rate, %",
+            )?;
             let points: Vec<(u32, f64)> = self
                 .checkpoints
                 .iter()
@@ -305,11 +293,58 @@ impl Report {
                     )
                     .map_err(plot_error)?;
             }
-            root.present().map_err(plot_error)?;
-        }
-        fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))?;
-        Ok(())
+            Ok(())
+        })
     }
+}
+
+/// A chart with its mesh drawn: `0..x_max` across, a percentage up.
+pub(crate) type PercentChart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordu32, RangedCoordf64>>;
+
+/// The chart every plot of the learner draws on: a caption, `0..x_max` episodes across and
+/// 0–100 % up, with the mesh and its labels.
+pub(crate) fn percent_chart<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, Shift>,
+    caption: &str,
+    x_max: u32,
+    x_desc: &str,
+    y_desc: &str,
+) -> Result<PercentChart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0u32..x_max, 0f64..100f64)
+        .map_err(plot_error)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(plot_error)?;
+    Ok(chart)
+}
+
+/// Draws a `size` PNG at `path` with `draw` on a white page, through a temporary file and a
+/// rename, so a reader never sees half an image.
+pub(crate) fn write_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> Result<()>,
+) -> Result<()> {
+    register_font()?;
+    // The image encoder picks the format from the extension: keep `.png` last.
+    let partial = path.with_extension("partial.png");
+    {
+        let root = BitMapBackend::new(&partial, size).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_error)?;
+        draw(&root)?;
+        root.present().map_err(plot_error)?;
+    }
+    fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Fonts plotters can use for text; the first that exists is registered.
@@ -340,7 +375,7 @@ pub(crate) fn register_font() -> Result<()> {
         .map_err(anyhow::Error::msg)
 }
 
-fn plot_error<E: std::fmt::Debug>(error: E) -> anyhow::Error {
+pub(crate) fn plot_error<E: std::fmt::Debug>(error: E) -> anyhow::Error {
     anyhow::anyhow!("drawing the learning curve: {error:?}")
 }
 

@@ -12,7 +12,7 @@
 //! A gap between two conditions is the difference of their seed means, with a bootstrap
 //! interval that resamples each condition's seeds independently.
 
-use crate::report::{CheckpointResult, Report};
+use crate::report::{CheckpointResult, Report, percent_chart, plot_error, write_png};
 use anyhow::{Context, Result};
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -463,36 +463,23 @@ impl StudySummary {
     /// Learning curves of `task`: mean nominal success per condition with its bootstrap
     /// band.
     fn plot_curves(&self, task: &str, path: &Path) -> Result<()> {
-        crate::report::register_font()?;
-        let partial = path.with_extension("partial.png");
-        {
-            let root = BitMapBackend::new(&partial, (900, 540)).into_drawing_area();
-            root.fill(&WHITE).map_err(plot_error)?;
-            let conditions: Vec<&ConditionSummary> =
-                self.conditions.iter().filter(|c| c.task == task).collect();
-            let max = conditions
-                .iter()
-                .flat_map(|c| c.checkpoints.iter().map(|p| p.episodes))
-                .max()
-                .unwrap_or(1)
-                .max(1);
-            let mut chart = ChartBuilder::on(&root)
-                .caption(
-                    format!("{task}: success on the nominal set (bootstrap 95 % bands)"),
-                    ("sans-serif", 22),
-                )
-                .margin(15)
-                .x_label_area_size(45)
-                .y_label_area_size(55)
-                .build_cartesian_2d(0u32..max + max / 20 + 1, 0f64..100f64)
-                .map_err(plot_error)?;
-            chart
-                .configure_mesh()
-                .x_desc("cumulative episodes (seed episodes included)")
-                .y_desc("success rate, %")
-                .label_style(("sans-serif", 14))
-                .draw()
-                .map_err(plot_error)?;
+        let conditions: Vec<&ConditionSummary> =
+            self.conditions.iter().filter(|c| c.task == task).collect();
+        let max = conditions
+            .iter()
+            .flat_map(|c| c.checkpoints.iter().map(|p| p.episodes))
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let caption = format!("{task}: success on the nominal set (bootstrap 95 % bands)");
+        write_png(path, (900, 540), |root| {
+            let mut chart = percent_chart(
+                root,
+                &caption,
+                max + max / 20 + 1,
+                "cumulative episodes (seed episodes included)",
+                "success rate, %",
+            )?;
             for (k, c) in conditions.iter().enumerate() {
                 let colour = Palette99::pick(k).to_rgba();
                 let mut band: Vec<(u32, f64)> = c
@@ -529,45 +516,30 @@ impl StudySummary {
                 .position(SeriesLabelPosition::LowerRight)
                 .draw()
                 .map_err(plot_error)?;
-            root.present().map_err(plot_error)?;
-        }
-        std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
+            Ok(())
+        })
     }
 
     /// Training success and intervention rate per 10 episodes of `task`'s default method.
     fn plot_training(&self, task: &str, path: &Path) -> Result<()> {
-        crate::report::register_font()?;
-        let partial = path.with_extension("partial.png");
-        {
-            let root = BitMapBackend::new(&partial, (900, 540)).into_drawing_area();
-            root.fill(&WHITE).map_err(plot_error)?;
-            let conditions: Vec<&ConditionSummary> =
-                self.conditions.iter().filter(|c| c.task == task).collect();
-            let max = conditions
-                .iter()
-                .flat_map(|c| c.training.iter().map(|b| b.last))
-                .max()
-                .unwrap_or(1)
-                .max(1);
-            let mut chart = ChartBuilder::on(&root)
-                .caption(
-                    format!(
-                        "{task}: training episodes per 10 (solid: success, dashed: intervened)"
-                    ),
-                    ("sans-serif", 20),
-                )
-                .margin(15)
-                .x_label_area_size(45)
-                .y_label_area_size(55)
-                .build_cartesian_2d(0u32..max + 1, 0f64..100f64)
-                .map_err(plot_error)?;
-            chart
-                .configure_mesh()
-                .x_desc("training episode")
-                .y_desc("% of episodes in the block")
-                .label_style(("sans-serif", 14))
-                .draw()
-                .map_err(plot_error)?;
+        let conditions: Vec<&ConditionSummary> =
+            self.conditions.iter().filter(|c| c.task == task).collect();
+        let max = conditions
+            .iter()
+            .flat_map(|c| c.training.iter().map(|b| b.last))
+            .max()
+            .unwrap_or(1)
+            .max(1);
+        let caption =
+            format!("{task}: training episodes per 10 (solid: success, dashed: intervened)");
+        write_png(path, (900, 540), |root| {
+            let mut chart = percent_chart(
+                root,
+                &caption,
+                max + 1,
+                "training episode",
+                "% of episodes in the block",
+            )?;
             for (k, c) in conditions.iter().enumerate() {
                 let colour = Palette99::pick(k).to_rgba();
                 let mid = |b: &TrainingSummary| (b.first + b.last) / 2;
@@ -603,14 +575,9 @@ impl StudySummary {
                 .position(SeriesLabelPosition::UpperLeft)
                 .draw()
                 .map_err(plot_error)?;
-            root.present().map_err(plot_error)?;
-        }
-        std::fs::rename(&partial, path).with_context(|| format!("writing {}", path.display()))
+            Ok(())
+        })
     }
-}
-
-fn plot_error<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("drawing the plot: {e:?}")
 }
 
 #[cfg(test)]
