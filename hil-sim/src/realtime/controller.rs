@@ -744,7 +744,9 @@ impl<'a> DeadlineLoop<'a> {
         {
             return Ok(false);
         }
-        // 2. Host messages.
+        // 2. Host messages. Bus frames read this tick arrived before an episode that
+        // starts in it, so they are not charged to that episode (`check_bus`).
+        let running_before = self.side.frames().phase() == Phase::Running;
         self.read_host();
         // 3. Motor feedback: the measured state.
         self.can.advance(now)?;
@@ -762,7 +764,7 @@ impl<'a> DeadlineLoop<'a> {
             .tick(self.can.link(), now, exec_now, &state, &mut self.events)
             .issued;
         self.send_events();
-        self.check_bus(now);
+        self.check_bus(now, running_before);
         // 5. Telemetry, and the end of a run without a host.
         Ok(self.end_tick(issued))
     }
@@ -825,8 +827,8 @@ impl<'a> DeadlineLoop<'a> {
     }
 
     /// Compares the bus counters with the previous tick's; a bus fault during an episode
-    /// ends it ([`Self::stop_for_bus`]).
-    fn check_bus(&mut self, now: Micros) {
+    /// that was already running when the tick began ends it ([`Self::stop_for_bus`]).
+    fn check_bus(&mut self, now: Micros, running_before: bool) {
         let feedback = self.side.feedback_counters();
         let tx_refused = self.side.tx_refused();
         let w = &mut self.watch;
@@ -849,6 +851,7 @@ impl<'a> DeadlineLoop<'a> {
         w.bus_off = feedback.bus_off;
         w.tx_refused = tx_refused;
         if let Some(cause) = cause
+            && running_before
             && self.side.frames().phase() == Phase::Running
         {
             self.stop_for_bus(cause);
