@@ -390,7 +390,10 @@ pub fn build_request(
 }
 
 /// A float array under `key`, checked: a numpy array, of a float dtype, all finite.
-fn float_array(fields: &[(Value, Value)], key: &str) -> Result<Option<NdArray>, OpenpiError> {
+pub(crate) fn float_array(
+    fields: &[(Value, Value)],
+    key: &str,
+) -> Result<Option<NdArray>, OpenpiError> {
     let Some(value) = get(fields, key) else {
         return Ok(None);
     };

@@ -1,6 +1,6 @@
 //! `probe`: connect to a server, send a few requests and summarise what it answers.
 
-use crate::client::{build_request, zero_request};
+use crate::client::{build_request, float_array, zero_request};
 use crate::config::ClientConfig;
 use crate::connection::Connection;
 use crate::error::OpenpiError;
@@ -102,17 +102,9 @@ pub fn probe(
             return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
         };
         let key = config.reply.actions_key.as_str();
-        let actions = get(fields, key).ok_or_else(|| OpenpiError::MissingActions {
+        let actions = float_array(fields, key)?.ok_or_else(|| OpenpiError::MissingActions {
             key: key.to_owned(),
         })?;
-        let actions = NdArray::from_value(actions)
-            .map_err(|error| OpenpiError::BadArray {
-                key: key.to_owned(),
-                error,
-            })?
-            .ok_or_else(|| OpenpiError::NotAnArray {
-                key: key.to_owned(),
-            })?;
         report.action_shape = actions.shape().to_vec();
         report.rl_token_dims = match get(fields, &config.reply.token_key) {
             Some(v) => match NdArray::from_value(v) {

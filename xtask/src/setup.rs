@@ -68,6 +68,23 @@ fn ensure_can_utils() -> Result<()> {
     Ok(())
 }
 
+/// `PYTHON -m pip install --target TARGET PACKAGES…`, quietly; whether it succeeded.
+fn pip_install(python: &str, target: &Path, packages: &[&str]) -> Result<bool> {
+    status(
+        Command::new(python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--no-input",
+                "--disable-pip-version-check",
+            ])
+            .args(["--no-warn-script-location", "--quiet", "--target"])
+            .arg(target)
+            .args(packages),
+    )
+}
+
 /// Python `cantools` under `.deps/python` (the vcan tests set `PYTHONPATH` to it), installed
 /// with pip when missing.
 fn ensure_cantools(root: &Path) -> Result<()> {
@@ -80,19 +97,7 @@ fn ensure_cantools(root: &Path) -> Result<()> {
         "cantools: installing from PyPI into {}",
         target.display()
     ));
-    let ok = status(
-        Command::new("python3")
-            .args([
-                "-m",
-                "pip",
-                "install",
-                "--no-input",
-                "--disable-pip-version-check",
-            ])
-            .args(["--no-warn-script-location", "--quiet", "--target"])
-            .arg(&target)
-            .arg("cantools"),
-    )?;
+    let ok = pip_install("python3", &target, &["cantools"])?;
     if !ok {
         bail!(
             "cantools: `python3 -m pip install --target {} cantools` failed; the vcan tests \
@@ -122,19 +127,7 @@ fn ensure_openpi_python(root: &Path) -> Result<()> {
         "openpi-client, openpi-server: installing from PyPI into {}",
         target.display()
     ));
-    let ok = status(
-        Command::new("python3")
-            .args([
-                "-m",
-                "pip",
-                "install",
-                "--no-input",
-                "--disable-pip-version-check",
-            ])
-            .args(["--no-warn-script-location", "--quiet", "--target"])
-            .arg(&target)
-            .args(OPENPI_PACKAGES),
-    )?;
+    let ok = pip_install("python3", &target, &OPENPI_PACKAGES)?;
     if !ok {
         bail!(
             "openpi: `python3 -m pip install --target {} {}` failed; the openpi crate's \
@@ -267,19 +260,7 @@ fn install_torch_wheel(target: &Path) -> Result<()> {
          (about 5 GB with its CUDA runtime wheels; a minute or two)",
         target.display()
     ));
-    let ok = status(
-        Command::new(python)
-            .args([
-                "-m",
-                "pip",
-                "install",
-                "--no-input",
-                "--disable-pip-version-check",
-            ])
-            .args(["--no-warn-script-location", "--quiet", "--target"])
-            .arg(&scratch)
-            .arg(format!("torch=={TORCH_VERSION}")),
-    )?;
+    let ok = pip_install(python, &scratch, &[&format!("torch=={TORCH_VERSION}")])?;
     if !ok {
         bail!(
             "libtorch: pip could not install torch=={TORCH_VERSION}. It needs PyPI \
