@@ -17,6 +17,9 @@
 //!   output and the intervention flag, and the controller's execution reports.
 //! * [`environment`]: [`Environment`], something that runs whole episodes (a simulated
 //!   robot in process, a real-time robot behind a controller) and has an evaluation set.
+//! * [`transition`]: the learner's transitions `τ_t`, built from an episode's decisions and
+//!   the controller's execution reports (what was really issued), and the [`Shapes`] they
+//!   are sized by.
 //! * [`session`]: the real-time host session: the TCP link, the handshake and the drive
 //!   loop of an episode, generic over the base policy, the actor and the operator.
 //!
@@ -33,6 +36,7 @@ pub mod operator;
 pub mod policy;
 pub mod scripted;
 pub mod session;
+pub mod transition;
 
 pub use actor::{Actor, ActorError, DecisionInput, ResidualChunk, ZeroActor};
 pub use decision::{Decided, decide};
@@ -43,6 +47,7 @@ pub use episode::{
 pub use operator::{NoOperator, Operator};
 pub use policy::{BasePolicy, Inference, PolicyError};
 pub use protocol;
+pub use transition::{Shapes, Transition, TransitionError};
 
 /// One S1 frame's action.
 pub type Action = protocol::Action<{ protocol::s1::ACTION_DIMS }>;

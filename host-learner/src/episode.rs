@@ -11,12 +11,9 @@
 
 use crate::learner::config::LearnerConfig;
 use crate::learner::nets::{Actor, sorted_variables};
-use crate::learner::{
-    Decision, LearnerError, LearnerRng, Result, Shapes, Transition, TransitionBuilder, WindowReport,
-};
-use host_core::{ActorError, DecisionInput, EpisodeLog, ResidualChunk};
+use crate::learner::{LearnerError, LearnerRng, Result, Shapes};
+use host_core::{ActorError, DecisionInput, ResidualChunk};
 use protocol::s1::{BUDGET, TRAINABLE, TRAINABLE_DIMS};
-use protocol::{Outcome, S1ExecReport};
 use std::rc::Rc;
 use tch::{Device, Tensor, nn};
 
@@ -198,73 +195,12 @@ impl host_core::Actor for NetActor {
     }
 }
 
-/// Reward of an episode's last frame: the sparse success label.
-pub fn terminal_reward(outcome: Outcome) -> f64 {
-    if outcome == Outcome::Success {
-        1.0
-    } else {
-        0.0
-    }
-}
-
-/// Builds an episode's transitions from its log: each decision's request, token and
-/// reference, and the controller's execution reports. Returns them with the number of
-/// intervened chunks. A log whose actor failed is refused.
-pub fn transitions_from_log(
-    log: &EpisodeLog,
-    shapes: &Shapes,
-    gamma: f64,
-) -> Result<(Vec<Transition>, u32)> {
-    log.check()
-        .map_err(|e| LearnerError::Record(e.to_string()))?;
-    let decisions = log
-        .decisions
-        .iter()
-        .map(|d| Decision::from_request(&d.request, &d.token, &d.reference.frames, d.intervention))
-        .collect();
-    episode_transitions(
-        decisions,
-        &log.reports,
-        log.end_frame,
-        log.outcome,
-        shapes,
-        gamma,
-    )
-}
-
-/// Builds an episode's transitions from its decisions (in order) and the controller's
-/// execution reports (in order), for an episode that ended after frame `end_frame − 1`
-/// with `outcome`. Returns them with the number of intervened chunks.
-pub fn episode_transitions(
-    decisions: Vec<Decision>,
-    reports: &[S1ExecReport],
-    end_frame: u32,
-    outcome: Outcome,
-    shapes: &Shapes,
-    gamma: f64,
-) -> Result<(Vec<Transition>, u32)> {
-    let mut builder = TransitionBuilder::new(shapes.clone(), gamma)?;
-    let mut out = Vec::new();
-    let mut reports = reports.iter().peekable();
-    for decision in decisions {
-        let seq = decision.seq;
-        out.extend(builder.push_decision(decision)?);
-        // Window k−1 is reported right after request k; keep that order.
-        while let Some(report) = reports.next_if(|r| r.seq < seq) {
-            out.extend(builder.push_report(WindowReport::from_exec(report))?);
-        }
-    }
-    for report in reports {
-        out.extend(builder.push_report(WindowReport::from_exec(report))?);
-    }
-    let interventions = builder.interventions();
-    out.extend(builder.finish(end_frame, terminal_reward(outcome))?);
-    Ok((out, interventions))
-}
+pub use host_core::transition::{episode_transitions, terminal_reward, transitions_from_log};
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use host_core::EpisodeLog;
     use host_core::scripted::ScriptedEnvironment;
     use host_core::{Environment, NoOperator};
 

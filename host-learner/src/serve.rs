@@ -123,7 +123,8 @@ impl Learning {
         let config = self.learner.config().clone();
         let log = summary.log(spec.info);
         let (transitions, interventions) =
-            transitions_from_log(&log, self.learner.shapes(), config.gamma)?;
+            transitions_from_log(&log, self.learner.shapes(), config.gamma)
+                .map_err(LearnerError::from)?;
         let id = self.replay.begin_episode(&EpisodeMeta {
             task: task.to_owned(),
             configuration: spec.info.configuration,

@@ -1089,7 +1089,8 @@ impl Rollout {
         drop(actor);
         operator.end(&info, log.outcome);
         let (transitions, interventions) =
-            transitions_from_log(&log, &self.shapes, self.config.gamma)?;
+            transitions_from_log(&log, &self.shapes, self.config.gamma)
+                .map_err(LearnerError::from)?;
         let id = replay.begin_episode(&EpisodeMeta {
             task: self.task.clone(),
             configuration: info.configuration,

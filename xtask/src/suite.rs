@@ -136,7 +136,7 @@ pub fn test(root: &Path) -> Result<()> {
                 crate::fuzz::SUITE_SECONDS_PER_TARGET
             ),
             || {
-                crate::fuzz::run_all(root, crate::fuzz::SUITE_SECONDS_PER_TARGET)?;
+                crate::fuzz::run_all(root, crate::fuzz::SUITE_SECONDS_PER_TARGET).map(|_| ())?;
                 Ok(Counts::default())
             },
         ),

@@ -697,10 +697,7 @@ impl HostSession {
             last_heard = Instant::now();
             drive.on_message(msg, driver);
         }
-        let mut s = drive.summary;
-        s.outcome = drive.decided.unwrap_or(Outcome::Failure);
-        s.frames = driver.frames_stepped();
-        s.decisions = driver.take_decisions();
+        let mut s = drive.finish(driver);
         if s.controller_end.is_none() {
             let end: S1HostMessage = HostMessage::EpisodeEnd(EpisodeEnd {
                 episode,
@@ -735,6 +732,43 @@ impl HostSession {
         }
         Ok(())
     }
+}
+
+/// The drive loop of one episode fed recorded controller messages instead of a link, as
+/// [`HostSession::run_episode`] runs it between its socket reads (without the reset move):
+/// every message is checked as it would be from a peer, every accepted request goes through
+/// the decision pipeline of `policy`, `actor` and `operator`, and the messages after the
+/// episode is decided are not read. Chunks are answered but sent nowhere. For replaying a
+/// session's messages in tests and for the fuzzer.
+pub fn drive_recorded(
+    info: &EpisodeInfo,
+    limits: Option<Limits<ACTION_DIMS>>,
+    max_frames: u32,
+    messages: impl IntoIterator<Item = S1ControllerMessage>,
+    policy: &mut dyn BasePolicy,
+    actor: &mut dyn Actor,
+    operator: &mut dyn Operator,
+) -> EpisodeSummary {
+    policy.begin(info);
+    actor.begin(info);
+    operator.begin(info);
+    let mut driver = TaskDriver {
+        policy,
+        actor,
+        operator,
+        decisions: Vec::new(),
+        limit: max_frames,
+        stepped: 0,
+    };
+    let mut drive = EpisodeDrive::new(info.episode);
+    drive.limits = limits;
+    for msg in messages {
+        if drive.decided.is_some() {
+            break;
+        }
+        drive.on_message(msg, &mut driver);
+    }
+    drive.finish(&mut driver)
 }
 
 /// One episode in progress on the host: chunks waiting for their send time, the frames
@@ -849,6 +883,15 @@ impl EpisodeDrive {
             next_frame: 0,
             decided: None,
         }
+    }
+
+    /// The episode's summary once it is decided (undecided: a failure).
+    fn finish(self, driver: &mut dyn Driver) -> EpisodeSummary {
+        let mut s = self.summary;
+        s.outcome = self.decided.unwrap_or(Outcome::Failure);
+        s.frames = driver.frames_stepped();
+        s.decisions = driver.take_decisions();
+        s
     }
 
     /// Sends every chunk whose time has come; returns how long to wait for the next

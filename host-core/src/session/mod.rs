@@ -28,7 +28,7 @@ pub mod link;
 pub use host::{
     ControllerLink, EpisodeSpec, EpisodeSummary, HANDSHAKE_TIMEOUT, HostError, HostReport,
     HostSession, LISTENING_LINE, PeerCounters, PeerValueError, RESET_FRAMES, STATE_ABS_MAX, Server,
-    accept, handshake, issued_frames, listen,
+    accept, drive_recorded, handshake, issued_frames, listen,
 };
 pub use key::{
     KeyError, check_unauthenticated, key_or_public, random_nonce, read_key, write_new_key,

@@ -7,7 +7,7 @@
 //! its field.
 
 use super::error::{LearnerError, Result};
-use protocol::messages::{S1_ACTION_DIMS, S1_BUDGET, S1_STATE_DIMS};
+pub use host_core::transition::{MAX_SHAPE_DIM, Shapes};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -232,8 +232,6 @@ pub const MAX_HIDDEN_WIDTH: usize = 1 << 16;
 pub const MAX_BATCH_SIZE: usize = 1 << 20;
 /// Ceiling of `critic_iterations_per_episode`.
 pub const MAX_CRITIC_ITERATIONS: u32 = 1 << 20;
-/// Ceiling of each of the shapes' sizes (`z_dim`, `state_dim`, `action_dim`, `budget`).
-pub const MAX_SHAPE_DIM: usize = 1 << 20;
 
 impl LearnerConfig {
     /// Bytes the learner plans to hold for `shapes`: parameters × 4 bytes × the copies
@@ -331,92 +329,6 @@ fn non_negative(field: &'static str, value: f64) -> Result<()> {
         ));
     }
     Ok(())
-}
-
-/// The sizes the networks and the replay are built for.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Shapes {
-    /// Size of the RL token `z`.
-    pub z_dim: usize,
-    /// Size of the proprioceptive state `s`.
-    pub state_dim: usize,
-    /// Action dimensions per frame on the wire (S1: 31).
-    pub action_dim: usize,
-    /// Latency budget `n` in frames; the objective spans `2n` frames.
-    pub budget: usize,
-    /// The action dimensions the actor corrects and the critics see, ascending.
-    pub trainable_dims: Vec<usize>,
-}
-
-impl Shapes {
-    /// The S1 platform with an RL token of `z_dim` values.
-    pub fn s1(z_dim: usize) -> Self {
-        Self {
-            z_dim,
-            state_dim: S1_STATE_DIMS,
-            action_dim: S1_ACTION_DIMS,
-            budget: S1_BUDGET,
-            trainable_dims: S1_TRAINABLE_DIMS.to_vec(),
-        }
-    }
-
-    /// Number of trainable action dimensions `A`.
-    pub fn trainable(&self) -> usize {
-        self.trainable_dims.len()
-    }
-
-    /// Frames of the objective span, `2n`.
-    pub fn span(&self) -> usize {
-        2 * self.budget
-    }
-
-    /// Actor input width: `[z, s, ā[0,2n)]` on the trainable dims.
-    pub fn actor_input(&self) -> usize {
-        self.z_dim + self.state_dim + self.span() * self.trainable()
-    }
-
-    /// Actor output width: a residual for each trainable dim of each frame of `[0,2n)`.
-    pub fn actor_output(&self) -> usize {
-        self.span() * self.trainable()
-    }
-
-    /// Critic input width: `[z, s, ã[0,n), a[n,2n)]` on the trainable dims.
-    pub fn critic_input(&self) -> usize {
-        self.z_dim + self.state_dim + self.span() * self.trainable()
-    }
-
-    /// Checks the sizes once.
-    pub fn validate(&self) -> Result<()> {
-        at_most("z_dim", self.z_dim, MAX_SHAPE_DIM)?;
-        at_most("state_dim", self.state_dim, MAX_SHAPE_DIM)?;
-        at_most("action_dim", self.action_dim, MAX_SHAPE_DIM)?;
-        at_most("budget", self.budget, MAX_SHAPE_DIM)?;
-        if self.action_dim == 0 {
-            return Err(invalid("action_dim", "must be at least 1".to_owned()));
-        }
-        if self.budget == 0 {
-            return Err(invalid("budget", "must be at least 1".to_owned()));
-        }
-        if self.trainable_dims.is_empty() {
-            return Err(invalid(
-                "trainable_dims",
-                "must name at least one dimension".to_owned(),
-            ));
-        }
-        let ascending = self.trainable_dims.windows(2).all(|w| w[0] < w[1]);
-        let last = self.trainable_dims.last().copied().unwrap_or(0);
-        if !ascending || last >= self.action_dim {
-            return Err(invalid(
-                "trainable_dims",
-                format!(
-                    "{:?} must be strictly ascending and below action_dim = {}",
-                    self.trainable_dims, self.action_dim
-                ),
-            ));
-        }
-        Ok(())
-    }
 }
 
 #[cfg(test)]

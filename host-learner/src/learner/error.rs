@@ -91,6 +91,26 @@ pub enum LearnerError {
     },
 }
 
+impl From<host_core::transition::TransitionError> for LearnerError {
+    fn from(e: host_core::transition::TransitionError) -> Self {
+        use host_core::transition::TransitionError as T;
+        match e {
+            T::InvalidShape { field, reason } => Self::InvalidConfig { field, reason },
+            T::Shape {
+                what,
+                expected,
+                actual,
+            } => Self::Shape {
+                what,
+                expected,
+                actual,
+            },
+            T::Record(reason) => Self::Record(reason),
+            T::NonFinite { what, value } => Self::NonFinite { what, value },
+        }
+    }
+}
+
 impl From<tch::TchError> for LearnerError {
     fn from(e: tch::TchError) -> Self {
         Self::Torch(e)

@@ -21,7 +21,8 @@ pub mod replay;
 pub mod rng;
 #[cfg(test)]
 mod test_support;
-pub mod transition;
+/// Transitions are built in `host-core`, where the episode log lives (no libtorch).
+pub use host_core::transition;
 pub mod update;
 
 pub use batch::Batch;

@@ -26,10 +26,168 @@
 //! A transition whose window contains an off-schedule handover (the report of `k−1` or of
 //! `k` is late, fallback or rejected) is kept but marked `excluded`; training skips it.
 
-use super::config::Shapes;
-use super::error::{LearnerError, Result};
+use crate::episode::EpisodeLog;
+use protocol::messages::Outcome;
 use protocol::messages::{Action, ChunkRequest, ExecReport, Intervention, ReportFlags};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::fmt;
+
+/// Shorthand for results of building transitions.
+pub type Result<T, E = TransitionError> = std::result::Result<T, E>;
+
+/// The sizes the networks and the replay are built for.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shapes {
+    /// Size of the RL token `z`.
+    pub z_dim: usize,
+    /// Size of the proprioceptive state `s`.
+    pub state_dim: usize,
+    /// Action dimensions per frame on the wire (S1: 31).
+    pub action_dim: usize,
+    /// Latency budget `n` in frames; the objective spans `2n` frames.
+    pub budget: usize,
+    /// The action dimensions the actor corrects and the critics see, ascending.
+    pub trainable_dims: Vec<usize>,
+}
+
+impl Shapes {
+    /// The S1 platform with an RL token of `z_dim` values.
+    pub fn s1(z_dim: usize) -> Self {
+        Self {
+            z_dim,
+            state_dim: protocol::s1::STATE_DIMS,
+            action_dim: protocol::s1::ACTION_DIMS,
+            budget: protocol::s1::BUDGET,
+            trainable_dims: protocol::s1::TRAINABLE_DIMS.to_vec(),
+        }
+    }
+
+    /// Number of trainable action dimensions `A`.
+    pub fn trainable(&self) -> usize {
+        self.trainable_dims.len()
+    }
+
+    /// Frames of the objective span, `2n`.
+    pub fn span(&self) -> usize {
+        2 * self.budget
+    }
+
+    /// Actor input width: `[z, s, ā[0,2n)]` on the trainable dims.
+    pub fn actor_input(&self) -> usize {
+        self.z_dim + self.state_dim + self.span() * self.trainable()
+    }
+
+    /// Actor output width: a residual for each trainable dim of each frame of `[0,2n)`.
+    pub fn actor_output(&self) -> usize {
+        self.span() * self.trainable()
+    }
+
+    /// Critic input width: `[z, s, ã[0,n), a[n,2n)]` on the trainable dims.
+    pub fn critic_input(&self) -> usize {
+        self.z_dim + self.state_dim + self.span() * self.trainable()
+    }
+
+    /// Checks the sizes once.
+    pub fn validate(&self) -> Result<(), TransitionError> {
+        shape_at_most("z_dim", self.z_dim, MAX_SHAPE_DIM)?;
+        shape_at_most("state_dim", self.state_dim, MAX_SHAPE_DIM)?;
+        shape_at_most("action_dim", self.action_dim, MAX_SHAPE_DIM)?;
+        shape_at_most("budget", self.budget, MAX_SHAPE_DIM)?;
+        if self.action_dim == 0 {
+            return Err(invalid_shape("action_dim", "must be at least 1".to_owned()));
+        }
+        if self.budget == 0 {
+            return Err(invalid_shape("budget", "must be at least 1".to_owned()));
+        }
+        if self.trainable_dims.is_empty() {
+            return Err(invalid_shape(
+                "trainable_dims",
+                "must name at least one dimension".to_owned(),
+            ));
+        }
+        let ascending = self.trainable_dims.windows(2).all(|w| w[0] < w[1]);
+        let last = self.trainable_dims.last().copied().unwrap_or(0);
+        if !ascending || last >= self.action_dim {
+            return Err(invalid_shape(
+                "trainable_dims",
+                format!(
+                    "{:?} must be strictly ascending and below action_dim = {}",
+                    self.trainable_dims, self.action_dim
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Ceiling of each of the shapes' sizes (`z_dim`, `state_dim`, `action_dim`, `budget`).
+pub const MAX_SHAPE_DIM: usize = 1 << 20;
+
+/// Why shapes, a record or a transition were refused.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TransitionError {
+    /// A size of the [`Shapes`] is out of its valid range.
+    InvalidShape {
+        /// The size's name as written in a configuration or checkpoint.
+        field: &'static str,
+        /// What is wrong with its value.
+        reason: String,
+    },
+    /// A record's or transition's field does not have the size the shapes imply.
+    Shape {
+        /// What was being checked.
+        what: String,
+        /// The size the shapes imply.
+        expected: usize,
+        /// The size received.
+        actual: usize,
+    },
+    /// A per-decision record arrived out of order, twice, or off the decision grid.
+    Record(String),
+    /// A value that must be finite is NaN or infinite.
+    NonFinite {
+        /// Where it was found.
+        what: String,
+        /// The value (NaN or an infinity).
+        value: f32,
+    },
+}
+
+impl fmt::Display for TransitionError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::InvalidShape { field, reason } => write!(f, "invalid shape `{field}`: {reason}"),
+            Self::Shape {
+                what,
+                expected,
+                actual,
+            } => write!(
+                f,
+                "shape mismatch in {what}: expected {expected} values, got {actual}"
+            ),
+            Self::Record(reason) => write!(f, "transition record: {reason}"),
+            Self::NonFinite { what, value } => write!(f, "non-finite value {value} in {what}"),
+        }
+    }
+}
+
+impl std::error::Error for TransitionError {}
+
+fn shape_at_most(field: &'static str, value: usize, max: usize) -> Result<()> {
+    if value > max {
+        return Err(invalid_shape(
+            field,
+            format!("{value} is above the ceiling {max}"),
+        ));
+    }
+    Ok(())
+}
+
+fn invalid_shape(field: &'static str, reason: String) -> TransitionError {
+    TransitionError::InvalidShape { field, reason }
+}
 
 /// One transition `τ_t` (full action width; the batch keeps the trainable dims).
 #[derive(Debug, Clone, PartialEq)]
@@ -87,7 +245,7 @@ impl Transition {
         ];
         for (what, actual, expected) in fields {
             if actual != expected {
-                return Err(LearnerError::Shape {
+                return Err(TransitionError::Shape {
                     what: format!("transition {}", what),
                     expected,
                     actual,
@@ -115,7 +273,7 @@ impl Transition {
         ];
         for (field, values) in fields {
             if let Some(index) = values.iter().position(|v| !v.is_finite()) {
-                return Err(LearnerError::NonFinite {
+                return Err(TransitionError::NonFinite {
                     what: format!("transition {} `{field}`[{index}]", self.seq),
                     value: values[index],
                 });
@@ -234,7 +392,7 @@ impl TransitionBuilder {
         let d = self.shapes.action_dim;
         let expected_frame = u64::from(decision.seq) * n as u64;
         if u64::from(decision.frame) != expected_frame {
-            return Err(LearnerError::Record(format!(
+            return Err(TransitionError::Record(format!(
                 "decision {} at frame {}, expected frame {expected_frame} (k·n)",
                 decision.seq, decision.frame
             )));
@@ -248,13 +406,13 @@ impl TransitionBuilder {
         check_len("decision committed", decision.committed.len(), n * d)?;
         check_len("decision reference", decision.reference.len(), 2 * n * d)?;
         if decision.seq < self.next_release || self.decisions.contains_key(&decision.seq) {
-            return Err(LearnerError::Record(format!(
+            return Err(TransitionError::Record(format!(
                 "decision {} recorded twice",
                 decision.seq
             )));
         }
         if decision.intervention != Intervention::None {
-            self.interventions += 1;
+            self.interventions = self.interventions.saturating_add(1);
         }
         self.decisions.insert(decision.seq, decision);
         Ok(self.release())
@@ -267,7 +425,7 @@ impl TransitionBuilder {
         if report.seq.saturating_add(1) < self.next_release
             || self.reports.contains_key(&report.seq)
         {
-            return Err(LearnerError::Record(format!(
+            return Err(TransitionError::Record(format!(
                 "report {} recorded twice",
                 report.seq
             )));
@@ -279,12 +437,12 @@ impl TransitionBuilder {
     /// Adds a reward earned at `frame` (rewards at one frame add up).
     pub fn push_reward(&mut self, frame: u32, reward: f64) -> Result<()> {
         if !reward.is_finite() {
-            return Err(LearnerError::Record(format!(
+            return Err(TransitionError::Record(format!(
                 "reward {reward} at frame {frame}"
             )));
         }
         if u64::from(frame) < self.closed_frames() {
-            return Err(LearnerError::Record(format!(
+            return Err(TransitionError::Record(format!(
                 "reward at frame {frame} arrived after its transition was released"
             )));
         }
@@ -301,15 +459,20 @@ impl TransitionBuilder {
         self.push_reward(end_frame - 1, terminal_reward)?;
         let end = u64::from(end_frame);
         let mut out = Vec::new();
-        let last = self.decisions.keys().next_back().copied();
-        let Some(last) = last else {
-            return Ok(out);
-        };
-        for k in self.next_release..=last {
+        // The recorded decisions only: their steps may be sparse and far apart.
+        let pending: Vec<u32> = self
+            .decisions
+            .range(self.next_release..)
+            .map(|(k, _)| *k)
+            .collect();
+        for k in pending {
             if !self.own_window_done(k, end) {
                 continue;
             }
-            let transition = if self.own_window_done(k + 2, end) {
+            let successor_done = k
+                .checked_add(2)
+                .is_some_and(|next| self.own_window_done(next, end));
+            let transition = if successor_done {
                 self.build(k, None)
             } else {
                 self.build(k, Some(end))
@@ -341,7 +504,10 @@ impl TransitionBuilder {
         let mut out = Vec::new();
         loop {
             let k = self.next_release;
-            if !(self.own_window_done(k, u64::MAX) && self.own_window_done(k + 2, u64::MAX)) {
+            let successor_done = k
+                .checked_add(2)
+                .is_some_and(|next| self.own_window_done(next, u64::MAX));
+            if !(self.own_window_done(k, u64::MAX) && successor_done) {
                 break;
             }
             if let Some(t) = self.build(k, None) {
@@ -391,8 +557,8 @@ impl TransitionBuilder {
         let reward = self.discounted_reward(start, reward_end);
         let (next_state, next_z, next_reference, next_committed, done) = match end {
             None => {
-                let next = self.decisions.get(&(k + 2))?;
-                let next_committed = self.reports.get(&(k + 1))?.issued.clone();
+                let next = self.decisions.get(&k.checked_add(2)?)?;
+                let next_committed = self.reports.get(&k.checked_add(1)?)?.issued.clone();
                 (
                     next.state.clone(),
                     next.z.clone(),
@@ -442,13 +608,77 @@ impl TransitionBuilder {
 
 fn check_len(what: &str, actual: usize, expected: usize) -> Result<()> {
     if actual != expected {
-        return Err(LearnerError::Shape {
+        return Err(TransitionError::Shape {
             what: what.to_owned(),
             expected,
             actual,
         });
     }
     Ok(())
+}
+
+/// Reward of an episode's last frame: the sparse success label.
+pub fn terminal_reward(outcome: Outcome) -> f64 {
+    if outcome == Outcome::Success {
+        1.0
+    } else {
+        0.0
+    }
+}
+
+/// Builds an episode's transitions from its log: each decision's request, token and
+/// reference, and the controller's execution reports. Returns them with the number of
+/// intervened chunks. A log whose actor failed is refused.
+pub fn transitions_from_log(
+    log: &EpisodeLog,
+    shapes: &Shapes,
+    gamma: f64,
+) -> Result<(Vec<Transition>, u32)> {
+    log.check()
+        .map_err(|e| TransitionError::Record(e.to_string()))?;
+    let decisions = log
+        .decisions
+        .iter()
+        .map(|d| Decision::from_request(&d.request, &d.token, &d.reference.frames, d.intervention))
+        .collect();
+    episode_transitions(
+        decisions,
+        &log.reports,
+        log.end_frame,
+        log.outcome,
+        shapes,
+        gamma,
+    )
+}
+
+/// Builds an episode's transitions from its decisions (in order) and the controller's
+/// execution reports (in order), for an episode that ended after frame `end_frame − 1`
+/// with `outcome`. Returns them with the number of intervened chunks.
+pub fn episode_transitions<const D: usize, const N: usize>(
+    decisions: Vec<Decision>,
+    reports: &[ExecReport<D, N>],
+    end_frame: u32,
+    outcome: Outcome,
+    shapes: &Shapes,
+    gamma: f64,
+) -> Result<(Vec<Transition>, u32)> {
+    let mut builder = TransitionBuilder::new(shapes.clone(), gamma)?;
+    let mut out = Vec::new();
+    let mut reports = reports.iter().peekable();
+    for decision in decisions {
+        let seq = decision.seq;
+        out.extend(builder.push_decision(decision)?);
+        // Window k−1 is reported right after request k; keep that order.
+        while let Some(report) = reports.next_if(|r| r.seq < seq) {
+            out.extend(builder.push_report(WindowReport::from_exec(report))?);
+        }
+    }
+    for report in reports {
+        out.extend(builder.push_report(WindowReport::from_exec(report))?);
+    }
+    let interventions = builder.interventions();
+    out.extend(builder.finish(end_frame, terminal_reward(outcome))?);
+    Ok((out, interventions))
 }
 
 #[cfg(test)]
@@ -496,6 +726,34 @@ mod tests {
 
     fn issued(k: u32) -> Vec<f32> {
         report(k).issued
+    }
+
+    #[test]
+    fn a_decision_far_ahead_costs_what_was_recorded_not_the_steps_between() {
+        // Decisions 0..4 and one at step 2^31 − 2 (its frame still fits a u32): `finish`
+        // looks at the recorded decisions only. It once walked every step in between, two
+        // billion of them (the `episode_transitions` fuzz target found it).
+        let far = (u32::MAX / 2) - 1;
+        let mut b = TransitionBuilder::new(shapes(), GAMMA).expect("builder");
+        let mut out = Vec::new();
+        for k in 0..4 {
+            out.extend(
+                b.push_decision(decision(k, Intervention::None))
+                    .expect("decision"),
+            );
+            out.extend(b.push_report(report(k)).expect("report"));
+        }
+        out.extend(
+            b.push_decision(decision(far, Intervention::None))
+                .expect("far"),
+        );
+        out.extend(b.push_report(report(far)).expect("far report"));
+        out.extend(b.finish(u32::MAX, 1.0).expect("finish"));
+        let seqs: Vec<u32> = out.iter().map(|t| t.seq).collect();
+        // 0 and 1 bootstrap from 2 and 3; 2 and 3 end the chain; the far one has no
+        // report of its window k−1 and is dropped.
+        assert_eq!(seqs, [0, 1, 2, 3]);
+        assert!(out[2].done && out[3].done);
     }
 
     /// The protocol's order: request k at t_k, the report of k−1 after t_k + n.
