@@ -5,6 +5,7 @@
 
 pub mod device;
 pub mod episode;
+pub mod export;
 pub mod learner;
 pub mod report;
 pub mod serve;

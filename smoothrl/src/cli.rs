@@ -130,6 +130,30 @@ pub struct ReplayCheckArgs {
     pub full: bool,
 }
 
+/// Dataset formats of `smoothrl export`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExportFormat {
+    /// A LeRobotDataset v3.0 folder (parquet, no videos), one row per control frame.
+    Lerobot,
+}
+
+/// `smoothrl export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// The run folder (its `replay.sqlite` is read, never changed).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Dataset format.
+    #[arg(long, value_enum)]
+    pub format: ExportFormat,
+    /// The dataset folder to create (must not exist, or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// `robot_type` written into the dataset's `meta/info.json`.
+    #[arg(long, default_value = host_learner::export::lerobot::ROBOT_TYPE)]
+    pub robot_type: String,
+}
+
 /// `smoothrl serve`.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
@@ -551,6 +575,31 @@ pub fn replay(command: &ReplayCommand) -> anyhow::Result<()> {
         file.display(),
         check.problems.len()
     )
+}
+
+/// `smoothrl export --format lerobot`: the run's replay store as a LeRobotDataset v3.0
+/// folder. Prints progress on stderr (every 10 % of the episodes), then the episodes left
+/// out with their reasons and a summary line.
+pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
+    use host_learner::export::lerobot;
+    let ExportFormat::Lerobot = args.format;
+    let options = lerobot::ExportOptions {
+        robot_type: args.robot_type.clone(),
+        ..lerobot::ExportOptions::default()
+    };
+    let mut shown = 0u64;
+    let summary = lerobot::export(&args.run, &args.out, &options, &mut |p| {
+        let tenth = p.done.saturating_mul(10) / p.total.max(1);
+        if tenth > shown || p.done == p.total {
+            shown = tenth;
+            eprintln!(
+                "export: {}/{} episodes, {} frames",
+                p.done, p.total, p.frames
+            );
+        }
+    })?;
+    println!("{summary}");
+    Ok(())
 }
 
 /// Refuses to write an evaluation's report into a folder holding a training run (its

@@ -5,8 +5,8 @@ mod cli;
 mod study;
 
 use cli::{
-    EvalArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs, eval, keygen, policy,
-    replay, serve, train,
+    EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs, eval,
+    export, keygen, policy, replay, serve, train,
 };
 use std::process::ExitCode;
 
@@ -29,6 +29,8 @@ enum Command {
     /// Inspect a run's replay store.
     #[command(subcommand)]
     Replay(ReplayCommand),
+    /// Export a run's replay store as a dataset (LeRobotDataset v3.0).
+    Export(ExportArgs),
     /// Write a new random link key to FILE (mode 0600; never overwrites).
     Keygen(KeygenArgs),
     /// Train every (task, seed, condition), resumably, and pool them with intervals.
@@ -72,6 +74,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Serve(args)) => serve(&args),
         Some(Command::Replay(command)) => replay(&command),
+        Some(Command::Export(args)) => export(&args),
         Some(Command::Keygen(args)) => keygen(&args),
         Some(Command::Study(args)) => study::study(&args),
         Some(Command::Policy(command)) => policy(&command),

@@ -141,6 +141,38 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(output.status.success(), "{stdout}");
     assert!(stdout.contains("ok: 6 complete episodes"), "{stdout}");
+
+    // The replay exports as a LeRobot dataset, once: a second export into it is refused.
+    let dataset = dir.path().join("dataset");
+    let output = run(smoothrl()
+        .args(["export", "--format", "lerobot", "--run"])
+        .arg(&out)
+        .arg("--out")
+        .arg(&dataset));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(
+        stdout.contains("exported 6 episodes") && stdout.contains("(tasks: toss; 0 left out)"),
+        "{stdout}"
+    );
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dataset.join("meta/info.json")).expect("info"))
+            .expect("json");
+    assert_eq!(info["total_episodes"], 6);
+    assert_eq!(info["robot_type"], "smoothrl_s1");
+    assert!(dataset.join("data/chunk-000/file-000.parquet").is_file());
+    fails_with(
+        smoothrl()
+            .args(["export", "--format", "lerobot", "--run"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&dataset),
+        "exists and is not empty",
+    );
 }
 
 #[test]
@@ -197,6 +229,22 @@ fn bad_input_gives_a_clear_error_and_a_non_zero_exit() {
     fails_with(
         train(&["--task", "juggle"]).arg("--out").arg(&out),
         "invalid value 'juggle'",
+    );
+    fails_with(
+        smoothrl()
+            .args(["export", "--format", "lerobot", "--run"])
+            .arg(dir.path().join("no-run"))
+            .arg("--out")
+            .arg(&out),
+        "does not exist or is not a folder",
+    );
+    fails_with(
+        smoothrl()
+            .args(["export", "--format", "csv", "--run"])
+            .arg(dir.path())
+            .arg("--out")
+            .arg(&out),
+        "invalid value 'csv'",
     );
     fails_with(
         train(&["--task", "toss", "--episodes", "100", "--eval-at", "150"])

@@ -7,7 +7,9 @@
 //! 3. `can-utils` (`candump`) for the vcan tests' bus logs.
 //! 4. python `cantools` in `.deps/python`: the vcan tests decode `candump` logs with the
 //!    shipped DBC.
-//! 5. python `openpi-client` and `openpi-server` (with numpy, msgpack, websockets) in
+//! 5. python `pyarrow` and `pandas` in `.deps/python` too: the LeRobot export's test reads
+//!    the exported parquet files with them, as LeRobot does.
+//! 6. python `openpi-client` and `openpi-server` (with numpy, msgpack, websockets) in
 //!    `.deps/python-openpi`: the `openpi` crate's golden and interoperability tests run
 //!    openpi's own msgpack-numpy and the packaged policy server. A folder of their own, so
 //!    their dependencies never replace the versions `cantools` was installed with.
@@ -48,6 +50,7 @@ pub fn run(root: &Path) -> Result<Environment> {
     // The VM chroots into this host's root, so the host's can-utils serve both cases.
     ensure_can_utils()?;
     ensure_cantools(root)?;
+    ensure_pyarrow(root)?;
     ensure_openpi_python(root)?;
     let fuzzer = ensure_fuzzer()?;
     say("setup: done");
@@ -103,6 +106,33 @@ fn ensure_cantools(root: &Path) -> Result<()> {
             "cantools: `python3 -m pip install --target {} cantools` failed; the vcan tests \
              decode candump logs with it",
             target.display()
+        );
+    }
+    Ok(())
+}
+
+/// The PyPI packages that read the LeRobot export back, pinned: LeRobot reads its
+/// datasets' parquet files with pyarrow and its task table with pandas.
+pub const PYARROW_PACKAGES: [&str; 2] = ["pyarrow==26.0.1", "pandas==3.1.2"];
+
+/// Python `pyarrow` and `pandas` under `.deps/python` (host-learner's export test sets
+/// `PYTHONPATH` to it), installed with pip when missing.
+fn ensure_pyarrow(root: &Path) -> Result<()> {
+    let target = root.join(".deps/python");
+    if target.join("pyarrow").is_dir() && target.join("pandas").is_dir() {
+        say(format!("pyarrow, pandas: {} found", target.display()));
+        return Ok(());
+    }
+    say(format!(
+        "pyarrow, pandas: installing from PyPI into {}",
+        target.display()
+    ));
+    let ok = pip_install("python3", &target, &PYARROW_PACKAGES)?;
+    if !ok {
+        bail!(
+            "pyarrow: `python3 -m pip install --target {} {}` failed; the LeRobot export's              test reads the exported files with them",
+            target.display(),
+            PYARROW_PACKAGES.join(" ")
         );
     }
     Ok(())

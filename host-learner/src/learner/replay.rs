@@ -92,6 +92,18 @@ impl StoredLayout {
             budget: shapes.budget,
         }
     }
+
+    /// The stored sizes as [`Shapes`]. The store does not record which action dims are
+    /// trainable: these shapes list every dim (only the sizes matter to reading rows).
+    fn shapes(&self) -> Shapes {
+        Shapes {
+            z_dim: self.z_dim,
+            state_dim: self.state_dim,
+            action_dim: self.action_dim,
+            budget: self.budget,
+            trainable_dims: (0..self.action_dim).collect(),
+        }
+    }
 }
 
 /// Who ran an episode and on what.
@@ -229,14 +241,8 @@ pub fn check_store(path: &Path, full: bool) -> Result<StoreCheck> {
             return Ok(out);
         }
     };
-    let shapes = Shapes {
-        z_dim: layout.z_dim,
-        state_dim: layout.state_dim,
-        action_dim: layout.action_dim,
-        budget: layout.budget,
-        // Only the sizes matter to a transition's check.
-        trainable_dims: vec![0],
-    };
+    // Only the sizes matter to a transition's check.
+    let shapes = layout.shapes();
     if let Err(e) = shapes.validate() {
         out.problems.push(format!("stored layout: {e}"));
         return Ok(out);
@@ -348,6 +354,59 @@ impl ReplayStore {
         Ok(store)
     }
 
+    /// Opens an existing store read-only, with the sizes it was created for, after SQLite's
+    /// `quick_check`: for tools that read a finished run (the exports). Nothing is created,
+    /// discarded or written, and only completed episodes are listed. A missing file is
+    /// [`LearnerError::Replay`], a damaged one [`LearnerError::ReplayDamaged`]. The shapes
+    /// ([`ReplayStore::shapes`]) list every action dim as trainable: the store does not
+    /// record which ones the learner trained.
+    pub fn open_read_only(path: &Path) -> Result<Self> {
+        if !path.is_file() {
+            return Err(LearnerError::Replay(format!(
+                "{}: no replay store there",
+                path.display()
+            )));
+        }
+        Self::read_only_checked(path).map_err(|e| match e {
+            LearnerError::Sqlite(e) if is_damage(&e) => LearnerError::ReplayDamaged {
+                path: path.to_owned(),
+                report: e.to_string(),
+            },
+            e => e,
+        })
+    }
+
+    fn read_only_checked(path: &Path) -> Result<Self> {
+        let conn = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+        conn.busy_timeout(Duration::from_secs(10))?;
+        integrity(&conn, path, Integrity::Quick)?;
+        let stored: Option<String> = conn
+            .query_row("SELECT value FROM meta WHERE key = 'layout'", [], |r| {
+                r.get(0)
+            })
+            .optional()?;
+        let Some(stored) = stored else {
+            return Err(LearnerError::Replay(format!(
+                "{}: no stored layout",
+                path.display()
+            )));
+        };
+        let layout: StoredLayout = serde_json::from_str(&stored)
+            .map_err(|e| LearnerError::Replay(format!("{}: stored layout: {e}", path.display())))?;
+        let shapes = layout.shapes();
+        shapes.validate()?;
+        let mut store = Self {
+            conn,
+            path: path.to_owned(),
+            shapes,
+            eligible: Vec::new(),
+            eligible_episode: Vec::new(),
+            scanned: 0,
+        };
+        store.refresh()?;
+        Ok(store)
+    }
+
     fn connect(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
         shapes.validate()?;
         Self::connect_checked(path, shapes, check).map_err(|e| match e {
@@ -416,6 +475,12 @@ impl ReplayStore {
     /// The database file.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The sizes of the store's rows (see [`ReplayStore::open_read_only`] for what a
+    /// read-only store's shapes say about trainable dims).
+    pub fn shapes(&self) -> &Shapes {
+        &self.shapes
     }
 
     /// Starts an episode: its row exists from now on, marked incomplete.
