@@ -1102,6 +1102,42 @@ mod tests {
     }
 
     #[test]
+    fn a_read_only_store_reads_with_its_stored_sizes_and_changes_nothing() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("r.sqlite");
+        let missing = ReplayStore::open_read_only(&path).expect_err("no store");
+        assert!(matches!(missing, LearnerError::Replay(_)), "{missing}");
+        assert!(!path.exists(), "a read-only open creates nothing");
+        {
+            let mut store = ReplayStore::open(&path, &tiny_shapes()).expect("open");
+            write_episode(&mut store, 0);
+            write_episode(&mut store, 1);
+        }
+        let bytes = std::fs::read(&path).expect("read");
+        let mut store = ReplayStore::open_read_only(&path).expect("read-only");
+        let shapes = store.shapes();
+        let want = tiny_shapes();
+        assert_eq!(
+            (
+                shapes.z_dim,
+                shapes.state_dim,
+                shapes.action_dim,
+                shapes.budget
+            ),
+            (want.z_dim, want.state_dim, want.action_dim, want.budget)
+        );
+        let episodes = store.episodes().expect("episodes");
+        assert_eq!(episodes.len(), 2);
+        assert_eq!(
+            store.episode_transitions(episodes[1].id).expect("rows"),
+            episode(1)
+        );
+        assert!(store.begin_episode(&meta(2)).is_err(), "read-only");
+        drop(store);
+        assert_eq!(std::fs::read(&path).expect("read"), bytes, "unchanged");
+    }
+
+    #[test]
     fn a_store_for_other_shapes_is_refused() {
         let dir = tempfile::tempdir().expect("temp dir");
         let path = dir.path().join("r.sqlite");
