@@ -13,6 +13,13 @@ use protocol::{Intervention, Outcome, S1Chunk};
 
 /// A person who may intervene and who labels the outcome.
 pub trait Operator {
+    /// Before `next` starts, in a session with a person at the robot: waits until the scene
+    /// is reset for it. `false`: stop the session instead (the person quit, or no more
+    /// input can come). Simulated operators are always ready.
+    fn ready(&mut self, _next: &EpisodeInfo) -> bool {
+        true
+    }
+
     /// A new episode starts.
     fn begin(&mut self, _episode: &EpisodeInfo) {}
 
@@ -43,6 +50,9 @@ impl Operator for NoOperator {
 
 /// A borrowed Operator is one too (a loop can hold the caller's for an episode).
 impl<T: Operator + ?Sized> Operator for &mut T {
+    fn ready(&mut self, next: &EpisodeInfo) -> bool {
+        (**self).ready(next)
+    }
     fn begin(&mut self, episode: &EpisodeInfo) {
         (**self).begin(episode)
     }

@@ -211,6 +211,10 @@ pub fn serve(
             None => fixed.clone(),
         };
         let mut actor = NetActor::new(net, None);
+        // A person at the robot resets the scene first (or stops the session).
+        if !operator.ready(&spec.info) {
+            break;
+        }
         let Some(summary) = runner.run_episode(spec, policy, &mut actor, operator, shutdown)?
         else {
             break;

@@ -133,9 +133,28 @@ pub struct ReplayCheckArgs {
 /// `smoothrl serve`.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// Simulated task whose plant and base policy this side runs.
+    /// Simulated task whose plant and base policy this side runs; with `--base-policy`,
+    /// the task the robot does (it labels the replay, sets the episode length and must be
+    /// the checkpoint's).
     #[arg(long, value_enum)]
     pub task: Task,
+    /// A real robot: the base policy behind this openpi policy server (`ws://HOST:PORT`),
+    /// the state from the controller's requests, each outcome from the person at the robot
+    /// (`--operator`), who resets the scene between episodes. No simulated plant.
+    #[arg(long, conflicts_with_all = ["configuration", "no_reset", "overrun_probability"])]
+    pub base_policy: Option<String>,
+    /// With `--base-policy`: the openpi client's mapping (TOML, `openpi/README.md`).
+    #[arg(long, requires = "base_policy")]
+    pub policy_config: Option<PathBuf>,
+    /// With `--base-policy`: who labels the episodes and intervenes: `keyboard` (the
+    /// terminal), `gamepad` (sticks for interventions, the keyboard for the rest; the
+    /// keyboard alone without a gamepad), or `script:FILE` (timed events from a file, for
+    /// tests and automation; `host-operator/README.md`).
+    #[arg(long, requires = "base_policy", default_value = "keyboard")]
+    pub operator: OperatorChoice,
+    /// With `--base-policy`: the key and gamepad mapping (TOML, `host-operator/README.md`).
+    #[arg(long, requires = "base_policy")]
+    pub operator_config: Option<PathBuf>,
     /// Address to listen on for the controller (`hil-controller --host`).
     #[arg(long, default_value = "127.0.0.1:7878")]
     pub listen: String,
@@ -146,7 +165,8 @@ pub struct ServeArgs {
     /// One configuration of the evaluation set (default: all of them in turn).
     #[arg(long)]
     pub configuration: Option<usize>,
-    /// Episodes to run [default: one per configuration].
+    /// Episodes to run [default: one per configuration; with `--base-policy`, as many
+    /// (the person may quit sooner)].
     #[arg(long)]
     pub episodes: Option<u32>,
     /// Base seed of the episodes.
@@ -178,6 +198,32 @@ pub struct ServeArgs {
     /// and only a loopback address may be used.
     #[arg(long)]
     pub key: Option<PathBuf>,
+}
+
+/// Who is at the robot in a `serve --base-policy` session.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum OperatorChoice {
+    /// The terminal's keyboard.
+    Keyboard,
+    /// A gamepad (and the keyboard).
+    Gamepad,
+    /// A script of timed events (tests and automation).
+    Script(PathBuf),
+}
+
+impl std::str::FromStr for OperatorChoice {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "keyboard" => Ok(Self::Keyboard),
+            "gamepad" => Ok(Self::Gamepad),
+            _ => match s.strip_prefix("script:") {
+                Some(path) if !path.is_empty() => Ok(Self::Script(PathBuf::from(path))),
+                _ => Err(format!("`{s}`: one of keyboard, gamepad, script:FILE")),
+            },
+        }
+    }
 }
 
 /// `smoothrl policy`.
@@ -411,23 +457,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let summary = train::train(&options, env, operator, &mut progress);
     progress.done();
     if let Some(served) = &served {
-        let c = served.policy().counters();
-        println!(
-            "base policy server: {} requests, {} used, {} late, {} server errors, {} \
-             unusable replies, {} connection losses",
-            c.requests,
-            c.ok,
-            c.late,
-            c.server_errors,
-            c.missing_actions
-                + c.not_arrays
-                + c.wrong_dtype
-                + c.wrong_shape
-                + c.non_finite
-                + c.malformed
-                + c.too_large,
-            c.connection_losses
-        );
+        print_policy_counters(served.policy());
     }
     let summary = summary?;
     println!("{}", summary.report.table());
@@ -448,14 +478,11 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `smoothrl serve`: the actor (or the base policy) for a real-time controller over TCP.
+/// `smoothrl serve`: the actor (or the base policy) for a real-time controller over TCP;
+/// with `--base-policy`, a real robot's session.
 pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     set_threads(1);
     let kind = args.task.kind();
-    let episodes = args.episodes.unwrap_or(match args.configuration {
-        Some(_) => 1,
-        None => kind.eval_size() as u32,
-    });
     let accept_timeout = Duration::try_from_secs_f64(args.accept_timeout_s).map_err(|_| {
         anyhow::anyhow!(
             "--accept-timeout-s {}: not a duration",
@@ -469,6 +496,10 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             kind.name()
         )
     })?;
+    let episodes = args.episodes.unwrap_or(match args.configuration {
+        Some(_) => 1,
+        None => kind.eval_size() as u32,
+    });
     let learn = if args.learn {
         let config = match &args.config {
             Some(path) => load_run_config(path)?.learner,
@@ -490,19 +521,23 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         }
         latency.overrun_probability = p;
     }
+    let specs = match &args.base_policy {
+        Some(_) => robot_episode_specs(kind, episodes, args.seed, args.max_frames, args.learn),
+        None => episode_specs(&tasks, episodes, args.seed, args.max_frames, !args.no_reset),
+    };
     let options = ServeOptions {
         learn,
         listen: args.listen.clone(),
         loop_config: hil_sim::protocol::s1::LOOP,
         task: kind.name().to_owned(),
         token_dims: TOKEN_DIMS,
-        episodes: episode_specs(&tasks, episodes, args.seed, args.max_frames, !args.no_reset),
+        episodes: specs,
         seed: args.seed,
         accept_timeout,
         key,
         checkpoint: args.checkpoint.clone(),
     };
-    println!(
+    let banner = format!(
         "smoothrl serve: task {}, {} episodes, {}{}",
         kind.name(),
         episodes,
@@ -515,6 +550,10 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             None => String::new(),
         }
     );
+    if let Some(url) = &args.base_policy {
+        return serve_robot(args, url, &options, &banner);
+    }
+    println!("{banner}");
     // The simulated world: its plant behind the policy's cameras and the watcher's eyes.
     let world = SimWorld::new(kind);
     let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);
@@ -523,6 +562,124 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         host_learner::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
     print!("{report}");
     Ok(())
+}
+
+/// A real robot's episodes: numbered from 1, seeds `seed + e`, the task's episode length
+/// (or `max_frames`), no reset move (the person resets the scene).
+fn robot_episode_specs(
+    kind: TaskKind,
+    episodes: u32,
+    seed: u64,
+    max_frames: Option<u32>,
+    learn: bool,
+) -> Vec<hil_sim::host_core::session::EpisodeSpec> {
+    use hil_sim::host_core::{EpisodeInfo, EpisodePhase, Reset};
+    let length = kind.episode_frames();
+    (0..episodes)
+        .map(|e| hil_sim::host_core::session::EpisodeSpec {
+            info: EpisodeInfo {
+                episode: e + 1,
+                configuration: 0,
+                seed: seed.wrapping_add(u64::from(e)),
+                phase: if learn {
+                    EpisodePhase::Online
+                } else {
+                    EpisodePhase::Evaluation
+                },
+                reset: Reset::Varied,
+            },
+            max_frames: max_frames.map_or(length, |m| m.min(length)),
+            start_pose: None,
+        })
+        .collect()
+}
+
+/// The person at the robot that `--operator` names, with `--operator-config`'s mapping.
+fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperator> {
+    let config = match &args.operator_config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            host_operator::OperatorConfig::from_toml_str(&text)
+                .with_context(|| format!("{}", path.display()))?
+        }
+        None => host_operator::OperatorConfig::default(),
+    };
+    let keys = config.key_help();
+    let pad = config.gamepad_help();
+    let operator = match &args.operator {
+        OperatorChoice::Keyboard => {
+            let op = host_operator::keyboard_operator(config).context("--operator keyboard")?;
+            println!("{keys}");
+            op
+        }
+        OperatorChoice::Gamepad => {
+            let (op, found) =
+                host_operator::gamepad_operator(config).context("--operator gamepad")?;
+            println!("{keys}");
+            match found {
+                Ok(name) => println!("operator: gamepad {name}\n{pad}"),
+                Err(e) => println!("operator: no gamepad ({e}); the keyboard alone"),
+            }
+            op
+        }
+        OperatorChoice::Script(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let op = host_operator::script_operator(config, &text)
+                .with_context(|| format!("--operator script:{}", path.display()))?;
+            println!(
+                "operator: script {} (keys as at a terminal)\n{keys}",
+                path.display()
+            );
+            op
+        }
+    };
+    Ok(operator)
+}
+
+/// `smoothrl serve --base-policy URL`: a real robot's session. The base policy is the
+/// openpi server, the state comes from the controller's requests, the outcomes and resets
+/// from the person at the robot.
+fn serve_robot(
+    args: &ServeArgs,
+    url: &str,
+    options: &ServeOptions,
+    banner: &str,
+) -> anyhow::Result<()> {
+    // The person first: without a terminal the session fails here, before anything
+    // connects.
+    let mut operator = human_operator(args)?;
+    println!("{banner}; a real robot, outcomes from the operator");
+    let mut policy = openpi_policy(url, args.policy_config.as_deref())?;
+    let report =
+        host_learner::serve::serve(options, &mut policy, &mut operator, &AtomicBool::new(false));
+    drop(operator);
+    print_policy_counters(&policy);
+    let report = report?;
+    print!("{report}");
+    Ok(())
+}
+
+/// The one line of what the base policy server did.
+fn print_policy_counters(policy: &openpi::OpenpiPolicy) {
+    let c = policy.counters();
+    println!(
+        "base policy server: {} requests, {} used, {} late, {} server errors, {} unusable \
+         replies, {} connection losses",
+        c.requests,
+        c.ok,
+        c.late,
+        c.server_errors,
+        c.missing_actions
+            + c.not_arrays
+            + c.wrong_dtype
+            + c.wrong_shape
+            + c.non_finite
+            + c.malformed
+            + c.too_large,
+        c.connection_losses
+    );
 }
 
 /// `smoothrl replay check`: what is wrong with a replay store, or `ok` with its counts.
@@ -705,14 +862,21 @@ pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
     })
 }
 
-/// The simulated task with its base policy behind the openpi server at `url`: probes it
-/// once and says what it serves, the RL token's width included (0: the actor and critic
-/// get zeros in its place).
+/// The simulated task with its base policy behind the openpi server at `url`
+/// ([`openpi_policy`]).
 fn served_environment(
     env: SimEnvironment,
     url: &str,
     config: Option<&Path>,
 ) -> anyhow::Result<hil_sim::policy_server::ServedEnvironment> {
+    let policy = openpi_policy(url, config)?;
+    Ok(hil_sim::policy_server::ServedEnvironment::new(env, policy))
+}
+
+/// The openpi client of the server at `url` with `config`'s mapping: probes the server
+/// once and says what it serves, the RL token's width included (0: the actor and critic
+/// get zeros in its place).
+fn openpi_policy(url: &str, config: Option<&Path>) -> anyhow::Result<openpi::OpenpiPolicy> {
     let mut config = client_config(config)?;
     config.url = url.to_owned();
     config.validate()?;
@@ -733,8 +897,7 @@ fn served_environment(
         "base policy: openpi server {url}, metadata {}, actions {:?}, {token}; deadline {} ms",
         report.metadata, report.action_shape, config.deadline_ms
     );
-    let policy = openpi::OpenpiPolicy::new(config)?;
-    Ok(hil_sim::policy_server::ServedEnvironment::new(env, policy))
+    Ok(openpi::OpenpiPolicy::new(config)?)
 }
 
 /// The openpi client configuration: `path`'s TOML, or the S1 default.

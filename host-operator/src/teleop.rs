@@ -1,0 +1,53 @@
+//! Where an absolute intervention's frames come from: a teleoperation source.
+//!
+//! An absolute intervention replaces the chunk's frames from the execution region on
+//! (`[n, H)`) with the person's. A [`TeleopSource`] writes them. The one here,
+//! [`VelocityTarget`], integrates velocity commands (the gamepad's sticks in absolute mode;
+//! zero for the keyboard's hold) into an absolute target that starts where the robot is.
+//! A leader arm or a tracked hand would be another source: a stream of target poses
+//! written the same way.
+
+use crate::Action;
+use host_core::DecisionInput;
+use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ};
+
+/// Writes an absolute intervention's frames.
+pub trait TeleopSource {
+    /// An absolute intervention starts (or goes on) on the chunk for `input`: writes
+    /// `frames`, the chunk's frames `[n, H)`, from `velocity` (per action dim, units per
+    /// second).
+    fn targets(
+        &mut self,
+        input: &DecisionInput<'_>,
+        velocity: &[f32; ACTION_DIMS],
+        frames: &mut [Action],
+    );
+}
+
+/// Velocity commands integrated into an absolute target.
+///
+/// Each chunk's target starts at the last committed frame of its request (`n - 1`: the pose
+/// the executor issues just before the region this chunk decides) and moves by
+/// `velocity / frame rate` per frame. The next request's committed frames are this chunk's
+/// executed ones, so the target integrates across chunks without drifting from what the
+/// robot really issued. Velocity zero holds the robot where it is.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct VelocityTarget;
+
+impl TeleopSource for VelocityTarget {
+    fn targets(
+        &mut self,
+        input: &DecisionInput<'_>,
+        velocity: &[f32; ACTION_DIMS],
+        frames: &mut [Action],
+    ) {
+        let start = input.request.committed[BUDGET - 1];
+        let dt = 1.0 / FRAME_RATE_HZ as f32;
+        for (i, frame) in frames.iter_mut().enumerate() {
+            let t = (i + 1) as f32 * dt;
+            for ((x, s), v) in frame.0.iter_mut().zip(start.0.iter()).zip(velocity) {
+                *x = s + v * t;
+            }
+        }
+    }
+}

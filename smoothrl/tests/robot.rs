@@ -1,0 +1,276 @@
+//! `smoothrl serve --base-policy ws://…`: a real robot's session with no simulated plant on
+//! the host. The base policy is an openpi server (the simulated policy served over
+//! openpi's protocol, as `hil-policy-server` does, on a thread here), the controller is
+//! the real-time one with its motor nodes on the in-process bus, and a scripted operator
+//! (`--operator script:FILE`, stdin not a terminal) resets the scene, intervenes and
+//! labels every outcome.
+
+use hil_sim::base_policy::LatencyModel;
+use hil_sim::host_core::session::{LISTENING_LINE, key_or_public};
+use hil_sim::policy_server::ServedSimPolicy;
+use hil_sim::protocol::Outcome;
+use hil_sim::protocol::can::CanMode;
+use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
+use hil_sim::sim_loop::s1_motor_config;
+use hil_sim::tasks::TaskKind;
+use host_learner::learner::{ReplayStore, Shapes};
+use std::io::{BufRead, BufReader, Read};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+
+const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
+                    seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
+
+/// The simulated toss policy served over openpi's protocol on loopback until dropped.
+struct PolicyServer {
+    url: String,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Drop for PolicyServer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn policy_server() -> PolicyServer {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let url = format!("ws://{}", listener.local_addr().expect("addr"));
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let metadata = openpi::rmpv::Value::Map(vec![(
+        openpi::rmpv::Value::from("task"),
+        openpi::rmpv::Value::from("toss"),
+    )]);
+    let thread = std::thread::spawn(move || {
+        // Replies at once: a late chunk here would be the machine's, not the test's.
+        openpi::server::serve(
+            listener,
+            metadata,
+            move || ServedSimPolicy::new(TaskKind::Toss, LatencyModel::S1, false),
+            s,
+        )
+    });
+    PolicyServer {
+        url,
+        stop,
+        thread: Some(thread),
+    }
+}
+
+fn smoothrl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
+}
+
+/// Runs `smoothrl serve ARGS` (stdin not a terminal) against an in-process real-time
+/// controller; its stdout once it has exited successfully.
+fn serve_with_controller(args: &[&str]) -> String {
+    let mut child = smoothrl()
+        .arg("serve")
+        .args(args)
+        .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("serve starts");
+    let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
+    let mut text = String::new();
+    let addr = loop {
+        let mut line = String::new();
+        if stdout.read_line(&mut line).expect("stdout") == 0 {
+            let mut err = String::new();
+            let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+            panic!("serve ended before listening:\n{text}{err}");
+        }
+        text.push_str(&line);
+        if let Some(addr) = line.strip_prefix(LISTENING_LINE) {
+            break addr.trim().to_owned();
+        }
+    };
+    let config = ControllerConfig {
+        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
+        output: OutputStage::Frame(CanMode::Classic),
+        key: key_or_public(None).expect("key"),
+        ..ControllerConfig::s1(&addr, "unused")
+    };
+    let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
+    stdout.read_to_string(&mut text).expect("stdout");
+    let status = child.wait().expect("serve exits");
+    let mut err = String::new();
+    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+    assert!(status.success(), "{text}{err}");
+    controller
+        .join()
+        .expect("controller thread")
+        .expect("controller ran");
+    text
+}
+
+/// The frames of episode `n` on the host's summary line, whose outcome must be `outcome`.
+fn frames_of(text: &str, n: u32, outcome: &str) -> u32 {
+    let prefix = format!("episode {n}: {outcome} after ");
+    let line = text
+        .lines()
+        .find(|l| l.starts_with(&prefix))
+        .unwrap_or_else(|| panic!("no line `{prefix}…` in {text}"));
+    line[prefix.len()..]
+        .split(' ')
+        .next()
+        .and_then(|f| f.parse().ok())
+        .unwrap_or_else(|| panic!("no frame count in {line}"))
+}
+
+#[test]
+fn a_real_robot_session_takes_its_outcomes_from_the_operator_and_learns_them() {
+    let server = policy_server();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    // Three episodes labelled success, failure (after a gamepad residual), abort; the
+    // fourth's scene is never reset, so the session stops there.
+    let script = dir.path().join("operator.txt");
+    std::fs::write(
+        &script,
+        "1 reset key enter\n1 30 key s\n\
+         2 reset key enter\n2 12 button LeftTrigger down\n2 12 axis LeftStickX 0.8\n\
+         2 36 button LeftTrigger up\n2 42 key f\n\
+         3 reset key enter\n3 18 key a\n",
+    )
+    .expect("script");
+    let out = dir.path().join("robot");
+    let operator = format!("script:{}", script.display());
+    let text = serve_with_controller(&[
+        "--task",
+        "toss",
+        "--base-policy",
+        &server.url,
+        "--operator",
+        &operator,
+        "--episodes",
+        "4",
+        "--max-frames",
+        "120",
+        "--learn",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(
+        text.contains("a real robot, outcomes from the operator"),
+        "{text}"
+    );
+    assert!(text.contains("base policy: openpi server ws://"), "{text}");
+    assert!(text.contains("operator keys: [s] success"), "{text}");
+    assert!(
+        text.contains("operator: reset the scene for episode 1"),
+        "{text}"
+    );
+    assert!(
+        text.contains("no more input before episode 4: stopping"),
+        "{text}"
+    );
+    // Each episode ends on the frame the operator labelled it at (not at the limit).
+    for (n, outcome, at) in [(1, "Success", 30), (2, "Failure", 42), (3, "Aborted", 18)] {
+        let frames = frames_of(&text, n, outcome);
+        assert_eq!(frames, at + 1, "episode {n}: {text}");
+        assert!(
+            text.contains(&format!("operator: episode {n} marked {outcome}")),
+            "{text}"
+        );
+    }
+    assert!(text.contains("host: 1/3 succeeded"), "{text}");
+    assert!(text.contains("base policy server: "), "{text}");
+    assert!(
+        !text.contains(" 0 used"),
+        "the server's chunks were used: {text}"
+    );
+
+    // The replay holds the three episodes with the operator's outcomes; the second's
+    // chunks under the dead-man button are its interventions.
+    let replay = ReplayStore::open_reader(
+        &out.join("replay.sqlite"),
+        &Shapes::s1(hil_sim::base_policy::TOKEN_DIMS),
+    )
+    .expect("replay");
+    let episodes = replay.episodes().expect("episodes");
+    let outcomes: Vec<Outcome> = episodes.iter().map(|e| e.outcome).collect();
+    assert_eq!(
+        outcomes,
+        [Outcome::Success, Outcome::Failure, Outcome::Aborted]
+    );
+    let interventions: Vec<u32> = episodes.iter().map(|e| e.interventions).collect();
+    assert_eq!(interventions[0], 0);
+    assert!(
+        (3..=5).contains(&interventions[1]),
+        "frames 12-35 under the dead-man: about 4 chunks, {interventions:?}"
+    );
+    assert_eq!(interventions[2], 0);
+    assert!(episodes.iter().all(|e| e.transitions > 0), "{episodes:?}");
+    assert!(out.join("learner.pt").exists());
+}
+
+#[test]
+fn a_real_robot_session_without_a_terminal_fails_at_once_and_bad_options_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let bad_script = dir.path().join("bad.txt");
+    std::fs::write(&bad_script, "1 reset key enter\n1 3 key nope\n").expect("script");
+    let bad_map = dir.path().join("map.toml");
+    std::fs::write(&bad_map, "[keys]\nsuccess = \"f\"\n").expect("map");
+    let script = format!("script:{}", bad_script.display());
+    for (args, needle) in [
+        (
+            vec!["--operator", "keyboard"],
+            "stdin is not a terminal: the keyboard operator needs one",
+        ),
+        (vec!["--operator", "gamepad"], "stdin is not a terminal"),
+        (
+            vec!["--operator", "joystick"],
+            "one of keyboard, gamepad, script:FILE",
+        ),
+        (
+            vec!["--operator", &script],
+            "script line 2: unknown key `nope`",
+        ),
+        (
+            vec!["--operator-config", bad_map.to_str().expect("utf-8")],
+            "key `f` is mapped twice",
+        ),
+        (vec!["--configuration", "2"], "cannot be used with"),
+    ] {
+        let output = smoothrl()
+            .args(["serve", "--task", "toss", "--accept-timeout-s", "1"])
+            .args(["--base-policy", "ws://127.0.0.1:9"])
+            .args(&args)
+            .stdin(Stdio::null())
+            .current_dir(dir.path())
+            .output()
+            .expect("serve runs");
+        let stdout = String::from_utf8_lossy(&output.stdout);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} succeeded");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert!(
+            !stdout.contains(LISTENING_LINE),
+            "{args:?} listened: {stdout}"
+        );
+    }
+    // --operator without --base-policy is refused.
+    let output = smoothrl()
+        .args(["serve", "--task", "toss", "--operator", "keyboard"])
+        .output()
+        .expect("serve runs");
+    assert!(!output.status.success());
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("--base-policy"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
