@@ -11,6 +11,8 @@
 //!    `.deps/python-openpi`: the `openpi` crate's golden and interoperability tests run
 //!    openpi's own msgpack-numpy and the packaged policy server. A folder of their own, so
 //!    their dependencies never replace the versions `cantools` was installed with.
+//! 6. `pkg-config` and `libudev-dev` (Linux): the gamepad of `host-operator` (gilrs, in
+//!    the default build) links libudev and finds it with pkg-config at build time.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
@@ -36,6 +38,7 @@ pub struct Environment {
 /// Runs every setup step and reports what it found.
 pub fn run(root: &Path) -> Result<Environment> {
     ensure_libtorch(root)?;
+    ensure_udev()?;
     let vm = if host_has_vcan()? {
         say(format!(
             "vcan: {VCAN} is up on this host; vcan tests run here directly"
@@ -65,6 +68,39 @@ fn ensure_can_utils() -> Result<()> {
         .install("can-utils")
         .context("can-utils (candump) is needed by the vcan tests")?;
     say("can-utils: installed");
+    Ok(())
+}
+
+/// libudev's development files and `pkg-config`, installed with apt where missing: the
+/// gamepad support of `host-operator` (gilrs) links libudev on Linux.
+fn ensure_udev() -> Result<()> {
+    if !cfg!(target_os = "linux") {
+        return Ok(());
+    }
+    let has_udev = || {
+        which("pkg-config").is_some()
+            && Command::new("pkg-config")
+                .args(["--exists", "libudev"])
+                .status()
+                .is_ok_and(|s| s.success())
+    };
+    if has_udev() {
+        say("libudev: found (pkg-config)");
+        return Ok(());
+    }
+    let mut apt = Apt::default();
+    for package in ["pkg-config", "libudev-dev"] {
+        apt.install(package).with_context(|| {
+            format!(
+                "{package} is needed to build the gamepad support of host-operator (gilrs); \
+                 or build without it: --no-default-features on host-operator"
+            )
+        })?;
+    }
+    if !has_udev() {
+        bail!("pkg-config and libudev-dev installed, yet `pkg-config --exists libudev` fails");
+    }
+    say("libudev: installed");
     Ok(())
 }
 
@@ -449,8 +485,9 @@ impl Apt {
     fn ensure_available(&self) -> Result<()> {
         if which("apt-get").is_none() || which("dpkg").is_none() {
             bail!(
-                "the vcan micro-VM needs Debian's apt-get and dpkg to install qemu-system-x86, \
-                 busybox-static and a linux-image-6.1 kernel; install those by hand, or run \
+                "setup needs Debian's apt-get and dpkg to install what is missing (the vcan \
+                 micro-VM's qemu-system-x86, busybox-static and linux-image-6.1 kernel; \
+                 pkg-config and libudev-dev for the gamepad); install those by hand, or run \
                  the vcan tests on a kernel with CAN (`ip link add dev vcan0 type vcan`)"
             );
         }
