@@ -124,7 +124,7 @@ impl HumanOperator {
                 Effect::DeadMan(true) => Some("dead-man held: the gamepad intervenes".to_owned()),
                 Effect::DeadMan(false) => Some("dead-man released".to_owned()),
                 Effect::Quit => {
-                    Some("quit: this episode is aborted, then the session stops".to_owned())
+                    Some("quit: the session stops (an episode in progress ends aborted)".to_owned())
                 }
                 Effect::GamepadLost => {
                     Some("the gamepad went away: its intervention stopped".to_owned())

@@ -274,3 +274,125 @@ fn a_real_robot_session_without_a_terminal_fails_at_once_and_bad_options_are_ref
         String::from_utf8_lossy(&output.stderr)
     );
 }
+
+/// Lines of a child's output, read on a thread, waited for with a timeout.
+struct Lines {
+    rx: std::sync::mpsc::Receiver<String>,
+    seen: String,
+}
+
+impl Lines {
+    fn new(out: impl Read + Send + 'static) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line.trim_end_matches('\r').to_owned()).is_err() {
+                    break;
+                }
+            }
+        });
+        Self {
+            rx,
+            seen: String::new(),
+        }
+    }
+
+    /// Waits for a line containing `needle`; that line.
+    fn wait_for(&mut self, needle: &str) -> String {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            match self.rx.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push_str(&line);
+                    self.seen.push('\n');
+                    if line.contains(needle) {
+                        return line;
+                    }
+                }
+                Err(_) => panic!("no line with `{needle}` in:\n{}", self.seen),
+            }
+        }
+    }
+}
+
+/// The keyboard operator on a real terminal (a pseudo-terminal from util-linux's
+/// `script`): raw-mode keys reset the scene and label the episode, Ctrl-C quits at the
+/// next prompt, and the terminal is back in canonical mode afterwards.
+#[test]
+fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal() {
+    if Command::new("script").arg("--version").output().is_err() {
+        eprintln!(
+            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
+             pseudo-terminal\n"
+        );
+        return;
+    }
+    let server = policy_server();
+    let serve = format!(
+        "{} serve --task toss --base-policy {} --operator keyboard --episodes 3 \
+         --listen 127.0.0.1:0 --accept-timeout-s 30; rc=$?; stty -a | grep -o -- '-\\?icanon '; \
+         exit $rc",
+        env!("CARGO_BIN_EXE_smoothrl"),
+        server.url
+    );
+    let mut child = Command::new("script")
+        .args(["-qfec", &serve, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script starts");
+    let mut keys = child.stdin.take().expect("stdin");
+    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    let mut type_key = |k: &[u8]| {
+        use std::io::Write;
+        keys.write_all(k).expect("type");
+        keys.flush().expect("flush");
+    };
+    assert!(lines.wait_for("operator keys:").contains("[s] success"));
+    let listening = lines.wait_for(LISTENING_LINE);
+    let addr = listening
+        .split(LISTENING_LINE)
+        .nth(1)
+        .expect("address")
+        .trim()
+        .to_owned();
+    lines.wait_for("reset the scene for episode 1");
+    let config = ControllerConfig {
+        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
+        output: OutputStage::Frame(CanMode::Classic),
+        key: key_or_public(None).expect("key"),
+        ..ControllerConfig::s1(&addr, "unused")
+    };
+    let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
+    type_key(b"\r");
+    lines.wait_for("episode 1 running");
+    type_key(b"i");
+    lines.wait_for("intervention started");
+    type_key(b"S"); // upper case: the same key
+    lines.wait_for("episode 1 marked Success");
+    lines.wait_for("reset the scene for episode 2");
+    type_key(b"\x03"); // Ctrl-C: raw mode delivers it as a key, not a signal
+    let summary = lines.wait_for("host: ");
+    assert!(summary.contains("host: 1/1 succeeded"), "{}", lines.seen);
+    let mode = lines.wait_for("icanon");
+    assert_eq!(
+        mode.trim(),
+        "icanon",
+        "the terminal is left in raw mode:\n{}",
+        lines.seen
+    );
+    let status = child.wait().expect("script exits");
+    assert!(status.success(), "{}", lines.seen);
+    assert!(
+        lines.seen.contains("episode 1: Success after"),
+        "{}",
+        lines.seen
+    );
+    controller
+        .join()
+        .expect("controller thread")
+        .expect("controller ran");
+}
