@@ -93,7 +93,7 @@ fn ensure_udev() -> Result<()> {
         apt.install(package).with_context(|| {
             format!(
                 "{package} is needed to build the gamepad support of host-operator (gilrs); \
-                 or build without it: --no-default-features on host-operator"
+                 or build without it: `--no-default-features` on smoothrl and host-operator"
             )
         })?;
     }
