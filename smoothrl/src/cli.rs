@@ -165,8 +165,8 @@ pub struct ServeArgs {
     /// One configuration of the evaluation set (default: all of them in turn).
     #[arg(long)]
     pub configuration: Option<usize>,
-    /// Episodes to run [default: one per configuration; with `--base-policy`, as many
-    /// (the person may quit sooner)].
+    /// Episodes to run [default: one per configuration; with `--base-policy` as many as
+    /// the task has configurations, 18 for toss (the person may quit sooner)].
     #[arg(long)]
     pub episodes: Option<u32>,
     /// Base seed of the episodes.
