@@ -4,8 +4,10 @@
 //! output still goes line by line) and reads key presses on a thread of its own into a
 //! channel, so the host loop never blocks on the terminal. Dropping the handle stops the
 //! thread and restores the terminal; a panic restores it too (a panic hook installed
-//! once). Without a terminal on stdin it fails at once rather than wait for keys that
-//! cannot come.
+//! once), and so does a termination signal (SIGTERM, SIGHUP): the reader thread sees it
+//! within 50 ms, restores the terminal and ends the process as the signal's default
+//! action would (a second signal ends it at once). Without a terminal on stdin it fails
+//! at once rather than wait for keys that cannot come.
 
 use crate::event::{InputEvent, Key};
 use crossterm::event::{self, Event, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};
@@ -37,6 +39,33 @@ pub enum DeviceError {
 pub struct Keyboard {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+    signals: Vec<signal_hook::SigId>,
+}
+
+/// The termination signals that restore the terminal first.
+const TERMINATING: [i32; 2] = [signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP];
+
+/// Registers `TERMINATING`: the first sets its flag, a second (the flag set) runs the
+/// default action at once. On an error, nothing stays registered.
+fn watch_signals(flags: &[Arc<AtomicBool>]) -> std::io::Result<Vec<signal_hook::SigId>> {
+    let mut ids = Vec::new();
+    for (signal, flag) in TERMINATING.iter().zip(flags) {
+        let registered = signal_hook::flag::register_conditional_default(*signal, Arc::clone(flag))
+            .and_then(|a| {
+                ids.push(a);
+                signal_hook::flag::register(*signal, Arc::clone(flag))
+            });
+        match registered {
+            Ok(b) => ids.push(b),
+            Err(e) => {
+                for id in ids {
+                    signal_hook::low_level::unregister(id);
+                }
+                return Err(e);
+            }
+        }
+    }
+    Ok(ids)
 }
 
 /// Restores the terminal before the default panic message, once installed.
@@ -93,8 +122,23 @@ impl Keyboard {
         }
         let stop = Arc::new(AtomicBool::new(false));
         let flag = Arc::clone(&stop);
+        let raised: Vec<Arc<AtomicBool>> = TERMINATING
+            .iter()
+            .map(|_| Arc::new(AtomicBool::new(false)))
+            .collect();
+        let signals = match watch_signals(&raised) {
+            Ok(ids) => ids,
+            Err(e) => {
+                let _ = crossterm::terminal::disable_raw_mode();
+                return Err(e.into());
+            }
+        };
         let thread = std::thread::spawn(move || {
             while !flag.load(Ordering::Relaxed) {
+                if let Some(i) = raised.iter().position(|r| r.load(Ordering::SeqCst)) {
+                    let _ = crossterm::terminal::disable_raw_mode();
+                    let _ = signal_hook::low_level::emulate_default_handler(TERMINATING[i]);
+                }
                 match event::poll(Duration::from_millis(50)) {
                     Ok(false) => {}
                     Ok(true) => match event::read() {
@@ -106,21 +150,27 @@ impl Keyboard {
                             }
                         }
                         Ok(_) => {}
-                        Err(_) => break,
+                        // The reader stays to watch the signals; no keys come meanwhile.
+                        Err(_) => std::thread::sleep(Duration::from_millis(50)),
                     },
-                    Err(_) => break,
+                    Err(_) => std::thread::sleep(Duration::from_millis(50)),
                 }
             }
         });
         Ok(Self {
             stop,
             thread: Some(thread),
+            signals,
         })
     }
 }
 
 impl Drop for Keyboard {
     fn drop(&mut self) {
+        // The signals' default actions again.
+        for id in self.signals.drain(..) {
+            signal_hook::low_level::unregister(id);
+        }
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             let _ = t.join();

@@ -396,3 +396,60 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
         .expect("controller thread")
         .expect("controller ran");
 }
+
+/// A termination signal while the keyboard operator has the terminal in raw mode: the
+/// process still ends by the signal, and the terminal is back in canonical mode.
+#[test]
+fn a_termination_signal_restores_the_terminal() {
+    if Command::new("script").arg("--version").output().is_err() {
+        eprintln!(
+            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
+             pseudo-terminal\n"
+        );
+        return;
+    }
+    let server = policy_server();
+    // In the background with the terminal as its stdin, so the shell can say its pid.
+    let shell = format!(
+        "\"{}\" serve --task toss --base-policy {} --operator keyboard --episodes 1 \
+         --listen 127.0.0.1:0 < /dev/tty & p=$!; echo \"serve pid $p\"; wait $p; \
+         echo \"serve rc $?\"; stty -a | grep -o -- '-\\?icanon '",
+        env!("CARGO_BIN_EXE_smoothrl"),
+        server.url
+    );
+    let mut child = Command::new("script")
+        .args(["-qfc", &shell, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script starts");
+    let _keys = child.stdin.take().expect("stdin");
+    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    let pid = lines
+        .wait_for("serve pid ")
+        .rsplit(' ')
+        .next()
+        .expect("pid")
+        .trim()
+        .to_owned();
+    assert!(pid.parse::<u32>().is_ok(), "{pid}");
+    // The prompt: the keyboard is in raw mode by now.
+    lines.wait_for("reset the scene for episode 1");
+    let killed = Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill runs");
+    assert!(killed.success());
+    // 128 + SIGTERM: it ended by the signal.
+    let rc = lines.wait_for("serve rc");
+    assert_eq!(rc.trim(), "serve rc 143", "{}", lines.seen);
+    let mode = lines.wait_for("icanon");
+    assert_eq!(
+        mode.trim(),
+        "icanon",
+        "the terminal is left in raw mode:\n{}",
+        lines.seen
+    );
+    child.wait().expect("script exits");
+}
