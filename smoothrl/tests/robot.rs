@@ -3,7 +3,9 @@
 //! openpi's protocol, as `hil-policy-server` does, on a thread here), the controller is
 //! the real-time one with its motor nodes on the in-process bus, and a scripted operator
 //! (`--operator script:FILE`, stdin not a terminal) resets the scene, intervenes and
-//! labels every outcome.
+//! labels every outcome. The keyboard operator runs on a pseudo-terminal (util-linux
+//! `script`): keys typed in raw mode, and the terminal restored after a quit and after
+//! SIGTERM.
 
 use hil_sim::base_policy::LatencyModel;
 use hil_sim::host_core::session::{LISTENING_LINE, key_or_public};
