@@ -1,0 +1,457 @@
+//! `smoothrl serve --base-policy ws://…`: a real robot's session with no simulated plant on
+//! the host. The base policy is an openpi server (the simulated policy served over
+//! openpi's protocol, as `hil-policy-server` does, on a thread here), the controller is
+//! the real-time one with its motor nodes on the in-process bus, and a scripted operator
+//! (`--operator script:FILE`, stdin not a terminal) resets the scene, intervenes and
+//! labels every outcome. The keyboard operator runs on a pseudo-terminal (util-linux
+//! `script`): keys typed in raw mode, and the terminal restored after a quit and after
+//! SIGTERM.
+
+use hil_sim::base_policy::LatencyModel;
+use hil_sim::host_core::session::{LISTENING_LINE, key_or_public};
+use hil_sim::policy_server::ServedSimPolicy;
+use hil_sim::protocol::Outcome;
+use hil_sim::protocol::can::CanMode;
+use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
+use hil_sim::sim_loop::s1_motor_config;
+use hil_sim::tasks::TaskKind;
+use host_learner::learner::{ReplayStore, Shapes};
+use std::io::{BufRead, BufReader, Read};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+
+const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
+                    seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
+
+/// The simulated toss policy served over openpi's protocol on loopback until dropped.
+struct PolicyServer {
+    url: String,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Drop for PolicyServer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn policy_server() -> PolicyServer {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let url = format!("ws://{}", listener.local_addr().expect("addr"));
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let metadata = openpi::rmpv::Value::Map(vec![(
+        openpi::rmpv::Value::from("task"),
+        openpi::rmpv::Value::from("toss"),
+    )]);
+    let thread = std::thread::spawn(move || {
+        // Replies at once: a late chunk here would be the machine's, not the test's.
+        openpi::server::serve(
+            listener,
+            metadata,
+            move || ServedSimPolicy::new(TaskKind::Toss, LatencyModel::S1, false),
+            s,
+        )
+    });
+    PolicyServer {
+        url,
+        stop,
+        thread: Some(thread),
+    }
+}
+
+fn smoothrl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
+}
+
+/// Runs `smoothrl serve ARGS` (stdin not a terminal) against an in-process real-time
+/// controller; its stdout once it has exited successfully.
+fn serve_with_controller(args: &[&str]) -> String {
+    let mut child = smoothrl()
+        .arg("serve")
+        .args(args)
+        .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("serve starts");
+    let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
+    let mut text = String::new();
+    let addr = loop {
+        let mut line = String::new();
+        if stdout.read_line(&mut line).expect("stdout") == 0 {
+            let mut err = String::new();
+            let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+            panic!("serve ended before listening:\n{text}{err}");
+        }
+        text.push_str(&line);
+        if let Some(addr) = line.strip_prefix(LISTENING_LINE) {
+            break addr.trim().to_owned();
+        }
+    };
+    let config = ControllerConfig {
+        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
+        output: OutputStage::Frame(CanMode::Classic),
+        key: key_or_public(None).expect("key"),
+        ..ControllerConfig::s1(&addr, "unused")
+    };
+    let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
+    stdout.read_to_string(&mut text).expect("stdout");
+    let status = child.wait().expect("serve exits");
+    let mut err = String::new();
+    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+    assert!(status.success(), "{text}{err}");
+    controller
+        .join()
+        .expect("controller thread")
+        .expect("controller ran");
+    text
+}
+
+/// The frames of episode `n` on the host's summary line, whose outcome must be `outcome`.
+fn frames_of(text: &str, n: u32, outcome: &str) -> u32 {
+    let prefix = format!("episode {n}: {outcome} after ");
+    let line = text
+        .lines()
+        .find(|l| l.starts_with(&prefix))
+        .unwrap_or_else(|| panic!("no line `{prefix}…` in {text}"));
+    line[prefix.len()..]
+        .split(' ')
+        .next()
+        .and_then(|f| f.parse().ok())
+        .unwrap_or_else(|| panic!("no frame count in {line}"))
+}
+
+#[test]
+fn a_real_robot_session_takes_its_outcomes_from_the_operator_and_learns_them() {
+    let server = policy_server();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    // Three episodes labelled success, failure (after a gamepad residual), abort; the
+    // fourth's scene is never reset, so the session stops there.
+    let script = dir.path().join("operator.txt");
+    std::fs::write(
+        &script,
+        "1 reset key enter\n1 30 key s\n\
+         2 reset key enter\n2 12 button LeftTrigger down\n2 12 axis LeftStickX 0.8\n\
+         2 36 button LeftTrigger up\n2 42 key f\n\
+         3 reset key enter\n3 18 key a\n",
+    )
+    .expect("script");
+    let out = dir.path().join("robot");
+    let operator = format!("script:{}", script.display());
+    let text = serve_with_controller(&[
+        "--task",
+        "toss",
+        "--base-policy",
+        &server.url,
+        "--operator",
+        &operator,
+        "--episodes",
+        "4",
+        "--max-frames",
+        "120",
+        "--learn",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert!(
+        text.contains("a real robot, outcomes from the operator"),
+        "{text}"
+    );
+    assert!(text.contains("base policy: openpi server ws://"), "{text}");
+    assert!(text.contains("operator keys: [s] success"), "{text}");
+    assert!(
+        text.contains("operator: reset the scene for episode 1"),
+        "{text}"
+    );
+    assert!(
+        text.contains("no more input before episode 4: stopping"),
+        "{text}"
+    );
+    // Each episode ends on the frame the operator labelled it at (not at the limit).
+    for (n, outcome, at) in [(1, "Success", 30), (2, "Failure", 42), (3, "Aborted", 18)] {
+        let frames = frames_of(&text, n, outcome);
+        assert_eq!(frames, at + 1, "episode {n}: {text}");
+        assert!(
+            text.contains(&format!("operator: episode {n} marked {outcome}")),
+            "{text}"
+        );
+    }
+    assert!(text.contains("host: 1/3 succeeded"), "{text}");
+    assert!(text.contains("base policy server: "), "{text}");
+    assert!(
+        !text.contains(" 0 used"),
+        "the server's chunks were used: {text}"
+    );
+
+    // The replay holds the three episodes with the operator's outcomes; the second's
+    // chunks under the dead-man button are its interventions.
+    let replay = ReplayStore::open_reader(
+        &out.join("replay.sqlite"),
+        &Shapes::s1(hil_sim::base_policy::TOKEN_DIMS),
+    )
+    .expect("replay");
+    let episodes = replay.episodes().expect("episodes");
+    let outcomes: Vec<Outcome> = episodes.iter().map(|e| e.outcome).collect();
+    assert_eq!(
+        outcomes,
+        [Outcome::Success, Outcome::Failure, Outcome::Aborted]
+    );
+    let interventions: Vec<u32> = episodes.iter().map(|e| e.interventions).collect();
+    assert_eq!(interventions[0], 0);
+    assert!(
+        (3..=5).contains(&interventions[1]),
+        "frames 12-35 under the dead-man: about 4 chunks, {interventions:?}"
+    );
+    assert_eq!(interventions[2], 0);
+    assert!(episodes.iter().all(|e| e.transitions > 0), "{episodes:?}");
+    assert!(out.join("learner.pt").exists());
+}
+
+#[test]
+fn a_real_robot_session_without_a_terminal_fails_at_once_and_bad_options_are_refused() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let bad_script = dir.path().join("bad.txt");
+    std::fs::write(&bad_script, "1 reset key enter\n1 3 key nope\n").expect("script");
+    let bad_map = dir.path().join("map.toml");
+    std::fs::write(&bad_map, "[keys]\nsuccess = \"f\"\n").expect("map");
+    let script = format!("script:{}", bad_script.display());
+    for (args, needle) in [
+        (
+            vec!["--operator", "keyboard"],
+            "stdin is not a terminal: the keyboard operator needs one",
+        ),
+        (vec!["--operator", "gamepad"], "stdin is not a terminal"),
+        (
+            vec!["--operator", "joystick"],
+            "one of keyboard, gamepad, script:FILE",
+        ),
+        (
+            vec!["--operator", &script],
+            "script line 2: unknown key `nope`",
+        ),
+        (
+            vec!["--operator-config", bad_map.to_str().expect("utf-8")],
+            "key `f` is mapped twice",
+        ),
+        (vec!["--configuration", "2"], "cannot be used with"),
+    ] {
+        let output = smoothrl()
+            .args(["serve", "--task", "toss", "--accept-timeout-s", "1"])
+            .args(["--base-policy", "ws://127.0.0.1:9"])
+            .args(&args)
+            .stdin(Stdio::null())
+            .current_dir(dir.path())
+            .output()
+            .expect("serve runs");
+        let stdout = String::from_utf8_lossy(&output.stdout);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?} succeeded");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert!(
+            !stdout.contains(LISTENING_LINE),
+            "{args:?} listened: {stdout}"
+        );
+    }
+    // --operator without --base-policy is refused.
+    let output = smoothrl()
+        .args(["serve", "--task", "toss", "--operator", "keyboard"])
+        .output()
+        .expect("serve runs");
+    assert!(!output.status.success());
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("--base-policy"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// Lines of a child's output, read on a thread, waited for with a timeout.
+struct Lines {
+    rx: std::sync::mpsc::Receiver<String>,
+    seen: String,
+}
+
+impl Lines {
+    fn new(out: impl Read + Send + 'static) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line.trim_end_matches('\r').to_owned()).is_err() {
+                    break;
+                }
+            }
+        });
+        Self {
+            rx,
+            seen: String::new(),
+        }
+    }
+
+    /// Waits for a line containing `needle`; that line.
+    fn wait_for(&mut self, needle: &str) -> String {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            match self.rx.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push_str(&line);
+                    self.seen.push('\n');
+                    if line.contains(needle) {
+                        return line;
+                    }
+                }
+                Err(_) => panic!("no line with `{needle}` in:\n{}", self.seen),
+            }
+        }
+    }
+}
+
+/// The keyboard operator on a real terminal (a pseudo-terminal from util-linux's
+/// `script`): raw-mode keys reset the scene and label the episode, Ctrl-C quits at the
+/// next prompt, and the terminal is back in canonical mode afterwards.
+#[test]
+fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal() {
+    if Command::new("script").arg("--version").output().is_err() {
+        eprintln!(
+            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
+             pseudo-terminal\n"
+        );
+        return;
+    }
+    let server = policy_server();
+    let serve = format!(
+        "{} serve --task toss --base-policy {} --operator keyboard --episodes 3 \
+         --listen 127.0.0.1:0 --accept-timeout-s 30; rc=$?; stty -a | grep -o -- '-\\?icanon '; \
+         exit $rc",
+        env!("CARGO_BIN_EXE_smoothrl"),
+        server.url
+    );
+    let mut child = Command::new("script")
+        .args(["-qfec", &serve, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script starts");
+    let mut keys = child.stdin.take().expect("stdin");
+    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    let mut type_key = |k: &[u8]| {
+        use std::io::Write;
+        keys.write_all(k).expect("type");
+        keys.flush().expect("flush");
+    };
+    assert!(lines.wait_for("operator keys:").contains("[s] success"));
+    let listening = lines.wait_for(LISTENING_LINE);
+    let addr = listening
+        .split(LISTENING_LINE)
+        .nth(1)
+        .expect("address")
+        .trim()
+        .to_owned();
+    lines.wait_for("reset the scene for episode 1");
+    let config = ControllerConfig {
+        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
+        output: OutputStage::Frame(CanMode::Classic),
+        key: key_or_public(None).expect("key"),
+        ..ControllerConfig::s1(&addr, "unused")
+    };
+    let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
+    type_key(b"\r");
+    lines.wait_for("episode 1 running");
+    type_key(b"i");
+    lines.wait_for("intervention started");
+    type_key(b"S"); // upper case: the same key
+    lines.wait_for("episode 1 marked Success");
+    lines.wait_for("reset the scene for episode 2");
+    type_key(b"\x03"); // Ctrl-C: raw mode delivers it as a key, not a signal
+    let summary = lines.wait_for("host: ");
+    assert!(summary.contains("host: 1/1 succeeded"), "{}", lines.seen);
+    let mode = lines.wait_for("icanon");
+    assert_eq!(
+        mode.trim(),
+        "icanon",
+        "the terminal is left in raw mode:\n{}",
+        lines.seen
+    );
+    let status = child.wait().expect("script exits");
+    assert!(status.success(), "{}", lines.seen);
+    assert!(
+        lines.seen.contains("episode 1: Success after"),
+        "{}",
+        lines.seen
+    );
+    controller
+        .join()
+        .expect("controller thread")
+        .expect("controller ran");
+}
+
+/// A termination signal while the keyboard operator has the terminal in raw mode: the
+/// process still ends by the signal, and the terminal is back in canonical mode.
+#[test]
+fn a_termination_signal_restores_the_terminal() {
+    if Command::new("script").arg("--version").output().is_err() {
+        eprintln!(
+            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
+             pseudo-terminal\n"
+        );
+        return;
+    }
+    let server = policy_server();
+    // In the background with the terminal as its stdin, so the shell can say its pid.
+    let shell = format!(
+        "\"{}\" serve --task toss --base-policy {} --operator keyboard --episodes 1 \
+         --listen 127.0.0.1:0 < /dev/tty & p=$!; echo \"serve pid $p\"; wait $p; \
+         echo \"serve rc $?\"; stty -a | grep -o -- '-\\?icanon '",
+        env!("CARGO_BIN_EXE_smoothrl"),
+        server.url
+    );
+    let mut child = Command::new("script")
+        .args(["-qfc", &shell, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script starts");
+    let _keys = child.stdin.take().expect("stdin");
+    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    let pid = lines
+        .wait_for("serve pid ")
+        .rsplit(' ')
+        .next()
+        .expect("pid")
+        .trim()
+        .to_owned();
+    assert!(pid.parse::<u32>().is_ok(), "{pid}");
+    // The prompt: the keyboard is in raw mode by now.
+    lines.wait_for("reset the scene for episode 1");
+    let killed = Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill runs");
+    assert!(killed.success());
+    // 128 + SIGTERM: it ended by the signal.
+    let rc = lines.wait_for("serve rc");
+    assert_eq!(rc.trim(), "serve rc 143", "{}", lines.seen);
+    let mode = lines.wait_for("icanon");
+    assert_eq!(
+        mode.trim(),
+        "icanon",
+        "the terminal is left in raw mode:\n{}",
+        lines.seen
+    );
+    child.wait().expect("script exits");
+}
