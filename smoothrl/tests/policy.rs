@@ -1,64 +1,15 @@
 //! `smoothrl policy probe` and `smoothrl train --base-policy` against the simulated base
 //! policy served over openpi's protocol (`hil-policy-server`'s policy, on a thread here).
 
-use hil_sim::base_policy::LatencyModel;
-use hil_sim::policy_server::ServedSimPolicy;
-use hil_sim::tasks::TaskKind;
-use std::process::Command;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::thread::JoinHandle;
+mod common;
+use common::{policy_server, smoothrl};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 3\ncritic_iterations_per_episode = 2\nactor_delay = 2\n";
 
-/// The simulated toss policy served on loopback until dropped.
-struct Server {
-    url: String,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-fn server(wait: bool) -> Server {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
-    let url = format!("ws://{}", listener.local_addr().expect("addr"));
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    let metadata = openpi::rmpv::Value::Map(vec![(
-        openpi::rmpv::Value::from("task"),
-        openpi::rmpv::Value::from("toss"),
-    )]);
-    let thread = std::thread::spawn(move || {
-        openpi::server::serve(
-            listener,
-            metadata,
-            move || ServedSimPolicy::new(TaskKind::Toss, LatencyModel::S1, wait),
-            s,
-        )
-    });
-    Server {
-        url,
-        stop,
-        thread: Some(thread),
-    }
-}
-
-fn smoothrl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
-}
-
 #[test]
 fn probe_prints_one_json_line_and_a_server_error_exits_non_zero() {
-    let server = server(true);
+    let server = policy_server(true);
     let out = smoothrl()
         .args(["policy", "probe", "--url", &server.url, "--requests", "3"])
         .output()
@@ -100,7 +51,7 @@ fn probe_prints_one_json_line_and_a_server_error_exits_non_zero() {
 
 #[test]
 fn train_runs_through_the_policy_server() {
-    let server = server(false);
+    let server = policy_server(false);
     let dir = tempfile::tempdir().expect("tempdir");
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, TINY).expect("config");

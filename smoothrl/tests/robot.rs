@@ -7,107 +7,33 @@
 //! `script`): keys typed in raw mode, and the terminal restored after a quit and after
 //! SIGTERM.
 
-use hil_sim::base_policy::LatencyModel;
 use hil_sim::host_core::session::{LISTENING_LINE, key_or_public};
-use hil_sim::policy_server::ServedSimPolicy;
 use hil_sim::protocol::Outcome;
-use hil_sim::protocol::can::CanMode;
-use hil_sim::realtime::controller::{self, BusBackend, ControllerConfig, OutputStage};
-use hil_sim::sim_loop::s1_motor_config;
-use hil_sim::tasks::TaskKind;
+use hil_sim::realtime::controller;
 use host_learner::learner::{ReplayStore, Shapes};
 use std::io::{BufRead, BufReader, Read};
 use std::process::{Command, Stdio};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::thread::JoinHandle;
+use std::sync::atomic::AtomicBool;
+
+mod common;
+use common::{in_process_controller, policy_server, smoothrl, start_serve};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
 
-/// The simulated toss policy served over openpi's protocol on loopback until dropped.
-struct PolicyServer {
-    url: String,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl Drop for PolicyServer {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
-fn policy_server() -> PolicyServer {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
-    let url = format!("ws://{}", listener.local_addr().expect("addr"));
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    let metadata = openpi::rmpv::Value::Map(vec![(
-        openpi::rmpv::Value::from("task"),
-        openpi::rmpv::Value::from("toss"),
-    )]);
-    let thread = std::thread::spawn(move || {
-        // Replies at once: a late chunk here would be the machine's, not the test's.
-        openpi::server::serve(
-            listener,
-            metadata,
-            move || ServedSimPolicy::new(TaskKind::Toss, LatencyModel::S1, false),
-            s,
-        )
-    });
-    PolicyServer {
-        url,
-        stop,
-        thread: Some(thread),
-    }
-}
-
-fn smoothrl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
-}
-
 /// Runs `smoothrl serve ARGS` (stdin not a terminal) against an in-process real-time
 /// controller; its stdout once it has exited successfully.
 fn serve_with_controller(args: &[&str]) -> String {
-    let mut child = smoothrl()
+    let mut command = smoothrl();
+    command
         .arg("serve")
         .args(args)
         .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("serve starts");
-    let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
-    let mut text = String::new();
-    let addr = loop {
-        let mut line = String::new();
-        if stdout.read_line(&mut line).expect("stdout") == 0 {
-            let mut err = String::new();
-            let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
-            panic!("serve ended before listening:\n{text}{err}");
-        }
-        text.push_str(&line);
-        if let Some(addr) = line.strip_prefix(LISTENING_LINE) {
-            break addr.trim().to_owned();
-        }
-    };
-    let config = ControllerConfig {
-        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
-        output: OutputStage::Frame(CanMode::Classic),
-        key: key_or_public(None).expect("key"),
-        ..ControllerConfig::s1(&addr, "unused")
-    };
+        .stdin(Stdio::null());
+    let serving = start_serve(command);
+    let config = in_process_controller(&serving.addr, key_or_public(None).expect("key"));
     let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
-    stdout.read_to_string(&mut text).expect("stdout");
-    let status = child.wait().expect("serve exits");
-    let mut err = String::new();
-    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
-    assert!(status.success(), "{text}{err}");
+    let text = serving.finish();
     controller
         .join()
         .expect("controller thread")
@@ -131,7 +57,7 @@ fn frames_of(text: &str, n: u32, outcome: &str) -> u32 {
 
 #[test]
 fn a_real_robot_session_takes_its_outcomes_from_the_operator_and_learns_them() {
-    let server = policy_server();
+    let server = policy_server(false);
     let dir = tempfile::tempdir().expect("tempdir");
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, TINY).expect("config");
@@ -331,7 +257,7 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
         );
         return;
     }
-    let server = policy_server();
+    let server = policy_server(false);
     let serve = format!(
         "{} serve --task toss --base-policy {} --operator keyboard --episodes 3 \
          --listen 127.0.0.1:0 --accept-timeout-s 30; rc=$?; stty -a | grep -o -- '-\\?icanon '; \
@@ -362,12 +288,7 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
         .trim()
         .to_owned();
     lines.wait_for("reset the scene for episode 1");
-    let config = ControllerConfig {
-        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
-        output: OutputStage::Frame(CanMode::Classic),
-        key: key_or_public(None).expect("key"),
-        ..ControllerConfig::s1(&addr, "unused")
-    };
+    let config = in_process_controller(&addr, key_or_public(None).expect("key"));
     let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
     type_key(b"\r");
     lines.wait_for("episode 1 running");
@@ -410,7 +331,7 @@ fn a_termination_signal_restores_the_terminal() {
         );
         return;
     }
-    let server = policy_server();
+    let server = policy_server(false);
     // In the background with the terminal as its stdin, so the shell can say its pid.
     let shell = format!(
         "\"{}\" serve --task toss --base-policy {} --operator keyboard --episodes 1 \

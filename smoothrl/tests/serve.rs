@@ -2,26 +2,19 @@
 //! controller (the firmware-core executor with the motor nodes on the in-process bus, so
 //! no vcan is needed) over loopback TCP, and refuses bad input with a clear error.
 
-use hil_sim::host_core::session::{LISTENING_LINE, key_or_public};
-use hil_sim::protocol::can::CanMode;
+use hil_sim::host_core::session::key_or_public;
 use hil_sim::protocol::{HandshakeError, Key};
-use hil_sim::realtime::controller::{
-    self, BusBackend, ControllerConfig, ControllerError, OutputStage,
-};
-use hil_sim::sim_loop::s1_motor_config;
+use hil_sim::realtime::controller::{self, ControllerConfig, ControllerError};
 use host_learner::learner::ReplayStore;
 use host_learner::learner::Shapes;
-use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::sync::atomic::AtomicBool;
+
+mod common;
+use common::{in_process_controller, smoothrl, start_serve};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
-
-fn smoothrl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
-}
 
 /// A checkpoint of a tiny run whose actor has taken some steps.
 fn tiny_checkpoint(dir: &Path) -> PathBuf {
@@ -58,37 +51,16 @@ fn serve_with_controllers(
     key: Option<&Path>,
     intruders: &[Key],
 ) -> String {
-    let mut child = smoothrl()
+    let mut command = smoothrl();
+    command
         .arg("serve")
         .args(args)
         .args(extra)
         .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
         // No simulated overruns: a late chunk here would be the machine's, not the test's.
-        .args(["--overrun-probability", "0"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("serve starts");
-    let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
-    let mut text = String::new();
-    let addr = loop {
-        let mut line = String::new();
-        if stdout.read_line(&mut line).expect("stdout") == 0 {
-            let mut err = String::new();
-            let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
-            panic!("serve ended before listening:\n{text}{err}");
-        }
-        text.push_str(&line);
-        if let Some(addr) = line.strip_prefix(LISTENING_LINE) {
-            break addr.trim().to_owned();
-        }
-    };
-    let config = ControllerConfig {
-        bus: BusBackend::InProcess(s1_motor_config(CanMode::Classic)),
-        output: OutputStage::Frame(CanMode::Classic),
-        key: key_or_public(key).expect("key"),
-        ..ControllerConfig::s1(&addr, "unused")
-    };
+        .args(["--overrun-probability", "0"]);
+    let serving = start_serve(command);
+    let config = in_process_controller(&serving.addr, key_or_public(key).expect("key"));
     for wrong in intruders {
         let intruder = ControllerConfig {
             key: wrong.clone(),
@@ -105,11 +77,7 @@ fn serve_with_controllers(
         );
     }
     let controller = std::thread::spawn(move || controller::run(&config, &AtomicBool::new(false)));
-    stdout.read_to_string(&mut text).expect("stdout");
-    let status = child.wait().expect("serve exits");
-    let mut err = String::new();
-    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
-    assert!(status.success(), "{text}{err}");
+    let text = serving.finish();
     let report = controller
         .join()
         .expect("controller thread")
