@@ -206,7 +206,7 @@ fn ensure_openpi_python(root: &Path) -> Result<()> {
 }
 
 /// The nightly toolchain the image ships, and `cargo-fuzz` on it (installed from
-/// crates.io when missing). No nightly is not an error: the fuzz step says it skipped.
+/// the Rust package registry when missing). No nightly is not an error: the fuzz step says it skipped.
 pub(crate) fn ensure_fuzzer() -> Result<Result<(), String>> {
     let nightly =
         quiet_stdout(Command::new("rustup").args(["run", "nightly", "rustc", "--version"]));
@@ -223,11 +223,11 @@ pub(crate) fn ensure_fuzzer() -> Result<Result<(), String>> {
         say(format!("fuzz: cargo-fuzz found ({})", nightly.trim()));
         return Ok(Ok(()));
     }
-    say("fuzz: installing cargo-fuzz from crates.io (a minute or two)");
+    say("fuzz: installing cargo-fuzz from the Rust package registry (a minute or two)");
     let mut install = cargo();
     install.args(["install", "cargo-fuzz", "--locked"]);
     if !status(&mut install)? {
-        bail!("`cargo install cargo-fuzz --locked` failed (it needs crates.io)");
+        bail!("`cargo install cargo-fuzz --locked` failed (it needs the Rust package registry)");
     }
     Ok(Ok(()))
 }
