@@ -139,6 +139,29 @@ impl Fake {
         let _ = self.link.send_raw(bytes);
     }
 
+    /// Connects with `key` once the host is free (a host that has not yet seen the last
+    /// session go refuses the next one as busy); the handshake must succeed.
+    fn connect_when_free(addr: SocketAddr, key: &Key) -> Self {
+        for _ in 0..100 {
+            match Self::connect(addr, key) {
+                (fake, Ok(())) => return fake,
+                (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
+                (_, Err(e)) => panic!("{e:?}"),
+            }
+        }
+        panic!("the host stayed busy");
+    }
+
+    /// Ends `episode` at `frame` from the controller's side (sealed).
+    fn abort(&mut self, episode: u32, frame: u32) {
+        let end = self.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
+            episode,
+            frame,
+            outcome: Outcome::Aborted,
+        }));
+        self.send_raw(&end);
+    }
+
     /// Waits for the host's next message of `kind`.
     fn expect(&mut self, what: fn(&S1HostMessage) -> bool) -> S1HostMessage {
         loop {
@@ -222,12 +245,7 @@ fn a_peer_without_the_key_and_replayed_or_forged_frames_never_reach_the_pipeline
     let n = encode(&request(3, 1), &mut plain).unwrap();
     good.send_raw(&plain[..n]);
     // The controller ends the episode (sealed, counter after the altered frame's).
-    let end = good.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
-        episode: 3,
-        frame: BUDGET as u32,
-        outcome: Outcome::Aborted,
-    }));
-    good.send_raw(&end);
+    good.abort(3, BUDGET as u32);
 
     let (summary, seen, link, peers) = host.join().unwrap();
     assert_eq!(
@@ -347,27 +365,11 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
     drop(lost);
     // The next controller gets the episode again, from its start (until the host has seen
     // the connection go, it may still be refused as busy).
-    let mut next = None;
-    for _ in 0..100 {
-        match Fake::connect(addr, &Key::PUBLIC) {
-            (fake, Ok(())) => {
-                next = Some(fake);
-                break;
-            }
-            (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
-            (_, Err(e)) => panic!("{e:?}"),
-        }
-    }
-    let mut next = next.unwrap();
+    let mut next = Fake::connect_when_free(addr, &Key::PUBLIC);
     next.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 1));
     let frame = next.sealed(&request(1, 0));
     next.send_raw(&frame);
-    let end = next.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
-        episode: 1,
-        frame: 0,
-        outcome: Outcome::Aborted,
-    }));
-    next.send_raw(&end);
+    next.abort(1, 0);
     let (report, seen) = host.join().unwrap();
     drop(silent);
     assert_eq!(report.episodes.len(), 1);
@@ -510,25 +512,8 @@ fn a_peer_that_keeps_forging_is_disconnected_after_the_bound_and_the_next_one_is
     });
     // A session with the key, then a stream of forged frames on it: one below the bound
     // keeps the session, the one that reaches it ends the session.
-    let mut forger = None;
-    for _ in 0..100 {
-        if let Ok(s) = TcpStream::connect(addr) {
-            drop(s);
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    for _ in 0..100 {
-        match Fake::connect(addr, &key) {
-            (fake, Ok(())) => {
-                forger = Some(fake);
-                break;
-            }
-            (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
-            (_, Err(e)) => panic!("{e:?}"),
-        }
-    }
-    let mut forger = forger.unwrap();
+    drop(connect_retrying(addr));
+    let mut forger = Fake::connect_when_free(addr, &key);
     forger.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 4));
     let genuine = forger.sealed(&request(4, 0));
     forger.send_raw(&genuine);
@@ -552,27 +537,11 @@ fn a_peer_that_keeps_forging_is_disconnected_after_the_bound_and_the_next_one_is
         }
     }
     // The next controller gets the episode from its start and ends it.
-    let mut next = None;
-    for _ in 0..100 {
-        match Fake::connect(addr, &key) {
-            (fake, Ok(())) => {
-                next = Some(fake);
-                break;
-            }
-            (_, Err(HandshakeError::Busy)) => std::thread::sleep(Duration::from_millis(20)),
-            (_, Err(e)) => panic!("{e:?}"),
-        }
-    }
-    let mut next = next.unwrap();
+    let mut next = Fake::connect_when_free(addr, &key);
     next.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 4));
     let frame = next.sealed(&request(4, 0));
     next.send_raw(&frame);
-    let end = next.sealed(&ControllerMessage::EpisodeEnd(EpisodeEnd {
-        episode: 4,
-        frame: 0,
-        outcome: Outcome::Aborted,
-    }));
-    next.send_raw(&end);
+    next.abort(4, 0);
     let (report, seen) = host.join().unwrap();
     assert_eq!(
         seen,
