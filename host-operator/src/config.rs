@@ -23,14 +23,27 @@
 //!   { axis = "RightStickX", dim = 9 }, { axis = "RightStickY", dim = 10 },
 //!   { axis = "DPadY", dim = 2 },       { axis = "DPadY", dim = 11 },
 //! ]
+//!
+//! [teleop]             # where an absolute intervention's frames come from
+//! source = "velocity"  # the gamepad's sticks (absolute mode) or the keyboard's hold;
+//!                      # "udp": a leader arm's pose stream (crate::pose_stream)
+//!
+//! [teleop.udp]         # only read with source = "udp"
+//! listen = "127.0.0.1:9870"  # the address the datagrams come to (IP:port)
+//! # sender = "192.168.1.20" # if set, datagrams from any other address are dropped
+//! timeout_ms = 100     # a pose older than this is not followed: the target holds
+//! max_speed = 0.5      # each mapped dim moves towards the pose at most this per second
+//! map = []             # value i onto an action dim: [{ dim = 0, scale = 1.0, offset = 0.0 }, …];
+//!                      # empty: value i onto dim i, all 31 dims
 //! ```
 //!
 //! Ctrl-C always quits, whatever the map says.
 
 use crate::event::{Axis, Button, Key};
-use protocol::s1::{RESIDUAL_BOUND, TRAINABLE_DIMS};
+use protocol::s1::{ACTION_DIMS, RESIDUAL_BOUND, TRAINABLE_DIMS};
 use serde::Deserialize;
 use std::collections::HashSet;
+use std::net::{IpAddr, SocketAddr};
 
 /// The whole mapping.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
@@ -40,6 +53,8 @@ pub struct OperatorConfig {
     pub keys: KeyMap,
     /// The gamepad's sticks and dead-man button.
     pub gamepad: GamepadMap,
+    /// Where absolute interventions' frames come from.
+    pub teleop: TeleopConfig,
 }
 
 /// Which key means what.
@@ -149,6 +164,133 @@ impl Default for GamepadMap {
     }
 }
 
+/// Where absolute interventions' frames come from (`[teleop]`).
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct TeleopConfig {
+    /// The source.
+    pub source: TeleopKind,
+    /// The leader arm's stream, with `source = "udp"`.
+    pub udp: UdpPoseConfig,
+}
+
+/// The teleoperation sources.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TeleopKind {
+    /// Velocity commands integrated from where the robot is: the gamepad's sticks in
+    /// absolute mode, zero (hold) for the keyboard ([`crate::teleop::VelocityTarget`]).
+    #[default]
+    Velocity,
+    /// Target poses streamed over UDP by a leader arm or a tracked hand
+    /// ([`crate::pose_stream::UdpPoseSource`]).
+    Udp,
+}
+
+/// A leader arm's pose stream (`[teleop.udp]`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UdpPoseConfig {
+    /// The address the datagrams come to, `IP:port` (port 0: any free port).
+    pub listen: String,
+    /// If set, datagrams from any other address are dropped (and counted).
+    pub sender: Option<IpAddr>,
+    /// A pose older than this is not followed: the target holds where the robot is.
+    pub timeout_ms: u64,
+    /// Each mapped dim moves towards the pose at most this much per second.
+    pub max_speed: f32,
+    /// Value `i` of each datagram onto `map[i]`'s action dim; empty: value `i` onto dim
+    /// `i`, all of them.
+    pub map: Vec<PoseMap>,
+}
+
+impl Default for UdpPoseConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:9870".to_owned(),
+            sender: None,
+            timeout_ms: 100,
+            max_speed: 0.5,
+            map: Vec::new(),
+        }
+    }
+}
+
+impl UdpPoseConfig {
+    /// The map in effect: [`Self::map`], or every dim in order when it is empty.
+    pub fn mapping(&self) -> Vec<PoseMap> {
+        if self.map.is_empty() {
+            (0..ACTION_DIMS)
+                .map(|dim| PoseMap {
+                    dim,
+                    scale: 1.0,
+                    offset: 0.0,
+                })
+                .collect()
+        } else {
+            self.map.clone()
+        }
+    }
+
+    /// Checks the address, the numbers and the map (also with `source = "velocity"`, so
+    /// a typo shows before anyone switches source).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.listen.parse::<SocketAddr>().is_err() {
+            return Err(ConfigError::Listen(self.listen.clone()));
+        }
+        let out_of_range = |name, value: f32, why| ConfigError::OutOfRange { name, value, why };
+        if !(1..=10_000).contains(&self.timeout_ms) {
+            return Err(out_of_range(
+                "timeout_ms",
+                self.timeout_ms as f32,
+                "must be in [1, 10000]",
+            ));
+        }
+        if !(self.max_speed > 0.0 && self.max_speed <= MAX_MAGNITUDE) {
+            return Err(out_of_range(
+                "max_speed",
+                self.max_speed,
+                "must be in (0, 10]",
+            ));
+        }
+        let mut seen = HashSet::new();
+        for m in &self.map {
+            if m.dim >= ACTION_DIMS {
+                return Err(ConfigError::PoseDim {
+                    dim: m.dim,
+                    why: "is not an S1 action dim (0 to 30)",
+                });
+            }
+            if !seen.insert(m.dim) {
+                return Err(ConfigError::PoseDim {
+                    dim: m.dim,
+                    why: "is mapped twice",
+                });
+            }
+            for (name, value) in [("scale", m.scale), ("offset", m.offset)] {
+                if !(value.is_finite() && value.abs() <= MAX_MAGNITUDE) {
+                    return Err(out_of_range(name, value, "must be finite, |value| <= 10"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One streamed value onto one action dim: `value * scale + offset`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PoseMap {
+    /// The S1 action dim.
+    pub dim: usize,
+    /// Multiplies the value.
+    #[serde(default = "one")]
+    pub scale: f32,
+    /// Added after the scale.
+    #[serde(default)]
+    pub offset: f32,
+}
+
 /// Why a mapping file was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -165,6 +307,19 @@ pub enum ConfigError {
         axis: Axis,
         /// The dim asked for.
         dim: usize,
+    },
+    /// `[teleop.udp] listen` is not an `IP:port`.
+    #[error(
+        "operator mapping: [teleop.udp] listen = {0:?}: not an IP:port (for example 0.0.0.0:9870)"
+    )]
+    Listen(String),
+    /// A streamed value onto a dim that does not exist, or onto a dim twice.
+    #[error("operator mapping: [teleop.udp] map: dim {dim} {why}")]
+    PoseDim {
+        /// The dim.
+        dim: usize,
+        /// What is wrong with it.
+        why: &'static str,
     },
     /// A number out of its range.
     #[error("operator mapping: `{name}` = {value}: {why}")]
@@ -234,7 +389,31 @@ impl OperatorConfig {
                 "must be finite, |scale| <= 10",
             )?;
         }
-        Ok(())
+        self.teleop.udp.validate()
+    }
+
+    /// The teleoperation source's description, one line.
+    pub fn teleop_help(&self) -> String {
+        match self.teleop.source {
+            TeleopKind::Velocity => {
+                "operator teleop: velocity (the gamepad's sticks in absolute mode, the \
+                 keyboard's hold)"
+                    .to_owned()
+            }
+            TeleopKind::Udp => {
+                let u = &self.teleop.udp;
+                format!(
+                    "operator teleop: leader poses over udp on {} ({} values per datagram, \
+                     timeout {} ms, at most {}/s per dim{})",
+                    u.listen,
+                    u.mapping().len(),
+                    u.timeout_ms,
+                    u.max_speed,
+                    u.sender
+                        .map_or(String::new(), |s| format!(", only from {s}"))
+                )
+            }
+        }
     }
 
     /// The key map, one line per key, as printed at the start of a session.
@@ -299,6 +478,32 @@ mod tests {
         assert_eq!(config.gamepad.dead_man, Button::RightTrigger);
         assert_eq!(config.gamepad.axes.len(), 1);
         assert_eq!(config.gamepad.axes[0].scale, -1.0);
+        assert_eq!(config.teleop.source, TeleopKind::Velocity);
+    }
+
+    #[test]
+    fn the_udp_source_is_chosen_and_mapped_in_the_file() {
+        let config = OperatorConfig::from_toml_str(
+            "[teleop]\nsource = \"udp\"\n[teleop.udp]\nlisten = \"0.0.0.0:9000\"\n\
+             sender = \"10.0.0.2\"\nmap = [{ dim = 0 }, { dim = 9, scale = -1.0, offset = 0.2 }]\n",
+        )
+        .expect("valid");
+        assert_eq!(config.teleop.source, TeleopKind::Udp);
+        let udp = &config.teleop.udp;
+        assert_eq!(udp.sender, Some("10.0.0.2".parse().expect("ip")));
+        assert_eq!(udp.mapping().len(), 2);
+        assert_eq!(
+            (udp.map[1].dim, udp.map[1].scale, udp.map[1].offset),
+            (9, -1.0, 0.2)
+        );
+        // No map: every dim in order.
+        let all = UdpPoseConfig::default().mapping();
+        assert_eq!(all.len(), ACTION_DIMS);
+        assert!(
+            all.iter()
+                .enumerate()
+                .all(|(i, m)| m.dim == i && m.scale == 1.0)
+        );
     }
 
     #[test]
@@ -320,6 +525,26 @@ mod tests {
                 "scale",
             ),
             ("[gamepad]\nextra = 1\n", "unknown field"),
+            ("[teleop]\nsource = \"vr\"\n", "unknown variant"),
+            (
+                "[teleop.udp]\nlisten = \"localhost:9870\"\n",
+                "not an IP:port",
+            ),
+            ("[teleop.udp]\ntimeout_ms = 0\n", "timeout_ms"),
+            ("[teleop.udp]\nmax_speed = 0.0\n", "max_speed"),
+            (
+                "[teleop.udp]\nmap = [{ dim = 31 }]\n",
+                "not an S1 action dim",
+            ),
+            (
+                "[teleop.udp]\nmap = [{ dim = 3 }, { dim = 3 }]\n",
+                "mapped twice",
+            ),
+            (
+                "[teleop.udp]\nmap = [{ dim = 3, offset = nan }]\n",
+                "offset",
+            ),
+            ("[teleop.udp]\nport = 1\n", "unknown field"),
         ] {
             let e = OperatorConfig::from_toml_str(text).expect_err(text);
             assert!(e.to_string().contains(needle), "{text}: {e}");

@@ -108,6 +108,11 @@ impl HumanOperator {
         self.counters
     }
 
+    /// What the teleoperation source did, one line, if it keeps count.
+    pub fn teleop_report(&self) -> Option<String> {
+        self.teleop.report()
+    }
+
     /// Takes the events that came in by `at` and says what they changed.
     fn pump(&mut self, at: Moment) -> Flow {
         self.events.clear();
@@ -117,9 +122,10 @@ impl HumanOperator {
             let line = match self.mapper.feed(event) {
                 Effect::Nothing | Effect::Ready => None,
                 Effect::Outcome(o) => Some(format!("episode {episode} marked {o:?}")),
-                Effect::Intervening(true) => {
-                    Some("intervention started (absolute: holding the pose)".to_owned())
-                }
+                Effect::Intervening(true) => Some(format!(
+                    "intervention started (absolute: {})",
+                    self.teleop.describe()
+                )),
                 Effect::Intervening(false) => Some("intervention stopped".to_owned()),
                 Effect::DeadMan(true) => Some("dead-man held: the gamepad intervenes".to_owned()),
                 Effect::DeadMan(false) => Some("dead-man released".to_owned()),

@@ -30,6 +30,14 @@ pub enum DeviceError {
     /// The terminal refused raw mode.
     #[error("terminal: {0}")]
     Terminal(#[from] std::io::Error),
+    /// The leader pose stream's socket could not be opened.
+    #[error("leader pose stream on udp {listen}: {source}")]
+    PoseStream {
+        /// `[teleop.udp] listen`.
+        listen: String,
+        /// What binding it said.
+        source: std::io::Error,
+    },
     /// No gamepad: the library failed, or none is connected.
     #[error("gamepad: {0}")]
     Gamepad(String),

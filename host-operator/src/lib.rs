@@ -7,8 +7,10 @@
 //!   and bound, behind which dead-man button, with what dead zone.
 //! * [`mapping`]: the [`Mapper`], the one state machine from events to interventions,
 //!   outcomes and aborts; tested with scripted events.
-//! * [`teleop`]: where an absolute intervention's frames come from ([`TeleopSource`]); the
-//!   gamepad's velocity commands integrated into an absolute target.
+//! * [`teleop`]: where an absolute intervention's frames come from ([`TeleopSource`]),
+//!   chosen in the mapping's `[teleop]`: the gamepad's velocity commands integrated into
+//!   an absolute target, or
+//! * [`pose_stream`]: a leader arm's target poses over UDP, checked datagram by datagram.
 //! * [`source`]: where events come from: device threads through a channel, or a script
 //!   of events at session moments (tests and automation).
 //! * [`keyboard`], [`gamepad`] (feature `gamepad`, on by default): the devices, thin layers
@@ -26,27 +28,41 @@ pub mod gamepad;
 pub mod human;
 pub mod keyboard;
 pub mod mapping;
+pub mod pose_stream;
 pub mod source;
 pub mod teleop;
 
-pub use config::{ConfigError, GamepadMode, OperatorConfig};
+pub use config::{ConfigError, GamepadMode, OperatorConfig, TeleopKind, UdpPoseConfig};
 pub use event::{Axis, Button, InputEvent, Key};
 pub use human::{HumanCounters, HumanOperator, apply_command};
 pub use keyboard::DeviceError;
 pub use mapping::{Command, Effect, Mapper};
+pub use pose_stream::{PacketError, PoseCounters, UdpPoseSource};
 pub use source::{ChannelSource, Flow, InputSource, Moment, ScriptError, ScriptSource};
 pub use teleop::{TeleopSource, VelocityTarget};
 
 /// One S1 frame's action.
 pub type Action = host_core::Action;
 
-/// A keyboard operator: raw-mode keys on their own thread. Fails at once without a
-/// terminal on stdin.
+/// Why an operator could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum OperatorError {
+    /// A device (the terminal, the pose stream's socket) could not be opened.
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    /// The script does not parse.
+    #[error(transparent)]
+    Script(#[from] ScriptError),
+}
+
+/// A keyboard operator: raw-mode keys on their own thread, absolute interventions from
+/// the configured teleoperation source. Fails at once without a terminal on stdin.
 pub fn keyboard_operator(config: OperatorConfig) -> Result<HumanOperator, DeviceError> {
+    let teleop = teleop::from_config(&config.teleop)?;
     let (tx, rx) = std::sync::mpsc::channel();
     let keyboard = keyboard::Keyboard::start(tx)?;
     let source = ChannelSource::new(rx, vec![Box::new(keyboard)]);
-    Ok(HumanOperator::new(config, Box::new(source)))
+    Ok(HumanOperator::with_teleop(config, Box::new(source), teleop))
 }
 
 /// A gamepad operator: the gamepad for interventions, the keyboard for outcomes, aborts
@@ -56,6 +72,7 @@ pub fn keyboard_operator(config: OperatorConfig) -> Result<HumanOperator, Device
 pub fn gamepad_operator(
     config: OperatorConfig,
 ) -> Result<(HumanOperator, Result<String, DeviceError>), DeviceError> {
+    let teleop = teleop::from_config(&config.teleop)?;
     let (tx, rx) = std::sync::mpsc::channel();
     let keyboard = keyboard::Keyboard::start(tx.clone())?;
     #[cfg_attr(not(feature = "gamepad"), allow(unused_mut))]
@@ -74,11 +91,19 @@ pub fn gamepad_operator(
         ))
     };
     let source = ChannelSource::new(rx, devices);
-    Ok((HumanOperator::new(config, Box::new(source)), pad))
+    Ok((
+        HumanOperator::with_teleop(config, Box::new(source), teleop),
+        pad,
+    ))
 }
 
-/// A scripted operator ([`source`]'s format), for tests and automation.
-pub fn script_operator(config: OperatorConfig, script: &str) -> Result<HumanOperator, ScriptError> {
+/// A scripted operator ([`source`]'s format), for tests and automation, absolute
+/// interventions from the configured teleoperation source.
+pub fn script_operator(
+    config: OperatorConfig,
+    script: &str,
+) -> Result<HumanOperator, OperatorError> {
     let source = ScriptSource::parse(script)?;
-    Ok(HumanOperator::new(config, Box::new(source)))
+    let teleop = teleop::from_config(&config.teleop)?;
+    Ok(HumanOperator::with_teleop(config, Box::new(source), teleop))
 }

@@ -4,10 +4,14 @@
 //! (`[n, H)`) with the person's. A [`TeleopSource`] writes them. The one here,
 //! [`VelocityTarget`], integrates velocity commands (the gamepad's sticks in absolute mode;
 //! zero for the keyboard's hold) into an absolute target that starts where the robot is.
-//! A leader arm or a tracked hand would be another source: a stream of target poses
-//! written the same way.
+//! A leader arm or a tracked hand streams target poses instead:
+//! [`crate::pose_stream::UdpPoseSource`]. The mapping file's `[teleop] source` picks one
+//! ([`from_config`]).
 
 use crate::Action;
+use crate::config::{TeleopConfig, TeleopKind};
+use crate::keyboard::DeviceError;
+use crate::pose_stream::UdpPoseSource;
 use host_core::DecisionInput;
 use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ};
 
@@ -22,6 +26,32 @@ pub trait TeleopSource {
         velocity: &[f32; ACTION_DIMS],
         frames: &mut [Action],
     );
+
+    /// What an absolute intervention does with this source, for the session's lines.
+    fn describe(&self) -> String {
+        "holding the pose".to_owned()
+    }
+
+    /// What the source did in the session, printed at its end (none by default).
+    fn report(&self) -> Option<String> {
+        None
+    }
+}
+
+/// The source `config` names, started (a UDP source binds its socket here, so a taken
+/// port fails before the session starts).
+pub fn from_config(config: &TeleopConfig) -> Result<Box<dyn TeleopSource>, DeviceError> {
+    match config.source {
+        TeleopKind::Velocity => Ok(Box::new(VelocityTarget)),
+        TeleopKind::Udp => {
+            let source =
+                UdpPoseSource::start(&config.udp).map_err(|source| DeviceError::PoseStream {
+                    listen: config.udp.listen.clone(),
+                    source,
+                })?;
+            Ok(Box::new(source))
+        }
+    }
 }
 
 /// Velocity commands integrated into an absolute target.

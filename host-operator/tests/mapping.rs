@@ -3,70 +3,16 @@
 //! interventions (keyboard hold, gamepad residual and absolute), the dead-man button,
 //! bound clamping, the dead zone and the reset prompt.
 
-use host_core::{DecisionInput, EpisodeInfo, EpisodePhase, Operator, Reset};
+mod common;
+
+use common::{decide, info, request};
+use host_core::Operator;
 use host_operator::{
     Axis, Button, Command, GamepadMode, HumanOperator, InputEvent, Mapper, OperatorConfig,
     script_operator,
 };
-use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ, HORIZON, TRAINABLE_DIMS};
-use protocol::{Action, Chunk, Intervention, Outcome, S1Chunk, S1ChunkRequest, State};
-
-fn info(episode: u32) -> EpisodeInfo {
-    EpisodeInfo {
-        episode,
-        configuration: 0,
-        seed: 0,
-        phase: EpisodePhase::Online,
-        reset: Reset::Nominal,
-    }
-}
-
-/// Request `seq` of an episode: committed frames at distinct poses, the policy's chunk at
-/// others.
-fn request(episode: u32, seq: u32) -> (S1ChunkRequest, S1Chunk) {
-    let mut committed = [Action::<ACTION_DIMS>::ZERO; BUDGET];
-    for (i, a) in committed.iter_mut().enumerate() {
-        for (d, x) in a.0.iter_mut().enumerate() {
-            *x = 0.01 * d as f32 + 0.001 * i as f32;
-        }
-    }
-    let request = S1ChunkRequest {
-        episode,
-        seq,
-        frame: seq * BUDGET as u32,
-        state: State([0.0; protocol::s1::STATE_DIMS]),
-        committed,
-    };
-    let mut frames = [Action::<ACTION_DIMS>::ZERO; HORIZON];
-    for (i, f) in frames.iter_mut().enumerate() {
-        for x in f.0.iter_mut() {
-            *x = 0.5 + 0.001 * i as f32;
-        }
-    }
-    let chunk = Chunk {
-        episode,
-        seq,
-        first_frame: request.frame,
-        frames,
-        intervention: Intervention::None,
-    };
-    (request, chunk)
-}
-
-/// What the operator does to the chunk of request `seq`, once the controller confirmed the
-/// request's frame issued: the flag, the policy's chunk and the chunk sent.
-fn decide(op: &mut HumanOperator, episode: u32, seq: u32) -> (Intervention, S1Chunk, S1Chunk) {
-    let (request, reference) = request(episode, seq);
-    assert_eq!(op.watch(request.frame, &[Action::ZERO]), None);
-    let mut chunk = reference;
-    let input = DecisionInput {
-        request: &request,
-        token: &[],
-        reference: &reference,
-    };
-    let flag = op.intervene(&input, &mut chunk);
-    (flag, reference, chunk)
-}
+use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ, TRAINABLE_DIMS};
+use protocol::{Action, Intervention, Outcome};
 
 /// Watches frames `from..to` one by one; the frame the episode was decided at, and how.
 fn watch(op: &mut HumanOperator, from: u32, to: u32) -> Option<(u32, Outcome)> {

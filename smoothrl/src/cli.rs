@@ -176,7 +176,8 @@ pub struct ServeArgs {
     /// tests and automation; `host-operator/README.md`).
     #[arg(long, requires = "base_policy", default_value = "keyboard")]
     pub operator: OperatorChoice,
-    /// With `--base-policy`: the key and gamepad mapping (TOML, `host-operator/README.md`).
+    /// With `--base-policy`: the key and gamepad mapping and the teleoperation source
+    /// (TOML, `host-operator/README.md`).
     #[arg(long, requires = "base_policy")]
     pub operator_config: Option<PathBuf>,
     /// Address to listen on for the controller (`hil-controller --host`).
@@ -631,6 +632,7 @@ fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperat
     };
     let keys = config.key_help();
     let pad = config.gamepad_help();
+    let teleop = config.teleop_help();
     let operator = match &args.operator {
         OperatorChoice::Keyboard => {
             let op = host_operator::keyboard_operator(config).context("--operator keyboard")?;
@@ -659,6 +661,7 @@ fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperat
             op
         }
     };
+    println!("{teleop}");
     Ok(operator)
 }
 
@@ -678,6 +681,9 @@ fn serve_robot(
     let mut policy = openpi_policy(url, args.policy_config.as_deref())?;
     let report =
         host_learner::serve::serve(options, &mut policy, &mut operator, &AtomicBool::new(false));
+    if let Some(line) = operator.teleop_report() {
+        println!("{line}");
+    }
     drop(operator);
     print_policy_counters(&policy);
     let report = report?;

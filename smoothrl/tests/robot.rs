@@ -146,6 +146,91 @@ fn a_real_robot_session_takes_its_outcomes_from_the_operator_and_learns_them() {
 }
 
 #[test]
+fn a_leader_arm_streaming_over_udp_drives_the_absolute_intervention() {
+    let server = policy_server(false);
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A free loopback port for the stream (taken, then given back for the session).
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .and_then(|s| s.local_addr())
+        .expect("free port")
+        .port();
+    let mapping = dir.path().join("leader.toml");
+    std::fs::write(
+        &mapping,
+        format!(
+            "[teleop]\nsource = \"udp\"\n[teleop.udp]\nlisten = \"127.0.0.1:{port}\"\n\
+             timeout_ms = 2000\nmap = [{{ dim = 0 }}, {{ dim = 1 }}, {{ dim = 2 }}]\n"
+        ),
+    )
+    .expect("mapping");
+    let script = dir.path().join("operator.txt");
+    std::fs::write(
+        &script,
+        "1 reset key enter\n1 6 key i\n1 42 key i\n1 60 key s\n",
+    )
+    .expect("script");
+    // The leader: one pose every 10 ms until the session ends.
+    let done = std::sync::Arc::new(AtomicBool::new(false));
+    let leader = {
+        let done = std::sync::Arc::clone(&done);
+        std::thread::spawn(move || {
+            let socket = std::net::UdpSocket::bind("127.0.0.1:0").expect("leader socket");
+            let mut sequence = 0u32;
+            while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                let datagram =
+                    host_operator::pose_stream::encode_packet(sequence, &[0.4, 0.1, 0.3]);
+                let _ = socket.send_to(&datagram, ("127.0.0.1", port));
+                sequence = sequence.wrapping_add(1);
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+        })
+    };
+    let operator = format!("script:{}", script.display());
+    let text = serve_with_controller(&[
+        "--task",
+        "toss",
+        "--base-policy",
+        &server.url,
+        "--operator",
+        &operator,
+        "--operator-config",
+        mapping.to_str().expect("utf-8"),
+        "--episodes",
+        "1",
+        "--max-frames",
+        "90",
+    ]);
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    leader.join().expect("leader thread");
+    assert!(
+        text.contains(&format!(
+            "operator teleop: leader poses over udp on 127.0.0.1:{port}"
+        )),
+        "{text}"
+    );
+    assert!(
+        text.contains("intervention started (absolute: following the leader's poses"),
+        "{text}"
+    );
+    assert_eq!(frames_of(&text, 1, "Success"), 61, "{text}");
+    let report = text
+        .lines()
+        .find(|l| l.starts_with("leader pose stream: "))
+        .unwrap_or_else(|| panic!("no pose stream report in {text}"));
+    let count = |after: &str| -> u64 {
+        let head = report.split(after).next().expect("field");
+        head.rsplit(' ')
+            .find(|w| !w.is_empty())
+            .and_then(|w| w.parse().ok())
+            .unwrap_or_else(|| panic!("{after} in {report}"))
+    };
+    // Frames 6 to 41 under the intervention: about six chunks, each on a fresh pose.
+    assert!(count(" datagrams accepted") > 10, "{report}");
+    assert!((4..=8).contains(&count(" chunks followed")), "{report}");
+    assert_eq!(count(" held"), 0, "{report}");
+}
+
+#[test]
 fn a_real_robot_session_without_a_terminal_fails_at_once_and_bad_options_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
     let bad_script = dir.path().join("bad.txt");
