@@ -10,7 +10,7 @@ use hil_sim::operator::{InterventionChoice, OperatorSettings};
 use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use host_learner::device::DeviceChoice;
-use host_learner::learner::LearnerConfig;
+use host_learner::learner::{CommittedInput, LearnerConfig};
 use host_learner::report::Report;
 use host_learner::serve::{LearnOptions, ServeOptions};
 use host_learner::train::{
@@ -832,7 +832,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
 }
 
 /// A run's configuration: the learner's, the simulated operator's and the simulator's.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct RunConfig {
     /// Learner hyper-parameters (top-level keys).
     pub learner: LearnerConfig,
@@ -854,6 +854,11 @@ pub enum Ablation {
     BcOnly,
     /// No smoothness penalty (`w_smooth = 0`).
     NoSmooth,
+    /// The value gradient through the actor's whole `[0, 2n)`, the critics on its own
+    /// committed frames (`committed_input = "actor"`).
+    NoTruncation,
+    /// The critics without the committed frames (`committed_input = "none"`).
+    NoCommitted,
     /// Nobody intervenes (`[operator] intervention = "none"`).
     NoOperator,
 }
@@ -866,6 +871,8 @@ impl Ablation {
             Self::Sync => "sync",
             Self::BcOnly => "bc-only",
             Self::NoSmooth => "no-smooth",
+            Self::NoTruncation => "no-truncation",
+            Self::NoCommitted => "no-committed",
             Self::NoOperator => "no-operator",
         }
     }
@@ -877,6 +884,8 @@ impl Ablation {
             Self::Sync => config.simulator.training_execution = TrainingExecution::Synchronous,
             Self::BcOnly => config.learner.w_q = 0.0,
             Self::NoSmooth => config.learner.w_smooth = 0.0,
+            Self::NoTruncation => config.learner.committed_input = CommittedInput::Actor,
+            Self::NoCommitted => config.learner.committed_input = CommittedInput::None,
             Self::NoOperator => config.operator.intervention = InterventionChoice::None,
         }
         config
@@ -998,5 +1007,39 @@ pub fn policy(command: &PolicyCommand) -> anyhow::Result<()> {
             anyhow::bail!("the policy server at {} failed (its text above)", args.url)
         }
         Err(e) => Err(anyhow::anyhow!("probing {}: {e}", args.url)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_ablation_is_its_name_and_changes_only_its_key() {
+        let base = RunConfig::default();
+        for ablation in Ablation::value_variants() {
+            let parsed = Ablation::from_str(ablation.name(), false).expect("its own name");
+            assert_eq!(parsed, *ablation);
+            let changed = ablation.apply(base.clone());
+            let mut expected = base.clone();
+            match ablation {
+                Ablation::Default => {}
+                Ablation::Sync => {
+                    expected.simulator.training_execution = TrainingExecution::Synchronous
+                }
+                Ablation::BcOnly => expected.learner.w_q = 0.0,
+                Ablation::NoSmooth => expected.learner.w_smooth = 0.0,
+                Ablation::NoOperator => expected.operator.intervention = InterventionChoice::None,
+                Ablation::NoTruncation => expected.learner.committed_input = CommittedInput::Actor,
+                Ablation::NoCommitted => expected.learner.committed_input = CommittedInput::None,
+            }
+            assert_eq!(changed, expected, "{}", ablation.name());
+            assert_eq!(
+                changed == base,
+                *ablation == Ablation::Default,
+                "{}",
+                ablation.name()
+            );
+        }
     }
 }

@@ -317,7 +317,7 @@ fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
     let study = |episodes: &str| {
         let mut cmd = smoothrl();
         cmd.args(["study", "--tasks", "toss", "--seeds", "0..2"])
-            .args(["--ablations", "default,bc-only", "--jobs", "2"])
+            .args(["--ablations", "default,no-committed", "--jobs", "2"])
             .args(["--episodes", episodes, "--eval-at", "4", "--config"])
             .arg(&config)
             .arg("--out")
@@ -335,15 +335,15 @@ fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
     for run in [
         "default/seed0",
         "default/seed1",
-        "bc-only/seed0",
-        "bc-only/seed1",
+        "no-committed/seed0",
+        "no-committed/seed1",
     ] {
         let report = report_json(&out.join("toss").join(run));
         assert_eq!(report["checkpoints"][1]["episodes"], 4, "{run}");
     }
     let table = std::fs::read_to_string(out.join("table.md")).expect("table.md");
     assert!(table.contains("| toss | default | 2 | 4 |"), "{table}");
-    assert!(table.contains("| toss | bc-only | 4 |"), "the gap: {table}");
+    assert!(table.contains("| toss | no-committed | 4 |"), "the gap: {table}");
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("study.json")).expect("study.json"))
             .expect("json");

@@ -69,6 +69,9 @@ pub struct LearnerConfig {
     /// Scale the value term by `1 / mean |Q|` of the batch (detached), as TD3+BC does, so
     /// `w_q` weighs it against BC whatever the return's scale.
     pub q_normalised: bool,
+    /// What the critics see of the committed frames `[0, n)` (the `no-committed` and
+    /// `no-truncation` ablations change it).
+    pub committed_input: CommittedInput,
     /// Overall weight of the smoothness penalty (Eq. 5).
     pub w_smooth: f64,
     /// Relative weights `w_k` of `‖Δ^k a‖²` for k = 1 (velocity), 2 (acceleration),
@@ -93,6 +96,35 @@ pub struct LearnerConfig {
     pub seed: u64,
 }
 
+/// What the critics take for the committed frames `[0, n)` of a chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CommittedInput {
+    /// The method: `Q(z, s, ã[0,n), a[n,2n))` with `ã` the frames already committed (the
+    /// replay's, and the next decision's for the target), and the actor's value gradient
+    /// truncated to its `a[n,2n)`.
+    #[default]
+    Replay,
+    /// The `no-committed` ablation: `Q(z, s, a[n,2n))`, no committed frames at all.
+    None,
+    /// The `no-truncation` ablation: in the actor step and the TD target the critics get
+    /// the (target) actor's own `a[0,n)` in place of `ã`, and the value gradient flows
+    /// through the actor's whole `[0, 2n)` output. The critics still learn on the
+    /// replay's `ã`, what was really committed.
+    Actor,
+}
+
+impl LearnerConfig {
+    /// The critics' input width for `shapes`: `Z + S + 2n·A`, or `Z + S + n·A` without
+    /// the committed frames.
+    pub fn critic_input(&self, shapes: &Shapes) -> usize {
+        match self.committed_input {
+            CommittedInput::None => shapes.critic_input() - shapes.budget * shapes.trainable(),
+            CommittedInput::Replay | CommittedInput::Actor => shapes.critic_input(),
+        }
+    }
+}
+
 impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
@@ -114,6 +146,7 @@ impl Default for LearnerConfig {
             w_q: 1.0,
             bc_per_frame: false,
             q_normalised: false,
+            committed_input: CommittedInput::Replay,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,
@@ -268,7 +301,7 @@ impl LearnerConfig {
             first.checked_add(rest)?.checked_add(last)
         };
         let actor = mlp(n(shapes.actor_input())?, n(shapes.actor_output())?).ok_or_else(over)?;
-        let critic = mlp(n(shapes.critic_input())?, 1)
+        let critic = mlp(n(self.critic_input(shapes))?, 1)
             .and_then(|c| c.checked_mul(n(self.critics).ok()?))
             .ok_or_else(over)?;
         let activations = n(self.batch_size)?

@@ -6,6 +6,7 @@
 //! the ensemble members (Algorithm 1 sums over the batch; the mean only rescales the step).
 
 use super::batch::Batch;
+use super::config::CommittedInput;
 use super::nets::CriticEnsemble;
 use super::rng::LearnerRng;
 use tch::{Device, Kind, Tensor};
@@ -89,7 +90,13 @@ pub fn q_values(
     budget: i64,
 ) -> Tensor {
     let executed = chunk.narrow(1, budget, budget);
-    critics.forward(z, state, &committed.detach(), &executed)
+    match critics.committed_input() {
+        // The `no-truncation` ablation: the actor's own committed frames, gradient and all.
+        CommittedInput::Actor => critics.forward(z, state, &chunk.narrow(1, 0, budget), &executed),
+        CommittedInput::Replay | CommittedInput::None => {
+            critics.forward(z, state, &committed.detach(), &executed)
+        }
+    }
 }
 
 /// TD3+BC's normaliser: `mean |Q|` of a batch, detached, kept away from zero.

@@ -12,7 +12,7 @@
 //!   and its backward, where the batched form streams `N` times as much through memory on
 //!   every elementwise pass.
 
-use super::config::{LearnerConfig, Shapes};
+use super::config::{CommittedInput, LearnerConfig, Shapes};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Init};
@@ -405,10 +405,12 @@ impl Actor {
     }
 }
 
-/// The REDQ ensemble of `N` critics `Q_i(z, s, ã[0,n), a[n,2n))`.
+/// The REDQ ensemble of `N` critics `Q_i(z, s, ã[0,n), a[n,2n))` (or, with
+/// [`CommittedInput::None`], `Q_i(z, s, a[n,2n))`).
 #[derive(Debug)]
 pub struct CriticEnsemble {
     mlp: EnsembleMlp,
+    committed: CommittedInput,
 }
 
 impl CriticEnsemble {
@@ -418,13 +420,14 @@ impl CriticEnsemble {
             mlp: EnsembleMlp::new(
                 path,
                 config.critics,
-                shapes.critic_input(),
+                config.critic_input(shapes),
                 config.hidden_width,
                 config.hidden_layers,
                 1,
                 1.0,
                 config.seed ^ CRITIC_INIT,
             ),
+            committed: config.committed_input,
         }
     }
 
@@ -438,9 +441,14 @@ impl CriticEnsemble {
         &self.mlp
     }
 
+    /// What the critics take for the committed frames.
+    pub fn committed_input(&self) -> CommittedInput {
+        self.committed
+    }
+
     /// Every critic: `[B, Z]`, `[B, S]`, `[B, n, A]`, `[B, n, A]` -> `[N, B, 1]`.
     pub fn forward(&self, z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
-        self.mlp.forward(&Self::input(z, s, committed, executed))
+        self.mlp.forward(&self.input(z, s, committed, executed))
     }
 
     /// Only the critics in `members` (int64 indices) -> `[M, B, 1]`.
@@ -453,21 +461,33 @@ impl CriticEnsemble {
         executed: &Tensor,
     ) -> Tensor {
         self.mlp
-            .forward_members(members, &Self::input(z, s, committed, executed))
+            .forward_members(members, &self.input(z, s, committed, executed))
     }
 
-    /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]`.
-    pub fn input(z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
+    /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]`; without the
+    /// committed frames ([`CommittedInput::None`]) `[z, s, a[n,2n)]`, and `committed`
+    /// is not read.
+    pub fn input(&self, z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
         let batch = z.size()[0];
-        Tensor::cat(
-            &[
-                z,
-                s,
-                &committed.reshape([batch, -1]),
-                &executed.reshape([batch, -1]),
-            ],
-            1,
-        )
+        let executed = executed.reshape([batch, -1]);
+        match self.committed {
+            CommittedInput::None => Tensor::cat(&[z, s, &executed], 1),
+            CommittedInput::Replay | CommittedInput::Actor => {
+                Tensor::cat(&[z, s, &committed.reshape([batch, -1]), &executed], 1)
+            }
+        }
+    }
+
+    /// The columns of [`Self::input`] before the executed frames: `[z, s, ã]`, or
+    /// `[z, s]` without the committed frames.
+    pub fn leading_input(&self, z: &Tensor, s: &Tensor, committed: &Tensor) -> Tensor {
+        let batch = z.size()[0];
+        match self.committed {
+            CommittedInput::None => Tensor::cat(&[z, s], 1),
+            CommittedInput::Replay | CommittedInput::Actor => {
+                Tensor::cat(&[z, s, &committed.reshape([batch, -1])], 1)
+            }
+        }
     }
 }
 
@@ -565,7 +585,7 @@ mod tests {
             }
         });
         let mlp = critics.mlp();
-        let width = shapes.critic_input() as i64;
+        let width = config.critic_input(&shapes) as i64;
         let x = Tensor::randn([5, width], (Kind::Float, Device::Cpu));
         let all = mlp.forward(&x);
         // The batched ensemble's gradients of a weighted sum of its outputs, by autograd.

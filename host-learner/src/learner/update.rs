@@ -2,7 +2,7 @@
 //! schedule of Algorithm 1 (Process 2).
 
 use super::batch::Batch;
-use super::config::{LearnerConfig, Shapes};
+use super::config::{CommittedInput, LearnerConfig, Shapes};
 use super::error::{LearnerError, Result};
 use super::losses::{self, ActorWeights};
 use super::nets::{Actor, CriticEnsemble, EnsembleMlp, soft_update};
@@ -209,11 +209,17 @@ impl Learner {
                 clipped_noise,
                 self.actor_target.bound(),
             );
+            let committed = target_committed(
+                self.critic_targets.committed_input(),
+                &batch.next_committed,
+                &smoothed,
+                n,
+            );
             let q = self.critic_targets.forward_members(
                 subset,
                 &batch.next_z,
                 &batch.next_state,
-                &batch.next_committed,
+                &committed,
                 &smoothed.narrow(1, n, n),
             );
             losses::critic_target(&batch.reward, &batch.done, self.span_discount(), &q)
@@ -254,7 +260,9 @@ impl Learner {
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
-        let x = CriticEnsemble::input(&batch.z, &batch.state, &batch.committed, &batch.executed);
+        let x = self
+            .critics
+            .input(&batch.z, &batch.state, &batch.committed, &batch.executed);
         let mlp = self.critics.mlp();
         let step = self.critic_opt.begin_step();
         let mut loss = Tensor::zeros([], (Kind::Float, self.device));
@@ -299,7 +307,9 @@ impl Learner {
     /// `−Q` is the mean of one term per critic, so its gradient `g = ∂(−Q)/∂a[n,2n)` is
     /// gathered critic by critic, each forward and backward while its activations are in
     /// cache; it then enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose
-    /// gradient is `g`, next to the BC and smoothness terms.
+    /// gradient is `g`, next to the BC and smoothness terms. Under the `no-truncation`
+    /// ablation ([`CommittedInput::Actor`]) the critics take the actor's own `a[0,n)` for
+    /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
         let n = self.shapes.budget as i64;
         let b = batch.size();
@@ -308,12 +318,19 @@ impl Learner {
         let chunk = self
             .actor
             .forward_member(&net, &batch.z, &batch.state, &batch.reference);
-        let executed = chunk.narrow(1, n, n).reshape([b, -1]);
-        let varying = executed.detach().set_requires_grad(true);
-        let fixed = Tensor::cat(
-            &[&batch.z, &batch.state, &batch.committed.reshape([b, -1])],
-            1,
-        );
+        // The actor's frames the critics value, and the input columns before them.
+        let (valued, fixed) = match self.critics.committed_input() {
+            CommittedInput::Actor => (
+                chunk.reshape([b, -1]),
+                Tensor::cat(&[&batch.z, &batch.state], 1),
+            ),
+            CommittedInput::Replay | CommittedInput::None => (
+                chunk.narrow(1, n, n).reshape([b, -1]),
+                self.critics
+                    .leading_input(&batch.z, &batch.state, &batch.committed),
+            ),
+        };
+        let varying = valued.detach().set_requires_grad(true);
         let critics = self.critics.mlp();
         let members = critics.members();
         let mut value_grad = varying.zeros_like();
@@ -344,7 +361,7 @@ impl Learner {
             &losses::executed_sequence(&batch.committed, &chunk, n),
             weights.orders,
         );
-        let value_term = (&executed * (value_grad * (-q_weight / members as f64))).sum(Kind::Float);
+        let value_term = (&valued * (value_grad * (-q_weight / members as f64))).sum(Kind::Float);
         let surrogate = &bc * weights.bc + &smooth * weights.smooth + value_term;
         let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
         let step = self.actor_opt.begin_step();
@@ -463,6 +480,20 @@ impl Learner {
             }
         }
         Ok(out)
+    }
+}
+
+/// The committed frames the target critics take: the next decision's `ã` from the replay,
+/// or, under the `no-truncation` ablation, the target actor's own smoothed `a[0,n)`.
+pub(crate) fn target_committed(
+    input: CommittedInput,
+    next_committed: &Tensor,
+    smoothed: &Tensor,
+    budget: i64,
+) -> Tensor {
+    match input {
+        CommittedInput::Actor => smoothed.narrow(1, 0, budget),
+        CommittedInput::Replay | CommittedInput::None => next_committed.shallow_clone(),
     }
 }
 
@@ -693,10 +724,6 @@ mod tests {
 
     /// A learner whose LayerNorm gains and shifts are away from 1 and 0 and whose actor's
     /// residual is sizeable, so every part of the math shows in the gradients.
-    fn perturbed_learner() -> (Learner, Batch) {
-        perturbed_learner_with(tiny_config())
-    }
-
     fn perturbed_learner_with(config: LearnerConfig) -> (Learner, Batch) {
         // 128 units: the 128 × 128 weight rows are updated row by row as each member's
         // backward ends, the smaller tensors staged (see `Slot`); both paths are checked.
@@ -730,8 +757,77 @@ mod tests {
 
     #[test]
     fn critic_step_gradients_equal_autograd_through_the_batched_ensemble() {
-        let (mut fast, batch) = perturbed_learner();
-        let (mut plain, _) = perturbed_learner();
+        critic_step_matches_autograd(tiny_config());
+    }
+
+    /// The ablations of what the critics see of `[0, n)`: each step still equals its
+    /// literal form, and each changes the steps.
+    #[test]
+    fn the_committed_input_ablations_keep_the_steps_exact_and_change_them() {
+        for committed_input in [CommittedInput::None, CommittedInput::Actor] {
+            let config = LearnerConfig {
+                committed_input,
+                ..tiny_config()
+            };
+            critic_step_matches_autograd(config.clone());
+            actor_step_matches_autograd(config.clone());
+            let (mut with, batch) = perturbed_learner_with(config.clone());
+            let (mut without, _) = perturbed_learner_with(tiny_config());
+            let (a, b) = (with.critic_step(&batch), without.critic_step(&batch));
+            assert!((a.loss - b.loss).abs() > 1e-6, "{committed_input:?}");
+            let (a, b) = (with.actor_step(&batch), without.actor_step(&batch));
+            assert!((a.q - b.q).abs() > 1e-6, "{committed_input:?}");
+        }
+        // Without the committed frames the critics' first layer is n·A columns narrower.
+        let shapes = tiny_shapes();
+        let none = LearnerConfig {
+            committed_input: CommittedInput::None,
+            ..tiny_config()
+        };
+        let l = Learner::new(none.clone(), shapes.clone(), Device::Cpu).expect("learner");
+        let first = l.critics().mlp().stacked()[0].size();
+        assert_eq!(
+            first[1] as usize,
+            shapes.critic_input() - shapes.budget * shapes.trainable()
+        );
+        assert_eq!(none.critic_input(&shapes), first[1] as usize);
+    }
+
+    /// Under `no-truncation`, the value gradient reaches the actor's committed frames;
+    /// under the method it does not.
+    #[test]
+    fn only_no_truncation_lets_the_value_gradient_into_the_committed_frames() {
+        let value_grad_on_committed = |committed_input| {
+            let config = LearnerConfig {
+                committed_input,
+                ..tiny_config()
+            };
+            let (l, batch) = perturbed_learner_with(config);
+            let n = l.shapes.budget as i64;
+            let chunk = l
+                .actor
+                .forward(&batch.z, &batch.state, &batch.reference)
+                .detach()
+                .set_requires_grad(true);
+            let q = losses::q_values(
+                &l.critics,
+                &batch.z,
+                &batch.state,
+                &batch.committed,
+                &chunk,
+                n,
+            )
+            .mean(Kind::Float);
+            let grad = Tensor::run_backward(&[&q], &[&chunk], false, false);
+            grad[0].narrow(1, 0, n).abs().max().double_value(&[])
+        };
+        assert_eq!(value_grad_on_committed(CommittedInput::Replay), 0.0);
+        assert!(value_grad_on_committed(CommittedInput::Actor) > 0.0);
+    }
+
+    fn critic_step_matches_autograd(config: LearnerConfig) {
+        let (mut fast, batch) = perturbed_learner_with(config.clone());
+        let (mut plain, _) = perturbed_learner_with(config);
         // The same step written the direct way: the whole ensemble batched, the target
         // subset gathered from every target critic's output, one backward of the summed
         // loss.
@@ -744,10 +840,14 @@ mod tests {
                     .forward(&batch.next_z, &batch.next_state, &batch.next_reference);
             let smoothed =
                 losses::smoothed_target_action(&chunk, &batch.next_reference, &noise, 0.05);
+            let committed = match plain.config.committed_input {
+                CommittedInput::Actor => smoothed.narrow(1, 0, n),
+                CommittedInput::Replay | CommittedInput::None => batch.next_committed.copy(),
+            };
             let every = plain.critic_targets.forward(
                 &batch.next_z,
                 &batch.next_state,
-                &batch.next_committed,
+                &committed,
                 &smoothed.narrow(1, n, n),
             );
             let q = every.index_select(0, &subset);
