@@ -343,7 +343,10 @@ fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
     }
     let table = std::fs::read_to_string(out.join("table.md")).expect("table.md");
     assert!(table.contains("| toss | default | 2 | 4 |"), "{table}");
-    assert!(table.contains("| toss | no-committed | 4 |"), "the gap: {table}");
+    assert!(
+        table.contains("| toss | no-committed | 4 |"),
+        "the gap: {table}"
+    );
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("study.json")).expect("study.json"))
             .expect("json");

@@ -72,6 +72,9 @@ pub struct LearnerConfig {
     /// What the critics see of the committed frames `[0, n)` (the `no-committed` and
     /// `no-truncation` ablations change it).
     pub committed_input: CommittedInput,
+    /// How the critics take action frames: as they are, or as offsets from the base
+    /// policy's reference in units of `correction_bound`.
+    pub critic_actions: CriticActions,
     /// Overall weight of the smoothness penalty (Eq. 5).
     pub w_smooth: f64,
     /// Relative weights `w_k` of `‖Δ^k a‖²` for k = 1 (velocity), 2 (acceleration),
@@ -114,6 +117,21 @@ pub enum CommittedInput {
     Actor,
 }
 
+/// How the critics take the action frames of their input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CriticActions {
+    /// The frames as issued (positions, next to a token of unit-scale features: a
+    /// correction within the bound moves them by at most 0.05).
+    #[default]
+    Absolute,
+    /// `(a − ā) / correction_bound`: each frame's offset from the base policy's reference
+    /// for that frame (the decision's `ā[0,2n)`; for the TD target the next decision's),
+    /// so an actor's correction spans `[−1, 1]` at the critics' input. The reference
+    /// itself is not an input: the token and the state carry what the base policy saw.
+    Offset,
+}
+
 impl LearnerConfig {
     /// The critics' input width for `shapes`: `Z + S + 2n·A`, or `Z + S + n·A` without
     /// the committed frames.
@@ -147,6 +165,7 @@ impl Default for LearnerConfig {
             bc_per_frame: false,
             q_normalised: false,
             committed_input: CommittedInput::Replay,
+            critic_actions: CriticActions::Absolute,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,

@@ -75,9 +75,10 @@ pub fn q_term(
     state: &Tensor,
     committed: &Tensor,
     chunk: &Tensor,
+    reference: &Tensor,
     budget: i64,
 ) -> Tensor {
-    q_values(critics, z, state, committed, chunk, budget).mean(Kind::Float)
+    q_values(critics, z, state, committed, chunk, reference, budget).mean(Kind::Float)
 }
 
 /// Every critic's `Q` for every sample, before [`q_term`]'s mean.
@@ -87,16 +88,16 @@ pub fn q_values(
     state: &Tensor,
     committed: &Tensor,
     chunk: &Tensor,
+    reference: &Tensor,
     budget: i64,
 ) -> Tensor {
     let executed = chunk.narrow(1, budget, budget);
-    match critics.committed_input() {
+    let committed = match critics.committed_input() {
         // The `no-truncation` ablation: the actor's own committed frames, gradient and all.
-        CommittedInput::Actor => critics.forward(z, state, &chunk.narrow(1, 0, budget), &executed),
-        CommittedInput::Replay | CommittedInput::None => {
-            critics.forward(z, state, &committed.detach(), &executed)
-        }
-    }
+        CommittedInput::Actor => chunk.narrow(1, 0, budget),
+        CommittedInput::Replay | CommittedInput::None => committed.detach(),
+    };
+    critics.forward(z, state, &committed, &executed, &reference.detach())
 }
 
 /// TD3+BC's normaliser: `mean |Q|` of a batch, detached, kept away from zero.
@@ -182,6 +183,7 @@ pub fn actor_loss(
         &batch.state,
         &batch.committed,
         chunk,
+        &batch.reference,
         budget,
     );
     let q = values.mean(Kind::Float);
@@ -231,6 +233,7 @@ mod tests {
             &randn(&[4, 2]),
             &committed,
             &chunk,
+            &randn(&[4, 2 * n, 2]),
             n,
         );
         q.backward();

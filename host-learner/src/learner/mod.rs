@@ -26,7 +26,7 @@ pub use host_core::transition;
 pub mod update;
 
 pub use batch::Batch;
-pub use config::{CommittedInput, LearnerConfig, Shapes};
+pub use config::{CommittedInput, CriticActions, LearnerConfig, Shapes};
 pub use error::{LearnerError, Result};
 pub use replay::{
     EpisodeId, EpisodeMeta, EpisodeRecord, Integrity, ReplayStore, StoreCheck, check_store,

@@ -12,7 +12,7 @@
 //!   and its backward, where the batched form streams `N` times as much through memory on
 //!   every elementwise pass.
 
-use super::config::{CommittedInput, LearnerConfig, Shapes};
+use super::config::{CommittedInput, CriticActions, LearnerConfig, Shapes};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Init};
@@ -411,6 +411,8 @@ impl Actor {
 pub struct CriticEnsemble {
     mlp: EnsembleMlp,
     committed: CommittedInput,
+    actions: CriticActions,
+    bound: f64,
 }
 
 impl CriticEnsemble {
@@ -428,6 +430,8 @@ impl CriticEnsemble {
                 config.seed ^ CRITIC_INIT,
             ),
             committed: config.committed_input,
+            actions: config.critic_actions,
+            bound: config.correction_bound,
         }
     }
 
@@ -446,9 +450,19 @@ impl CriticEnsemble {
         self.committed
     }
 
-    /// Every critic: `[B, Z]`, `[B, S]`, `[B, n, A]`, `[B, n, A]` -> `[N, B, 1]`.
-    pub fn forward(&self, z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
-        self.mlp.forward(&self.input(z, s, committed, executed))
+    /// Every critic: `z [B, Z]`, `s [B, S]`, `committed [B, n, A]`, `executed [B, n, A]`,
+    /// with `reference [B, 2n, A]` (the base policy's `ā[0,2n)` the frames are measured
+    /// from with [`CriticActions::Offset`]) -> `[N, B, 1]`.
+    pub fn forward(
+        &self,
+        z: &Tensor,
+        s: &Tensor,
+        committed: &Tensor,
+        executed: &Tensor,
+        reference: &Tensor,
+    ) -> Tensor {
+        self.mlp
+            .forward(&self.input(z, s, committed, executed, reference))
     }
 
     /// Only the critics in `members` (int64 indices) -> `[M, B, 1]`.
@@ -459,33 +473,61 @@ impl CriticEnsemble {
         s: &Tensor,
         committed: &Tensor,
         executed: &Tensor,
+        reference: &Tensor,
     ) -> Tensor {
         self.mlp
-            .forward_members(members, &self.input(z, s, committed, executed))
+            .forward_members(members, &self.input(z, s, committed, executed, reference))
     }
 
-    /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]`; without the
-    /// committed frames ([`CommittedInput::None`]) `[z, s, a[n,2n)]`, and `committed`
-    /// is not read.
-    pub fn input(&self, z: &Tensor, s: &Tensor, committed: &Tensor, executed: &Tensor) -> Tensor {
-        let batch = z.size()[0];
-        let executed = executed.reshape([batch, -1]);
+    /// Frames `[B, k, A]` of the chunk starting at frame `first`, as the critics take
+    /// them, flattened to `[B, k·A]`: as they are, or their offset from `reference`'s
+    /// frames `first..first + k` in units of the bound.
+    pub fn actions(&self, frames: &Tensor, reference: &Tensor, first: i64) -> Tensor {
+        let batch = frames.size()[0];
+        match self.actions {
+            CriticActions::Absolute => frames.reshape([batch, -1]),
+            CriticActions::Offset => {
+                let k = frames.size()[1];
+                ((frames - reference.narrow(1, first, k)) / self.bound).reshape([batch, -1])
+            }
+        }
+    }
+
+    /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]` (the frames as
+    /// [`Self::actions`] gives them); without the committed frames
+    /// ([`CommittedInput::None`]) `[z, s, a[n,2n)]`, and `committed` is not read.
+    pub fn input(
+        &self,
+        z: &Tensor,
+        s: &Tensor,
+        committed: &Tensor,
+        executed: &Tensor,
+        reference: &Tensor,
+    ) -> Tensor {
+        let n = executed.size()[1];
+        let executed = self.actions(executed, reference, n);
         match self.committed {
             CommittedInput::None => Tensor::cat(&[z, s, &executed], 1),
-            CommittedInput::Replay | CommittedInput::Actor => {
-                Tensor::cat(&[z, s, &committed.reshape([batch, -1]), &executed], 1)
-            }
+            CommittedInput::Replay | CommittedInput::Actor => Tensor::cat(
+                &[z, s, &self.actions(committed, reference, 0), &executed],
+                1,
+            ),
         }
     }
 
     /// The columns of [`Self::input`] before the executed frames: `[z, s, ã]`, or
     /// `[z, s]` without the committed frames.
-    pub fn leading_input(&self, z: &Tensor, s: &Tensor, committed: &Tensor) -> Tensor {
-        let batch = z.size()[0];
+    pub fn leading_input(
+        &self,
+        z: &Tensor,
+        s: &Tensor,
+        committed: &Tensor,
+        reference: &Tensor,
+    ) -> Tensor {
         match self.committed {
             CommittedInput::None => Tensor::cat(&[z, s], 1),
             CommittedInput::Replay | CommittedInput::Actor => {
-                Tensor::cat(&[z, s, &committed.reshape([batch, -1])], 1)
+                Tensor::cat(&[z, s, &self.actions(committed, reference, 0)], 1)
             }
         }
     }
@@ -551,10 +593,11 @@ mod tests {
         let s = Tensor::randn([5, 2], (Kind::Float, Device::Cpu));
         let c = Tensor::randn([5, 2, 2], (Kind::Float, Device::Cpu));
         let e = Tensor::randn([5, 2, 2], (Kind::Float, Device::Cpu));
-        let all = critics.forward(&z, &s, &c, &e);
+        let r = Tensor::randn([5, 4, 2], (Kind::Float, Device::Cpu));
+        let all = critics.forward(&z, &s, &c, &e, &r);
         assert_eq!(all.size(), [4, 5, 1]);
         for i in 0..4 {
-            let one = critics.forward_members(&Tensor::from_slice(&[i]), &z, &s, &c, &e);
+            let one = critics.forward_members(&Tensor::from_slice(&[i]), &z, &s, &c, &e, &r);
             let diff = (one.squeeze_dim(0) - all.get(i))
                 .abs()
                 .max()

@@ -221,6 +221,7 @@ impl Learner {
                 &batch.next_state,
                 &committed,
                 &smoothed.narrow(1, n, n),
+                &batch.next_reference,
             );
             losses::critic_target(&batch.reward, &batch.done, self.span_discount(), &q)
         })
@@ -260,9 +261,13 @@ impl Learner {
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
-        let x = self
-            .critics
-            .input(&batch.z, &batch.state, &batch.committed, &batch.executed);
+        let x = self.critics.input(
+            &batch.z,
+            &batch.state,
+            &batch.committed,
+            &batch.executed,
+            &batch.reference,
+        );
         let mlp = self.critics.mlp();
         let step = self.critic_opt.begin_step();
         let mut loss = Tensor::zeros([], (Kind::Float, self.device));
@@ -312,24 +317,33 @@ impl Learner {
     /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
         let n = self.shapes.budget as i64;
-        let b = batch.size();
         let weights = self.actor_weights();
         let net = self.actor.mlp().member(0, true);
         let chunk = self
             .actor
             .forward_member(&net, &batch.z, &batch.state, &batch.reference);
-        // The actor's frames the critics value, and the input columns before them.
-        let (valued, fixed) = match self.critics.committed_input() {
+        // The actor's frames the critics value (from frame `first`), and the input
+        // columns before them.
+        let (frames, first, fixed) = match self.critics.committed_input() {
             CommittedInput::Actor => (
-                chunk.reshape([b, -1]),
+                chunk.shallow_clone(),
+                0,
                 Tensor::cat(&[&batch.z, &batch.state], 1),
             ),
             CommittedInput::Replay | CommittedInput::None => (
-                chunk.narrow(1, n, n).reshape([b, -1]),
-                self.critics
-                    .leading_input(&batch.z, &batch.state, &batch.committed),
+                chunk.narrow(1, n, n),
+                n,
+                self.critics.leading_input(
+                    &batch.z,
+                    &batch.state,
+                    &batch.committed,
+                    &batch.reference,
+                ),
             ),
         };
+        // As the critics take them; an affine map of the frames, so the value gradient
+        // gathered for `varying` enters the actor's backward through it.
+        let valued = self.critics.actions(&frames, &batch.reference, first);
         let varying = valued.detach().set_requires_grad(true);
         let critics = self.critics.mlp();
         let members = critics.members();
@@ -541,6 +555,7 @@ fn optimiser_slots(opt: &Adam, mlp: &EnsembleMlp) -> Result<Vec<Slot>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learner::config::CriticActions;
     use crate::learner::nets::weight_fingerprint;
     use crate::learner::test_support::{tiny_config, tiny_learner, tiny_shapes};
 
@@ -793,6 +808,46 @@ mod tests {
         assert_eq!(none.critic_input(&shapes), first[1] as usize);
     }
 
+    /// Action frames as offsets from the reference in units of the bound: both steps equal
+    /// their literal form, alone and with `no-truncation`, and the input is what it says.
+    #[test]
+    fn offset_critic_actions_keep_the_steps_exact_and_measure_from_the_reference() {
+        for committed_input in [CommittedInput::Replay, CommittedInput::Actor] {
+            let config = LearnerConfig {
+                critic_actions: CriticActions::Offset,
+                committed_input,
+                ..tiny_config()
+            };
+            critic_step_matches_autograd(config.clone());
+            actor_step_matches_autograd(config);
+        }
+        let offset = LearnerConfig {
+            critic_actions: CriticActions::Offset,
+            ..tiny_config()
+        };
+        let (mut with, batch) = perturbed_learner_with(offset);
+        let (mut without, _) = perturbed_learner_with(tiny_config());
+        let n = with.shapes.budget as i64;
+        let x = with.critics.input(
+            &batch.z,
+            &batch.state,
+            &batch.committed,
+            &batch.executed,
+            &batch.reference,
+        );
+        let b = batch.size();
+        let k = batch.z.size()[1] + batch.state.size()[1];
+        let want = (Tensor::cat(&[&batch.committed, &batch.executed], 1) - &batch.reference)
+            / with.config.correction_bound;
+        assert!(max_diff(&x.narrow(1, k, 2 * n * 2), &want.reshape([b, -1])) < 1e-5);
+        let (a, c) = (with.critic_step(&batch), without.critic_step(&batch));
+        assert!((a.loss - c.loss).abs() > 1e-6, "{a:?} vs {c:?}");
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).abs().max().double_value(&[])
+    }
+
     /// Under `no-truncation`, the value gradient reaches the actor's committed frames;
     /// under the method it does not.
     #[test]
@@ -815,6 +870,7 @@ mod tests {
                 &batch.state,
                 &batch.committed,
                 &chunk,
+                &batch.reference,
                 n,
             )
             .mean(Kind::Float);
@@ -849,14 +905,19 @@ mod tests {
                 &batch.next_state,
                 &committed,
                 &smoothed.narrow(1, n, n),
+                &batch.next_reference,
             );
             let q = every.index_select(0, &subset);
             losses::critic_target(&batch.reward, &batch.done, plain.span_discount(), &q)
         });
         plain.critic_opt.zero_grad();
-        let q = plain
-            .critics
-            .forward(&batch.z, &batch.state, &batch.committed, &batch.executed);
+        let q = plain.critics.forward(
+            &batch.z,
+            &batch.state,
+            &batch.committed,
+            &batch.executed,
+            &batch.reference,
+        );
         let loss = losses::critic_loss(&q, &y);
         loss.backward();
         let want = grads_of(&plain.critic_vs);
