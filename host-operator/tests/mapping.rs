@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{decide, info, request};
+use common::{decide, first_absolute_chunk, info, request};
 use host_core::Operator;
 use host_operator::{
     Axis, Button, Command, GamepadMode, HumanOperator, InputEvent, Mapper, OperatorConfig,
@@ -243,13 +243,7 @@ fn absolute_mode_integrates_the_sticks_into_a_target_from_where_the_robot_is() {
          1 0 axis DPadY -1\n",
     )
     .expect("script");
-    assert!(op.ready(&info(1)));
-    op.begin(&info(1));
-    let (flag, reference, chunk) = decide(&mut op, 1, 0);
-    assert_eq!(flag, Intervention::Absolute);
-    let (request, _) = request(1, 0);
-    let start = request.committed[BUDGET - 1];
-    assert_eq!(chunk.frames[..BUDGET], reference.frames[..BUDGET]);
+    let (start, chunk) = first_absolute_chunk(&mut op);
     let dt = 1.0 / FRAME_RATE_HZ as f32;
     for (i, f) in chunk.frames[BUDGET..].iter().enumerate() {
         let t = (i + 1) as f32 * dt;

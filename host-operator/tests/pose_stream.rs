@@ -4,14 +4,12 @@
 
 mod common;
 
-use common::{decide, info, request};
-use host_core::Operator;
+use common::first_absolute_chunk;
 use host_operator::pose_stream::encode_packet;
 use host_operator::{
     HumanOperator, OperatorConfig, OperatorError, PoseCounters, ScriptSource, TeleopKind,
     UdpPoseSource, script_operator,
 };
-use protocol::Intervention;
 use protocol::s1::{ACTION_DIMS, BUDGET};
 use std::net::UdpSocket;
 use std::time::{Duration, Instant};
@@ -80,13 +78,7 @@ fn the_operator_follows_the_leader_and_bad_datagrams_change_nothing() {
 
     let script = ScriptSource::parse("1 reset key enter\n1 0 key i\n").expect("script");
     let mut op = HumanOperator::with_teleop(config, Box::new(script), Box::new(source));
-    assert!(op.ready(&info(1)));
-    op.begin(&info(1));
-    let (flag, reference, chunk) = decide(&mut op, 1, 0);
-    assert_eq!(flag, Intervention::Absolute);
-    let (request, _) = request(1, 0);
-    let start = request.committed[BUDGET - 1];
-    assert_eq!(chunk.frames[..BUDGET], reference.frames[..BUDGET]);
+    let (start, chunk) = first_absolute_chunk(&mut op);
     for frame in &chunk.frames[BUDGET..] {
         for d in 0..ACTION_DIMS {
             let want = match d {

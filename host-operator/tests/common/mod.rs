@@ -63,3 +63,16 @@ pub fn decide(op: &mut HumanOperator, episode: u32, seq: u32) -> (Intervention, 
     let flag = op.intervene(&input, &mut chunk);
     (flag, reference, chunk)
 }
+
+/// Episode 1 made ready and begun, and the operator's decision on its first request,
+/// which must be an absolute intervention leaving the committed frames alone: the pose it
+/// starts from (the request's last committed frame) and the chunk sent.
+pub fn first_absolute_chunk(op: &mut HumanOperator) -> (Action<ACTION_DIMS>, S1Chunk) {
+    assert!(op.ready(&info(1)));
+    op.begin(&info(1));
+    let (flag, reference, chunk) = decide(op, 1, 0);
+    assert_eq!(flag, Intervention::Absolute);
+    let (request, _) = request(1, 0);
+    assert_eq!(chunk.frames[..BUDGET], reference.frames[..BUDGET]);
+    (request.committed[BUDGET - 1], chunk)
+}
