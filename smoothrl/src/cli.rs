@@ -110,6 +110,13 @@ pub struct EvalArgs {
     /// Output folder [default: runs/<task>-seed<seed>-eval].
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// An openpi policy server as the base policy (`ws://HOST:PORT`), as with `train`:
+    /// the checkpoint's actor corrects the served chunks.
+    #[arg(long)]
+    pub base_policy: Option<String>,
+    /// The openpi client configuration with `--base-policy` (TOML, `openpi/README.md`).
+    #[arg(long, requires = "base_policy")]
+    pub policy_config: Option<PathBuf>,
 }
 
 /// `smoothrl replay`.
@@ -460,30 +467,20 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         },
         out.display()
     );
-    let mut sim_env = simulator.environment(args.task.kind());
-    let mut served = match &args.base_policy {
-        Some(url) => Some(served_environment(
-            sim_env,
-            url,
-            args.policy_config.as_deref(),
-        )?),
-        None => None,
-    };
-    let env: &mut dyn hil_sim::host_core::Environment = match served.as_mut() {
-        Some(served) => served,
-        None => &mut sim_env,
-    };
+    let mut env = RunEnvironment::new(
+        simulator.environment(args.task.kind()),
+        args.base_policy.as_deref(),
+        args.policy_config.as_deref(),
+    )?;
     let mut sim_operator = operator.operator(args.task.kind());
     let operator: &mut dyn Operator = match sim_operator.as_mut() {
         Some(op) => op,
         None => &mut NoOperator,
     };
     let mut progress = Progress::new();
-    let summary = train::train(&options, env, operator, &mut progress);
+    let summary = train::train(&options, env.get(), operator, &mut progress);
     progress.done();
-    if let Some(served) = &served {
-        print_policy_counters(served.policy());
-    }
+    env.print_policy_counters();
     let summary = summary?;
     println!("{}", summary.report.table());
     let wall = summary.wall.as_secs_f64();
@@ -816,11 +813,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         None => (None, 0),
     };
     writable_out(&out)?;
+    let mut env = RunEnvironment::new(
+        SimEnvironment::new(args.task.kind()),
+        args.base_policy.as_deref(),
+        args.policy_config.as_deref(),
+    )?;
     let mut progress = Progress::new();
     progress.start(0, 0);
-    let mut env = SimEnvironment::new(args.task.kind());
-    let point = train::evaluate(&mut env, args.seed, episodes, net.as_ref(), &mut progress);
+    let point = train::evaluate(env.get(), args.seed, episodes, net.as_ref(), &mut progress);
     progress.done();
+    env.print_policy_counters();
     let point = point?;
     progress.evaluated(&point);
     let report: Report = report_of(args.task.kind().name(), args.seed, &[point], &[]);
@@ -928,13 +930,44 @@ pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
 
 /// The simulated task with its base policy behind the openpi server at `url`
 /// ([`openpi_policy`]).
-fn served_environment(
-    env: SimEnvironment,
-    url: &str,
-    config: Option<&Path>,
-) -> anyhow::Result<hil_sim::policy_server::ServedEnvironment> {
-    let policy = openpi_policy(url, config)?;
-    Ok(hil_sim::policy_server::ServedEnvironment::new(env, policy))
+/// The simulator a `train` or `eval` runs on: its own simulated base policy in process,
+/// or, with `--base-policy`, an openpi policy server's.
+enum RunEnvironment {
+    InProcess(SimEnvironment),
+    Served(Box<hil_sim::policy_server::ServedEnvironment>),
+}
+
+impl RunEnvironment {
+    /// `env` with the base policy at `base_policy` (and `config`'s mapping) if given.
+    fn new(
+        env: SimEnvironment,
+        base_policy: Option<&str>,
+        config: Option<&Path>,
+    ) -> anyhow::Result<Self> {
+        Ok(match base_policy {
+            Some(url) => {
+                let policy = openpi_policy(url, config)?;
+                Self::Served(Box::new(hil_sim::policy_server::ServedEnvironment::new(
+                    env, policy,
+                )))
+            }
+            None => Self::InProcess(env),
+        })
+    }
+
+    fn get(&mut self) -> &mut dyn hil_sim::host_core::Environment {
+        match self {
+            Self::InProcess(env) => env,
+            Self::Served(env) => env.as_mut(),
+        }
+    }
+
+    /// The policy server's counters, if there is one.
+    fn print_policy_counters(&self) {
+        if let Self::Served(env) = self {
+            print_policy_counters(env.policy());
+        }
+    }
 }
 
 /// The openpi client of the server at `url` with `config`'s mapping: probes the server

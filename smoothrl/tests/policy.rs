@@ -50,7 +50,7 @@ fn probe_prints_one_json_line_and_a_server_error_exits_non_zero() {
 }
 
 #[test]
-fn train_runs_through_the_policy_server() {
+fn train_and_eval_run_through_the_policy_server() {
     let server = policy_server(false);
     let dir = tempfile::tempdir().expect("tempdir");
     let config = dir.path().join("tiny.toml");
@@ -87,4 +87,40 @@ fn train_runs_through_the_policy_server() {
         "{stdout}"
     );
     assert!(out_dir.join("report.json").is_file());
+
+    // The trained actor evaluated through the same server.
+    let eval_dir = dir.path().join("eval");
+    let out = smoothrl()
+        .args([
+            "eval",
+            "--task",
+            "toss",
+            "--seed",
+            "1",
+            "--base-policy",
+            &server.url,
+        ])
+        .arg("--checkpoint")
+        .arg(out_dir.join("checkpoint"))
+        .arg("--out")
+        .arg(&eval_dir)
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("base policy: openpi server"), "{stdout}");
+    let counters = stdout
+        .lines()
+        .find(|l| l.starts_with("base policy server: "))
+        .unwrap_or_else(|| panic!("no server counters in {stdout}"));
+    assert!(
+        !counters.starts_with("base policy server: 0 requests"),
+        "{counters}"
+    );
+    assert!(counters.contains(", 0 late, 0 server errors"), "{counters}");
+    assert!(eval_dir.join("report.json").is_file());
 }
