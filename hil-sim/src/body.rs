@@ -6,10 +6,15 @@
 //! consecutive frames, as a servo-rate interpolator would. This is what gives the toss its
 //! difficulty: a smooth swing is tracked closely, but a pause at a chunk boundary brings the
 //! arm to rest, and the acceleration limit leaves too little time to rebuild the release
-//! velocity before the release frame. Rotations, grippers and head joints follow first-order
-//! lags (they do not enter success except the grippers' open/close timing).
+//! velocity before the release frame. Each effector's orientation is a rotation (its 6D
+//! dims decoded and orthonormalised, `geometry`) that follows the interpolated target along
+//! the sphere of rotations with a first-order lag. The tasks are position tasks
+//! (`layout.rs`): what a hand holds keeps its offset in world axes, so orientations do not
+//! enter success. Grippers and head joints follow first-order lags (they do not enter
+//! success except the grippers' open/close timing).
 
-use crate::layout::{ACTION_DIMS, Action, Effector, HEAD_PAN, LEFT_GRIPPER};
+use crate::geometry::{Orientation, Vec3, rotation_from_6d, six_d, toward, vec3};
+use crate::layout::{ACTION_DIMS, Action, EFFECTORS, Effector, HEAD_PAN, LEFT_GRIPPER};
 
 /// Servo sub-steps per control frame (120 Hz at 30 Hz frames).
 pub const SUBSTEPS: usize = 4;
@@ -54,30 +59,49 @@ pub fn lag(x: f64, target: f64, dt: f64, tau: f64) -> f64 {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Body {
     params: BodyParams,
-    home: [[f64; 3]; 3],
-    /// Measured value of every action dim (positions for the Cartesian dims).
+    home: [Vec3; EFFECTORS],
+    /// Measured value of every action dim (positions for the Cartesian dims, the
+    /// orientation's six numbers for the rotation dims).
     q: [f64; ACTION_DIMS],
     /// Linear velocity of each effector.
-    v: [[f64; 3]; 3],
+    v: [Vec3; EFFECTORS],
+    /// Measured orientation of each effector.
+    rotation: [Orientation; EFFECTORS],
     prev_target: [f64; ACTION_DIMS],
     target: [f64; ACTION_DIMS],
+    prev_rotation_target: [Orientation; EFFECTORS],
+    rotation_target: [Orientation; EFFECTORS],
     issued: Action,
+}
+
+/// The orientation `action`-like values `q` command for `e`.
+fn commanded_rotation(q: &[f64; ACTION_DIMS], e: Effector) -> Orientation {
+    let b = e.base() + 3;
+    rotation_from_6d(&[q[b], q[b + 1], q[b + 2], q[b + 3], q[b + 4], q[b + 5]])
 }
 
 impl Body {
     /// A body at rest at `initial` (its hold action), with effector homes `home` (world).
-    pub fn new(params: BodyParams, home: [[f64; 3]; 3], initial: &Action) -> Self {
+    pub fn new(params: BodyParams, home: [Vec3; EFFECTORS], initial: &Action) -> Self {
         let mut q = [0.0; ACTION_DIMS];
         for (x, a) in q.iter_mut().zip(initial.0.iter()) {
             *x = f64::from(*a);
+        }
+        let rotation = Effector::ALL.map(|e| commanded_rotation(&q, e));
+        for e in Effector::ALL {
+            let b = e.base() + 3;
+            q[b..b + 6].copy_from_slice(&six_d(&rotation[e as usize]));
         }
         Self {
             params,
             home,
             q,
-            v: [[0.0; 3]; 3],
+            v: [Vec3::zeros(); EFFECTORS],
+            rotation,
             prev_target: q,
             target: q,
+            prev_rotation_target: rotation,
+            rotation_target: rotation,
             issued: *initial,
         }
     }
@@ -93,6 +117,8 @@ impl Body {
         for (t, a) in self.target.iter_mut().zip(issued.0.iter()) {
             *t = f64::from(*a);
         }
+        self.prev_rotation_target = self.rotation_target;
+        self.rotation_target = Effector::ALL.map(|e| commanded_rotation(&self.target, e));
         self.issued = *issued;
     }
 
@@ -107,30 +133,34 @@ impl Body {
         let frac_start = (j - 1) as f64 / SUBSTEPS as f64;
         let kp = p.omega * p.omega;
         let kd = 2.0 * p.omega;
+        let turn = 1.0 - (-dt / p.joint_tau).exp();
         for e in Effector::ALL {
-            let b = e.base();
-            let mut acc = [0.0; 3];
+            let (b, i) = (e.base(), e as usize);
+            let mut acc = Vec3::zeros();
             for (k, a) in acc.iter_mut().enumerate() {
                 let r0 = self.prev_target[b + k];
                 let r1 = self.target[b + k];
                 let reference = r0 + (r1 - r0) * frac_start;
                 let v_ff = (r1 - r0) * p.rate_hz;
-                *a = kp * (reference - self.q[b + k]) + kd * (v_ff - self.v[e as usize][k]);
+                *a = kp * (reference - self.q[b + k]) + kd * (v_ff - self.v[i][k]);
             }
-            let norm = (acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]).sqrt();
+            let norm = acc.norm();
             if norm > p.accel_max {
-                let s = p.accel_max / norm;
-                acc.iter_mut().for_each(|a| *a *= s);
+                acc *= p.accel_max / norm;
             }
-            for (k, a) in acc.iter().enumerate() {
-                // Semi-implicit Euler: stable at omega·dt = 1/3.
-                self.v[e as usize][k] += a * dt;
-                self.q[b + k] += self.v[e as usize][k] * dt;
+            // Semi-implicit Euler: stable at omega·dt = 1/3.
+            self.v[i] += acc * dt;
+            for k in 0..3 {
+                self.q[b + k] += self.v[i][k] * dt;
             }
-            for k in 3..9 {
-                let reference = self.interp(b + k, frac);
-                self.q[b + k] = lag(self.q[b + k], reference, dt, p.joint_tau);
-            }
+            // The orientation lags behind the target interpolated along the sphere.
+            let reference = toward(
+                &self.prev_rotation_target[i],
+                &self.rotation_target[i],
+                frac,
+            );
+            self.rotation[i] = toward(&self.rotation[i], &reference, turn);
+            self.q[b + 3..b + 9].copy_from_slice(&six_d(&self.rotation[i]));
         }
         for d in LEFT_GRIPPER..HEAD_PAN {
             let reference = self.interp(d, frac);
@@ -152,19 +182,29 @@ impl Body {
     }
 
     /// Measured world position of `e`.
-    pub fn world(&self, e: Effector) -> [f64; 3] {
+    pub fn world(&self, e: Effector) -> Vec3 {
         let b = e.base();
-        let h = self.home[e as usize];
-        [h[0] + self.q[b], h[1] + self.q[b + 1], h[2] + self.q[b + 2]]
+        self.home[e as usize] + vec3(self.q[b], self.q[b + 1], self.q[b + 2])
+    }
+
+    /// Measured orientation of `e` (relative to home, whose axes are the world's).
+    pub fn rotation(&self, e: Effector) -> Orientation {
+        self.rotation[e as usize]
+    }
+
+    /// Where something `e` holds at `offset` (world axes) from it is: a pen tip, a blade,
+    /// a grasped object.
+    pub fn holding(&self, e: Effector, offset: &Vec3) -> Vec3 {
+        self.world(e) + offset
     }
 
     /// Home (world) of `e`: the world position of action offset zero.
-    pub fn home(&self, e: Effector) -> [f64; 3] {
+    pub fn home(&self, e: Effector) -> Vec3 {
         self.home[e as usize]
     }
 
     /// Linear velocity of `e`, m/s.
-    pub fn velocity(&self, e: Effector) -> [f64; 3] {
+    pub fn velocity(&self, e: Effector) -> Vec3 {
         self.v[e as usize]
     }
 
@@ -214,8 +254,12 @@ pub fn gripper_open_delay(params: &BodyParams, targets: &[f64]) -> f64 {
 mod tests {
     use super::*;
 
-    fn home() -> [[f64; 3]; 3] {
-        [[0.3, 0.25, 1.0], [0.3, -0.25, 1.0], [0.0, 0.0, 1.2]]
+    fn home() -> [Vec3; 3] {
+        [
+            vec3(0.3, 0.25, 1.0),
+            vec3(0.3, -0.25, 1.0),
+            vec3(0.0, 0.0, 1.2),
+        ]
     }
 
     #[test]
@@ -227,7 +271,60 @@ mod tests {
                 body.substep(j);
             }
         }
-        assert_eq!(body.world(Effector::Left), [0.3, 0.25, 1.0]);
+        assert_eq!(body.world(Effector::Left), vec3(0.3, 0.25, 1.0));
+        // Never commanded, the orientation stays the identity exactly.
+        assert!((3..9).all(|d| body.measured(d) == 0.0));
+    }
+
+    #[test]
+    fn the_orientation_follows_a_commanded_rotation_as_a_rotation() {
+        use crate::geometry::six_d;
+        let mut body = Body::new(BodyParams::S1, home(), &Action::ZERO);
+        // A quarter turn about z for the right hand, written as its six numbers.
+        let target = Orientation::from_axis_angle(&Vec3::z_axis(), core::f64::consts::FRAC_PI_2);
+        let mut a = Action::ZERO;
+        for (d, x) in six_d(&target).iter().enumerate() {
+            a.0[12 + d] = *x as f32;
+        }
+        let mut angles = Vec::new();
+        for _ in 0..30 {
+            body.begin_frame(&a);
+            for j in 1..=SUBSTEPS {
+                body.substep(j);
+            }
+            angles.push(body.rotation(Effector::Right).angle_to(&target));
+        }
+        // It closes in monotonically with the joint lag, and arrives within a second.
+        assert!(angles.windows(2).all(|w| w[1] <= w[0]), "{angles:?}");
+        assert!(angles[29] < 1e-3, "{angles:?}");
+        // The measured six numbers are those of a proper rotation, and the left hand did
+        // not turn.
+        let six: Vec<f64> = (12..18).map(|d| body.measured(d)).collect();
+        let back = rotation_from_6d(&six.clone().try_into().expect("six"));
+        assert!(
+            back.angle_to(&body.rotation(Effector::Right)) < 1e-9,
+            "{six:?}"
+        );
+        assert_eq!(body.rotation(Effector::Left), Orientation::identity());
+        // Commanded six numbers that are no rotation (columns neither unit nor
+        // orthogonal) are measured as the nearest proper one.
+        let mut skewed = Action::ZERO;
+        for (d, x) in [0.3f32, 0.2, 0.0, 0.4, 0.1, 0.0].iter().enumerate() {
+            skewed.0[3 + d] = *x;
+        }
+        for _ in 0..60 {
+            body.begin_frame(&skewed);
+            for j in 1..=SUBSTEPS {
+                body.substep(j);
+            }
+        }
+        let left: [f64; 6] = core::array::from_fn(|d| body.measured(3 + d));
+        let (c0, c1) = (
+            vec3(1.0 + left[0], left[1], left[2]),
+            vec3(left[3], 1.0 + left[4], left[5]),
+        );
+        assert!((c0.norm() - 1.0).abs() < 1e-9 && (c1.norm() - 1.0).abs() < 1e-9);
+        assert!(c0.dot(&c1).abs() < 1e-9, "{left:?}");
     }
 
     #[test]

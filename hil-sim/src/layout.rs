@@ -11,8 +11,11 @@
 //!
 //! Every dimension is a *position* target (the executor limits velocity, acceleration and
 //! jerk of these values), and [`protocol::Action::ZERO`] is the home pose with open
-//! grippers. The tasks are position tasks: rotations are tracked by the plant but commanded
-//! as identity by the policy and do not enter success.
+//! grippers. The tasks are position tasks: the plant decodes each effector's six rotation
+//! numbers into a proper rotation (orthonormalised, `geometry.rs`) and tracks it along the
+//! sphere of rotations, and measures back that rotation's six numbers; the base policy
+//! commands the identity, and orientations do not enter success (what a hand holds keeps
+//! its offset in world axes).
 //!
 //! **Trainable dims (20).** Left arm 9 + right arm 9 + both grippers ([`TRAINABLE_DIMS`]):
 //! the paper's "20 arm-action dimensions"; the torso and head are left to the base policy.
@@ -33,6 +36,8 @@ pub use protocol::s1::{
     LEFT_ARM, LEFT_GRIPPER, POSITION_DIMS, RESIDUAL_BOUND, RIGHT_ARM, RIGHT_GRIPPER, STATE_DIMS,
     TORSO, TRAINABLE, TRAINABLE_DIMS, VELOCITY_BASE, VELOCITY_DIMS,
 };
+
+use crate::geometry::{Vec3, vec3};
 
 /// One S1 action frame.
 pub type Action = protocol::Action<ACTION_DIMS>;
@@ -104,18 +109,18 @@ pub fn proprio_only(state: &State) -> State {
     s
 }
 
-/// The position `[x, y, z]` of `effector` in an action (offset from its home).
-pub fn position(action: &Action, effector: Effector) -> [f64; 3] {
+/// The position of `effector` in an action (offset from its home).
+pub fn position(action: &Action, effector: Effector) -> Vec3 {
     let b = effector.base();
-    [
+    vec3(
         f64::from(action.0[b]),
         f64::from(action.0[b + 1]),
         f64::from(action.0[b + 2]),
-    ]
+    )
 }
 
 /// Sets the position of `effector` in an action.
-pub fn set_position(action: &mut Action, effector: Effector, p: [f64; 3]) {
+pub fn set_position(action: &mut Action, effector: Effector, p: Vec3) {
     let b = effector.base();
     for (k, x) in p.iter().enumerate() {
         action.0[b + k] = *x as f32;
@@ -123,13 +128,13 @@ pub fn set_position(action: &mut Action, effector: Effector, p: [f64; 3]) {
 }
 
 /// The position of `effector` in a state (same dims as the action).
-pub fn state_position(state: &State, effector: Effector) -> [f64; 3] {
+pub fn state_position(state: &State, effector: Effector) -> Vec3 {
     let b = effector.base();
-    [
+    vec3(
         f64::from(state.0[b]),
         f64::from(state.0[b + 1]),
         f64::from(state.0[b + 2]),
-    ]
+    )
 }
 
 #[cfg(test)]

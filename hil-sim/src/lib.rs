@@ -8,6 +8,7 @@
 //!
 //! * [`rng`], [`clock`]: deterministic randomness from a `u64` seed, simulated time.
 //! * [`layout`]: the S1 action / state layout and the 20 trainable dims.
+//! * [`geometry`]: vectors, orientations and poses (`nalgebra`); the 6D rotation dims.
 //! * [`body`], [`trajectory`]: how the end effectors follow issued frames; keyframed motion.
 //! * [`tasks`]: `toss`, `pen-cap`, `box-open` — plants, evaluation sets, success rules.
 //! * [`base_policy`]: chunks with the paper's systematic errors, latency, the RL token.
@@ -37,6 +38,7 @@ pub mod clock;
 mod controller_side;
 pub mod environment;
 pub mod episode;
+pub mod geometry;
 pub mod lateness;
 pub mod layout;
 pub mod metrics;

@@ -5,6 +5,7 @@
 //! 3p_{t−2} − p_{t−3})·f³`, so a frame's value is attributed to the window containing it and
 //! the differences straddle window boundaries (a jolt at a chunk handover shows up).
 
+use crate::geometry::Vec3;
 use crate::layout::{Effector, State, state_position};
 use core::ops::Range;
 
@@ -38,23 +39,19 @@ pub struct Smoothness {
     pub pauses: u32,
 }
 
-fn second(p: &[[f64; 3]], t: usize, f: f64) -> f64 {
-    (0..3)
-        .map(|k| (p[t][k] - 2.0 * p[t - 1][k] + p[t - 2][k]) * f * f)
-        .map(|a| a * a)
-        .sum()
+/// The squared acceleration at frame `t` (second difference at rate `f`).
+fn second(p: &[Vec3], t: usize, f: f64) -> f64 {
+    ((p[t] - p[t - 1] * 2.0 + p[t - 2]) * f * f).norm_squared()
 }
 
-fn third(p: &[[f64; 3]], t: usize, f: f64) -> f64 {
-    (0..3)
-        .map(|k| (p[t][k] - 3.0 * p[t - 1][k] + 3.0 * p[t - 2][k] - p[t - 3][k]) * f * f * f)
-        .map(|j| j * j)
-        .sum()
+/// The squared jerk at frame `t` (third difference at rate `f`).
+fn third(p: &[Vec3], t: usize, f: f64) -> f64 {
+    ((p[t] - p[t - 1] * 3.0 + p[t - 2] * 3.0 - p[t - 3]) * f * f * f).norm_squared()
 }
 
 /// RMS acceleration and jerk of `track` (one position per frame) over the frames of
 /// `window`; frames without enough history are skipped.
-pub fn window_stats(track: &[[f64; 3]], window: Range<usize>, rate_hz: f64) -> WindowStats {
+pub fn window_stats(track: &[Vec3], window: Range<usize>, rate_hz: f64) -> WindowStats {
     let (mut sa, mut na, mut sj, mut nj) = (0.0, 0usize, 0.0, 0usize);
     for t in window.start..window.end.min(track.len()) {
         if t >= 2 {
@@ -74,7 +71,7 @@ pub fn window_stats(track: &[[f64; 3]], window: Range<usize>, rate_hz: f64) -> W
 
 /// Smoothness of one effector's `track` over `windows`.
 pub fn effector_smoothness(
-    track: &[[f64; 3]],
+    track: &[Vec3],
     windows: &[Range<usize>],
     rate_hz: f64,
 ) -> EffectorSmoothness {
@@ -100,7 +97,7 @@ pub fn smoothness(
     rate_hz: f64,
 ) -> Smoothness {
     let effectors = Effector::ALL.map(|e| {
-        let track: Vec<[f64; 3]> = states.iter().map(|s| state_position(s, e)).collect();
+        let track: Vec<Vec3> = states.iter().map(|s| state_position(s, e)).collect();
         effector_smoothness(&track, windows, rate_hz)
     });
     Smoothness { effectors, pauses }
@@ -109,11 +106,12 @@ pub fn smoothness(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::vec3;
 
     #[test]
     fn constant_velocity_has_no_acceleration_or_jerk() {
-        let track: Vec<[f64; 3]> = (0..60)
-            .map(|t| [0.25 * t as f64 / 30.0, 0.1, -0.5 * t as f64 / 30.0])
+        let track: Vec<Vec3> = (0..60)
+            .map(|t| vec3(0.25 * t as f64 / 30.0, 0.1, -0.5 * t as f64 / 30.0))
             .collect();
         let s = effector_smoothness(&track, &[0..30, 30..60], 30.0);
         for w in s.windows.iter().chain([&s.episode]) {
@@ -130,7 +128,7 @@ mod tests {
             if !(30..35).contains(&t) {
                 x += 0.5 / 30.0;
             }
-            track.push([x, 0.0, 0.0]);
+            track.push(vec3(x, 0.0, 0.0));
         }
         let s = effector_smoothness(&track, &[0..24, 24..36, 36..60], 30.0);
         assert!(s.windows[0].rms_accel < 1e-9);
@@ -140,10 +138,10 @@ mod tests {
 
     #[test]
     fn constant_acceleration_has_that_acceleration_and_no_jerk() {
-        let track: Vec<[f64; 3]> = (0..40)
+        let track: Vec<Vec3> = (0..40)
             .map(|t| {
                 let s = t as f64 / 30.0;
-                [0.5 * 2.0 * s * s, 0.0, 0.0]
+                vec3(0.5 * 2.0 * s * s, 0.0, 0.0)
             })
             .collect();
         let w = window_stats(&track, 3..40, 30.0);

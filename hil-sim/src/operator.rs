@@ -26,6 +26,7 @@
 //! Both modes set the chunk's [`Intervention`] flag.
 
 use crate::base_policy::join_committed;
+use crate::geometry::{Vec3, vec3};
 use crate::layout::{ACTION_DIMS, Action, BUDGET, Effector, HORIZON, TRAINABLE_DIMS};
 use crate::rng::{SimRng, Stream};
 use crate::tasks::{Plan, Skill, Task, TaskConfig, TaskKind};
@@ -160,7 +161,7 @@ pub enum InterventionMode {
 pub struct PersonModel {
     /// Where its eyes are (world, m): beside the robot for a residual hand controller,
     /// the robot's head camera in VR.
-    pub eye: [f64; 3],
+    pub eye: Vec3,
     /// Lateral perception error per metre of distance (standard deviation, rad).
     pub lateral_per_m: f64,
     /// Depth perception error per square metre of distance (standard deviation, 1/m).
@@ -185,7 +186,7 @@ impl PersonModel {
     /// A person beside the robot with a hand controller (calibrated on toss's far bins:
     /// about 80 % success with residual corrections).
     pub const HUMAN: Self = Self {
-        eye: [-0.40, -0.70, 1.65],
+        eye: vec3(-0.40, -0.70, 1.65),
         lateral_per_m: 0.004,
         depth_per_m2: 0.004,
         visible_deviation: 0.008,
@@ -200,7 +201,7 @@ impl PersonModel {
     /// The same person teleoperating in VR through the robot's head camera (calibrated on
     /// toss's far bins: about 30 % success).
     pub const VR: Self = Self {
-        eye: [0.05, 0.0, 1.45],
+        eye: vec3(0.05, 0.0, 1.45),
         offset_sd: 0.006,
         timing_sd: 0.04,
         ..Self::HUMAN
@@ -208,19 +209,19 @@ impl PersonModel {
 
     /// Perceives the world point `p`: a lateral error across the line of sight and a
     /// depth error along it.
-    pub fn perceive(&self, p: [f64; 3], rng: &mut SimRng) -> [f64; 3] {
-        let ray = [p[0] - self.eye[0], p[1] - self.eye[1], p[2] - self.eye[2]];
-        let d = (ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]).sqrt();
+    pub fn perceive(&self, p: Vec3, rng: &mut SimRng) -> Vec3 {
+        let ray = p - self.eye;
+        let d = ray.norm();
         if d < 1e-6 {
             return p;
         }
-        let u = [ray[0] / d, ray[1] / d, ray[2] / d];
+        let u = ray / d;
         let lateral = self.lateral_per_m * d;
         let depth = self.depth_per_m2 * d * d;
         let mut out = p;
         // Isotropic error, then its component along the ray resized to the depth error.
-        let e = [rng.gauss(1.0), rng.gauss(1.0), rng.gauss(1.0)];
-        let along = e[0] * u[0] + e[1] * u[1] + e[2] * u[2];
+        let e = vec3(rng.gauss(1.0), rng.gauss(1.0), rng.gauss(1.0));
+        let along = e.dot(&u);
         for k in 0..3 {
             let across = e[k] - along * u[k];
             out[k] += lateral * across + depth * along * u[k];

@@ -4,6 +4,8 @@
 //! joined by minimum-jerk segments (zero velocity and acceleration at each key). The toss
 //! swing, which must not stop, has its own profile in `tasks::toss`.
 
+use nalgebra::SVector;
+
 /// Minimum-jerk blend `10s³ − 15s⁴ + 6s⁵` of `s` clamped to `[0, 1]`.
 pub fn min_jerk(s: f64) -> f64 {
     let s = s.clamp(0.0, 1.0);
@@ -11,17 +13,18 @@ pub fn min_jerk(s: f64) -> f64 {
 }
 
 /// A `D`-dim path through keyframes `(frame, value)`, constant before the first key and
-/// after the last.
+/// after the last. Values are vectors (a position is a [`crate::geometry::Vec3`]); an
+/// array of `D` numbers converts into one.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Path<const D: usize> {
-    keys: Vec<(f64, [f64; D])>,
+    keys: Vec<(f64, SVector<f64, D>)>,
 }
 
 impl<const D: usize> Path<D> {
     /// A path that starts at `value`, held from frame 0.
-    pub fn start(value: [f64; D]) -> Self {
+    pub fn start(value: impl Into<SVector<f64, D>>) -> Self {
         Self {
-            keys: vec![(0.0, value)],
+            keys: vec![(0.0, value.into())],
         }
     }
 
@@ -33,14 +36,14 @@ impl<const D: usize> Path<D> {
     }
 
     /// Moves from the last value (at the last key's frame) to `value`, arriving at `frame`.
-    pub fn move_to(mut self, frame: f64, value: [f64; D]) -> Self {
-        self.keys.push((frame, value));
+    pub fn move_to(mut self, frame: f64, value: impl Into<SVector<f64, D>>) -> Self {
+        self.keys.push((frame, value.into()));
         self
     }
 
     /// The last keyed value.
-    pub fn last(&self) -> [f64; D] {
-        self.keys.last().map_or([0.0; D], |k| k.1)
+    pub fn last(&self) -> SVector<f64, D> {
+        self.keys.last().map_or_else(SVector::zeros, |k| k.1)
     }
 
     /// The frame of the last key.
@@ -49,9 +52,9 @@ impl<const D: usize> Path<D> {
     }
 
     /// The value at (possibly fractional) `frame`.
-    pub fn at(&self, frame: f64) -> [f64; D] {
+    pub fn at(&self, frame: f64) -> SVector<f64, D> {
         let Some(first) = self.keys.first() else {
-            return [0.0; D];
+            return SVector::zeros();
         };
         if frame <= first.0 {
             return first.1;
@@ -65,35 +68,11 @@ impl<const D: usize> Path<D> {
                 } else {
                     1.0
                 };
-                let mut out = [0.0; D];
-                for k in 0..D {
-                    out[k] = v0[k] + (v1[k] - v0[k]) * s;
-                }
-                return out;
+                return v0 + (v1 - v0) * s;
             }
         }
         self.last()
     }
-}
-
-/// `a + b`.
-pub fn add3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-/// `a − b`.
-pub fn sub3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-/// `s·a`.
-pub fn scale3(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-
-/// Euclidean norm.
-pub fn norm3(a: [f64; 3]) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
 }
 
 #[cfg(test)]
@@ -106,10 +85,10 @@ mod tests {
             .hold_until(6.0)
             .move_to(16.0, [1.0])
             .move_to(20.0, [0.5]);
-        assert_eq!(p.at(0.0), [0.0]);
-        assert_eq!(p.at(6.0), [0.0]);
+        assert_eq!(p.at(0.0)[0], 0.0);
+        assert_eq!(p.at(6.0)[0], 0.0);
         assert!((p.at(11.0)[0] - 0.5).abs() < 1e-12);
-        assert_eq!(p.at(16.0), [1.0]);
-        assert_eq!(p.at(100.0), [0.5]);
+        assert_eq!(p.at(16.0)[0], 1.0);
+        assert_eq!(p.at(100.0)[0], 0.5);
     }
 }

@@ -118,13 +118,10 @@ fn the_person_misjudges_far_positions_by_centimetres_and_near_ones_by_millimetre
     let person = PersonModel::HUMAN;
     let rms = |distance: f64| {
         let mut rng = SimRng::new(3, Stream::User);
-        let p = [person.eye[0] + distance, person.eye[1], person.eye[2]];
+        let p = person.eye + hil_sim::geometry::vec3(distance, 0.0, 0.0);
         let n = 2000;
         let sum: f64 = (0..n)
-            .map(|_| {
-                let q = person.perceive(p, &mut rng);
-                (0..3).map(|k| (q[k] - p[k]).powi(2)).sum::<f64>()
-            })
+            .map(|_| (person.perceive(p, &mut rng) - p).norm_squared())
             .sum();
         (sum / f64::from(n)).sqrt()
     };

@@ -35,10 +35,7 @@ fn training_episodes_vary_around_the_nominal_scene_and_evaluation_stays_nominal(
             });
             let mut k = 0;
             home.map_points(|p| {
-                let d = (0..3)
-                    .map(|i| (points[k][i] - p[i]).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
+                let d = (points[k] - p).norm();
                 assert!(d < 0.10, "{kind:?}: a point moved {d} m");
                 moved += usize::from(d > 0.0);
                 k += 1;

@@ -24,9 +24,10 @@ use super::{
     compose_state, gripper_crossing, initial_action, outcome_of, step_body,
 };
 use crate::body::{Body, BodyParams};
+use crate::geometry::{Vec3, vec3};
 use crate::layout::{Action, Effector, RIGHT_GRIPPER, State};
 use crate::rng::SimRng;
-use crate::trajectory::{Path, add3, sub3};
+use crate::trajectory::Path;
 use protocol::Outcome;
 
 /// Number of configurations.
@@ -47,7 +48,7 @@ pub const SEAM_WIDTHS: [f64; CONFIGS] = [
 /// Blade width, m.
 pub const BLADE_WIDTH: f64 = 0.001;
 /// Blade tip relative to the right end effector, m.
-pub const BLADE_OFFSET: [f64; 3] = [0.0, 0.0, -0.10];
+pub const BLADE_OFFSET: Vec3 = vec3(0.0, 0.0, -0.10);
 /// Half-length of the seam along x, m.
 pub const SEAM_HALF_LENGTH: f64 = 0.12;
 /// Cut length that severs the tape, m.
@@ -69,7 +70,7 @@ pub const LEFT_BIAS_SLOPE: f64 = 0.00004;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scene {
     /// Centre of the seam on the box top (world).
-    pub seam: [f64; 3],
+    pub seam: Vec3,
     /// Seam width, m.
     pub width: f64,
 }
@@ -79,19 +80,19 @@ impl Scene {
     pub fn of(index: usize) -> Self {
         let index = index % CONFIGS;
         Self {
-            seam: [BOX_X[index % 2], BOX_Y[index / 2], BOX_TOP],
+            seam: vec3(BOX_X[index % 2], BOX_Y[index / 2], BOX_TOP),
             width: SEAM_WIDTHS[index],
         }
     }
 
     pub(crate) fn from_obs(obs: &[f64; 12]) -> Self {
         Self {
-            seam: [obs[0], obs[1], obs[2]],
+            seam: vec3(obs[0], obs[1], obs[2]),
             width: obs[3],
         }
     }
 
-    fn obs(&self, tip: [f64; 3], left: [f64; 3]) -> [f64; 12] {
+    fn obs(&self, tip: Vec3, left: Vec3) -> [f64; 12] {
         let s = self.seam;
         [
             s[0], s[1], s[2], self.width, tip[0], tip[1], tip[2], left[0], left[1], left[2], 0.0,
@@ -143,21 +144,21 @@ impl Scene {
         let home_r = HOME[Effector::Right as usize];
         let y = self.seam[1] + self.aim_offset(skill);
         let (x, z) = (self.seam[0], self.seam[2]);
-        let hand = |tip: [f64; 3]| sub3(sub3(tip, BLADE_OFFSET), home_r);
-        let press = sub3([x, self.seam[1] + 0.10, z], home_l);
+        let hand = |tip: Vec3| tip - BLADE_OFFSET - home_r;
+        let press = vec3(x, self.seam[1] + 0.10, z) - home_l;
         let right = Path::start([0.0; 3])
             .hold_until(6.0)
-            .move_to(50.0, hand([x - 0.07, y, z + 0.03]))
-            .move_to(86.0, hand([x - 0.07, y, z - 0.006]))
+            .move_to(50.0, hand(vec3(x - 0.07, y, z + 0.03)))
+            .move_to(86.0, hand(vec3(x - 0.07, y, z - 0.006)))
             .hold_until(92.0)
-            .move_to(140.0, hand([x + 0.07, y, z - 0.006]))
-            .move_to(160.0, hand([x + 0.07, y, z + 0.05]));
+            .move_to(140.0, hand(vec3(x + 0.07, y, z - 0.006)))
+            .move_to(160.0, hand(vec3(x + 0.07, y, z + 0.05)));
         let left = Path::start([0.0; 3])
             .hold_until(6.0)
-            .move_to(40.0, add3(press, [0.0, 0.0, 0.03]))
-            .move_to(56.0, add3(press, [0.0, 0.0, -0.003]))
+            .move_to(40.0, press + vec3(0.0, 0.0, 0.03))
+            .move_to(56.0, press + vec3(0.0, 0.0, -0.003))
             .hold_until(150.0)
-            .move_to(170.0, add3(press, [0.0, 0.0, 0.05]));
+            .move_to(170.0, press + vec3(0.0, 0.0, 0.05));
         ArmPlan {
             left,
             right,
@@ -182,7 +183,8 @@ pub struct BoxOpen {
     reset: Reset,
     scene: Scene,
     body: Body,
-    blade_in_hand: [f64; 3],
+    /// The blade tip's offset from the right hand (world axes).
+    blade_in_hand: Vec3,
     blade: Blade,
     tip_z: f64,
     status: TaskStatus,
@@ -197,10 +199,10 @@ impl BoxOpen {
             Reset::Nominal => Scene::of(index),
             Reset::Varied => Scene::of(index).varied(rng),
         };
-        let initial = initial_action([0.0; 3], [0.0; 3], [0.0, 1.0]);
+        let initial = initial_action(Vec3::zeros(), Vec3::zeros(), [0.0, 1.0]);
         let body = Body::new(params, HOME, &initial);
-        let blade_in_hand = add3(BLADE_OFFSET, [0.0, rng.gauss(IN_HAND_SIGMA), 0.0]);
-        let tip_z = add3(body.world(Effector::Right), blade_in_hand)[2];
+        let blade_in_hand = BLADE_OFFSET + vec3(0.0, rng.gauss(IN_HAND_SIGMA), 0.0);
+        let tip_z = body.holding(Effector::Right, &blade_in_hand)[2];
         Self {
             index,
             reset,
@@ -255,7 +257,7 @@ impl Plant for BoxOpen {
             let grip = body.measured(RIGHT_GRIPPER);
             let crossing = gripper_crossing(grip_before, grip);
             grip_before = grip;
-            let tip = add3(body.world(Effector::Right), blade_in_hand);
+            let tip = body.holding(Effector::Right, &blade_in_hand);
             let before = *tip_z;
             *tip_z = tip[2];
             if status.is_terminal() {
@@ -314,7 +316,7 @@ impl Plant for BoxOpen {
     }
 
     fn observe(&self) -> State {
-        let tip = add3(self.body.world(Effector::Right), self.blade_in_hand);
+        let tip = self.body.holding(Effector::Right, &self.blade_in_hand);
         let flags = [
             matches!(self.blade, Blade::Inserted { .. }),
             matches!(self.blade, Blade::Inserted { from_x, to_x } if to_x - from_x >= CUT_LENGTH),

@@ -17,6 +17,7 @@ pub mod pen_cap;
 pub mod toss;
 
 use crate::body::{Body, BodyParams, SUBSTEPS};
+use crate::geometry::{Vec3, vec3};
 use crate::layout::{
     Action, FLAGS_BASE, HEAD_TILT, LEFT_GRIPPER, OBS_BASE, PROGRESS, RIGHT_GRIPPER, STATE_DIMS,
     State, TASK_ONE_HOT,
@@ -28,7 +29,11 @@ use protocol::Outcome;
 
 /// Home (world, metres) of the left arm, right arm and torso effectors: action offset zero.
 /// World frame: x forward, y left, z up from the floor; the table top is at 0.75 m.
-pub const HOME: [[f64; 3]; 3] = [[0.30, 0.25, 1.00], [0.30, -0.25, 1.00], [0.0, 0.0, 1.20]];
+pub const HOME: [Vec3; 3] = [
+    vec3(0.30, 0.25, 1.00),
+    vec3(0.30, -0.25, 1.00),
+    vec3(0.0, 0.0, 1.20),
+];
 
 /// Height of the table top, m.
 pub const TABLE_Z: f64 = 0.75;
@@ -288,7 +293,7 @@ impl Scene {
 
     /// The scene with every world position it holds (objects, bins, caps, seams) passed
     /// through `f`: what a person who misjudges positions perceives.
-    pub fn map_points(&self, mut f: impl FnMut([f64; 3]) -> [f64; 3]) -> Self {
+    pub fn map_points(&self, mut f: impl FnMut(Vec3) -> Vec3) -> Self {
         match *self {
             Self::Toss(mut s) => {
                 s.object = f(s.object);
@@ -373,7 +378,7 @@ impl ArmPlan {
 }
 
 /// The initial action of a task: arms at `left` / `right` offsets, grippers as given.
-pub fn initial_action(left: [f64; 3], right: [f64; 3], grips: [f64; 2]) -> Action {
+pub fn initial_action(left: Vec3, right: Vec3, grips: [f64; 2]) -> Action {
     let mut a = Action::ZERO;
     crate::layout::set_position(&mut a, crate::layout::Effector::Left, left);
     crate::layout::set_position(&mut a, crate::layout::Effector::Right, right);

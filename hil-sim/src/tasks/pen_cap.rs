@@ -26,9 +26,10 @@ use super::{
     compose_state, gripper_crossing, initial_action, outcome_of, step_body,
 };
 use crate::body::{Body, BodyParams};
+use crate::geometry::{Vec3, vec3};
 use crate::layout::{Action, Effector, LEFT_GRIPPER, RIGHT_GRIPPER, State};
 use crate::rng::SimRng;
-use crate::trajectory::{Path, add3, scale3, sub3};
+use crate::trajectory::Path;
 use protocol::Outcome;
 
 /// Number of configurations.
@@ -37,30 +38,34 @@ pub const CONFIGS: usize = 12;
 pub const EPISODE_FRAMES: u32 = 150;
 
 /// Pen tip relative to the left end effector (pen held upright), m.
-pub const PEN_OFFSET: [f64; 3] = [0.0, 0.0, 0.07];
+pub const PEN_OFFSET: Vec3 = vec3(0.0, 0.0, 0.07);
 /// Cap mouth relative to the point the fingers hold (cap centre), m.
-pub const MOUTH_OFFSET: [f64; 3] = [0.0, 0.0, -0.025];
+pub const MOUTH_OFFSET: Vec3 = vec3(0.0, 0.0, -0.025);
 /// Where the pen tip meets the cap for the mean hand state (world), m.
-pub const MEET: [f64; 3] = [0.45, 0.02, 1.00];
+pub const MEET: Vec3 = vec3(0.45, 0.02, 1.00);
 /// Fraction of the initial left-hand offset by which the meeting point moves.
 pub const MEET_GAIN: f64 = 0.1;
 /// Mean cap position (centre of the standing cap, world), m.
-pub const CAP_MEAN: [f64; 3] = [0.48, -0.12, TABLE_Z + 0.025];
+pub const CAP_MEAN: Vec3 = vec3(0.48, -0.12, TABLE_Z + 0.025);
 /// Cap positions relative to [`CAP_MEAN`], m.
-pub const CAP_OFFSETS: [[f64; 3]; 3] = [[-0.015, -0.012, 0.0], [0.0; 3], [0.015, 0.012, 0.0]];
+pub const CAP_OFFSETS: [Vec3; 3] = [
+    vec3(-0.015, -0.012, 0.0),
+    vec3(0.0, 0.0, 0.0),
+    vec3(0.015, 0.012, 0.0),
+];
 /// Initial left-hand offsets from home per hand state, m.
-pub const LEFT_STARTS: [[f64; 3]; 4] = [
-    [-0.0286, -0.0214, 0.03],
-    [0.100, -0.0071, -0.02],
-    [-0.0929, 0.0357, 0.01],
-    [0.0786, 0.0643, -0.03],
+pub const LEFT_STARTS: [Vec3; 4] = [
+    vec3(-0.0286, -0.0214, 0.03),
+    vec3(0.100, -0.0071, -0.02),
+    vec3(-0.0929, 0.0357, 0.01),
+    vec3(0.0786, 0.0643, -0.03),
 ];
 /// Initial right-hand offsets from home per hand state, m.
-pub const RIGHT_STARTS: [[f64; 3]; 4] = [
-    [0.0, 0.0, 0.0],
-    [0.05, -0.03, 0.02],
-    [-0.04, 0.02, -0.03],
-    [0.03, 0.05, 0.04],
+pub const RIGHT_STARTS: [Vec3; 4] = [
+    vec3(0.0, 0.0, 0.0),
+    vec3(0.05, -0.03, 0.02),
+    vec3(-0.04, 0.02, -0.03),
+    vec3(0.03, 0.05, 0.04),
 ];
 /// Insertion clearance across the pen axis, m.
 pub const CLEARANCE: f64 = 0.005;
@@ -83,11 +88,11 @@ pub const ADAPTATION: f64 = 0.3;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scene {
     /// Cap centre on the table (world).
-    pub cap: [f64; 3],
+    pub cap: Vec3,
     /// Initial left-hand offset from home (the hand state as seen).
-    pub left_start: [f64; 3],
+    pub left_start: Vec3,
     /// Initial right-hand offset from home.
-    pub right_start: [f64; 3],
+    pub right_start: Vec3,
 }
 
 impl Scene {
@@ -95,7 +100,7 @@ impl Scene {
     pub fn of(index: usize) -> Self {
         let hand = (index / 3) % 4;
         Self {
-            cap: add3(CAP_MEAN, CAP_OFFSETS[index % 3]),
+            cap: CAP_MEAN + CAP_OFFSETS[index % 3],
             left_start: LEFT_STARTS[hand],
             right_start: RIGHT_STARTS[hand],
         }
@@ -103,13 +108,13 @@ impl Scene {
 
     pub(crate) fn from_obs(obs: &[f64; 12]) -> Self {
         Self {
-            cap: [obs[0], obs[1], obs[2]],
-            left_start: [obs[3], obs[4], obs[5]],
-            right_start: [obs[6], obs[7], obs[8]],
+            cap: vec3(obs[0], obs[1], obs[2]),
+            left_start: vec3(obs[3], obs[4], obs[5]),
+            right_start: vec3(obs[6], obs[7], obs[8]),
         }
     }
 
-    fn obs(&self, tip: [f64; 3]) -> [f64; 12] {
+    fn obs(&self, tip: Vec3) -> [f64; 12] {
         let (c, l, r) = (self.cap, self.left_start, self.right_start);
         [
             c[0], c[1], c[2], l[0], l[1], l[2], r[0], r[1], r[2], tip[0], tip[1], tip[2],
@@ -153,8 +158,8 @@ impl Scene {
     }
 
     /// Where the pen tip meets the cap (world), without the in-hand variation.
-    pub fn meeting_point(&self) -> [f64; 3] {
-        add3(MEET, scale3(self.left_start, MEET_GAIN))
+    pub fn meeting_point(&self) -> Vec3 {
+        MEET + self.left_start * MEET_GAIN
     }
 
     /// The motion for this scene under `skill`.
@@ -167,25 +172,25 @@ impl Scene {
             Skill::Base => ADAPTATION,
         };
         // Where the hand goes for the cap, and where it believes the pen tip will be.
-        let grasp = add3(CAP_MEAN, scale3(sub3(self.cap, CAP_MEAN), gain));
-        let tip = add3(MEET, scale3(sub3(meet, MEET), gain));
-        let hand_for_mouth = |mouth: [f64; 3]| sub3(sub3(mouth, MOUTH_OFFSET), home_r);
-        let g = sub3(grasp, home_r);
-        let pre = hand_for_mouth(add3(tip, [0.0, 0.0, 0.03]));
-        let inserted = hand_for_mouth(add3(tip, [0.0, 0.0, -0.015]));
+        let grasp = CAP_MEAN + (self.cap - CAP_MEAN) * gain;
+        let tip = MEET + (meet - MEET) * gain;
+        let hand_for_mouth = |mouth: Vec3| mouth - MOUTH_OFFSET - home_r;
+        let g = grasp - home_r;
+        let pre = hand_for_mouth(tip + vec3(0.0, 0.0, 0.03));
+        let inserted = hand_for_mouth(tip + vec3(0.0, 0.0, -0.015));
         let right = Path::start(self.right_start)
             .hold_until(6.0)
-            .move_to(34.0, add3(g, [0.0, 0.0, 0.06]))
+            .move_to(34.0, g + vec3(0.0, 0.0, 0.06))
             .move_to(46.0, g)
             .hold_until(52.0)
             .move_to(86.0, pre)
             .hold_until(92.0)
             .move_to(122.0, inserted)
             .hold_until(130.0)
-            .move_to(146.0, add3(inserted, [0.0, 0.0, 0.06]));
+            .move_to(146.0, inserted + vec3(0.0, 0.0, 0.06));
         let left = Path::start(self.left_start)
             .hold_until(6.0)
-            .move_to(60.0, sub3(sub3(meet, PEN_OFFSET), home_l));
+            .move_to(60.0, meet - PEN_OFFSET - home_l);
         ArmPlan {
             left,
             right,
@@ -203,8 +208,14 @@ impl Scene {
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Cap {
     OnTable,
-    Held { offset: [f64; 3] },
-    Engaged { offset: [f64; 3], seated: bool },
+    /// Held at `offset` (its centre) from the right hand (world axes).
+    Held {
+        offset: Vec3,
+    },
+    Engaged {
+        offset: Vec3,
+        seated: bool,
+    },
     Released,
 }
 
@@ -215,7 +226,8 @@ pub struct PenCap {
     reset: Reset,
     scene: Scene,
     body: Body,
-    pen_in_hand: [f64; 3],
+    /// The pen tip's offset from the left hand (world axes).
+    pen_in_hand: Vec3,
     cap: Cap,
     status: TaskStatus,
     frame: u32,
@@ -232,10 +244,8 @@ impl PenCap {
             Reset::Varied => Scene::of(index).varied(rng),
         };
         let initial = initial_action(scene.left_start, scene.right_start, [1.0, 0.0]);
-        let pen_in_hand = add3(
-            PEN_OFFSET,
-            [rng.gauss(IN_HAND_SIGMA), rng.gauss(IN_HAND_SIGMA), 0.0],
-        );
+        let pen_in_hand =
+            PEN_OFFSET + vec3(rng.gauss(IN_HAND_SIGMA), rng.gauss(IN_HAND_SIGMA), 0.0);
         Self {
             index,
             reset,
@@ -270,8 +280,13 @@ impl PenCap {
         self.misalignment
     }
 
-    fn tip(body: &Body, pen_in_hand: [f64; 3]) -> [f64; 3] {
-        add3(body.world(Effector::Left), pen_in_hand)
+    fn tip(body: &Body, pen_in_hand: Vec3) -> Vec3 {
+        body.holding(Effector::Left, &pen_in_hand)
+    }
+
+    /// The held cap's mouth (world).
+    fn mouth(body: &Body, offset: &Vec3) -> Vec3 {
+        body.holding(Effector::Right, offset) + MOUTH_OFFSET
     }
 }
 
@@ -303,13 +318,13 @@ impl Plant for PenCap {
             let tip = Self::tip(body, pen_in_hand);
             match (*cap, right_crossing) {
                 (Cap::OnTable, Some(true)) => {
-                    let d = sub3(scene.cap, hand);
+                    let d = scene.cap - hand;
                     if d[0].abs() <= CENTRING_RANGE
                         && d[1].abs() <= PAD_HALF_LENGTH
                         && d[2].abs() <= CENTRING_RANGE
                     {
                         *cap = Cap::Held {
-                            offset: [0.0, d[1], d[2]],
+                            offset: vec3(0.0, d[1], d[2]),
                         };
                     } else {
                         *status = TaskStatus::Failed(Failure::MissedGrasp);
@@ -328,7 +343,7 @@ impl Plant for PenCap {
                     };
                 }
                 (Cap::Held { offset }, None) => {
-                    let r = sub3(add3(add3(hand, offset), MOUTH_OFFSET), tip);
+                    let r = Self::mouth(body, &offset) - tip;
                     if let Some(before) = *mouth_z_before
                         && before > 0.0
                         && r[2] <= 0.0
@@ -347,7 +362,7 @@ impl Plant for PenCap {
                     *mouth_z_before = Some(r[2]);
                 }
                 (Cap::Engaged { offset, seated }, None) => {
-                    let r = sub3(add3(add3(hand, offset), MOUTH_OFFSET), tip);
+                    let r = Self::mouth(body, &offset) - tip;
                     if !seated && -r[2] >= SEAT_DEPTH {
                         *cap = Cap::Engaged {
                             offset,

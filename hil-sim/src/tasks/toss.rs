@@ -30,9 +30,10 @@ use super::{
     TaskStatus, compose_state, gripper_crossing, initial_action, outcome_of, step_body,
 };
 use crate::body::{Body, BodyParams, gripper_open_delay};
+use crate::geometry::{Vec3, vec3};
 use crate::layout::{Action, Effector, RIGHT_GRIPPER, State};
 use crate::rng::SimRng;
-use crate::trajectory::{Path, add3, norm3, scale3, sub3};
+use crate::trajectory::Path;
 use protocol::Outcome;
 
 /// Number of configurations.
@@ -41,13 +42,13 @@ pub const CONFIGS: usize = 18;
 pub const EPISODE_FRAMES: u32 = 126;
 
 /// Object centres on the table (world, m).
-pub const OBJECTS: [[f64; 3]; 3] = [
-    [0.46, -0.30, TABLE_Z + 0.035],
-    [0.52, -0.22, TABLE_Z + 0.035],
-    [0.44, -0.14, TABLE_Z + 0.035],
+pub const OBJECTS: [Vec3; 3] = [
+    vec3(0.46, -0.30, TABLE_Z + 0.035),
+    vec3(0.52, -0.22, TABLE_Z + 0.035),
+    vec3(0.44, -0.14, TABLE_Z + 0.035),
 ];
 /// Where the ideal swing releases the object (world, m).
-pub const RELEASE_POINT: [f64; 3] = [0.42, -0.20, 1.25];
+pub const RELEASE_POINT: Vec3 = vec3(0.42, -0.20, 1.25);
 /// Elevation of the release velocity, rad (40°).
 pub const RELEASE_ELEVATION: f64 = 40.0 * core::f64::consts::PI / 180.0;
 /// Horizontal distances of the bins from the release point, m.
@@ -105,11 +106,11 @@ pub fn capture_half_extent() -> [f64; 2] {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scene {
     /// Object centre (world).
-    pub object: [f64; 3],
+    pub object: Vec3,
     /// Bin opening centre (world).
-    pub bin: [f64; 3],
+    pub bin: Vec3,
     /// The right hand's start, as an offset from home (zero in every nominal scene).
-    pub hand_start: [f64; 3],
+    pub hand_start: Vec3,
 }
 
 impl Scene {
@@ -121,12 +122,12 @@ impl Scene {
         let bearing = if bin < 3 { BIN_BEARING } else { -BIN_BEARING };
         Self {
             object,
-            bin: [
+            bin: vec3(
                 RELEASE_POINT[0] + distance * bearing.cos(),
                 RELEASE_POINT[1] + distance * bearing.sin(),
                 BIN_HEIGHT,
-            ],
-            hand_start: [0.0; 3],
+            ),
+            hand_start: Vec3::zeros(),
         }
     }
 
@@ -146,13 +147,13 @@ impl Scene {
 
     pub(crate) fn from_obs(obs: &[f64; 12]) -> Self {
         Self {
-            object: [obs[0], obs[1], obs[2]],
-            bin: [obs[3], obs[4], obs[5]],
-            hand_start: [obs[9], obs[10], obs[11]],
+            object: vec3(obs[0], obs[1], obs[2]),
+            bin: vec3(obs[3], obs[4], obs[5]),
+            hand_start: vec3(obs[9], obs[10], obs[11]),
         }
     }
 
-    fn obs(&self, object_now: [f64; 3]) -> [f64; 12] {
+    fn obs(&self, object_now: Vec3) -> [f64; 12] {
         let o = self.object;
         let b = self.bin;
         let n = object_now;
@@ -217,11 +218,11 @@ impl Scene {
         let params = BodyParams::S1;
         let home = HOME[Effector::Right as usize];
         let (speed, bearing) = self.release(skill);
-        let dir = [
+        let dir = vec3(
             RELEASE_ELEVATION.cos() * bearing.cos(),
             RELEASE_ELEVATION.cos() * bearing.sin(),
             RELEASE_ELEVATION.sin(),
-        ];
+        );
         let grip = Path::start([0.0])
             .hold_until(42.0)
             .move_to(46.0, [1.0])
@@ -241,11 +242,11 @@ impl Scene {
             decel: f64::from(DECEL_FRAMES) / params.rate_hz,
         };
         let s_release = profile.distance((release_frame - f64::from(SWING_START)) / params.rate_hz);
-        let start = sub3(sub3(RELEASE_POINT, scale3(dir, s_release)), home);
-        let grasp = sub3(self.object, home);
+        let start = RELEASE_POINT - dir * s_release - home;
+        let grasp = self.object - home;
         let right = Path::start(self.hand_start)
             .hold_until(6.0)
-            .move_to(30.0, add3(grasp, [0.0, 0.0, 0.10]))
+            .move_to(30.0, grasp + vec3(0.0, 0.0, 0.10))
             .move_to(42.0, grasp)
             .hold_until(48.0)
             .move_to(f64::from(SWING_START), start);
@@ -312,8 +313,8 @@ impl SwingProfile {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plan {
     arms: ArmPlan,
-    swing_start: [f64; 3],
-    dir: [f64; 3],
+    swing_start: Vec3,
+    dir: Vec3,
     profile: SwingProfile,
 }
 
@@ -323,7 +324,7 @@ impl Plan {
         let mut a = self.arms.action(frame);
         if frame > SWING_START {
             let t = f64::from(frame - SWING_START) / 30.0;
-            let p = add3(self.swing_start, scale3(self.dir, self.profile.distance(t)));
+            let p = self.swing_start + self.dir * self.profile.distance(t);
             crate::layout::set_position(&mut a, Effector::Right, p);
         }
         a
@@ -339,14 +340,20 @@ impl Plan {
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Object {
     OnTable,
-    Held { offset: [f64; 3] },
-    Flying { landing_frame: u32, in_bin: bool },
+    /// Held at `offset` from the hand (world axes).
+    Held {
+        offset: Vec3,
+    },
+    Flying {
+        landing_frame: u32,
+        in_bin: bool,
+    },
     Gone,
 }
 
 /// Where a thrown object crosses the bin plane, relative to the bin (along, across the
 /// throw), or `None` if it never reaches that height.
-pub fn landing_error(scene: &Scene, p: [f64; 3], v: [f64; 3]) -> Option<([f64; 2], f64)> {
+pub fn landing_error(scene: &Scene, p: Vec3, v: Vec3) -> Option<([f64; 2], f64)> {
     let dz = p[2] - BIN_HEIGHT;
     let disc = v[2] * v[2] + 2.0 * GRAVITY * dz;
     if disc < 0.0 {
@@ -373,7 +380,7 @@ pub struct Toss {
     status: TaskStatus,
     frame: u32,
     landing: Option<[f64; 2]>,
-    release: Option<([f64; 3], [f64; 3])>,
+    release: Option<(Vec3, Vec3)>,
 }
 
 impl Toss {
@@ -383,7 +390,7 @@ impl Toss {
             Reset::Nominal => Scene::of(index),
             Reset::Varied => Scene::of(index).varied(rng),
         };
-        let initial = initial_action([0.0; 3], scene.hand_start, [0.0, 0.0]);
+        let initial = initial_action(Vec3::zeros(), scene.hand_start, [0.0, 0.0]);
         Self {
             index,
             reset,
@@ -419,13 +426,13 @@ impl Toss {
     }
 
     /// Position and velocity of the object when it left the hand (world).
-    pub fn release_state(&self) -> Option<([f64; 3], [f64; 3])> {
+    pub fn release_state(&self) -> Option<(Vec3, Vec3)> {
         self.release
     }
 
-    fn object_now(&self) -> [f64; 3] {
+    fn object_now(&self) -> Vec3 {
         match self.object {
-            Object::Held { offset } => add3(self.body.world(Effector::Right), offset),
+            Object::Held { offset } => self.body.holding(Effector::Right, &offset),
             _ => self.scene.object,
         }
     }
@@ -450,15 +457,15 @@ impl Plant for Toss {
             let hand = body.world(Effector::Right);
             match (*object, crossing) {
                 (Object::OnTable, Some(true)) => {
-                    let offset = sub3(scene.object, hand);
-                    if norm3(offset) <= GRASP_TOLERANCE {
+                    let offset = scene.object - hand;
+                    if offset.norm() <= GRASP_TOLERANCE {
                         *object = Object::Held { offset };
                     } else {
                         *status = TaskStatus::Failed(Failure::MissedGrasp);
                     }
                 }
                 (Object::Held { offset }, Some(false)) => {
-                    let p = add3(hand, offset);
+                    let p = body.holding(Effector::Right, &offset);
                     let v = body.velocity(Effector::Right);
                     *release = Some((p, v));
                     match landing_error(&scene, p, v) {
