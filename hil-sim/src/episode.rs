@@ -134,15 +134,21 @@ impl EpisodeRecord {
         self.tokens.push(crate::base_policy::RlToken(token));
     }
 
-    /// RMS end-effector acceleration and jerk over both arms.
+    /// RMS end-effector acceleration and jerk over both arms, and the right end
+    /// effector's per chunk and across chunk handovers.
     pub fn arm_smoothness(&self) -> ArmSmoothness {
         let arms = &self.smoothness.effectors[..2];
         let mean_sq = |f: fn(&crate::metrics::WindowStats) -> f64| {
             (arms.iter().map(|e| f(&e.episode).powi(2)).sum::<f64>() / arms.len() as f64).sqrt()
         };
+        let right = &self.smoothness.effectors[crate::layout::Effector::Right as usize];
+        let per_chunk = right.per_chunk();
         ArmSmoothness {
             rms_acc: mean_sq(|w| w.rms_accel),
             rms_jerk: mean_sq(|w| w.rms_jerk),
+            right_chunk_acc: per_chunk.rms_accel,
+            right_chunk_jerk: per_chunk.rms_jerk,
+            right_boundary_jerk: right.boundary_jerk,
         }
     }
 

@@ -27,6 +27,28 @@ pub struct EffectorSmoothness {
     pub episode: WindowStats,
     /// Largest |jerk| of any frame, m/s³.
     pub max_jerk: f64,
+    /// The chunk-boundary discontinuity: RMS |jerk| of the frames whose third difference
+    /// straddles a handover from one chunk window to the next (the first three frames of
+    /// every window but the first), m/s³. Zero with fewer than two windows.
+    pub boundary_jerk: f64,
+}
+
+impl EffectorSmoothness {
+    /// RMS over the chunk windows of each window's RMS acceleration and jerk: the
+    /// per-chunk smoothness, every chunk weighing the same.
+    pub fn per_chunk(&self) -> WindowStats {
+        let n = self.windows.len();
+        if n == 0 {
+            return WindowStats::default();
+        }
+        let rms = |f: fn(&WindowStats) -> f64| {
+            (self.windows.iter().map(|w| f(w).powi(2)).sum::<f64>() / n as f64).sqrt()
+        };
+        WindowStats {
+            rms_accel: rms(|w| w.rms_accel),
+            rms_jerk: rms(|w| w.rms_jerk),
+        }
+    }
 }
 
 /// Smoothness of an episode.
@@ -78,6 +100,18 @@ pub fn effector_smoothness(
     let max_jerk = (3..track.len())
         .map(|t| third(track, t, rate_hz).sqrt())
         .fold(0.0, f64::max);
+    let straddling: Vec<f64> = windows
+        .iter()
+        .skip(1)
+        .flat_map(|w| w.start..(w.start + 3).min(w.end))
+        .filter(|&t| t >= 3 && t < track.len())
+        .map(|t| third(track, t, rate_hz))
+        .collect();
+    let boundary_jerk = if straddling.is_empty() {
+        0.0
+    } else {
+        (straddling.iter().sum::<f64>() / straddling.len() as f64).sqrt()
+    };
     EffectorSmoothness {
         windows: windows
             .iter()
@@ -85,6 +119,7 @@ pub fn effector_smoothness(
             .collect(),
         episode: window_stats(track, 0..track.len(), rate_hz),
         max_jerk,
+        boundary_jerk,
     }
 }
 
@@ -134,6 +169,17 @@ mod tests {
         assert!(s.windows[0].rms_accel < 1e-9);
         assert!(s.windows[1].rms_accel > 1.0 && s.windows[1].rms_jerk > 50.0);
         assert!(s.windows[2].rms_accel < 1e-9);
+        // A handover where the motion is steady (frame 24: its differences reach back to
+        // frame 21, all at constant speed) shows no discontinuity.
+        let smooth_handover = effector_smoothness(&track, &[0..24, 24..60], 30.0);
+        assert!(smooth_handover.boundary_jerk < 1e-9);
+        // A handover at the stop itself is a discontinuity.
+        let at_the_stop = effector_smoothness(&track, &[0..30, 30..60], 30.0);
+        assert!(at_the_stop.boundary_jerk > 50.0, "{at_the_stop:?}");
+        // Per chunk, the one jolted window of three weighs a third.
+        let per_chunk = s.per_chunk();
+        let want = (s.windows[1].rms_accel.powi(2) / 3.0).sqrt();
+        assert!((per_chunk.rms_accel - want).abs() < 1e-9, "{per_chunk:?}");
     }
 
     #[test]

@@ -71,13 +71,22 @@ pub struct DecisionEntry {
     pub late: bool,
 }
 
-/// RMS end-effector acceleration and jerk over both arms.
+/// Smoothness of an episode's executed motion: RMS end-effector acceleration and jerk over
+/// both arms, and the right end effector's per chunk and at chunk handovers.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ArmSmoothness {
-    /// m/s².
+    /// Over both arms and the whole episode, m/s².
     pub rms_acc: f64,
-    /// m/s³.
+    /// Over both arms and the whole episode, m/s³.
     pub rms_jerk: f64,
+    /// The right end effector's RMS acceleration within each chunk window, RMS over the
+    /// windows, m/s².
+    pub right_chunk_acc: f64,
+    /// The same for jerk, m/s³.
+    pub right_chunk_jerk: f64,
+    /// The right end effector's RMS jerk across chunk handovers (the frames whose third
+    /// difference straddles one), m/s³: the chunk-boundary discontinuity.
+    pub right_boundary_jerk: f64,
 }
 
 /// A whole episode.

@@ -2,8 +2,9 @@
 //!
 //! The JSON shape is the contract tools read:
 //! `{"task", "seed", "checkpoints": [{"episodes", "successes", "trials", "success_rate",
-//! "held_out_successes", "held_out_trials", "rms_acc", "rms_jerk"}], "smoothness":
-//! {"rms_acc", "rms_jerk"}, "training": [{"first", "last", "successes", "intervened"}]}`.
+//! "held_out_successes", "held_out_trials", "rms_acc", "rms_jerk", "right_chunk_acc",
+//! "right_chunk_jerk", "right_boundary_jerk"}], "smoothness": {"rms_acc", "rms_jerk"},
+//! "training": [{"first", "last", "successes", "intervened"}]}`.
 
 use anyhow::{Context, Result, bail};
 use plotters::coord::Shift;
@@ -39,6 +40,17 @@ pub struct CheckpointResult {
     /// RMS end-effector jerk over the evaluation set, m/s³.
     #[serde(default)]
     pub rms_jerk: f64,
+    /// The right end effector's RMS acceleration per chunk window, RMS over windows and
+    /// evaluation episodes, m/s² (0 in reports written before it was measured).
+    #[serde(default)]
+    pub right_chunk_acc: f64,
+    /// The same for jerk, m/s³.
+    #[serde(default)]
+    pub right_chunk_jerk: f64,
+    /// The right end effector's RMS jerk across chunk handovers, m/s³: the chunk-boundary
+    /// discontinuity.
+    #[serde(default)]
+    pub right_boundary_jerk: f64,
 }
 
 impl CheckpointResult {
@@ -53,6 +65,9 @@ impl CheckpointResult {
             held_out_trials: 0,
             rms_acc: 0.0,
             rms_jerk: 0.0,
+            right_chunk_acc: 0.0,
+            right_chunk_jerk: 0.0,
+            right_boundary_jerk: 0.0,
         }
     }
 
@@ -169,12 +184,13 @@ impl Report {
     pub fn to_csv(&self) -> String {
         let mut csv = String::from(
             "task,seed,episodes,successes,trials,success_rate,held_out_successes,\
-             held_out_trials,rms_acc,rms_jerk\n",
+             held_out_trials,rms_acc,rms_jerk,right_chunk_acc,right_chunk_jerk,\
+             right_boundary_jerk\n",
         );
         for point in &self.checkpoints {
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{:.4},{},{},{:.6},{:.6}",
+                "{},{},{},{},{},{:.4},{},{},{:.6},{:.6},{:.6},{:.6},{:.6}",
                 self.task,
                 self.seed,
                 point.episodes,
@@ -184,7 +200,10 @@ impl Report {
                 point.held_out_successes,
                 point.held_out_trials,
                 point.rms_acc,
-                point.rms_jerk
+                point.rms_jerk,
+                point.right_chunk_acc,
+                point.right_chunk_jerk,
+                point.right_boundary_jerk
             );
         }
         csv

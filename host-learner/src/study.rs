@@ -167,6 +167,16 @@ pub struct CheckpointSummary {
     pub rms_acc: f64,
     /// Mean RMS end-effector jerk on the nominal set, m/s³.
     pub rms_jerk: f64,
+    /// Mean of the right end effector's per-chunk RMS acceleration, m/s² (0: the reports
+    /// predate it).
+    #[serde(default)]
+    pub right_chunk_acc: f64,
+    /// Mean of the right end effector's per-chunk RMS jerk, m/s³.
+    #[serde(default)]
+    pub right_chunk_jerk: f64,
+    /// Mean of the right end effector's RMS jerk across chunk handovers, m/s³.
+    #[serde(default)]
+    pub right_boundary_jerk: f64,
 }
 
 /// Training episodes `first..=last`, over the seeds.
@@ -252,13 +262,29 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                     .filter(|c| c.held_out_trials > 0)
                     .map(|c| (c.held_out_successes, c.held_out_trials))
                     .collect();
+                let mean_of = |f: fn(&CheckpointResult) -> f64| {
+                    mean(&points.iter().map(|c| f(c)).collect::<Vec<_>>())
+                };
+                // Over the reports that measured it (older ones hold 0).
+                let mean_measured = |f: fn(&CheckpointResult) -> f64| {
+                    mean(
+                        &points
+                            .iter()
+                            .map(|c| f(c))
+                            .filter(|&x| x > 0.0)
+                            .collect::<Vec<_>>(),
+                    )
+                };
                 Some(CheckpointSummary {
                     episodes,
                     seeds: points.len(),
                     nominal: Pooled::of(&nominal)?,
                     held_out: Pooled::of(&held),
-                    rms_acc: mean(&points.iter().map(|c| c.rms_acc).collect::<Vec<_>>()),
-                    rms_jerk: mean(&points.iter().map(|c| c.rms_jerk).collect::<Vec<_>>()),
+                    rms_acc: mean_of(|c| c.rms_acc),
+                    rms_jerk: mean_of(|c| c.rms_jerk),
+                    right_chunk_acc: mean_measured(|c| c.right_chunk_acc),
+                    right_chunk_jerk: mean_measured(|c| c.right_chunk_jerk),
+                    right_boundary_jerk: mean_measured(|c| c.right_boundary_jerk),
                 })
             })
             .collect();
@@ -325,6 +351,21 @@ fn gaps_of(conditions: &[ConditionSummary]) -> Vec<Gap> {
         }
     }
     gaps
+}
+
+/// `b` against `a` in per cent, signed.
+fn change(a: f64, b: f64) -> String {
+    if a > 0.0 {
+        format!("{:+.0} %", 100.0 * (b - a) / a)
+    } else {
+        "—".into()
+    }
+}
+
+/// A condition's base-policy checkpoint and its last one, when it has both.
+fn base_and_tuned(c: &ConditionSummary) -> Option<(&CheckpointSummary, &CheckpointSummary)> {
+    let (base, last) = (c.checkpoints.first()?, c.checkpoints.last()?);
+    (base.episodes == 0 && last.episodes > 0).then_some((base, last))
 }
 
 fn pct(x: f64) -> String {
@@ -407,18 +448,8 @@ impl StudySummary {
         );
         let _ = writeln!(t, "|---|---|---|---|---|---|---|---|");
         for c in &self.conditions {
-            let (Some(base), Some(last)) = (c.checkpoints.first(), c.checkpoints.last()) else {
+            let Some((base, last)) = base_and_tuned(c) else {
                 continue;
-            };
-            if base.episodes != 0 || last.episodes == 0 {
-                continue;
-            }
-            let change = |a: f64, b: f64| {
-                if a > 0.0 {
-                    format!("{:+.0} %", 100.0 * (b - a) / a)
-                } else {
-                    "—".into()
-                }
             };
             let _ = writeln!(
                 t,
@@ -433,11 +464,49 @@ impl StudySummary {
                 change(base.rms_jerk, last.rms_jerk)
             );
         }
+        let measured: Vec<(&ConditionSummary, &CheckpointSummary, &CheckpointSummary)> = self
+            .conditions
+            .iter()
+            .filter_map(|c| Some((c, base_and_tuned(c)?)))
+            .filter(|(_, (base, _))| base.right_chunk_acc > 0.0)
+            .map(|(c, (base, last))| (c, base, last))
+            .collect();
+        if !measured.is_empty() {
+            let _ = writeln!(
+                t,
+                "\nRight end effector on the nominal set (RMS, mean over seeds): per chunk \
+                 window, and the jerk across chunk handovers (the chunk-boundary \
+                 discontinuity); base policy against the last checkpoint.\n"
+            );
+            let _ = writeln!(
+                t,
+                "| task | condition | chunk acc base | tuned | change | chunk jerk base | tuned | \
+                 change | handover jerk base | tuned | change |"
+            );
+            let _ = writeln!(t, "|---|---|---|---|---|---|---|---|---|---|---|");
+            for (c, base, last) in measured {
+                let _ = writeln!(
+                    t,
+                    "| {} | {} | {:.3} | {:.3} | {} | {:.2} | {:.2} | {} | {:.2} | {:.2} | {} |",
+                    c.task,
+                    c.condition,
+                    base.right_chunk_acc,
+                    last.right_chunk_acc,
+                    change(base.right_chunk_acc, last.right_chunk_acc),
+                    base.right_chunk_jerk,
+                    last.right_chunk_jerk,
+                    change(base.right_chunk_jerk, last.right_chunk_jerk),
+                    base.right_boundary_jerk,
+                    last.right_boundary_jerk,
+                    change(base.right_boundary_jerk, last.right_boundary_jerk)
+                );
+            }
+        }
         t
     }
 
-    /// Writes `study.json`, `table.md`, `curves-<task>.png` and `training-<task>.png`
-    /// into `dir`; returns the paths written.
+    /// Writes `study.json`, `table.md`, `curves-<task>.png`, `training-<task>.png` and
+    /// `smoothness-<task>.png` into `dir`; returns the paths written.
     pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let mut written = Vec::new();
@@ -455,6 +524,9 @@ impl StudySummary {
             written.push(path);
             let path = dir.join(format!("training-{task}.png"));
             self.plot_training(task, &path)?;
+            written.push(path);
+            let path = dir.join(format!("smoothness-{task}.png"));
+            self.plot_smoothness(task, &path)?;
             written.push(path);
         }
         Ok(written)
@@ -516,6 +588,88 @@ impl StudySummary {
                 .position(SeriesLabelPosition::LowerRight)
                 .draw()
                 .map_err(plot_error)?;
+            Ok(())
+        })
+    }
+
+    /// Smoothness bars of `task`: per condition, the base policy's and the last
+    /// checkpoint's right end-effector RMS acceleration and jerk per chunk, and its jerk
+    /// across chunk handovers, one panel each. Conditions whose reports predate these
+    /// measures are left out (the panels say so when none has them).
+    fn plot_smoothness(&self, task: &str, path: &Path) -> Result<()> {
+        let bars: Vec<(&str, &CheckpointSummary, &CheckpointSummary)> = self
+            .conditions
+            .iter()
+            .filter(|c| c.task == task)
+            .filter_map(|c| Some((c.condition.as_str(), base_and_tuned(c)?)))
+            .filter(|(_, (base, _))| base.right_chunk_acc > 0.0)
+            .map(|(name, (base, last))| (name, base, last))
+            .collect();
+        type Measure = fn(&CheckpointSummary) -> f64;
+        let panels: [(&str, Measure); 3] = [
+            ("per-chunk RMS acceleration, m/s²", |p| p.right_chunk_acc),
+            ("per-chunk RMS jerk, m/s³", |p| p.right_chunk_jerk),
+            ("RMS jerk across handovers, m/s³", |p| {
+                p.right_boundary_jerk
+            }),
+        ];
+        write_png(path, (1200, 460), |root| {
+            let title = if bars.is_empty() {
+                format!("{task}: right end effector (no report holds per-chunk smoothness)")
+            } else {
+                format!("{task}: right end effector, base (light) against tuned (dark)")
+            };
+            let root = root
+                .titled(&title, ("sans-serif", 22))
+                .map_err(plot_error)?;
+            for (area, (label, measure)) in root.split_evenly((1, 3)).iter().zip(panels) {
+                let top = bars
+                    .iter()
+                    .flat_map(|(_, b, l)| [measure(b), measure(l)])
+                    .fold(0.0, f64::max)
+                    .max(1e-9)
+                    * 1.15;
+                let slots = bars.len().max(1) as f64;
+                let names: Vec<String> = bars.iter().map(|(n, _, _)| (*n).to_owned()).collect();
+                let mut chart = ChartBuilder::on(area)
+                    .caption(label, ("sans-serif", 16))
+                    .margin(10)
+                    .x_label_area_size(40)
+                    .y_label_area_size(55)
+                    .build_cartesian_2d(0f64..slots, 0f64..top)
+                    .map_err(plot_error)?;
+                chart
+                    .configure_mesh()
+                    .disable_x_mesh()
+                    .x_labels(bars.len().max(1) * 2 + 1)
+                    .x_label_formatter(&|x| {
+                        let slot = x.floor() as usize;
+                        if (x - x.floor() - 0.5).abs() < 0.01 {
+                            names.get(slot).cloned().unwrap_or_default()
+                        } else {
+                            String::new()
+                        }
+                    })
+                    .label_style(("sans-serif", 13))
+                    .draw()
+                    .map_err(plot_error)?;
+                for (k, (_, base, last)) in bars.iter().enumerate() {
+                    let colour = Palette99::pick(k).to_rgba();
+                    let x = k as f64;
+                    chart
+                        .draw_series([
+                            Rectangle::new(
+                                [(x + 0.12, 0.0), (x + 0.48, measure(base))],
+                                colour.mix(0.35).filled(),
+                            ),
+                            Rectangle::new(
+                                [(x + 0.52, 0.0), (x + 0.88, measure(last))],
+                                colour.filled(),
+                            ),
+                        ])
+                        .map_err(plot_error)?;
+                }
+            }
             Ok(())
         })
     }
@@ -626,6 +780,9 @@ mod tests {
                 held_out_trials: t,
                 rms_acc: if e == 0 { 2.0 } else { 1.0 },
                 rms_jerk: if e == 0 { 40.0 } else { 20.0 },
+                right_chunk_acc: if e == 0 { 3.0 } else { 1.5 },
+                right_chunk_jerk: if e == 0 { 60.0 } else { 45.0 },
+                right_boundary_jerk: if e == 0 { 80.0 } else { 20.0 },
                 ..CheckpointResult::new(e, s, t)
             })
             .collect();
@@ -641,6 +798,30 @@ mod tests {
                 training: TrainingBlock::blocks(&[(true, true), (false, true), (true, false)], 10),
             },
         }
+    }
+
+    #[test]
+    fn per_chunk_smoothness_is_pooled_over_the_reports_that_measured_it() {
+        let mut older = run("toss", "default", 1, &[(8, 18), (16, 18), (17, 18)]);
+        for c in &mut older.report.checkpoints {
+            (c.right_chunk_acc, c.right_chunk_jerk, c.right_boundary_jerk) = (0.0, 0.0, 0.0);
+        }
+        let runs = vec![
+            run("toss", "default", 0, &[(7, 18), (17, 18), (18, 18)]),
+            older,
+        ];
+        let study = summarise(&runs);
+        let base = &study.conditions[0].checkpoints[0];
+        assert_eq!(base.seeds, 2);
+        assert_eq!(
+            (
+                base.right_chunk_acc,
+                base.right_chunk_jerk,
+                base.right_boundary_jerk
+            ),
+            (3.0, 60.0, 80.0)
+        );
+        assert_eq!(base.rms_acc, 2.0);
     }
 
     #[test]
@@ -676,9 +857,19 @@ mod tests {
         );
         assert!(table.contains("| toss | bc-only | 250 |"), "{table}");
         assert!(table.contains("-50 %"), "smoothness change: {table}");
+        // The right end effector per chunk and across handovers: -50 %, -25 %, -75 %.
+        assert!(
+            table.contains(
+                "| toss | default | 3.000 | 1.500 | -50 % | 60.00 | 45.00 | -25 % | 80.00 | 20.00 \
+                 | -75 % |"
+            ),
+            "{table}"
+        );
         let dir = tempfile::tempdir().expect("temp dir");
         let files = study.write(dir.path()).expect("write");
-        assert_eq!(files.len(), 4);
+        assert_eq!(files.len(), 5);
+        assert!(files[4].ends_with("smoothness-toss.png"));
+        assert!(std::fs::metadata(&files[4]).expect("png").len() > 1000);
         let back: StudySummary =
             serde_json::from_str(&std::fs::read_to_string(&files[0]).expect("json"))
                 .expect("parse");

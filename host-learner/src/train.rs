@@ -224,6 +224,15 @@ pub struct EvalPoint {
     /// Episodes of the held-out set (0: the environment has none).
     #[serde(default)]
     pub held_out_trials: u32,
+    /// The right end effector's RMS acceleration per chunk window, m/s².
+    #[serde(default)]
+    pub right_chunk_acc: f64,
+    /// The right end effector's RMS jerk per chunk window, m/s³.
+    #[serde(default)]
+    pub right_chunk_jerk: f64,
+    /// The right end effector's RMS jerk across chunk handovers, m/s³.
+    #[serde(default)]
+    pub right_boundary_jerk: f64,
 }
 
 /// What a finished run returns.
@@ -292,7 +301,9 @@ pub fn evaluate(
     let total = set.len() + held_out.len();
     let mut successes = 0;
     let mut held_out_successes = 0;
-    let (mut acc, mut jerk) = (0.0, 0.0);
+    // Sums of squares over the nominal episodes: acceleration, jerk, the right end
+    // effector's per-chunk acceleration and jerk and its handover jerk.
+    let mut squares = [0.0f64; 5];
     for (i, info) in set.iter().chain(held_out.iter()).enumerate() {
         observer.evaluating(episodes, i, total);
         let mut actor = NetActor::new(net.map(Rc::clone), None);
@@ -303,21 +314,33 @@ pub fn evaluate(
             successes += u32::from(log.succeeded());
             // Smoothness on the nominal set: the same episodes at every point.
             let s = log.smoothness.unwrap_or_default();
-            acc += s.rms_acc * s.rms_acc;
-            jerk += s.rms_jerk * s.rms_jerk;
+            let values = [
+                s.rms_acc,
+                s.rms_jerk,
+                s.right_chunk_acc,
+                s.right_chunk_jerk,
+                s.right_boundary_jerk,
+            ];
+            for (sum, v) in squares.iter_mut().zip(values) {
+                *sum += v * v;
+            }
         } else {
             held_out_successes += u32::from(log.succeeded());
         }
     }
     let n = set.len().max(1) as f64;
+    let [acc, jerk, chunk_acc, chunk_jerk, boundary] = squares.map(|sum| (sum / n).sqrt());
     Ok(EvalPoint {
         episodes,
         successes,
         trials: set.len() as u32,
-        rms_acc: (acc / n).sqrt(),
-        rms_jerk: (jerk / n).sqrt(),
+        rms_acc: acc,
+        rms_jerk: jerk,
         held_out_successes,
         held_out_trials: held_out.len() as u32,
+        right_chunk_acc: chunk_acc,
+        right_chunk_jerk: chunk_jerk,
+        right_boundary_jerk: boundary,
     })
 }
 
@@ -338,6 +361,9 @@ pub fn report_of(task: &str, seed: u64, points: &[EvalPoint], training: &[(bool,
                 held_out_trials: p.held_out_trials,
                 rms_acc: p.rms_acc,
                 rms_jerk: p.rms_jerk,
+                right_chunk_acc: p.right_chunk_acc,
+                right_chunk_jerk: p.right_chunk_jerk,
+                right_boundary_jerk: p.right_boundary_jerk,
                 ..CheckpointResult::new(p.episodes, p.successes, p.trials)
             })
             .collect(),

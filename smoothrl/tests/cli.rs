@@ -65,6 +65,11 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
         let rate = p["success_rate"].as_f64().expect("rate");
         let expected = p["successes"].as_f64().expect("successes") / 18.0;
         assert!((rate - expected).abs() < 1e-9);
+        // The toss swing moves the right hand in every chunk and across handovers.
+        for key in ["right_chunk_acc", "right_chunk_jerk", "right_boundary_jerk"] {
+            let v = p[key].as_f64().unwrap_or(f64::NAN);
+            assert!(v.is_finite() && v > 0.0, "{key} = {v}");
+        }
     }
     assert!(
         json["smoothness"]["rms_acc"]
