@@ -40,17 +40,31 @@ pub struct CheckpointResult {
     /// RMS end-effector jerk over the evaluation set, m/s³.
     #[serde(default)]
     pub rms_jerk: f64,
-    /// The right end effector's RMS acceleration per chunk window, RMS over windows and
-    /// evaluation episodes, m/s² (0 in reports written before it was measured).
-    #[serde(default)]
+    /// The right end effector per chunk and across handovers over the evaluation set.
+    #[serde(flatten)]
+    pub chunks: ChunkSmoothness,
+}
+
+/// The right end effector's smoothness per chunk window and across chunk handovers (its
+/// keys sit beside the others in `report.json`; reports written before they were measured
+/// read them as 0).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ChunkSmoothness {
+    /// RMS acceleration within each chunk window, RMS over windows (and episodes), m/s².
     pub right_chunk_acc: f64,
     /// The same for jerk, m/s³.
-    #[serde(default)]
     pub right_chunk_jerk: f64,
-    /// The right end effector's RMS jerk across chunk handovers, m/s³: the chunk-boundary
-    /// discontinuity.
-    #[serde(default)]
+    /// RMS jerk of the frames whose third difference straddles a chunk handover, m/s³:
+    /// the chunk-boundary discontinuity.
     pub right_boundary_jerk: f64,
+}
+
+impl ChunkSmoothness {
+    /// Whether these were measured (older reports hold zeros).
+    pub fn measured(&self) -> bool {
+        self.right_chunk_acc > 0.0
+    }
 }
 
 impl CheckpointResult {
@@ -65,9 +79,7 @@ impl CheckpointResult {
             held_out_trials: 0,
             rms_acc: 0.0,
             rms_jerk: 0.0,
-            right_chunk_acc: 0.0,
-            right_chunk_jerk: 0.0,
-            right_boundary_jerk: 0.0,
+            chunks: ChunkSmoothness::default(),
         }
     }
 
@@ -201,9 +213,9 @@ impl Report {
                 point.held_out_trials,
                 point.rms_acc,
                 point.rms_jerk,
-                point.right_chunk_acc,
-                point.right_chunk_jerk,
-                point.right_boundary_jerk
+                point.chunks.right_chunk_acc,
+                point.chunks.right_chunk_jerk,
+                point.chunks.right_boundary_jerk
             );
         }
         csv

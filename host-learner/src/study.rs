@@ -12,7 +12,9 @@
 //! A gap between two conditions is the difference of their seed means, with a bootstrap
 //! interval that resamples each condition's seeds independently.
 
-use crate::report::{CheckpointResult, Report, percent_chart, plot_error, write_png};
+use crate::report::{
+    CheckpointResult, ChunkSmoothness, Report, percent_chart, plot_error, write_png,
+};
 use anyhow::{Context, Result};
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -167,16 +169,10 @@ pub struct CheckpointSummary {
     pub rms_acc: f64,
     /// Mean RMS end-effector jerk on the nominal set, m/s³.
     pub rms_jerk: f64,
-    /// Mean of the right end effector's per-chunk RMS acceleration, m/s² (0: the reports
-    /// predate it).
-    #[serde(default)]
-    pub right_chunk_acc: f64,
-    /// Mean of the right end effector's per-chunk RMS jerk, m/s³.
-    #[serde(default)]
-    pub right_chunk_jerk: f64,
-    /// Mean of the right end effector's RMS jerk across chunk handovers, m/s³.
-    #[serde(default)]
-    pub right_boundary_jerk: f64,
+    /// The right end effector per chunk and across handovers: each the mean over the
+    /// seeds whose reports measured it (0: none did).
+    #[serde(flatten)]
+    pub chunks: ChunkSmoothness,
 }
 
 /// Training episodes `first..=last`, over the seeds.
@@ -265,15 +261,14 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                 let mean_of = |f: fn(&CheckpointResult) -> f64| {
                     mean(&points.iter().map(|c| f(c)).collect::<Vec<_>>())
                 };
-                // Over the reports that measured it (older ones hold 0).
-                let mean_measured = |f: fn(&CheckpointResult) -> f64| {
-                    mean(
-                        &points
-                            .iter()
-                            .map(|c| f(c))
-                            .filter(|&x| x > 0.0)
-                            .collect::<Vec<_>>(),
-                    )
+                // Over the reports that measured them (older ones hold 0).
+                let measured: Vec<&ChunkSmoothness> = points
+                    .iter()
+                    .map(|c| &c.chunks)
+                    .filter(|c| c.measured())
+                    .collect();
+                let mean_measured = |f: fn(&ChunkSmoothness) -> f64| {
+                    mean(&measured.iter().map(|c| f(c)).collect::<Vec<_>>())
                 };
                 Some(CheckpointSummary {
                     episodes,
@@ -282,9 +277,11 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                     held_out: Pooled::of(&held),
                     rms_acc: mean_of(|c| c.rms_acc),
                     rms_jerk: mean_of(|c| c.rms_jerk),
-                    right_chunk_acc: mean_measured(|c| c.right_chunk_acc),
-                    right_chunk_jerk: mean_measured(|c| c.right_chunk_jerk),
-                    right_boundary_jerk: mean_measured(|c| c.right_boundary_jerk),
+                    chunks: ChunkSmoothness {
+                        right_chunk_acc: mean_measured(|c| c.right_chunk_acc),
+                        right_chunk_jerk: mean_measured(|c| c.right_chunk_jerk),
+                        right_boundary_jerk: mean_measured(|c| c.right_boundary_jerk),
+                    },
                 })
             })
             .collect();
@@ -352,6 +349,18 @@ fn gaps_of(conditions: &[ConditionSummary]) -> Vec<Gap> {
     }
     gaps
 }
+
+/// The right end effector's smoothness measures: label, accessor, decimals in the table.
+type ChunkMeasure = (&'static str, fn(&ChunkSmoothness) -> f64, usize);
+const CHUNK_MEASURES: [ChunkMeasure; 3] = [
+    ("per-chunk RMS acceleration, m/s²", |c| c.right_chunk_acc, 3),
+    ("per-chunk RMS jerk, m/s³", |c| c.right_chunk_jerk, 2),
+    (
+        "RMS jerk across handovers, m/s³",
+        |c| c.right_boundary_jerk,
+        2,
+    ),
+];
 
 /// `b` against `a` in per cent, signed.
 fn change(a: f64, b: f64) -> String {
@@ -468,7 +477,7 @@ impl StudySummary {
             .conditions
             .iter()
             .filter_map(|c| Some((c, base_and_tuned(c)?)))
-            .filter(|(_, (base, _))| base.right_chunk_acc > 0.0)
+            .filter(|(_, (base, _))| base.chunks.measured())
             .map(|(c, (base, last))| (c, base, last))
             .collect();
         if !measured.is_empty() {
@@ -485,21 +494,16 @@ impl StudySummary {
             );
             let _ = writeln!(t, "|---|---|---|---|---|---|---|---|---|---|---|");
             for (c, base, last) in measured {
-                let _ = writeln!(
-                    t,
-                    "| {} | {} | {:.3} | {:.3} | {} | {:.2} | {:.2} | {} | {:.2} | {:.2} | {} |",
-                    c.task,
-                    c.condition,
-                    base.right_chunk_acc,
-                    last.right_chunk_acc,
-                    change(base.right_chunk_acc, last.right_chunk_acc),
-                    base.right_chunk_jerk,
-                    last.right_chunk_jerk,
-                    change(base.right_chunk_jerk, last.right_chunk_jerk),
-                    base.right_boundary_jerk,
-                    last.right_boundary_jerk,
-                    change(base.right_boundary_jerk, last.right_boundary_jerk)
-                );
+                let mut row = format!("| {} | {} |", c.task, c.condition);
+                for (measure, precision) in CHUNK_MEASURES.iter().map(|m| (m.1, m.2)) {
+                    let (b, l) = (measure(&base.chunks), measure(&last.chunks));
+                    let _ = write!(
+                        row,
+                        " {b:.precision$} | {l:.precision$} | {} |",
+                        change(b, l)
+                    );
+                }
+                let _ = writeln!(t, "{row}");
             }
         }
         t
@@ -602,17 +606,10 @@ impl StudySummary {
             .iter()
             .filter(|c| c.task == task)
             .filter_map(|c| Some((c.condition.as_str(), base_and_tuned(c)?)))
-            .filter(|(_, (base, _))| base.right_chunk_acc > 0.0)
+            .filter(|(_, (base, _))| base.chunks.measured())
             .map(|(name, (base, last))| (name, base, last))
             .collect();
-        type Measure = fn(&CheckpointSummary) -> f64;
-        let panels: [(&str, Measure); 3] = [
-            ("per-chunk RMS acceleration, m/s²", |p| p.right_chunk_acc),
-            ("per-chunk RMS jerk, m/s³", |p| p.right_chunk_jerk),
-            ("RMS jerk across handovers, m/s³", |p| {
-                p.right_boundary_jerk
-            }),
-        ];
+        let panels = CHUNK_MEASURES.map(|(label, measure, _)| (label, measure));
         write_png(path, (1200, 460), |root| {
             let title = if bars.is_empty() {
                 format!("{task}: right end effector (no report holds per-chunk smoothness)")
@@ -625,7 +622,7 @@ impl StudySummary {
             for (area, (label, measure)) in root.split_evenly((1, 3)).iter().zip(panels) {
                 let top = bars
                     .iter()
-                    .flat_map(|(_, b, l)| [measure(b), measure(l)])
+                    .flat_map(|(_, b, l)| [measure(&b.chunks), measure(&l.chunks)])
                     .fold(0.0, f64::max)
                     .max(1e-9)
                     * 1.15;
@@ -659,11 +656,11 @@ impl StudySummary {
                     chart
                         .draw_series([
                             Rectangle::new(
-                                [(x + 0.12, 0.0), (x + 0.48, measure(base))],
+                                [(x + 0.12, 0.0), (x + 0.48, measure(&base.chunks))],
                                 colour.mix(0.35).filled(),
                             ),
                             Rectangle::new(
-                                [(x + 0.52, 0.0), (x + 0.88, measure(last))],
+                                [(x + 0.52, 0.0), (x + 0.88, measure(&last.chunks))],
                                 colour.filled(),
                             ),
                         ])
@@ -780,9 +777,11 @@ mod tests {
                 held_out_trials: t,
                 rms_acc: if e == 0 { 2.0 } else { 1.0 },
                 rms_jerk: if e == 0 { 40.0 } else { 20.0 },
-                right_chunk_acc: if e == 0 { 3.0 } else { 1.5 },
-                right_chunk_jerk: if e == 0 { 60.0 } else { 45.0 },
-                right_boundary_jerk: if e == 0 { 80.0 } else { 20.0 },
+                chunks: ChunkSmoothness {
+                    right_chunk_acc: if e == 0 { 3.0 } else { 1.5 },
+                    right_chunk_jerk: if e == 0 { 60.0 } else { 45.0 },
+                    right_boundary_jerk: if e == 0 { 80.0 } else { 20.0 },
+                },
                 ..CheckpointResult::new(e, s, t)
             })
             .collect();
@@ -804,7 +803,7 @@ mod tests {
     fn per_chunk_smoothness_is_pooled_over_the_reports_that_measured_it() {
         let mut older = run("toss", "default", 1, &[(8, 18), (16, 18), (17, 18)]);
         for c in &mut older.report.checkpoints {
-            (c.right_chunk_acc, c.right_chunk_jerk, c.right_boundary_jerk) = (0.0, 0.0, 0.0);
+            c.chunks = ChunkSmoothness::default();
         }
         let runs = vec![
             run("toss", "default", 0, &[(7, 18), (17, 18), (18, 18)]),
@@ -815,9 +814,9 @@ mod tests {
         assert_eq!(base.seeds, 2);
         assert_eq!(
             (
-                base.right_chunk_acc,
-                base.right_chunk_jerk,
-                base.right_boundary_jerk
+                base.chunks.right_chunk_acc,
+                base.chunks.right_chunk_jerk,
+                base.chunks.right_boundary_jerk
             ),
             (3.0, 60.0, 80.0)
         );

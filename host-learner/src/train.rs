@@ -38,7 +38,7 @@ use crate::learner::{
     Counters, EpisodeId, EpisodeMeta, Learner, LearnerConfig, LearnerError, LearnerRng,
     ReplayStore, Shapes,
 };
-use crate::report::{CheckpointResult, Report, Smoothness, TrainingBlock};
+use crate::report::{CheckpointResult, ChunkSmoothness, Report, Smoothness, TrainingBlock};
 use host_core::{EnvError, Environment, EpisodeInfo, EpisodePhase, NoOperator, Operator};
 use protocol::Outcome;
 use serde::{Deserialize, Serialize};
@@ -224,15 +224,9 @@ pub struct EvalPoint {
     /// Episodes of the held-out set (0: the environment has none).
     #[serde(default)]
     pub held_out_trials: u32,
-    /// The right end effector's RMS acceleration per chunk window, m/s².
-    #[serde(default)]
-    pub right_chunk_acc: f64,
-    /// The right end effector's RMS jerk per chunk window, m/s³.
-    #[serde(default)]
-    pub right_chunk_jerk: f64,
-    /// The right end effector's RMS jerk across chunk handovers, m/s³.
-    #[serde(default)]
-    pub right_boundary_jerk: f64,
+    /// The right end effector per chunk and across handovers.
+    #[serde(flatten)]
+    pub chunks: ChunkSmoothness,
 }
 
 /// What a finished run returns.
@@ -338,9 +332,11 @@ pub fn evaluate(
         rms_jerk: jerk,
         held_out_successes,
         held_out_trials: held_out.len() as u32,
-        right_chunk_acc: chunk_acc,
-        right_chunk_jerk: chunk_jerk,
-        right_boundary_jerk: boundary,
+        chunks: ChunkSmoothness {
+            right_chunk_acc: chunk_acc,
+            right_chunk_jerk: chunk_jerk,
+            right_boundary_jerk: boundary,
+        },
     })
 }
 
@@ -361,9 +357,7 @@ pub fn report_of(task: &str, seed: u64, points: &[EvalPoint], training: &[(bool,
                 held_out_trials: p.held_out_trials,
                 rms_acc: p.rms_acc,
                 rms_jerk: p.rms_jerk,
-                right_chunk_acc: p.right_chunk_acc,
-                right_chunk_jerk: p.right_chunk_jerk,
-                right_boundary_jerk: p.right_boundary_jerk,
+                chunks: p.chunks,
                 ..CheckpointResult::new(p.episodes, p.successes, p.trials)
             })
             .collect(),

@@ -2,7 +2,7 @@
 //! policy served over openpi's protocol (`hil-policy-server`'s policy, on a thread here).
 
 mod common;
-use common::{policy_server, smoothrl};
+use common::{policy_server, smoothrl, stdout_of_success};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 3\ncritic_iterations_per_episode = 2\nactor_delay = 2\n";
@@ -56,29 +56,20 @@ fn train_and_eval_run_through_the_policy_server() {
     let config = dir.path().join("tiny.toml");
     std::fs::write(&config, TINY).expect("config");
     let out_dir = dir.path().join("run");
-    let out = smoothrl()
-        .args([
-            "train",
-            "--task",
-            "toss",
-            "--seed",
-            "1",
-            "--episodes",
-            "4",
-            "--eval-at",
-            "4",
-        ])
-        .args(["--sync-updates", "--base-policy", &server.url, "--config"])
-        .arg(&config)
-        .arg("--out")
-        .arg(&out_dir)
-        .output()
-        .expect("runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let stdout = stdout_of_success(
+        smoothrl()
+            .args(["train", "--task", "toss", "--seed", "1", "--episodes", "4"])
+            .args([
+                "--eval-at",
+                "4",
+                "--sync-updates",
+                "--base-policy",
+                &server.url,
+            ])
+            .arg("--config")
+            .arg(&config)
+            .arg("--out")
+            .arg(&out_dir),
     );
     assert!(stdout.contains("base policy: openpi server"), "{stdout}");
     assert!(stdout.contains("an RL token of 256 dims"), "{stdout}");
@@ -90,27 +81,13 @@ fn train_and_eval_run_through_the_policy_server() {
 
     // The trained actor evaluated through the same server.
     let eval_dir = dir.path().join("eval");
-    let out = smoothrl()
-        .args([
-            "eval",
-            "--task",
-            "toss",
-            "--seed",
-            "1",
-            "--base-policy",
-            &server.url,
-        ])
-        .arg("--checkpoint")
-        .arg(out_dir.join("checkpoint"))
-        .arg("--out")
-        .arg(&eval_dir)
-        .output()
-        .expect("runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let stdout = stdout_of_success(
+        smoothrl()
+            .args(["eval", "--task", "toss", "--seed", "1"])
+            .args(["--base-policy", &server.url, "--checkpoint"])
+            .arg(out_dir.join("checkpoint"))
+            .arg("--out")
+            .arg(&eval_dir),
     );
     assert!(stdout.contains("base policy: openpi server"), "{stdout}");
     let counters = stdout

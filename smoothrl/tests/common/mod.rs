@@ -39,6 +39,19 @@ impl Drop for PolicyServer {
     }
 }
 
+/// Runs `command` to its end; its stdout once it has exited successfully (else the test
+/// fails with both its outputs).
+pub fn stdout_of_success(command: &mut Command) -> String {
+    let out = command.output().expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 /// Serves the simulated toss policy; `wait`: its drawn latency as a real wait, else it
 /// replies at once (a late chunk would then be the machine's, not the test's).
 pub fn policy_server(wait: bool) -> PolicyServer {
