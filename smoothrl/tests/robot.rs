@@ -330,16 +330,73 @@ impl Lines {
     }
 }
 
+/// Whether util-linux's `script` is there to give a test a pseudo-terminal; says plainly
+/// that the test is skipped when it is not.
+fn pseudo_terminal_available() -> bool {
+    let there = Command::new("script").arg("--version").output().is_ok();
+    if !there {
+        eprintln!(
+            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
+             pseudo-terminal\n"
+        );
+    }
+    there
+}
+
+/// `--operator gamepad` with no gamepad: the session says so and goes on with the
+/// keyboard, whose quit key then ends it at the first reset prompt.
+#[test]
+fn without_a_gamepad_the_gamepad_operator_says_so_and_the_keyboard_works() {
+    if !pseudo_terminal_available() {
+        return;
+    }
+    let server = policy_server(false);
+    let serve = format!(
+        "{} serve --task toss --base-policy {} --operator gamepad --episodes 1 \
+         --listen 127.0.0.1:0 --accept-timeout-s 30",
+        env!("CARGO_BIN_EXE_smoothrl"),
+        server.url
+    );
+    let mut child = Command::new("script")
+        .args(["-qfec", &serve, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script starts");
+    let mut keys = child.stdin.take().expect("stdin");
+    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    // The keys' line names no gamepad; the next line says what was found.
+    let found = lines.wait_for("gamepad");
+    if found.starts_with("operator: gamepad ") {
+        let _ = child.kill();
+        let _ = child.wait();
+        eprintln!("\n*** SKIPPED: a gamepad is connected ({found}): no fallback to see\n");
+        return;
+    }
+    assert!(
+        found.starts_with("operator: no gamepad (gamepad: ")
+            && found.ends_with("the keyboard alone"),
+        "{}",
+        lines.seen
+    );
+    lines.wait_for("reset the scene for episode 1");
+    {
+        use std::io::Write;
+        keys.write_all(b"q").expect("type");
+        keys.flush().expect("flush");
+    }
+    lines.wait_for("quit: the session stops");
+    let status = child.wait().expect("script exits");
+    assert!(status.success(), "{}", lines.seen);
+}
+
 /// The keyboard operator on a real terminal (a pseudo-terminal from util-linux's
 /// `script`): raw-mode keys reset the scene and label the episode, Ctrl-C quits at the
 /// next prompt, and the terminal is back in canonical mode afterwards.
 #[test]
 fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal() {
-    if Command::new("script").arg("--version").output().is_err() {
-        eprintln!(
-            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
-             pseudo-terminal\n"
-        );
+    if !pseudo_terminal_available() {
         return;
     }
     let server = policy_server(false);
@@ -409,11 +466,7 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
 /// process still ends by the signal, and the terminal is back in canonical mode.
 #[test]
 fn a_termination_signal_restores_the_terminal() {
-    if Command::new("script").arg("--version").output().is_err() {
-        eprintln!(
-            "\n*** SKIPPED: `script` (util-linux) is not installed: this test needs it for a \
-             pseudo-terminal\n"
-        );
+    if !pseudo_terminal_available() {
         return;
     }
     let server = policy_server(false);
