@@ -1,6 +1,9 @@
 //! The `smoothrl` binary end to end: a tiny training run's report, clear errors for bad
 //! input, and a `kill -9` in the middle of a run followed by `--resume`.
 
+mod common;
+
+use common::{smoothrl, stdout_of_success};
 use hil_sim::environment::training_episode;
 use hil_sim::tasks::TaskKind;
 use host_learner::learner::ReplayStore;
@@ -11,10 +14,6 @@ use std::time::{Duration, Instant};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 3\ncritic_iterations_per_episode = 2\nactor_delay = 2\n";
-
-fn smoothrl() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_smoothrl"))
-}
 
 fn run(cmd: &mut Command) -> Output {
     cmd.output().expect("the binary runs")
@@ -31,17 +30,13 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
     let dir = tempfile::tempdir().expect("tempdir");
     let config = tiny_config(dir.path());
     let out = dir.path().join("run");
-    let output = run(smoothrl()
-        .args(["train", "--task", "toss", "--seed", "3", "--episodes", "6"])
-        .args(["--eval-at", "4,6", "--sync-updates", "--config"])
-        .arg(&config)
-        .arg("--out")
-        .arg(&out));
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
+    let stdout = stdout_of_success(
+        smoothrl()
+            .args(["train", "--task", "toss", "--seed", "3", "--episodes", "6"])
+            .args(["--eval-at", "4,6", "--sync-updates", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out),
     );
     assert!(
         stdout.contains("eval base"),
@@ -92,15 +87,12 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
 
     // The checkpoint evaluates into the same format.
     let eval_out = dir.path().join("eval");
-    let output = run(smoothrl()
-        .args(["eval", "--task", "toss", "--seed", "3", "--checkpoint"])
-        .arg(out.join("checkpoint"))
-        .arg("--out")
-        .arg(&eval_out));
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
+    stdout_of_success(
+        smoothrl()
+            .args(["eval", "--task", "toss", "--seed", "3", "--checkpoint"])
+            .arg(out.join("checkpoint"))
+            .arg("--out")
+            .arg(&eval_out),
     );
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(eval_out.join("report.json")).expect("report"))
@@ -110,13 +102,13 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
 
     // The bare learner file: the same actor, labelled by its counters, not "base".
     let bare_out = dir.path().join("eval-bare");
-    let output = run(smoothrl()
-        .args(["eval", "--task", "toss", "--seed", "3", "--checkpoint"])
-        .arg(out.join("checkpoint/learner-000006.pt"))
-        .arg("--out")
-        .arg(&bare_out));
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(output.status.success(), "{stdout}");
+    let stdout = stdout_of_success(
+        smoothrl()
+            .args(["eval", "--task", "toss", "--seed", "3", "--checkpoint"])
+            .arg(out.join("checkpoint/learner-000006.pt"))
+            .arg("--out")
+            .arg(&bare_out),
+    );
     assert!(!stdout.contains("base"), "{stdout}");
     assert_eq!(report_json(&bare_out)["checkpoints"][0]["episodes"], 6);
 
@@ -142,23 +134,17 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
     );
 
     // The replay store checks out, with its counts.
-    let output = run(smoothrl().args(["replay", "check"]).arg(&out));
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(output.status.success(), "{stdout}");
+    let stdout = stdout_of_success(smoothrl().args(["replay", "check"]).arg(&out));
     assert!(stdout.contains("ok: 6 complete episodes"), "{stdout}");
 
     // The replay exports as a LeRobot dataset, once: a second export into it is refused.
     let dataset = dir.path().join("dataset");
-    let output = run(smoothrl()
-        .args(["export", "--format", "lerobot", "--run"])
-        .arg(&out)
-        .arg("--out")
-        .arg(&dataset));
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
+    let stdout = stdout_of_success(
+        smoothrl()
+            .args(["export", "--format", "lerobot", "--run"])
+            .arg(&out)
+            .arg("--out")
+            .arg(&dataset),
     );
     assert!(
         stdout.contains("exported 6 episodes") && stdout.contains("(tasks: toss; 0 left out)"),
@@ -329,13 +315,7 @@ fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
             .arg(&out);
         cmd
     };
-    let output = run(&mut study("4"));
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    let stdout = stdout_of_success(&mut study("4"));
     assert!(stdout.contains("0 done, 4 to run"), "{stdout}");
     for run in [
         "default/seed0",
@@ -359,9 +339,7 @@ fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
     assert!(out.join("curves-toss.png").is_file() && out.join("training-toss.png").is_file());
 
     // Again: nothing to run, the same pooled table.
-    let output = run(&mut study("4"));
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(output.status.success(), "{stdout}");
+    let stdout = stdout_of_success(&mut study("4"));
     assert!(stdout.contains("4 done, 0 to run"), "{stdout}");
     assert_eq!(
         std::fs::read_to_string(out.join("table.md")).expect("table.md"),
@@ -525,12 +503,7 @@ fn kills_at_random_instants_then_resume_reproduce_the_uninterrupted_report() {
     let started = Instant::now();
     let mut cmd = smoothrl();
     crash_run(&mut cmd, &config, &reference, false);
-    let output = run(&mut cmd);
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    stdout_of_success(&mut cmd);
     let whole = started.elapsed();
     let expected = report_json(&reference);
 
