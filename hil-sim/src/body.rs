@@ -159,8 +159,12 @@ impl Body {
                 &self.rotation_target[i],
                 frac,
             );
-            self.rotation[i] = toward(&self.rotation[i], &reference, turn);
-            self.q[b + 3..b + 9].copy_from_slice(&six_d(&self.rotation[i]));
+            let turned = toward(&self.rotation[i], &reference, turn);
+            // The six measured numbers change only when the orientation does.
+            if turned != self.rotation[i] {
+                self.rotation[i] = turned;
+                self.q[b + 3..b + 9].copy_from_slice(&six_d(&turned));
+            }
         }
         for d in LEFT_GRIPPER..HEAD_PAN {
             let reference = self.interp(d, frac);

@@ -63,6 +63,10 @@ pub fn six_d(rotation: &Orientation) -> [f64; 6] {
 /// of a lag where `acos` (and so a plain slerp) loses half the digits, and the result is
 /// renormalised: a lag applied thousands of times per episode keeps a unit quaternion.
 pub fn toward(from: &Orientation, to: &Orientation, t: f64) -> Orientation {
+    // The common case (a target reached, or never commanded) costs one comparison.
+    if from == to {
+        return *from;
+    }
     let delta = from.inverse() * to;
     // q and −q are the same rotation: take the one on the near side (w ≥ 0).
     let (w, v) = (delta.scalar(), delta.vector().into_owned());
