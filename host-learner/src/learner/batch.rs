@@ -3,6 +3,7 @@
 
 use super::config::Shapes;
 use super::error::{LearnerError, Result};
+use super::nets::CriticArgs;
 use super::rng::LearnerRng;
 use super::transition::Transition;
 use tch::{Device, Kind, Tensor};
@@ -37,6 +38,18 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// The critics' arguments for this batch's own decisions (the replay's committed and
+    /// executed frames, measured from its reference).
+    pub fn critic_args(&self) -> CriticArgs<'_> {
+        CriticArgs {
+            z: &self.z,
+            state: &self.state,
+            committed: &self.committed,
+            executed: &self.executed,
+            reference: &self.reference,
+        }
+    }
+
     /// Transitions in the batch.
     pub fn size(&self) -> i64 {
         self.z.size()[0]

@@ -7,7 +7,7 @@
 
 use super::batch::Batch;
 use super::config::CommittedInput;
-use super::nets::CriticEnsemble;
+use super::nets::{CriticArgs, CriticEnsemble};
 use super::rng::LearnerRng;
 use tch::{Device, Kind, Tensor};
 
@@ -97,7 +97,13 @@ pub fn q_values(
         CommittedInput::Actor => chunk.narrow(1, 0, budget),
         CommittedInput::Replay | CommittedInput::None => committed.detach(),
     };
-    critics.forward(z, state, &committed, &executed, &reference.detach())
+    critics.forward(CriticArgs {
+        z,
+        state,
+        committed: &committed,
+        executed: &executed,
+        reference: &reference.detach(),
+    })
 }
 
 /// TD3+BC's normaliser: `mean |Q|` of a batch, detached, kept away from zero.

@@ -405,6 +405,22 @@ impl Actor {
     }
 }
 
+/// What the critics take, by name (two of the tensors have the same shape).
+#[derive(Debug, Clone, Copy)]
+pub struct CriticArgs<'a> {
+    /// The RL token, `[B, Z]`.
+    pub z: &'a Tensor,
+    /// The state, `[B, S]`.
+    pub state: &'a Tensor,
+    /// The committed frames `ã[0,n)`, `[B, n, A]`.
+    pub committed: &'a Tensor,
+    /// The frames valued, `a[n,2n)`, `[B, n, A]`.
+    pub executed: &'a Tensor,
+    /// The base policy's reference `ā[0,2n)` the frames are measured from with
+    /// [`CriticActions::Offset`], `[B, 2n, A]`.
+    pub reference: &'a Tensor,
+}
+
 /// The REDQ ensemble of `N` critics `Q_i(z, s, ã[0,n), a[n,2n))` (or, with
 /// [`CommittedInput::None`], `Q_i(z, s, a[n,2n))`).
 #[derive(Debug)]
@@ -450,33 +466,14 @@ impl CriticEnsemble {
         self.committed
     }
 
-    /// Every critic: `z [B, Z]`, `s [B, S]`, `committed [B, n, A]`, `executed [B, n, A]`,
-    /// with `reference [B, 2n, A]` (the base policy's `ā[0,2n)` the frames are measured
-    /// from with [`CriticActions::Offset`]) -> `[N, B, 1]`.
-    pub fn forward(
-        &self,
-        z: &Tensor,
-        s: &Tensor,
-        committed: &Tensor,
-        executed: &Tensor,
-        reference: &Tensor,
-    ) -> Tensor {
-        self.mlp
-            .forward(&self.input(z, s, committed, executed, reference))
+    /// Every critic on `x` -> `[N, B, 1]`.
+    pub fn forward(&self, x: CriticArgs<'_>) -> Tensor {
+        self.mlp.forward(&self.input(x))
     }
 
     /// Only the critics in `members` (int64 indices) -> `[M, B, 1]`.
-    pub fn forward_members(
-        &self,
-        members: &Tensor,
-        z: &Tensor,
-        s: &Tensor,
-        committed: &Tensor,
-        executed: &Tensor,
-        reference: &Tensor,
-    ) -> Tensor {
-        self.mlp
-            .forward_members(members, &self.input(z, s, committed, executed, reference))
+    pub fn forward_members(&self, members: &Tensor, x: CriticArgs<'_>) -> Tensor {
+        self.mlp.forward_members(members, &self.input(x))
     }
 
     /// Frames `[B, k, A]` of the chunk starting at frame `first`, as the critics take
@@ -495,21 +492,19 @@ impl CriticEnsemble {
 
     /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]` (the frames as
     /// [`Self::actions`] gives them); without the committed frames
-    /// ([`CommittedInput::None`]) `[z, s, a[n,2n)]`, and `committed` is not read.
-    pub fn input(
-        &self,
-        z: &Tensor,
-        s: &Tensor,
-        committed: &Tensor,
-        executed: &Tensor,
-        reference: &Tensor,
-    ) -> Tensor {
-        let n = executed.size()[1];
-        let executed = self.actions(executed, reference, n);
+    /// ([`CommittedInput::None`]) `[z, s, a[n,2n)]`, and `x.committed` is not read.
+    pub fn input(&self, x: CriticArgs<'_>) -> Tensor {
+        let n = x.executed.size()[1];
+        let executed = self.actions(x.executed, x.reference, n);
         match self.committed {
-            CommittedInput::None => Tensor::cat(&[z, s, &executed], 1),
+            CommittedInput::None => Tensor::cat(&[x.z, x.state, &executed], 1),
             CommittedInput::Replay | CommittedInput::Actor => Tensor::cat(
-                &[z, s, &self.actions(committed, reference, 0), &executed],
+                &[
+                    x.z,
+                    x.state,
+                    &self.actions(x.committed, x.reference, 0),
+                    &executed,
+                ],
                 1,
             ),
         }
@@ -594,10 +589,17 @@ mod tests {
         let c = Tensor::randn([5, 2, 2], (Kind::Float, Device::Cpu));
         let e = Tensor::randn([5, 2, 2], (Kind::Float, Device::Cpu));
         let r = Tensor::randn([5, 4, 2], (Kind::Float, Device::Cpu));
-        let all = critics.forward(&z, &s, &c, &e, &r);
+        let x = CriticArgs {
+            z: &z,
+            state: &s,
+            committed: &c,
+            executed: &e,
+            reference: &r,
+        };
+        let all = critics.forward(x);
         assert_eq!(all.size(), [4, 5, 1]);
         for i in 0..4 {
-            let one = critics.forward_members(&Tensor::from_slice(&[i]), &z, &s, &c, &e, &r);
+            let one = critics.forward_members(&Tensor::from_slice(&[i]), x);
             let diff = (one.squeeze_dim(0) - all.get(i))
                 .abs()
                 .max()

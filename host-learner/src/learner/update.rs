@@ -5,7 +5,7 @@ use super::batch::Batch;
 use super::config::{CommittedInput, LearnerConfig, Shapes};
 use super::error::{LearnerError, Result};
 use super::losses::{self, ActorWeights};
-use super::nets::{Actor, CriticEnsemble, EnsembleMlp, soft_update};
+use super::nets::{Actor, CriticArgs, CriticEnsemble, EnsembleMlp, soft_update};
 use super::optim::Adam;
 use super::rng::LearnerRng;
 use serde::{Deserialize, Serialize};
@@ -217,11 +217,13 @@ impl Learner {
             );
             let q = self.critic_targets.forward_members(
                 subset,
-                &batch.next_z,
-                &batch.next_state,
-                &committed,
-                &smoothed.narrow(1, n, n),
-                &batch.next_reference,
+                CriticArgs {
+                    z: &batch.next_z,
+                    state: &batch.next_state,
+                    committed: &committed,
+                    executed: &smoothed.narrow(1, n, n),
+                    reference: &batch.next_reference,
+                },
             );
             losses::critic_target(&batch.reward, &batch.done, self.span_discount(), &q)
         })
@@ -261,13 +263,7 @@ impl Learner {
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
-        let x = self.critics.input(
-            &batch.z,
-            &batch.state,
-            &batch.committed,
-            &batch.executed,
-            &batch.reference,
-        );
+        let x = self.critics.input(batch.critic_args());
         let mlp = self.critics.mlp();
         let step = self.critic_opt.begin_step();
         let mut loss = Tensor::zeros([], (Kind::Float, self.device));
@@ -828,13 +824,7 @@ mod tests {
         let (mut with, batch) = perturbed_learner_with(offset);
         let (mut without, _) = perturbed_learner_with(tiny_config());
         let n = with.shapes.budget as i64;
-        let x = with.critics.input(
-            &batch.z,
-            &batch.state,
-            &batch.committed,
-            &batch.executed,
-            &batch.reference,
-        );
+        let x = with.critics.input(batch.critic_args());
         let b = batch.size();
         let k = batch.z.size()[1] + batch.state.size()[1];
         let want = (Tensor::cat(&[&batch.committed, &batch.executed], 1) - &batch.reference)
@@ -900,24 +890,18 @@ mod tests {
                 CommittedInput::Actor => smoothed.narrow(1, 0, n),
                 CommittedInput::Replay | CommittedInput::None => batch.next_committed.copy(),
             };
-            let every = plain.critic_targets.forward(
-                &batch.next_z,
-                &batch.next_state,
-                &committed,
-                &smoothed.narrow(1, n, n),
-                &batch.next_reference,
-            );
+            let every = plain.critic_targets.forward(CriticArgs {
+                z: &batch.next_z,
+                state: &batch.next_state,
+                committed: &committed,
+                executed: &smoothed.narrow(1, n, n),
+                reference: &batch.next_reference,
+            });
             let q = every.index_select(0, &subset);
             losses::critic_target(&batch.reward, &batch.done, plain.span_discount(), &q)
         });
         plain.critic_opt.zero_grad();
-        let q = plain.critics.forward(
-            &batch.z,
-            &batch.state,
-            &batch.committed,
-            &batch.executed,
-            &batch.reference,
-        );
+        let q = plain.critics.forward(batch.critic_args());
         let loss = losses::critic_loss(&q, &y);
         loss.backward();
         let want = grads_of(&plain.critic_vs);
