@@ -12,7 +12,7 @@ use hil_sim::protocol::Outcome;
 use hil_sim::realtime::controller;
 use host_learner::learner::{ReplayStore, Shapes};
 use std::io::{BufRead, BufReader, Read};
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 
 mod common;
@@ -343,6 +343,28 @@ fn pseudo_terminal_available() -> bool {
     there
 }
 
+/// `script FLAGS SHELL /dev/null`: `shell` on a pseudo-terminal; the child, what is
+/// typed into the terminal, and its output's lines.
+fn on_terminal(flags: &str, shell: &str) -> (Child, ChildStdin, Lines) {
+    let mut child = Command::new("script")
+        .args([flags, shell, "/dev/null"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("script starts");
+    let keys = child.stdin.take().expect("stdin");
+    let lines = Lines::new(child.stdout.take().expect("stdout"));
+    (child, keys, lines)
+}
+
+/// Types `key` into the terminal.
+fn type_key(keys: &mut ChildStdin, key: &[u8]) {
+    use std::io::Write;
+    keys.write_all(key).expect("type");
+    keys.flush().expect("flush");
+}
+
 /// `--operator gamepad` with no gamepad: the session says so and goes on with the
 /// keyboard, whose quit key then ends it at the first reset prompt.
 #[test]
@@ -357,15 +379,7 @@ fn without_a_gamepad_the_gamepad_operator_says_so_and_the_keyboard_works() {
         env!("CARGO_BIN_EXE_smoothrl"),
         server.url
     );
-    let mut child = Command::new("script")
-        .args(["-qfec", &serve, "/dev/null"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("script starts");
-    let mut keys = child.stdin.take().expect("stdin");
-    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    let (mut child, mut keys, mut lines) = on_terminal("-qfec", &serve);
     // The keys' line names no gamepad; the next line says what was found.
     let found = lines.wait_for("gamepad");
     if found.starts_with("operator: gamepad ") {
@@ -381,11 +395,7 @@ fn without_a_gamepad_the_gamepad_operator_says_so_and_the_keyboard_works() {
         lines.seen
     );
     lines.wait_for("reset the scene for episode 1");
-    {
-        use std::io::Write;
-        keys.write_all(b"q").expect("type");
-        keys.flush().expect("flush");
-    }
+    type_key(&mut keys, b"q");
     lines.wait_for("quit: the session stops");
     let status = child.wait().expect("script exits");
     assert!(status.success(), "{}", lines.seen);
@@ -407,20 +417,8 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
         env!("CARGO_BIN_EXE_smoothrl"),
         server.url
     );
-    let mut child = Command::new("script")
-        .args(["-qfec", &serve, "/dev/null"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("script starts");
-    let mut keys = child.stdin.take().expect("stdin");
-    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
-    let mut type_key = |k: &[u8]| {
-        use std::io::Write;
-        keys.write_all(k).expect("type");
-        keys.flush().expect("flush");
-    };
+    let (mut child, mut keys, mut lines) = on_terminal("-qfec", &serve);
+    let mut type_key = |k: &[u8]| type_key(&mut keys, k);
     assert!(lines.wait_for("operator keys:").contains("[s] success"));
     let listening = lines.wait_for(LISTENING_LINE);
     let addr = listening
@@ -478,15 +476,7 @@ fn a_termination_signal_restores_the_terminal() {
         env!("CARGO_BIN_EXE_smoothrl"),
         server.url
     );
-    let mut child = Command::new("script")
-        .args(["-qfc", &shell, "/dev/null"])
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("script starts");
-    let _keys = child.stdin.take().expect("stdin");
-    let mut lines = Lines::new(child.stdout.take().expect("stdout"));
+    let (mut child, _keys, mut lines) = on_terminal("-qfc", &shell);
     let pid = lines
         .wait_for("serve pid ")
         .rsplit(' ')
