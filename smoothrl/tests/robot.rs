@@ -21,12 +21,21 @@ use common::{in_process_controller, policy_server, smoothrl, start_serve};
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
 
-/// Runs `smoothrl serve ARGS` (stdin not a terminal) against an in-process real-time
-/// controller; its stdout once it has exited successfully.
-fn serve_with_controller(args: &[&str]) -> String {
+/// Runs `smoothrl serve --task toss --base-policy URL --operator script:SCRIPT ARGS` (stdin
+/// not a terminal) against an in-process real-time controller; its stdout once it has
+/// exited successfully.
+fn serve_with_controller(url: &str, script: &std::path::Path, args: &[&str]) -> String {
     let mut command = smoothrl();
     command
-        .arg("serve")
+        .args([
+            "serve",
+            "--task",
+            "toss",
+            "--base-policy",
+            url,
+            "--operator",
+        ])
+        .arg(format!("script:{}", script.display()))
         .args(args)
         .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
         .stdin(Stdio::null());
@@ -73,24 +82,21 @@ fn a_real_robot_session_takes_its_outcomes_from_the_operator_and_learns_them() {
     )
     .expect("script");
     let out = dir.path().join("robot");
-    let operator = format!("script:{}", script.display());
-    let text = serve_with_controller(&[
-        "--task",
-        "toss",
-        "--base-policy",
+    let text = serve_with_controller(
         &server.url,
-        "--operator",
-        &operator,
-        "--episodes",
-        "4",
-        "--max-frames",
-        "120",
-        "--learn",
-        "--config",
-        config.to_str().expect("utf-8"),
-        "--out",
-        out.to_str().expect("utf-8"),
-    ]);
+        &script,
+        &[
+            "--episodes",
+            "4",
+            "--max-frames",
+            "120",
+            "--learn",
+            "--config",
+            config.to_str().expect("utf-8"),
+            "--out",
+            out.to_str().expect("utf-8"),
+        ],
+    );
     assert!(
         text.contains("a real robot, outcomes from the operator"),
         "{text}"
@@ -185,21 +191,18 @@ fn a_leader_arm_streaming_over_udp_drives_the_absolute_intervention() {
             }
         })
     };
-    let operator = format!("script:{}", script.display());
-    let text = serve_with_controller(&[
-        "--task",
-        "toss",
-        "--base-policy",
+    let text = serve_with_controller(
         &server.url,
-        "--operator",
-        &operator,
-        "--operator-config",
-        mapping.to_str().expect("utf-8"),
-        "--episodes",
-        "1",
-        "--max-frames",
-        "90",
-    ]);
+        &script,
+        &[
+            "--operator-config",
+            mapping.to_str().expect("utf-8"),
+            "--episodes",
+            "1",
+            "--max-frames",
+            "90",
+        ],
+    );
     done.store(true, std::sync::atomic::Ordering::Relaxed);
     leader.join().expect("leader thread");
     assert!(
