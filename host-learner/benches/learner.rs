@@ -7,7 +7,9 @@
 //! * with `SMOOTHRL_BENCH_JSON=1` (what `cargo xtask bench-compare` sets): a fixed protocol
 //!   mirroring `bench-ref/learner_ref.py` — `SMOOTHRL_BENCH_THREADS` intra-op threads
 //!   (default 2), `SMOOTHRL_BENCH_WARMUP` untimed steps (default 5) and
-//!   `SMOOTHRL_BENCH_ITERS` timed ones (default 20) per step kind — printing one JSON
+//!   `SMOOTHRL_BENCH_ITERS` timed ones (default 20) per step kind, the critics' work split
+//!   over `SMOOTHRL_BENCH_CRITIC_THREADS` threads (default: as many as intra-op threads;
+//!   `Learner::set_threads`) — printing one JSON
 //!   object with the median and minimum milliseconds per step.
 
 use criterion::Criterion;
@@ -84,6 +86,14 @@ fn json_mode() {
     let iters = env_number("SMOOTHRL_BENCH_ITERS", 20);
     tch::set_num_threads(i32::try_from(threads).unwrap_or(i32::MAX));
     let (mut learner, batch) = setup();
+    if let Some(split) = std::env::var_os("SMOOTHRL_BENCH_CRITIC_THREADS") {
+        let split = split.to_string_lossy();
+        learner.set_threads(
+            split
+                .parse()
+                .unwrap_or_else(|e| panic!("SMOOTHRL_BENCH_CRITIC_THREADS={split}: {e}")),
+        );
+    }
     let critic = time_step(warmup, iters, || {
         black_box(learner.critic_step(black_box(&batch)));
     });
@@ -91,8 +101,9 @@ fn json_mode() {
         black_box(learner.actor_step(black_box(&batch)));
     });
     println!(
-        "{{\"side\": \"ours\", \"threads\": {}, \"critic_step\": {{\"median_ms\": {:.3}, \"min_ms\": {:.3}}}, \"actor_step\": {{\"median_ms\": {:.3}, \"min_ms\": {:.3}}}}}",
+        "{{\"side\": \"ours\", \"threads\": {}, \"critic_threads\": {}, \"critic_step\": {{\"median_ms\": {:.3}, \"min_ms\": {:.3}}}, \"actor_step\": {{\"median_ms\": {:.3}, \"min_ms\": {:.3}}}}}",
         tch::get_num_threads(),
+        learner.threads(),
         critic.0,
         critic.1,
         actor.0,

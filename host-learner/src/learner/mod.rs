@@ -4,6 +4,7 @@
 //! * [`config`]: hyper-parameters (TOML) and shapes;
 //! * [`nets`]: the residual actor and the batched REDQ critic ensemble;
 //! * [`losses`]: the TD target and Eq. 5 with value-gradient truncation;
+//! * `parallel`: the critics' per-member work split over CPU threads;
 //! * [`update`]: the [`Learner`] and its schedule (`G` critic iterations per episode, actor
 //!   and targets every `D`-th);
 //! * [`transition`]: transitions from per-decision records and execution reports;
@@ -17,6 +18,7 @@ pub mod error;
 pub mod losses;
 pub mod nets;
 pub mod optim;
+mod parallel;
 pub mod replay;
 pub mod rng;
 #[cfg(test)]

@@ -264,6 +264,17 @@ struct MemberLinear {
     bias: Tensor,
 }
 
+impl MemberLinear {
+    /// `x · W + b`, as a product and an in-place add: `addmm` with a broadcast bias
+    /// first copies the bias into every row of the output and then accumulates the
+    /// product onto it, which costs more than the add.
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let mut y = x.mm(&self.weight);
+        let _ = y.g_add_(&self.bias);
+        y
+    }
+}
+
 /// One member's hidden layer; the LayerNorm's gain and shift are `[W]`, the shape
 /// libtorch's `layer_norm` takes them in.
 #[derive(Debug)]
@@ -300,9 +311,9 @@ impl MemberMlp {
     /// `[B, in] -> [B, out]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let h = self.hidden.iter().fold(x.shallow_clone(), |h, layer| {
-            layer.activate(&layer.linear.bias.addmm(&h, &layer.linear.weight))
+            layer.activate(&layer.linear.forward(&h))
         });
-        self.out.bias.addmm(&h, &self.out.weight)
+        self.out.forward(&h)
     }
 
     /// The same map on the input `[fixed, varying]` (columns), with the first layer split
@@ -318,9 +329,9 @@ impl MemberMlp {
         let mut pre = first.linear.bias.addmm(fixed, &w.narrow(0, 0, k));
         let _ = pre.addmm_(varying, &w.narrow(0, k, wk - k));
         let h = rest.iter().fold(first.activate(&pre), |h, layer| {
-            layer.activate(&layer.linear.bias.addmm(&h, &layer.linear.weight))
+            layer.activate(&layer.linear.forward(&h))
         });
-        self.out.bias.addmm(&h, &self.out.weight)
+        self.out.forward(&h)
     }
 
     /// The member's views, in [`EnsembleMlp::stacked`]'s order (LayerNorm gains and shifts

@@ -1,22 +1,24 @@
 //! Adam with its moments in plain tensors, so they can be written to a checkpoint (tch's
 //! optimiser wrapper does not expose its state).
 //!
-//! tch 0.27 binds neither libtorch's fused Adam nor its `_foreach_` kernels, so the update
-//! is seven in-place or out-variant operations per variable; it runs them block by block
-//! ([`BLOCK`] values at a time) so that a block's parameter, gradient, both moments and
-//! the scratch stay in the cores' caches across the seven passes, and each value travels
-//! from memory about once each way, as in a fused kernel.
+//! tch 0.27 binds neither libtorch's fused Adam nor its `_foreach_` kernels. On the CPU
+//! the update is therefore one fused pass of plain Rust arithmetic over the tensors'
+//! memory ([`AdamSlice::update`]): each value of the parameter and its two moments is read
+//! and written once, the gradient read once. On another device it is seven in-place
+//! libtorch operations, block by block ([`BLOCK`] values at a time) so that a block stays
+//! in cache across the seven passes.
 //!
 //! Two ways to step: [`Adam::step`] on the variables' accumulated `.grad`, or
 //! [`Adam::begin_step`] then, for each variable, either [`Adam::update`] (of the variable
 //! or of one row of a stacked ensemble variable) with a gradient in hand, or
-//! [`Adam::stage`] of its rows' gradients one by one and [`Adam::update_staged`]. The
-//! learner's steps update each critic's large weight matrices right after its backward,
-//! with no gradient buffer in between, and stage the small vectors (biases, LayerNorm
-//! gains and shifts) to update each of them once for all critics.
+//! [`Adam::stage`] of its rows' gradients one by one and [`Adam::update_staged`]; an
+//! [`AdamSlice`] does either for one row from another thread. The learner's critic step
+//! updates each critic's rows of the large weight matrices from its own gradient, on the
+//! thread that computed it, and stages the small vectors (biases, LayerNorm gains and
+//! shifts) to update each of them once for all critics.
 
 use super::nets::sorted_variables;
-use tch::{Tensor, nn};
+use tch::{Device, Kind, Tensor, nn};
 
 /// Values per block of the update: 128 Ki floats, 512 KiB per tensor, 2.5 MiB for the
 /// five tensors a block touches, split between the threads' caches.
@@ -110,64 +112,42 @@ impl Adam {
 
     /// Updates variable `index` (in name order; see [`Adam::index_of`]), or only its row
     /// `row` along the first dimension (one member of a stacked ensemble variable), with
-    /// `grad`, the gradient of that variable or row (any shape with as many values).
-    ///
-    /// Every operation writes in place or into the variable's scratch buffer (fresh
-    /// multi-megabyte temporaries would cost more in page faults than the arithmetic), on
-    /// one block of [`BLOCK`] values after the other.
+    /// `grad`, the gradient of that variable or row (any shape with as many values), as
+    /// [`AdamSlice::update`] does it.
     pub fn update(&self, step: &AdamStep, index: usize, row: Option<i64>, grad: &Tensor) {
-        self.update_with(step, index, row, grad);
+        self.slice(index, row).update(step, grad);
     }
 
     /// Copies `grad` into row `row` of variable `index`'s staging buffer (or the whole
     /// buffer), for [`Adam::update_staged`]; every row must be staged before that.
     pub fn stage(&self, index: usize, row: Option<i64>, grad: &Tensor) {
-        let scratch = &self.scratch[index];
-        let target = match row {
-            Some(r) => scratch.get(r),
-            None => scratch.shallow_clone(),
-        };
-        tch::no_grad(|| target.view([-1]).copy_(&grad.reshape([-1])));
+        self.slice(index, row).stage(grad);
     }
 
     /// Updates variable `index` with the gradient staged by [`Adam::stage`].
     pub fn update_staged(&self, step: &AdamStep, index: usize) {
         // The update reads each block of the gradient before it first writes the scratch,
         // so the staged gradient may live in the scratch itself.
-        self.update_with(step, index, None, &self.scratch[index]);
+        self.slice(index, None).update(step, &self.scratch[index]);
     }
 
-    fn update_with(&self, step: &AdamStep, index: usize, row: Option<i64>, grad: &Tensor) {
+    /// Variable `index`'s row `row` (or the whole variable), its moments and its scratch
+    /// as views: an [`AdamSlice`] updates or stages them from another thread (libtorch
+    /// tensors are `Send`, not `Sync`). Slices of different rows touch disjoint memory.
+    pub fn slice(&self, index: usize, row: Option<i64>) -> AdamSlice {
         // Views, never copies: the variable and its moments are contiguous.
-        let pick = |t: &Tensor| match row {
-            Some(r) => t.get(r).view([-1]),
-            None => t.view([-1]),
+        let pick = |t: &Tensor| {
+            tch::no_grad(|| match row {
+                Some(r) => t.get(r).view([-1]),
+                None => t.view([-1]),
+            })
         };
-        tch::no_grad(|| {
-            let p = pick(&self.params[index].1);
-            let m = pick(&self.first[index]);
-            let v = pick(&self.second[index]);
-            let g = grad.reshape([-1]);
-            let s = pick(&self.scratch[index]);
-            let numel = p.size()[0];
-            let mut start = 0;
-            while start < numel {
-                let len = BLOCK.min(numel - start);
-                let block = |x: &Tensor| x.narrow(0, start, len);
-                let (mut p, g, mut m, mut v, mut s) =
-                    (block(&p), block(&g), block(&m), block(&v), block(&s));
-                // m ← β1·m + (1−β1)·g; v ← β2·v + (1−β2)·g².
-                let _ = m.lerp_(&g, 1.0 - step.beta1);
-                let _ = g.mul_out(&s, &g);
-                let _ = v.lerp_(&s, 1.0 - step.beta2);
-                // s ← d = √v·scale + offset; p ← p + m / d.
-                let _ = v.sqrt_out(&s);
-                let _ = s.g_mul_scalar_(step.scale);
-                let _ = s.g_add_scalar_(step.offset);
-                let _ = p.addcdiv_(&m, &s);
-                start += len;
-            }
-        });
+        AdamSlice {
+            param: pick(&self.params[index].1),
+            first: pick(&self.first[index]),
+            second: pick(&self.second[index]),
+            scratch: pick(&self.scratch[index]),
+        }
     }
 
     /// Steps taken.
@@ -188,6 +168,133 @@ impl Adam {
     /// Restores the step count; moments are restored through [`Adam::state`]'s tensors.
     pub fn set_steps(&mut self, steps: u64) {
         self.steps = steps;
+    }
+}
+
+/// One variable, or one row of it, with its Adam moments and scratch, as views
+/// ([`Adam::slice`]).
+#[derive(Debug)]
+pub struct AdamSlice {
+    param: Tensor,
+    first: Tensor,
+    second: Tensor,
+    scratch: Tensor,
+}
+
+impl AdamSlice {
+    /// One Adam update of the slice with `grad` (any shape with as many values).
+    ///
+    /// On the CPU, one pass of plain arithmetic over the slice's memory: each value of
+    /// the parameter and its moments is read and written once, the gradient read once
+    /// ([`fused_update`]). Elsewhere (a GPU), libtorch operations block by block
+    /// ([`AdamSlice::update_by_blocks`]).
+    pub fn update(&self, step: &AdamStep, grad: &Tensor) {
+        let grad = grad.reshape([-1]);
+        let on_cpu =
+            |t: &Tensor| t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous();
+        let n = self.param.numel();
+        let parts = [&self.param, &self.first, &self.second, &grad];
+        if !parts.iter().all(|t| on_cpu(t) && t.numel() == n) {
+            self.update_by_blocks(step, &grad);
+            return;
+        }
+        if n == 0 {
+            return;
+        }
+        let float = |t: &Tensor| t.data_ptr().cast::<f32>();
+        let (p, m, v, g) = (
+            float(&self.param),
+            float(&self.first),
+            float(&self.second),
+            float(&grad),
+        );
+        // SAFETY: the four tensors are contiguous float32 CPU tensors of `n` values each,
+        // so each pointer addresses `n` live floats. The parameter and the two moments
+        // are three distinct allocations ([`Adam::new`]); the gradient is another
+        // tensor's memory (a fresh gradient, or the scratch buffer, a fourth allocation).
+        // No other thread touches these values during a step: a slice is one
+        // variable's row, and the rows of one variable are updated by one thread each.
+        unsafe {
+            fused_update(
+                step,
+                std::slice::from_raw_parts_mut(p, n),
+                std::slice::from_raw_parts_mut(m, n),
+                std::slice::from_raw_parts_mut(v, n),
+                std::slice::from_raw_parts(g, n),
+            );
+        }
+    }
+
+    /// [`AdamSlice::update`] as libtorch operations, in place or into the scratch
+    /// (fresh multi-megabyte temporaries would cost more in page faults than the
+    /// arithmetic), on one block of [`BLOCK`] values after the other.
+    pub fn update_by_blocks(&self, step: &AdamStep, grad: &Tensor) {
+        tch::no_grad(|| {
+            let g = grad.reshape([-1]);
+            let numel = self.param.size()[0];
+            let mut start = 0;
+            while start < numel {
+                let len = BLOCK.min(numel - start);
+                let block = |x: &Tensor| x.narrow(0, start, len);
+                let (mut p, g, mut m, mut v, mut s) = (
+                    block(&self.param),
+                    block(&g),
+                    block(&self.first),
+                    block(&self.second),
+                    block(&self.scratch),
+                );
+                // m ← β1·m + (1−β1)·g; v ← β2·v + (1−β2)·g².
+                let _ = m.lerp_(&g, 1.0 - step.beta1);
+                let _ = g.mul_out(&s, &g);
+                let _ = v.lerp_(&s, 1.0 - step.beta2);
+                // s ← d = √v·scale + offset; p ← p + m / d.
+                let _ = v.sqrt_out(&s);
+                let _ = s.g_mul_scalar_(step.scale);
+                let _ = s.g_add_scalar_(step.offset);
+                let _ = p.addcdiv_(&m, &s);
+                start += len;
+            }
+        });
+    }
+
+    /// Copies `grad` into the slice's scratch, the staging buffer of
+    /// [`Adam::update_staged`].
+    pub fn stage(&self, grad: &Tensor) {
+        let mut scratch = self.scratch.shallow_clone();
+        tch::no_grad(|| scratch.copy_(&grad.reshape([-1])));
+    }
+}
+
+/// One Adam step over plain memory, the same arithmetic as the block-by-block libtorch
+/// operations: `m ← m + (1−β1)(g − m)`, `v ← v + (1−β2)(g² − v)`,
+/// `p ← p + m / (√v·scale + offset)`, in float32. With AVX2 the loop is compiled for it
+/// (the arithmetic and its rounding are the same; only the vector width differs).
+fn fused_update(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only requirement of the function.
+        unsafe { fused_update_avx2(step, p, m, v, g) };
+        return;
+    }
+    fused_update_portable(step, p, m, v, g);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn fused_update_avx2(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+    fused_update_portable(step, p, m, v, g);
+}
+
+#[inline(always)]
+fn fused_update_portable(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+    let w1 = (1.0 - step.beta1) as f32;
+    let w2 = (1.0 - step.beta2) as f32;
+    let scale = step.scale as f32;
+    let offset = step.offset as f32;
+    for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+        *m += w1 * (g - *m);
+        *v += w2 * (g * g - *v);
+        *p += *m / (v.sqrt() * scale + offset);
     }
 }
 
@@ -266,6 +373,48 @@ mod tests {
         assert!(
             whole.iter().all(|&x| x != 1.0),
             "every value moved: {whole:?}"
+        );
+    }
+
+    #[test]
+    fn the_fused_cpu_pass_equals_the_block_by_block_operations() {
+        // More values than one block, and not a multiple of it.
+        let n = BLOCK * 2 + 777;
+        let run = |fused: bool, steps: usize| {
+            tch::manual_seed(11);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let p = vs.root().var(
+                "p",
+                &[n],
+                nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
+            );
+            let mut adam = Adam::new(&vs, 0.01);
+            for _ in 0..steps {
+                let g = Tensor::randn([n], (Kind::Float, Device::Cpu));
+                let step = adam.begin_step();
+                let slice = adam.slice(0, None);
+                if fused {
+                    slice.update(&step, &g);
+                } else {
+                    slice.update_by_blocks(&step, &g);
+                }
+            }
+            Vec::<f32>::try_from(&p).expect("floats")
+        };
+        let (fused, blocks, start) = (run(true, 3), run(false, 3), run(true, 0));
+        let worst = fused
+            .iter()
+            .zip(&blocks)
+            .map(|(a, b)| (a - b).abs() / a.abs().max(1e-3))
+            .fold(0.0f32, f32::max);
+        // libtorch's vector kernels may fuse a multiply-add; nothing else differs.
+        assert!(worst < 1e-5, "largest relative difference {worst}");
+        assert!(
+            fused.iter().zip(&start).all(|(a, b)| a != b),
+            "every value moved"
         );
     }
 }

@@ -5,8 +5,9 @@ use super::batch::Batch;
 use super::config::{CommittedInput, LearnerConfig, Shapes};
 use super::error::{LearnerError, Result};
 use super::losses::{self, ActorWeights};
-use super::nets::{Actor, CriticArgs, CriticEnsemble, EnsembleMlp, soft_update};
-use super::optim::Adam;
+use super::nets::{Actor, CriticArgs, CriticEnsemble, EnsembleMlp, MemberMlp, soft_update};
+use super::optim::{Adam, AdamSlice};
+use super::parallel::compute_then_finish;
 use super::rng::LearnerRng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
@@ -77,6 +78,8 @@ pub struct Learner {
     critic_slots: Vec<Slot>,
     pub(crate) rng: LearnerRng,
     pub(crate) counters: Counters,
+    /// CPU threads the critics' per-member work is split over ([`Learner::set_threads`]).
+    threads: usize,
 }
 
 impl Learner {
@@ -126,7 +129,26 @@ impl Learner {
             critic_slots,
             rng,
             counters: Counters::default(),
+            threads: default_threads(device),
         })
+    }
+
+    /// Splits each step's per-critic work (forward, backward, Adam update) over `threads`
+    /// CPU threads, each with one libtorch intra-op thread; the parts that are one network
+    /// (the target actor, the actor) run on the calling thread with its own intra-op
+    /// thread count. The default is that count (`tch::set_num_threads`) when the learner
+    /// was built, on the CPU, and 1 on a GPU. Each critic's arithmetic is the same on
+    /// any thread and the sums over critics keep their order, so with one intra-op thread
+    /// the result is bitwise the same for any split (a test checks it); with more,
+    /// libtorch's kernels may round differently at different thread counts, as they do
+    /// anyway.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
+    /// The threads the critics' work is split over.
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     /// The hyper-parameters.
@@ -254,44 +276,57 @@ impl Learner {
     /// One gradient step of every critic towards the TD target (Algorithm 1, lines 24–28).
     ///
     /// The loss `Σ_i mean_B (Q_i − y)²` is a sum of one term per critic, so each critic's
-    /// gradient is its own term's: the critics run one after the other, each forward and
-    /// backward through views of its rows of the stacked weights while its activations
-    /// are still in cache. Its weight matrices' rows get their Adam update right away,
-    /// while the gradient is in cache too (the other critics never read them); the small
-    /// vectors' gradients are staged and updated once for all critics. Every variable
-    /// gets exactly one update of one Adam step, as a whole-ensemble step would give.
+    /// gradient is its own term's: the critics run one by one (split over
+    /// [`Learner::threads`]), each forward and backward through views of its rows of the
+    /// stacked weights, then each critic's rows of the weight matrices get their Adam
+    /// update from its gradient; the small vectors' gradients are staged and updated once
+    /// for all critics. Every variable gets exactly one update of one Adam step, as a
+    /// whole-ensemble step would give.
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
         let x = self.critics.input(batch.critic_args());
         let mlp = self.critics.mlp();
         let step = self.critic_opt.begin_step();
-        let mut loss = Tensor::zeros([], (Kind::Float, self.device));
-        let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
-        for i in 0..mlp.members() {
-            let member = mlp.member(i, true);
-            let q = member.forward(&x);
-            let member_loss = losses::critic_loss(&q.unsqueeze(0), &y);
-            let grads = Tensor::run_backward(&[&member_loss], &member.parameters(), false, false);
-            // Member i's rows of each weight matrix, while its gradient is in cache (the
-            // other members' forwards read only their own rows); the small vectors wait
-            // for one update of all members' rows.
-            for (slot, grad) in self.critic_slots.iter().zip(&grads) {
-                match *slot {
-                    Slot::Rows(index) => self.critic_opt.update(&step, index, Some(i), grad),
-                    Slot::Staged(index) => self.critic_opt.stage(index, Some(i), grad),
+        let jobs: Vec<CriticJob> = (0..mlp.members())
+            .map(|i| CriticJob {
+                net: mlp.member(i, true),
+                slices: self
+                    .critic_slots
+                    .iter()
+                    .map(|slot| self.critic_opt.slice(slot.index(), Some(i)))
+                    .collect(),
+                x: x.shallow_clone(),
+                y: y.shallow_clone(),
+            })
+            .collect();
+        let slots = &self.critic_slots;
+        let results = compute_then_finish(
+            self.threads,
+            jobs,
+            CriticJob::compute,
+            |(slices, grads, stats): (Vec<AdamSlice>, Vec<Tensor>, (Tensor, Tensor))| {
+                for ((slot, slice), grad) in slots.iter().zip(&slices).zip(&grads) {
+                    match slot {
+                        Slot::Rows(_) => slice.update(&step, grad),
+                        Slot::Staged(_) => slice.stage(grad),
+                    }
                 }
-            }
-            tch::no_grad(|| {
-                loss += member_loss.detach();
-                q_sum += q.detach().mean(Kind::Float);
-            });
-        }
+                stats
+            },
+        );
         for slot in &self.critic_slots {
             if let Slot::Staged(index) = *slot {
                 self.critic_opt.update_staged(&step, index);
             }
         }
+        // Summed in member order, whatever thread computed each.
+        let (loss, q_sum) = tch::no_grad(|| {
+            let zero = || Tensor::zeros([], (Kind::Float, self.device));
+            results
+                .into_iter()
+                .fold((zero(), zero()), |(loss, q), (l, m)| (loss + l, q + m))
+        });
         self.counters.critic_steps += 1;
         CriticStats {
             loss: loss.double_value(&[]),
@@ -306,8 +341,8 @@ impl Learner {
     /// input gradient is computed for those columns alone).
     ///
     /// `−Q` is the mean of one term per critic, so its gradient `g = ∂(−Q)/∂a[n,2n)` is
-    /// gathered critic by critic, each forward and backward while its activations are in
-    /// cache; it then enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose
+    /// gathered critic by critic (split over [`Learner::threads`], summed in critic order),
+    /// each forward and backward while its activations are in cache; it then enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose
     /// gradient is `g`, next to the BC and smoothness terms. Under the `no-truncation`
     /// ablation ([`CommittedInput::Actor`]) the critics take the actor's own `a[0,n)` for
     /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
@@ -340,26 +375,31 @@ impl Learner {
         // As the critics take them; an affine map of the frames, so the value gradient
         // gathered for `varying` enters the actor's backward through it.
         let valued = self.critics.actions(&frames, &batch.reference, first);
-        let varying = valued.detach().set_requires_grad(true);
         let critics = self.critics.mlp();
         let members = critics.members();
-        let mut value_grad = varying.zeros_like();
-        let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
-        let mut abs_sum = Tensor::zeros([], (Kind::Float, self.device));
-        for i in 0..members {
-            let values = critics.member(i, false).forward_split(&fixed, &varying);
-            let q = values.mean(Kind::Float);
-            let grad = Tensor::run_backward(&[&q], &[&varying], false, false);
-            tch::no_grad(|| {
-                for g in &grad {
-                    value_grad += g;
-                }
-                q_sum += q.detach();
+        let jobs: Vec<ValueJob> = (0..members)
+            .map(|i| ValueJob {
+                net: critics.member(i, false),
+                fixed: fixed.shallow_clone(),
+                valued: valued.detach(),
+                with_abs: weights.q_normalised,
+            })
+            .collect();
+        let results = compute_then_finish(self.threads, jobs, ValueJob::compute, |r| r);
+        // Summed in member order, whatever thread computed each.
+        let (value_grad, q_sum, abs_sum) = tch::no_grad(|| {
+            let mut value_grad = valued.zeros_like();
+            let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
+            let mut abs_sum = Tensor::zeros([], (Kind::Float, self.device));
+            for (grad, q, abs) in results {
+                value_grad += grad;
+                q_sum += q;
                 if weights.q_normalised {
-                    abs_sum += values.detach().abs().mean(Kind::Float);
+                    abs_sum += abs;
                 }
-            });
-        }
+            }
+            (value_grad, q_sum, abs_sum)
+        });
         let q = q_sum / members as f64;
         let q_weight = if weights.q_normalised {
             weights.q / losses::q_scale(abs_sum.double_value(&[]) / members as f64)
@@ -504,6 +544,67 @@ pub(crate) fn target_committed(
     match input {
         CommittedInput::Actor => smoothed.narrow(1, 0, budget),
         CommittedInput::Replay | CommittedInput::None => next_committed.shallow_clone(),
+    }
+}
+
+/// The CPU default of [`Learner::set_threads`]: the building thread's libtorch intra-op
+/// thread count.
+fn default_threads(device: Device) -> usize {
+    match device {
+        Device::Cpu => usize::try_from(tch::get_num_threads()).unwrap_or(1).max(1),
+        _ => 1,
+    }
+}
+
+/// One critic's share of a critic step, movable to another thread.
+struct CriticJob {
+    net: MemberMlp,
+    /// The critic's rows of each stacked variable in the optimiser, in `critic_slots` order.
+    slices: Vec<AdamSlice>,
+    x: Tensor,
+    y: Tensor,
+}
+
+impl CriticJob {
+    /// Forward and backward: the critic's gradients, and its loss and mean prediction.
+    fn compute(self) -> (Vec<AdamSlice>, Vec<Tensor>, (Tensor, Tensor)) {
+        let q = self.net.forward(&self.x);
+        let loss = losses::critic_loss(&q.unsqueeze(0), &self.y);
+        let grads = Tensor::run_backward(&[&loss], &self.net.parameters(), false, false);
+        let stats = tch::no_grad(|| (loss.detach(), q.detach().mean(Kind::Float)));
+        (self.slices, grads, stats)
+    }
+}
+
+/// One critic's share of the value gradient in an actor step, movable to another thread.
+struct ValueJob {
+    net: MemberMlp,
+    /// The input columns before the valued frames.
+    fixed: Tensor,
+    /// The valued frames as the critics take them (no autograd history).
+    valued: Tensor,
+    /// Whether to measure the mean |Q| (for the TD3+BC normalisation).
+    with_abs: bool,
+}
+
+impl ValueJob {
+    /// `∂ mean(Q_i)/∂ valued`, `mean(Q_i)` and, if asked, `mean |Q_i|`.
+    fn compute(self) -> (Tensor, Tensor, Tensor) {
+        let varying = self.valued.set_requires_grad(true);
+        let values = self.net.forward_split(&self.fixed, &varying);
+        let q = values.mean(Kind::Float);
+        let grad = Tensor::run_backward(&[&q], &[&varying], false, false)
+            .into_iter()
+            .next()
+            .unwrap_or_else(|| varying.zeros_like());
+        tch::no_grad(|| {
+            let abs = if self.with_abs {
+                values.detach().abs().mean(Kind::Float)
+            } else {
+                q.zeros_like()
+            };
+            (grad, q.detach(), abs)
+        })
     }
 }
 
@@ -1005,6 +1106,51 @@ mod tests {
         let first = run();
         assert_eq!(first, run(), "same seed, same weights to the bit");
         assert_ne!(first, values(&tiny_learner()), "training moved the weights");
+    }
+
+    #[test]
+    fn splitting_the_critics_over_threads_changes_no_bit() {
+        // One intra-op thread on this thread, as on every split-off one, so the only
+        // difference between the runs is which thread computes which critic (the count
+        // is read first: libtorch would otherwise replace it at the thread's first
+        // parallel operation).
+        let _ = tch::get_num_threads();
+        tch::set_num_threads(1);
+        let values = |l: &Learner| -> Vec<Vec<f32>> {
+            l.var_stores()
+                .iter()
+                .flat_map(|vs| crate::learner::nets::sorted_variables(vs))
+                .map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).expect("floats"))
+                .collect()
+        };
+        let run = |threads: usize| {
+            let config = LearnerConfig {
+                q_normalised: true,
+                ..tiny_config()
+            };
+            let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+            l.set_threads(threads);
+            assert_eq!(l.threads(), threads);
+            let shapes = tiny_shapes();
+            let mut stats = Vec::new();
+            for _ in 0..2 {
+                stats.extend(
+                    l.train_on_episode(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
+                        .expect("training"),
+                );
+            }
+            assert_eq!(l.counters().actor_steps, 2);
+            (values(&l), stats)
+        };
+        let alone = run(1);
+        for threads in [2, 3, 5, 8] {
+            assert_eq!(run(threads), alone, "{threads} threads");
+        }
+        assert_ne!(
+            alone.0,
+            values(&tiny_learner()),
+            "training moved the weights"
+        );
     }
 
     #[test]
