@@ -1084,15 +1084,17 @@ mod tests {
         assert_eq!(fast.critic_opt.steps(), 0);
     }
 
+    /// Every value of every network, in a fixed order.
+    fn values(l: &Learner) -> Vec<Vec<f32>> {
+        l.var_stores()
+            .iter()
+            .flat_map(|vs| crate::learner::nets::sorted_variables(vs))
+            .map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).expect("floats"))
+            .collect()
+    }
+
     #[test]
     fn the_same_seed_gives_bitwise_the_same_training() {
-        let values = |l: &Learner| -> Vec<Vec<f32>> {
-            l.var_stores()
-                .iter()
-                .flat_map(|vs| crate::learner::nets::sorted_variables(vs))
-                .map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).expect("floats"))
-                .collect()
-        };
         let run = || {
             let mut l = tiny_learner();
             let shapes = tiny_shapes();
@@ -1116,13 +1118,6 @@ mod tests {
         // parallel operation).
         let _ = tch::get_num_threads();
         tch::set_num_threads(1);
-        let values = |l: &Learner| -> Vec<Vec<f32>> {
-            l.var_stores()
-                .iter()
-                .flat_map(|vs| crate::learner::nets::sorted_variables(vs))
-                .map(|(_, t)| Vec::<f32>::try_from(t.reshape([-1])).expect("floats"))
-                .collect()
-        };
         let run = |threads: usize| {
             let config = LearnerConfig {
                 q_normalised: true,
