@@ -267,10 +267,12 @@ impl LearnerConfig {
 /// refused before anything is allocated.
 pub const MEMORY_BUDGET_BYTES: u64 = 8 << 30;
 /// Copies of each actor parameter the learner side holds: online weights, gradient,
-/// target, Adam's two moments, the published snapshot and the rollout's network.
-pub const ACTOR_COPIES: u64 = 7;
-/// Copies of each critic parameter: online weights, gradient, target, Adam's two moments.
-pub const CRITIC_COPIES: u64 = 5;
+/// target, Adam's two moments and its scratch, the published snapshot and the rollout's
+/// network.
+pub const ACTOR_COPIES: u64 = 8;
+/// Copies of each critic parameter: online weights, gradient (every critic's is held
+/// until the step's updates), target, Adam's two moments and its scratch.
+pub const CRITIC_COPIES: u64 = 6;
 /// Activation values kept per hidden unit, batch row and critic in one update (forward
 /// output, LayerNorm statistics and output, their gradients, the target pass).
 pub const ACTIVATION_COPIES: u64 = 8;

@@ -341,9 +341,10 @@ impl Learner {
     /// input gradient is computed for those columns alone).
     ///
     /// `−Q` is the mean of one term per critic, so its gradient `g = ∂(−Q)/∂a[n,2n)` is
-    /// gathered critic by critic (split over [`Learner::threads`], summed in critic order),
-    /// each forward and backward while its activations are in cache; it then enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose
-    /// gradient is `g`, next to the BC and smoothness terms. Under the `no-truncation`
+    /// gathered critic by critic (split over [`Learner::threads`], summed in critic
+    /// order), each forward and backward while its activations are in cache; it then
+    /// enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose gradient is
+    /// `g`, next to the BC and smoothness terms. Under the `no-truncation`
     /// ablation ([`CommittedInput::Actor`]) the critics take the actor's own `a[0,n)` for
     /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
