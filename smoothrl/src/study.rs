@@ -19,6 +19,7 @@ use std::collections::VecDeque;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 /// `smoothrl study`.
@@ -297,8 +298,12 @@ pub fn study(args: &StudyArgs) -> anyhow::Result<()> {
 
 /// Runs `pending` on `args.jobs` workers; returns the failures' messages.
 fn run_all(pending: VecDeque<Job>, plan: &Plan, args: &StudyArgs) -> anyhow::Result<Vec<String>> {
-    let bar = ProgressBar::new(pending.len() as u64);
-    if std::io::stderr().is_terminal() {
+    let total = pending.len();
+    let bar = ProgressBar::new(total as u64);
+    // On a terminal, a bar with the runs in flight; elsewhere (a log file) a hidden bar
+    // prints nothing, so each finished run gets a plain numbered line instead.
+    let terminal = std::io::stderr().is_terminal();
+    if terminal {
         bar.set_style(
             ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} runs {msg}")
                 .context("progress template")?
@@ -310,9 +315,11 @@ fn run_all(pending: VecDeque<Job>, plan: &Plan, args: &StudyArgs) -> anyhow::Res
     let queue = Arc::new(Mutex::new(pending));
     let failures = Arc::new(Mutex::new(Vec::new()));
     let running = Arc::new(Mutex::new(Vec::<String>::new()));
+    let finished = AtomicUsize::new(0);
     std::thread::scope(|scope| {
         for _ in 0..args.jobs {
-            let (queue, failures, running, bar) = (&queue, &failures, &running, &bar);
+            let (queue, failures, running, bar, finished) =
+                (&queue, &failures, &running, &bar, &finished);
             scope.spawn(move || {
                 loop {
                     let job = match queue.lock() {
@@ -330,17 +337,22 @@ fn run_all(pending: VecDeque<Job>, plan: &Plan, args: &StudyArgs) -> anyhow::Res
                         r.retain(|l| *l != label);
                         bar.set_message(r.join(", "));
                     }
+                    bar.inc(1);
+                    let finished = finished.fetch_add(1, Ordering::Relaxed) + 1;
                     let line = match &result {
                         Ok(()) => format!("done: {label}"),
                         Err(e) => format!("failed: {e:#}"),
                     };
-                    bar.println(line);
+                    if terminal {
+                        bar.println(line);
+                    } else {
+                        eprintln!("[{finished}/{total}] {line}");
+                    }
                     if let Err(e) = result
                         && let Ok(mut f) = failures.lock()
                     {
                         f.push(format!("{e:#}"));
                     }
-                    bar.inc(1);
                 }
             });
         }

@@ -315,8 +315,18 @@ fn a_study_runs_every_condition_pools_them_and_picks_up_where_it_was() {
             .arg(&out);
         cmd
     };
-    let stdout = stdout_of_success(&mut study("4"));
+    let first = study("4").output().expect("study runs");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&first.stdout),
+        String::from_utf8_lossy(&first.stderr),
+    );
+    assert!(first.status.success(), "{stdout}\n{stderr}");
     assert!(stdout.contains("0 done, 4 to run"), "{stdout}");
+    // Not a terminal: a numbered line per finished run in place of the bar.
+    for n in 1..=4 {
+        assert!(stderr.contains(&format!("[{n}/4] done: toss/")), "{stderr}");
+    }
+    assert!(stderr.contains("done: toss/no-committed/seed1"), "{stderr}");
     for run in [
         "default/seed0",
         "default/seed1",
