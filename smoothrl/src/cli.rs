@@ -73,7 +73,8 @@ pub struct TrainArgs {
     /// slower, but a seed then reproduces the run exactly.
     #[arg(long)]
     pub sync_updates: bool,
-    /// libtorch intra-op threads (0: libtorch's default).
+    /// CPU threads for the learner: libtorch intra-op threads, and the threads each step
+    /// splits the critics over (0: libtorch's default).
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     /// A named change to the method (each is also a config key).
