@@ -16,7 +16,7 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 
 mod common;
-use common::{in_process_controller, policy_server, smoothrl, start_serve};
+use common::{PolicyServer, in_process_controller, policy_server, smoothrl, start_serve};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
@@ -368,19 +368,44 @@ fn type_key(keys: &mut ChildStdin, key: &[u8]) {
     keys.flush().expect("flush");
 }
 
+/// The simulated toss policy server, if a pseudo-terminal can be had for the session
+/// (else the test says it skipped).
+fn policy_server_for_a_terminal() -> Option<PolicyServer> {
+    pseudo_terminal_available().then(|| policy_server(false))
+}
+
+/// `smoothrl serve` on toss against `server`, with `operator` for `episodes` episodes and
+/// an address of the system's choosing, as a shell command line.
+fn serve_line(server: &PolicyServer, operator: &str, episodes: u32) -> String {
+    format!(
+        "\"{}\" serve --task toss --base-policy {} --operator {operator} --episodes {episodes} \
+         --listen 127.0.0.1:0",
+        env!("CARGO_BIN_EXE_smoothrl"),
+        server.url
+    )
+}
+
+/// Waits for the `stty` line of `icanon` and checks the terminal is in canonical mode.
+fn assert_canonical(lines: &mut Lines) {
+    let mode = lines.wait_for("icanon");
+    assert_eq!(
+        mode.trim(),
+        "icanon",
+        "the terminal is left in raw mode:\n{}",
+        lines.seen
+    );
+}
+
 /// `--operator gamepad` with no gamepad: the session says so and goes on with the
 /// keyboard, whose quit key then ends it at the first reset prompt.
 #[test]
 fn without_a_gamepad_the_gamepad_operator_says_so_and_the_keyboard_works() {
-    if !pseudo_terminal_available() {
+    let Some(server) = policy_server_for_a_terminal() else {
         return;
-    }
-    let server = policy_server(false);
+    };
     let serve = format!(
-        "{} serve --task toss --base-policy {} --operator gamepad --episodes 1 \
-         --listen 127.0.0.1:0 --accept-timeout-s 30",
-        env!("CARGO_BIN_EXE_smoothrl"),
-        server.url
+        "{} --accept-timeout-s 30",
+        serve_line(&server, "gamepad", 1)
     );
     let (mut child, mut keys, mut lines) = on_terminal("-qfec", &serve);
     // The keys' line names no gamepad; the next line says what was found.
@@ -409,16 +434,12 @@ fn without_a_gamepad_the_gamepad_operator_says_so_and_the_keyboard_works() {
 /// next prompt, and the terminal is back in canonical mode afterwards.
 #[test]
 fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal() {
-    if !pseudo_terminal_available() {
+    let Some(server) = policy_server_for_a_terminal() else {
         return;
-    }
-    let server = policy_server(false);
+    };
     let serve = format!(
-        "{} serve --task toss --base-policy {} --operator keyboard --episodes 3 \
-         --listen 127.0.0.1:0 --accept-timeout-s 30; rc=$?; stty -a | grep -o -- '-\\?icanon '; \
-         exit $rc",
-        env!("CARGO_BIN_EXE_smoothrl"),
-        server.url
+        "{} --accept-timeout-s 30; rc=$?; stty -a | grep -o -- '-\\?icanon '; exit $rc",
+        serve_line(&server, "keyboard", 3)
     );
     let (mut child, mut keys, mut lines) = on_terminal("-qfec", &serve);
     let mut type_key = |k: &[u8]| type_key(&mut keys, k);
@@ -443,13 +464,7 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
     type_key(b"\x03"); // Ctrl-C: raw mode delivers it as a key, not a signal
     let summary = lines.wait_for("host: ");
     assert!(summary.contains("host: 1/1 succeeded"), "{}", lines.seen);
-    let mode = lines.wait_for("icanon");
-    assert_eq!(
-        mode.trim(),
-        "icanon",
-        "the terminal is left in raw mode:\n{}",
-        lines.seen
-    );
+    assert_canonical(&mut lines);
     let status = child.wait().expect("script exits");
     assert!(status.success(), "{}", lines.seen);
     assert!(
@@ -467,17 +482,14 @@ fn the_keyboard_operator_on_a_terminal_labels_episodes_and_restores_the_terminal
 /// process still ends by the signal, and the terminal is back in canonical mode.
 #[test]
 fn a_termination_signal_restores_the_terminal() {
-    if !pseudo_terminal_available() {
+    let Some(server) = policy_server_for_a_terminal() else {
         return;
-    }
-    let server = policy_server(false);
+    };
     // In the background with the terminal as its stdin, so the shell can say its pid.
     let shell = format!(
-        "\"{}\" serve --task toss --base-policy {} --operator keyboard --episodes 1 \
-         --listen 127.0.0.1:0 < /dev/tty & p=$!; echo \"serve pid $p\"; wait $p; \
-         echo \"serve rc $?\"; stty -a | grep -o -- '-\\?icanon '",
-        env!("CARGO_BIN_EXE_smoothrl"),
-        server.url
+        "{} < /dev/tty & p=$!; echo \"serve pid $p\"; wait $p; echo \"serve rc $?\"; \
+         stty -a | grep -o -- '-\\?icanon '",
+        serve_line(&server, "keyboard", 1)
     );
     let (mut child, _keys, mut lines) = on_terminal("-qfc", &shell);
     let pid = lines
@@ -498,12 +510,6 @@ fn a_termination_signal_restores_the_terminal() {
     // 128 + SIGTERM: it ended by the signal.
     let rc = lines.wait_for("serve rc");
     assert_eq!(rc.trim(), "serve rc 143", "{}", lines.seen);
-    let mode = lines.wait_for("icanon");
-    assert_eq!(
-        mode.trim(),
-        "icanon",
-        "the terminal is left in raw mode:\n{}",
-        lines.seen
-    );
+    assert_canonical(&mut lines);
     child.wait().expect("script exits");
 }

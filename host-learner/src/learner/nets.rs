@@ -326,8 +326,10 @@ impl MemberMlp {
         let k = fixed.size()[1];
         let w = &first.linear.weight;
         let wk = w.size()[0];
-        let mut pre = first.linear.bias.addmm(fixed, &w.narrow(0, 0, k));
+        // The bias added last, in place, as `MemberLinear::forward` does.
+        let mut pre = fixed.mm(&w.narrow(0, 0, k));
         let _ = pre.addmm_(varying, &w.narrow(0, k, wk - k));
+        let _ = pre.g_add_(&first.linear.bias);
         let h = rest.iter().fold(first.activate(&pre), |h, layer| {
             layer.activate(&layer.linear.forward(&h))
         });
