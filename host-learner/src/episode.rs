@@ -7,7 +7,7 @@
 //!
 //! Transitions come from the log's [`protocol::ExecReport`]s, i.e. what the controller
 //! issued, never from the chunks the host sent; windows reported late, as a fallback or
-//! rejected are marked excluded by the [`TransitionBuilder`].
+//! rejected are marked excluded by the [`TransitionBuilder`](crate::learner::TransitionBuilder).
 
 use crate::learner::config::LearnerConfig;
 use crate::learner::nets::{Actor, sorted_variables};

@@ -4,6 +4,8 @@
 //! * [`config`]: hyper-parameters (TOML) and shapes;
 //! * [`nets`]: the residual actor and the batched REDQ critic ensemble;
 //! * [`losses`]: the TD target and Eq. 5 with value-gradient truncation;
+//! * `by_hand`: one member's forward and backward written out over CPU memory (the
+//!   learner's passes on the CPU);
 //! * `parallel`: the critics' per-member work split over CPU threads;
 //! * [`update`]: the [`Learner`] and its schedule (`G` critic iterations per episode, actor
 //!   and targets every `D`-th);
@@ -12,6 +14,7 @@
 //! * [`checkpoint`]: atomic checkpoints of the whole learning state.
 
 pub mod batch;
+mod by_hand;
 pub mod checkpoint;
 pub mod config;
 pub mod error;

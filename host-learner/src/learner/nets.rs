@@ -10,7 +10,8 @@
 //!   libtorch's kernel. The learner's steps run member by member this way: a member's
 //!   activations (`B × 512` floats per layer) stay in the core's cache between its forward
 //!   and its backward, where the batched form streams `N` times as much through memory on
-//!   every elementwise pass.
+//!   every elementwise pass. On the CPU they go one step further and run each member's
+//!   forward and backward by hand on the same views (`by_hand`).
 
 use super::config::{CommittedInput, CriticActions, LearnerConfig, Shapes};
 use rand::{Rng, SeedableRng};
@@ -411,10 +412,21 @@ impl Actor {
         s: &Tensor,
         reference: &Tensor,
     ) -> Tensor {
+        let residual = net.forward(&Self::input(z, s, reference)).tanh_();
+        self.chunk(reference, &residual)
+    }
+
+    /// The network's input `[z, s, ā]`, `[B, Z + S + 2n·A]`.
+    pub fn input(z: &Tensor, s: &Tensor, reference: &Tensor) -> Tensor {
         let batch = reference.size()[0];
-        let input = Tensor::cat(&[z, s, &reference.reshape([batch, -1])], 1);
-        let residual = net.forward(&input).tanh_() * self.bound;
-        reference + residual.reshape([batch, self.span, self.trainable])
+        Tensor::cat(&[z, s, &reference.reshape([batch, -1])], 1)
+    }
+
+    /// The chunk `ā + bound · t` from `t = tanh(f(·))`, `[B, 2n·A]` (the network's
+    /// output through tanh).
+    pub fn chunk(&self, reference: &Tensor, tanh_out: &Tensor) -> Tensor {
+        let batch = reference.size()[0];
+        reference + (tanh_out * self.bound).reshape([batch, self.span, self.trainable])
     }
 }
 

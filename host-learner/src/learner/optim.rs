@@ -186,7 +186,7 @@ impl AdamSlice {
     ///
     /// On the CPU, one pass of plain arithmetic over the slice's memory: each value of
     /// the parameter and its moments is read and written once, the gradient read once
-    /// ([`fused_update`]). Elsewhere (a GPU), libtorch operations block by block
+    /// (`fused_update`). Elsewhere (a GPU), libtorch operations block by block
     /// ([`AdamSlice::update_by_blocks`]).
     pub fn update(&self, step: &AdamStep, grad: &Tensor) {
         let grad = grad.reshape([-1]);

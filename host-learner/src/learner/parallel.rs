@@ -134,6 +134,17 @@ mod tests {
     }
 
     #[test]
+    fn the_intra_op_guard_restores_the_count_it_found() {
+        let _ = tch::get_num_threads();
+        tch::set_num_threads(3);
+        {
+            let _one = IntraOpThreads::set(1);
+            assert_eq!(tch::get_num_threads(), 1);
+        }
+        assert_eq!(tch::get_num_threads(), 3);
+    }
+
+    #[test]
     fn a_panicking_job_reaches_the_caller_and_stops_no_thread_for_ever() {
         let outcome = catch_unwind(|| {
             compute_then_finish(
@@ -147,5 +158,30 @@ mod tests {
             )
         });
         assert!(outcome.is_err());
+    }
+}
+
+/// Sets libtorch's intra-op thread count for as long as it lives, then restores the
+/// previous count. A learner step on the CPU runs at one: its work is split over
+/// threads of its own, and an OpenMP team left behind by a parallel operation keeps
+/// spinning for milliseconds afterwards, on a core those threads need.
+#[derive(Debug)]
+pub struct IntraOpThreads {
+    previous: i32,
+}
+
+impl IntraOpThreads {
+    /// `threads` intra-op threads until the guard drops.
+    pub fn set(threads: i32) -> Self {
+        // Read first: a thread's first parallel operation would replace the count.
+        let previous = tch::get_num_threads();
+        tch::set_num_threads(threads);
+        Self { previous }
+    }
+}
+
+impl Drop for IntraOpThreads {
+    fn drop(&mut self) {
+        tch::set_num_threads(self.previous);
     }
 }

@@ -2,12 +2,13 @@
 //! schedule of Algorithm 1 (Process 2).
 
 use super::batch::Batch;
+use super::by_hand::{self, Input, WorkspacePool, floats};
 use super::config::{CommittedInput, LearnerConfig, Shapes};
 use super::error::{LearnerError, Result};
 use super::losses::{self, ActorWeights};
 use super::nets::{Actor, CriticArgs, CriticEnsemble, EnsembleMlp, MemberMlp, soft_update};
-use super::optim::{Adam, AdamSlice};
-use super::parallel::compute_then_finish;
+use super::optim::{Adam, AdamSlice, AdamStep};
+use super::parallel::{IntraOpThreads, compute_then_finish};
 use super::rng::LearnerRng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
@@ -80,6 +81,19 @@ pub struct Learner {
     pub(crate) counters: Counters,
     /// CPU threads the critics' per-member work is split over ([`Learner::set_threads`]).
     threads: usize,
+    /// How each critic's forward and backward is computed.
+    member_pass: MemberPass,
+    /// The by-hand passes' buffers, kept from step to step.
+    workspaces: WorkspacePool,
+}
+
+/// How a step computes each critic's forward and backward.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum MemberPass {
+    /// libtorch operations and autograd (any device).
+    Autograd,
+    /// Written out by hand over CPU memory ([`by_hand`]), the CPU default.
+    ByHand,
 }
 
 impl Learner {
@@ -130,18 +144,23 @@ impl Learner {
             rng,
             counters: Counters::default(),
             threads: default_threads(device),
+            member_pass: match device {
+                Device::Cpu => MemberPass::ByHand,
+                _ => MemberPass::Autograd,
+            },
+            workspaces: WorkspacePool::default(),
         })
     }
 
     /// Splits each step's per-critic work (forward, backward, Adam update) over `threads`
-    /// CPU threads, each with one libtorch intra-op thread; the parts that are one network
-    /// (the target actor, the actor) run on the calling thread with its own intra-op
-    /// thread count. The default is that count (`tch::set_num_threads`) when the learner
-    /// was built, on the CPU, and 1 on a GPU. Each critic's arithmetic is the same on
-    /// any thread and the sums over critics keep their order, so with one intra-op thread
-    /// the result is bitwise the same for any split (a test checks it); with more,
-    /// libtorch's kernels may round differently at different thread counts, as they do
-    /// anyway.
+    /// CPU threads, each with one libtorch intra-op thread. On the CPU the networks that
+    /// are one member (the target actor, the actor) run by hand with the batch's rows in
+    /// two parts over the same threads, and the whole step runs at one intra-op thread;
+    /// on a GPU they run on the calling thread. The default is the intra-op thread count
+    /// (`tch::set_num_threads`) when the learner was built, on the CPU, and 1 on a GPU.
+    /// Each critic's and each row part's arithmetic is the same on any thread and the
+    /// sums over them keep their order, so on the CPU the result is bitwise the same for
+    /// any split (a test checks it).
     pub fn set_threads(&mut self, threads: usize) {
         self.threads = threads.max(1);
     }
@@ -149,6 +168,12 @@ impl Learner {
     /// The threads the critics' work is split over.
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// Chooses how the critics' passes are computed (tests compare the two).
+    #[cfg(test)]
+    pub(crate) fn set_member_pass(&mut self, pass: MemberPass) {
+        self.member_pass = pass;
     }
 
     /// The hyper-parameters.
@@ -213,18 +238,32 @@ impl Learner {
 
     /// The TD target `y [B, 1]` for `batch`, with an explicit critic subset (int64
     /// indices) and clipped noise `[B, 2n, A]`. No gradient flows through it, and no
-    /// autograd graph is built: the target networks run under `no_grad`, the subset
-    /// through views of the stacked target weights.
+    /// autograd graph is built: the target networks run under `no_grad` (by hand on the
+    /// CPU), the subset through views of the stacked target weights.
     pub fn td_target(&self, batch: &Batch, subset: &Tensor, clipped_noise: &Tensor) -> Tensor {
         let n = self.shapes.budget as i64;
         tch::no_grad(|| {
-            let net = self.actor_target.mlp().member(0, false);
-            let chunk = self.actor_target.forward_member(
-                &net,
-                &batch.next_z,
-                &batch.next_state,
-                &batch.next_reference,
-            );
+            let chunk = match self.member_pass {
+                MemberPass::ByHand => {
+                    let input =
+                        Actor::input(&batch.next_z, &batch.next_state, &batch.next_reference);
+                    let parts = self
+                        .forward_in_row_parts(|| self.actor_target.mlp().member(0, false), &input);
+                    let chunk = self
+                        .actor_target
+                        .chunk(&batch.next_reference, &row_parts_output(&parts).tanh());
+                    for part in parts {
+                        self.workspaces.give_back(part.ws);
+                    }
+                    chunk
+                }
+                MemberPass::Autograd => self.actor_target.forward_member(
+                    &self.actor_target.mlp().member(0, false),
+                    &batch.next_z,
+                    &batch.next_state,
+                    &batch.next_reference,
+                ),
+            };
             let smoothed = losses::smoothed_target_action(
                 &chunk,
                 &batch.next_reference,
@@ -237,18 +276,68 @@ impl Learner {
                 &smoothed,
                 n,
             );
-            let q = self.critic_targets.forward_members(
-                subset,
-                CriticArgs {
-                    z: &batch.next_z,
-                    state: &batch.next_state,
-                    committed: &committed,
-                    executed: &smoothed.narrow(1, n, n),
-                    reference: &batch.next_reference,
-                },
-            );
+            let args = CriticArgs {
+                z: &batch.next_z,
+                state: &batch.next_state,
+                committed: &committed,
+                executed: &smoothed.narrow(1, n, n),
+                reference: &batch.next_reference,
+            };
+            let q = match self.member_pass {
+                MemberPass::ByHand => self.target_values_by_hand(subset, args),
+                MemberPass::Autograd => self.critic_targets.forward_members(subset, args),
+            };
             losses::critic_target(&batch.reward, &batch.done, self.span_discount(), &q)
         })
+    }
+
+    /// The target critics in `subset` (int64 indices) on `args`, `[M, B, 1]`, by hand on
+    /// the CPU ([`by_hand`]), split over [`Learner::threads`].
+    fn target_values_by_hand(&self, subset: &Tensor, args: CriticArgs<'_>) -> Tensor {
+        let indices = Vec::<i64>::try_from(subset.reshape([-1]))
+            .unwrap_or_else(|e| panic!("the target subset must be an int64 vector: {e}"));
+        let x = self.critic_targets.input(args);
+        let rows = x.size()[0];
+        let mlp = self.critic_targets.mlp();
+        let pool = &self.workspaces;
+        // Tensors are not `Sync`: each job carries its own handle of the input.
+        let jobs: Vec<(MemberMlp, Tensor)> = indices
+            .iter()
+            .map(|&i| (mlp.member(i, false), x.shallow_clone()))
+            .collect();
+        let compute = |(net, x): (MemberMlp, Tensor)| {
+            let mut ws = pool.take(rows, &net);
+            by_hand::forward(&net, Input::Whole(&x), &mut ws);
+            let q = ws.output().copy();
+            pool.give_back(ws);
+            q
+        };
+        Tensor::stack(&compute_then_finish(self.threads, jobs, compute, |q| q), 0)
+    }
+
+    /// One network's forward by hand ([`by_hand`]) on `x`'s rows in [`ROW_PARTS`] parts,
+    /// split over [`Learner::threads`]; `net` gives the network's views for each part.
+    fn forward_in_row_parts(&self, net: impl Fn() -> MemberMlp, x: &Tensor) -> Vec<RowPart> {
+        let rows = x.size()[0];
+        let per_part = (rows + ROW_PARTS - 1) / ROW_PARTS;
+        let jobs: Vec<(MemberMlp, Tensor)> = (0..ROW_PARTS)
+            .map(|k| k * per_part)
+            .filter(|&start| start < rows)
+            .map(|start| (net(), x.narrow(0, start, per_part.min(rows - start))))
+            .collect();
+        let pool = &self.workspaces;
+        let compute = |(net, x): (MemberMlp, Tensor)| {
+            let mut ws = pool.take(x.size()[0], &net);
+            by_hand::forward(&net, Input::Whole(&x), &mut ws);
+            RowPart { net, x, ws }
+        };
+        compute_then_finish(self.threads, jobs, compute, |p| p)
+    }
+
+    /// By hand on the CPU, one libtorch intra-op thread for a step's length: the step
+    /// splits its work over [`Learner::threads`] threads itself ([`IntraOpThreads`]).
+    fn one_intra_op_thread(&self) -> Option<IntraOpThreads> {
+        (self.member_pass == MemberPass::ByHand).then(|| IntraOpThreads::set(1))
     }
 
     /// Draws this batch's subset `M` (one subset per batch, as REDQ does) and clipped noise.
@@ -278,14 +367,31 @@ impl Learner {
     /// The loss `Σ_i mean_B (Q_i − y)²` is a sum of one term per critic, so each critic's
     /// gradient is its own term's: the critics run one by one (split over
     /// [`Learner::threads`]), each forward and backward through views of its rows of the
-    /// stacked weights, then each critic's rows of the weight matrices get their Adam
-    /// update from its gradient; the small vectors' gradients are staged and updated once
-    /// for all critics. Every variable gets exactly one update of one Adam step, as a
-    /// whole-ensemble step would give.
+    /// stacked weights (by hand on the CPU, module `by_hand`; through autograd elsewhere), then
+    /// each critic's rows of the weight matrices get their Adam update from its gradient;
+    /// the small vectors' gradients are staged and updated once for all critics. Every
+    /// variable gets exactly one update of one Adam step, as a whole-ensemble step would
+    /// give.
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
+        let _threads = self.one_intra_op_thread();
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
         let x = self.critics.input(batch.critic_args());
+        let (loss, q_sum) = match self.member_pass {
+            MemberPass::ByHand => self.critics_by_hand(&x, &y),
+            MemberPass::Autograd => self.critics_by_autograd(&x, &y),
+        };
+        self.counters.critic_steps += 1;
+        CriticStats {
+            loss,
+            q_mean: q_sum / self.critics.members() as f64,
+            target_mean: y.mean(Kind::Float).double_value(&[]),
+        }
+    }
+
+    /// [`Learner::critic_step`]'s forwards, backwards and updates through autograd: the
+    /// summed loss and the summed per-critic mean prediction.
+    fn critics_by_autograd(&mut self, x: &Tensor, y: &Tensor) -> (f64, f64) {
         let mlp = self.critics.mlp();
         let step = self.critic_opt.begin_step();
         let jobs: Vec<CriticJob> = (0..mlp.members())
@@ -315,11 +421,7 @@ impl Learner {
                 stats
             },
         );
-        for slot in &self.critic_slots {
-            if let Slot::Staged(index) = *slot {
-                self.critic_opt.update_staged(&step, index);
-            }
-        }
+        self.update_staged_critic_slots(&step);
         // Summed in member order, whatever thread computed each.
         let (loss, q_sum) = tch::no_grad(|| {
             let zero = || Tensor::zeros([], (Kind::Float, self.device));
@@ -327,11 +429,67 @@ impl Learner {
                 .into_iter()
                 .fold((zero(), zero()), |(loss, q), (l, m)| (loss + l, q + m))
         });
-        self.counters.critic_steps += 1;
-        CriticStats {
-            loss: loss.double_value(&[]),
-            q_mean: q_sum.double_value(&[]) / mlp.members() as f64,
-            target_mean: y.mean(Kind::Float).double_value(&[]),
+        (loss.double_value(&[]), q_sum.double_value(&[]))
+    }
+
+    /// [`Learner::critic_step`]'s forwards, backwards and updates by hand on the CPU
+    /// ([`by_hand`]): each critic is updated right after its backward, as no autograd
+    /// graph holds its weights. The summed loss and the summed per-critic mean prediction.
+    fn critics_by_hand(&mut self, x: &Tensor, y: &Tensor) -> (f64, f64) {
+        let step = self.critic_opt.begin_step();
+        let mlp = self.critics.mlp();
+        let rows = x.size()[0];
+        let targets = y.contiguous();
+        let targets = floats(&targets);
+        // Tensors are not `Sync`: each job carries its own handle of the input.
+        let jobs: Vec<(MemberMlp, Vec<AdamSlice>, Tensor)> = (0..mlp.members())
+            .map(|i| {
+                let slices = self
+                    .critic_slots
+                    .iter()
+                    .map(|slot| self.critic_opt.slice(slot.index(), Some(i)))
+                    .collect();
+                (mlp.member(i, false), slices, x.shallow_clone())
+            })
+            .collect();
+        let (slots, pool) = (&self.critic_slots, &self.workspaces);
+        let compute = |(net, slices, x): (MemberMlp, Vec<AdamSlice>, Tensor)| {
+            let mut ws = pool.take(rows, &net);
+            by_hand::forward(&net, Input::Whole(&x), &mut ws);
+            // Σ_B (q − y)² / B and its gradient 2(q − y)/B.
+            let (mut loss, mut q_sum) = (0.0f64, 0.0f64);
+            let (q, grad) = ws.output_and_grad();
+            let scale = 2.0 / rows as f32;
+            for ((g, &q), &y) in grad.iter_mut().zip(q).zip(targets) {
+                let d = q - y;
+                loss += f64::from(d * d);
+                q_sum += f64::from(q);
+                *g = scale * d;
+            }
+            by_hand::weight_gradients(&net, &x, &mut ws);
+            for ((slot, slice), grad) in slots.iter().zip(&slices).zip(ws.gradients()) {
+                match slot {
+                    Slot::Rows(_) => slice.update(&step, grad),
+                    Slot::Staged(_) => slice.stage(grad),
+                }
+            }
+            pool.give_back(ws);
+            (loss / rows as f64, q_sum / rows as f64)
+        };
+        let results = compute_then_finish(self.threads, jobs, compute, |r| r);
+        self.update_staged_critic_slots(&step);
+        // Summed in member order, whatever thread computed each.
+        results
+            .into_iter()
+            .fold((0.0, 0.0), |(loss, q), (l, m)| (loss + l, q + m))
+    }
+
+    /// The staged small vectors' updates, once every critic's rows are staged.
+    fn update_staged_critic_slots(&self, step: &AdamStep) {
+        for slot in &self.critic_slots {
+            if let Slot::Staged(index) = *slot {
+                self.critic_opt.update_staged(step, index);
+            }
         }
     }
 
@@ -348,12 +506,27 @@ impl Learner {
     /// ablation ([`CommittedInput::Actor`]) the critics take the actor's own `a[0,n)` for
     /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
+        let _threads = self.one_intra_op_thread();
         let n = self.shapes.budget as i64;
         let weights = self.actor_weights();
-        let net = self.actor.mlp().member(0, true);
-        let chunk = self
-            .actor
-            .forward_member(&net, &batch.z, &batch.state, &batch.reference);
+        // The actor's network by hand leaves autograd only the losses from its output
+        // through tanh on: the chunk is built from a leaf there.
+        let (chunk, actor_pass) = match self.member_pass {
+            MemberPass::ByHand => {
+                let input = Actor::input(&batch.z, &batch.state, &batch.reference);
+                let parts = self.forward_in_row_parts(|| self.actor.mlp().member(0, false), &input);
+                let tanh = row_parts_output(&parts).tanh().set_requires_grad(true);
+                let chunk = self.actor.chunk(&batch.reference, &tanh);
+                (chunk, ActorPass::ByHand { tanh, parts })
+            }
+            MemberPass::Autograd => {
+                let net = self.actor.mlp().member(0, true);
+                let chunk =
+                    self.actor
+                        .forward_member(&net, &batch.z, &batch.state, &batch.reference);
+                (chunk, ActorPass::Autograd(net))
+            }
+        };
         // The actor's frames the critics value (from frame `first`), and the input
         // columns before them.
         let (frames, first, fixed) = match self.critics.committed_input() {
@@ -378,15 +551,20 @@ impl Learner {
         let valued = self.critics.actions(&frames, &batch.reference, first);
         let critics = self.critics.mlp();
         let members = critics.members();
-        let jobs: Vec<ValueJob> = (0..members)
-            .map(|i| ValueJob {
-                net: critics.member(i, false),
-                fixed: fixed.shallow_clone(),
-                valued: valued.detach(),
-                with_abs: weights.q_normalised,
-            })
-            .collect();
-        let results = compute_then_finish(self.threads, jobs, ValueJob::compute, |r| r);
+        let results = match self.member_pass {
+            MemberPass::ByHand => self.values_by_hand(&fixed, &valued.detach()),
+            MemberPass::Autograd => {
+                let jobs: Vec<ValueJob> = (0..members)
+                    .map(|i| ValueJob {
+                        net: critics.member(i, false),
+                        fixed: fixed.shallow_clone(),
+                        valued: valued.detach(),
+                        with_abs: weights.q_normalised,
+                    })
+                    .collect();
+                compute_then_finish(self.threads, jobs, ValueJob::compute, |r| r)
+            }
+        };
         // Summed in member order, whatever thread computed each.
         let (value_grad, q_sum, abs_sum) = tch::no_grad(|| {
             let mut value_grad = valued.zeros_like();
@@ -414,10 +592,32 @@ impl Learner {
         );
         let value_term = (&valued * (value_grad * (-q_weight / members as f64))).sum(Kind::Float);
         let surrogate = &bc * weights.bc + &smooth * weights.smooth + value_term;
-        let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
         let step = self.actor_opt.begin_step();
-        for (slot, grad) in self.actor_slots.iter().zip(&grads) {
-            self.actor_opt.update(&step, slot.index(), Some(0), grad);
+        match actor_pass {
+            ActorPass::Autograd(net) => {
+                let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
+                for (slot, grad) in self.actor_slots.iter().zip(&grads) {
+                    self.actor_opt.update(&step, slot.index(), Some(0), grad);
+                }
+            }
+            ActorPass::ByHand { tanh, parts } => {
+                // Through tanh: ∂/∂f = ∂/∂t · (1 − t²).
+                let grad_tanh = Tensor::run_backward(&[&surrogate], &[&tanh], false, false);
+                let grad_out = tch::no_grad(|| {
+                    let t = tanh.detach();
+                    let slope: Tensor = 1.0 - &t * &t;
+                    (&grad_tanh[0] * slope).contiguous()
+                });
+                let parts = weight_gradients_in_row_parts(self.threads, parts, &grad_out);
+                if let Some(first) = parts.first() {
+                    for (slot, grad) in self.actor_slots.iter().zip(first.ws.gradients()) {
+                        self.actor_opt.update(&step, slot.index(), Some(0), grad);
+                    }
+                }
+                for part in parts {
+                    self.workspaces.give_back(part.ws);
+                }
+            }
         }
         self.counters.actor_steps += 1;
         let (q, bc, smooth) = (
@@ -431,6 +631,43 @@ impl Learner {
             bc,
             smooth,
         }
+    }
+
+    /// Each critic's `∂ mean(Q_i)/∂ valued`, `mean(Q_i)` and `mean |Q_i|` (as
+    /// [`ValueJob::compute`] gives them), by hand on the CPU ([`by_hand`]).
+    fn values_by_hand(&self, fixed: &Tensor, valued: &Tensor) -> Vec<(Tensor, Tensor, Tensor)> {
+        let critics = self.critics.mlp();
+        let rows = fixed.size()[0];
+        let fixed_columns = fixed.size()[1];
+        let pool = &self.workspaces;
+        // Tensors are not `Sync`: each job carries its own handles of the inputs.
+        let jobs: Vec<(MemberMlp, Tensor, Tensor)> = (0..critics.members())
+            .map(|i| {
+                (
+                    critics.member(i, false),
+                    fixed.shallow_clone(),
+                    valued.shallow_clone(),
+                )
+            })
+            .collect();
+        let compute = |(net, fixed, varying): (MemberMlp, Tensor, Tensor)| {
+            let mut ws = pool.take(rows, &net);
+            let input = Input::Split {
+                fixed: &fixed,
+                varying: &varying,
+            };
+            by_hand::forward(&net, input, &mut ws);
+            let (q, grad) = ws.output_and_grad();
+            let count = q.len().max(1) as f64;
+            let q_sum: f64 = q.iter().map(|&q| f64::from(q)).sum();
+            let abs_sum: f64 = q.iter().map(|&q| f64::from(q.abs())).sum();
+            grad.fill((1.0 / count) as f32);
+            let input_grad = by_hand::input_gradient(&net, fixed_columns, &mut ws);
+            pool.give_back(ws);
+            let scalar = |v: f64| Tensor::from(v as f32);
+            (input_grad, scalar(q_sum / count), scalar(abs_sum / count))
+        };
+        compute_then_finish(self.threads, jobs, compute, |r| r)
     }
 
     /// The actor loss's weights from the configuration.
@@ -555,6 +792,64 @@ fn default_threads(device: Device) -> usize {
         Device::Cpu => usize::try_from(tch::get_num_threads()).unwrap_or(1).max(1),
         _ => 1,
     }
+}
+
+/// How an actor step runs the actor's network, and what its backward needs.
+enum ActorPass {
+    /// Through autograd, on trainable views.
+    Autograd(MemberMlp),
+    /// By hand ([`by_hand`]): the network's output through tanh (the leaf the losses'
+    /// autograd stops at) and the batch's row parts with their forward values.
+    ByHand { tanh: Tensor, parts: Vec<RowPart> },
+}
+
+/// Batch rows per part when one network's by-hand pass is split by rows: a fixed count,
+/// whatever the threads, so the arithmetic (and each bit of it) does not depend on them.
+const ROW_PARTS: i64 = 2;
+
+/// One part of a batch's rows through one network by hand: the network's views, the
+/// part's input rows and the workspace holding its forward values.
+struct RowPart {
+    net: MemberMlp,
+    x: Tensor,
+    ws: by_hand::Workspace,
+}
+
+/// The network's output over every row, the parts' outputs in row order.
+fn row_parts_output(parts: &[RowPart]) -> Tensor {
+    let outputs: Vec<&Tensor> = parts.iter().map(|p| p.ws.output()).collect();
+    Tensor::cat(&outputs, 0)
+}
+
+/// Each part's parameter gradients from its rows of `grad_out` (`[B, out]`), split over
+/// `threads`, then summed into the first part's (in row order).
+fn weight_gradients_in_row_parts(
+    threads: usize,
+    parts: Vec<RowPart>,
+    grad_out: &Tensor,
+) -> Vec<RowPart> {
+    let mut start = 0;
+    let jobs: Vec<(RowPart, Tensor)> = parts
+        .into_iter()
+        .map(|part| {
+            let rows = part.x.size()[0];
+            let grad = grad_out.narrow(0, start, rows);
+            start += rows;
+            (part, grad)
+        })
+        .collect();
+    let compute = |(mut part, grad): (RowPart, Tensor)| {
+        part.ws.output_and_grad().1.copy_from_slice(floats(&grad));
+        by_hand::weight_gradients(&part.net, &part.x, &mut part.ws);
+        part
+    };
+    let mut parts = compute_then_finish(threads, jobs, compute, |p| p);
+    if let Some((first, rest)) = parts.split_first_mut() {
+        for part in rest {
+            first.ws.add_gradients(&part.ws);
+        }
+    }
+    parts
 }
 
 /// One critic's share of a critic step, movable to another thread.
@@ -838,6 +1133,11 @@ mod tests {
     /// A learner whose LayerNorm gains and shifts are away from 1 and 0 and whose actor's
     /// residual is sizeable, so every part of the math shows in the gradients.
     fn perturbed_learner_with(config: LearnerConfig) -> (Learner, Batch) {
+        perturbed_learner_on_rows(config, 8)
+    }
+
+    /// [`perturbed_learner_with`] and a batch of `rows` rows.
+    fn perturbed_learner_on_rows(config: LearnerConfig, rows: usize) -> (Learner, Batch) {
         // 128 units: the 128 × 128 weight rows are updated row by row as each member's
         // backward ends, the smaller tensors staged (see `Slot`); both paths are checked.
         let config = LearnerConfig {
@@ -864,9 +1164,18 @@ mod tests {
                 }
             }
         });
-        let batch = Batch::synthetic(&tiny_shapes(), 8, l.rng_mut(), Device::Cpu);
+        let batch = Batch::synthetic(&tiny_shapes(), rows, l.rng_mut(), Device::Cpu);
         (l, batch)
     }
+
+    /// Each way of computing the critics' and the actor's passes, and the rows of the
+    /// batch it is checked on: by hand, on an even batch and on an odd one (the actor's
+    /// rows split in unequal parts), and through autograd (as on a GPU).
+    const PASSES: [(MemberPass, usize); 3] = [
+        (MemberPass::ByHand, 8),
+        (MemberPass::ByHand, 7),
+        (MemberPass::Autograd, 8),
+    ];
 
     #[test]
     fn critic_step_gradients_equal_autograd_through_the_batched_ensemble() {
@@ -974,8 +1283,15 @@ mod tests {
     }
 
     fn critic_step_matches_autograd(config: LearnerConfig) {
-        let (mut fast, batch) = perturbed_learner_with(config.clone());
-        let (mut plain, _) = perturbed_learner_with(config);
+        for (pass, rows) in PASSES {
+            critic_step_matches_autograd_by(config.clone(), pass, rows);
+        }
+    }
+
+    fn critic_step_matches_autograd_by(config: LearnerConfig, pass: MemberPass, rows: usize) {
+        let (mut fast, batch) = perturbed_learner_on_rows(config.clone(), rows);
+        fast.set_member_pass(pass);
+        let (mut plain, _) = perturbed_learner_on_rows(config, rows);
         // The same step written the direct way: the whole ensemble batched, the target
         // subset gathered from every target critic's output, one backward of the summed
         // loss.
@@ -1012,7 +1328,7 @@ mod tests {
         assert_close(
             &first_step_gradients(&fast.critic_opt),
             &want,
-            "critic gradient",
+            &format!("critic gradient, {pass:?} on {rows} rows"),
         );
         assert!((stats.loss - loss.double_value(&[])).abs() < 1e-4 * stats.loss.abs().max(1.0));
         let q_mean = q.mean(Kind::Float).double_value(&[]);
@@ -1052,8 +1368,15 @@ mod tests {
     }
 
     fn actor_step_matches_autograd(config: LearnerConfig) {
-        let (mut fast, batch) = perturbed_learner_with(config.clone());
-        let (mut plain, _) = perturbed_learner_with(config);
+        for (pass, rows) in PASSES {
+            actor_step_matches_autograd_by(config.clone(), pass, rows);
+        }
+    }
+
+    fn actor_step_matches_autograd_by(config: LearnerConfig, pass: MemberPass, rows: usize) {
+        let (mut fast, batch) = perturbed_learner_on_rows(config.clone(), rows);
+        fast.set_member_pass(pass);
+        let (mut plain, _) = perturbed_learner_on_rows(config, rows);
         // Eq. 5 the direct way: the batched actor and critics, critics frozen, one backward.
         plain.critic_vs.freeze();
         plain.actor_opt.zero_grad();
@@ -1070,7 +1393,7 @@ mod tests {
         assert_close(
             &first_step_gradients(&fast.actor_opt),
             &want,
-            "actor gradient",
+            &format!("actor gradient, {pass:?} on {rows} rows"),
         );
         for (got, want) in [
             (stats.loss, loss.total.double_value(&[])),
