@@ -48,6 +48,28 @@ struct LayerBuffers {
     inv_std: Vec<f32>,
 }
 
+impl LayerBuffers {
+    /// From the gradient of this layer's output, the gradient of its pre-activation into
+    /// `pre_grad` (and with `sums`, the bias, gain and shift gradients added in).
+    fn backward(
+        &self,
+        output_grad: &Tensor,
+        gain: &Tensor,
+        pre_grad: &mut Tensor,
+        sums: Option<ParameterSums<'_>>,
+    ) {
+        norm_relu_backward(
+            floats(output_grad),
+            floats(&self.normalised),
+            floats(&self.output),
+            &self.inv_std,
+            floats(gain),
+            floats_mut(pre_grad),
+            sums,
+        );
+    }
+}
+
 /// The buffers of one member's pass at one batch size, reused from step to step (one per
 /// thread, from a [`WorkspacePool`]).
 #[derive(Debug)]
@@ -182,8 +204,17 @@ fn layers(net: &MemberMlp) -> (Vec<[&Tensor; 4]>, [&Tensor; 2]) {
 }
 
 /// `net` on `input`: fills the workspace's saved values and [`Workspace::output`].
-/// Panics if a tensor is not contiguous float32 on the CPU (the learner's never are).
+/// Panics if the workspace was made for another network or batch size (a product into
+/// it would otherwise be resized rather than fail), or if a tensor is not contiguous
+/// float32 on the CPU (the learner's never are).
 pub fn forward(net: &MemberMlp, input: Input<'_>, ws: &mut Workspace) {
+    let rows = match input {
+        Input::Whole(x) | Input::Split { fixed: x, .. } => x.size()[0],
+    };
+    assert!(
+        ws.fits(rows, net),
+        "a workspace for another network or batch size than {rows} rows"
+    );
     let (hidden, [out_weight, out_bias]) = layers(net);
     for (l, [weight, bias, gain, shift]) in hidden.iter().enumerate() {
         let (done, rest) = ws.layers.split_at_mut(l);
@@ -247,19 +278,12 @@ pub fn weight_gradients(net: &MemberMlp, x: &Tensor, ws: &mut Workspace) {
         for sums in [&mut *db, &mut *dgain, &mut *dshift] {
             floats_mut(sums).fill(0.0);
         }
-        norm_relu_backward(
-            floats(&ws.hidden_grad),
-            floats(&layer.normalised),
-            floats(&layer.output),
-            &layer.inv_std,
-            floats(gain),
-            floats_mut(&mut ws.pre_grad),
-            Some(ParameterSums {
-                bias: floats_mut(db),
-                gain: floats_mut(dgain),
-                shift: floats_mut(dshift),
-            }),
-        );
+        let sums = ParameterSums {
+            bias: floats_mut(db),
+            gain: floats_mut(dgain),
+            shift: floats_mut(dshift),
+        };
+        layer.backward(&ws.hidden_grad, gain, &mut ws.pre_grad, Some(sums));
         let below = if l == 0 { x } else { &ws.layers[l - 1].output };
         let _ = below.tr().mm_out(dw, &ws.pre_grad);
         if l > 0 {
@@ -277,15 +301,7 @@ pub fn input_gradient(net: &MemberMlp, fixed_columns: i64, ws: &mut Workspace) -
     for l in (0..hidden.len()).rev() {
         let [weight, _, gain, _] = hidden[l];
         let layer = &ws.layers[l];
-        norm_relu_backward(
-            floats(&ws.hidden_grad),
-            floats(&layer.normalised),
-            floats(&layer.output),
-            &layer.inv_std,
-            floats(gain),
-            floats_mut(&mut ws.pre_grad),
-            None,
-        );
+        layer.backward(&ws.hidden_grad, gain, &mut ws.pre_grad, None);
         if l > 0 {
             let _ = ws.pre_grad.mm_out(&ws.hidden_grad, &weight.tr());
         }
@@ -638,6 +654,19 @@ mod tests {
         assert_eq!(got.size(), [5, 5]);
         let scale = want[0].abs().max().double_value(&[]);
         assert!(max_diff(&got, &want[0]) < 1e-4 * scale);
+    }
+
+    #[test]
+    fn a_workspace_for_another_batch_size_is_refused() {
+        let (_vs, mlp) = ensemble();
+        let net = mlp.member(0, false);
+        let mut ws = WorkspacePool::default().take(4, &net);
+        let x = values(&[5, 9], 1.0, 0.0);
+        let refused = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            forward(&net, Input::Whole(&x), &mut ws)
+        }));
+        assert!(refused.is_err());
+        assert_eq!(ws.output().size(), [4, 3], "nothing resized");
     }
 
     #[test]
