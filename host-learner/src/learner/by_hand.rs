@@ -15,6 +15,7 @@
 //! keeps autograd.
 
 use super::nets::MemberMlp;
+use super::simd::vectorised;
 use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
 
@@ -94,9 +95,14 @@ pub struct Workspace {
 }
 
 impl Workspace {
-    /// Buffers for `net` at batch `batch`.
-    fn new(batch: i64, net: &MemberMlp) -> Self {
-        let shapes: Vec<Vec<i64>> = net.parameters().iter().map(|p| p.size()).collect();
+    /// What a workspace is made for: the batch size and `net`'s parameter shapes.
+    fn key(batch: i64, net: &MemberMlp) -> (i64, Vec<Vec<i64>>) {
+        (batch, net.parameters().iter().map(|p| p.size()).collect())
+    }
+
+    /// Buffers for a [`Workspace::key`].
+    fn new(key: (i64, Vec<Vec<i64>>)) -> Self {
+        let (batch, shapes) = (key.0, &key.1);
         let zeros = |dims: &[i64]| Tensor::zeros(dims, (Kind::Float, Device::Cpu));
         // [in, W] first weight, …, [W, out] output weight, [1, out] output bias.
         let hidden = shapes.len().saturating_sub(2) / 4;
@@ -118,19 +124,8 @@ impl Workspace {
             hidden_grad: zeros(&[batch, width]),
             pre_grad: zeros(&[batch, width]),
             gradients: shapes.iter().map(|s| zeros(s)).collect(),
-            key: (batch, shapes),
+            key,
         }
-    }
-
-    fn fits(&self, batch: i64, net: &MemberMlp) -> bool {
-        self.key.0 == batch
-            && self.key.1.len() == net.parameters().len()
-            && self
-                .key
-                .1
-                .iter()
-                .zip(net.parameters())
-                .all(|(s, p)| *s == p.size())
     }
 
     /// The network's output `[B, out]` from the last [`forward`] (the workspace's own
@@ -173,10 +168,11 @@ pub struct WorkspacePool {
 impl WorkspacePool {
     /// A workspace fitting `net` at batch `batch`: a free one if one fits, else a new one.
     pub fn take(&self, batch: i64, net: &MemberMlp) -> Workspace {
+        let key = Workspace::key(batch, net);
         let mut free = self.free.lock().unwrap_or_else(|e| e.into_inner());
-        match free.iter().position(|w| w.fits(batch, net)) {
+        match free.iter().position(|w| w.key == key) {
             Some(i) => free.swap_remove(i),
-            None => Workspace::new(batch, net),
+            None => Workspace::new(key),
         }
     }
 
@@ -212,7 +208,7 @@ pub fn forward(net: &MemberMlp, input: Input<'_>, ws: &mut Workspace) {
         Input::Whole(x) | Input::Split { fixed: x, .. } => x.size()[0],
     };
     assert!(
-        ws.fits(rows, net),
+        ws.key == Workspace::key(rows, net),
         "a workspace for another network or batch size than {rows} rows"
     );
     let (hidden, [out_weight, out_bias]) = layers(net);
@@ -374,34 +370,6 @@ fn reduce(acc: [f32; LANES]) -> f32 {
         }
     }
     v[0]
-}
-
-/// Runs `body` compiled for AVX-512 or AVX2 where the CPU has them (the arithmetic and
-/// its rounding are the same; only the vector width differs).
-macro_rules! vectorised {
-    ($(#[$meta:meta])* $name:ident($($arg:ident: $ty:ty),*) $body:block) => {
-        $(#[$meta])*
-        fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn portable($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn avx512($($arg: $ty),*) { portable($($arg),*) }
-                #[target_feature(enable = "avx2")]
-                fn avx2($($arg: $ty),*) { portable($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F, the function's only requirement.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has AVX2, the function's only requirement.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            portable($($arg),*)
-        }
-    };
 }
 
 vectorised! {

@@ -270,8 +270,9 @@ pub const MEMORY_BUDGET_BYTES: u64 = 8 << 30;
 /// target, Adam's two moments and its scratch, the published snapshot and the rollout's
 /// network.
 pub const ACTOR_COPIES: u64 = 8;
-/// Copies of each critic parameter: online weights, gradient (every critic's is held
-/// until the step's updates), target, Adam's two moments and its scratch.
+/// Copies of each critic parameter: online weights, gradient (through autograd every
+/// critic's is held until the step's updates; by hand on the CPU one per thread, so this
+/// is an upper bound there), target, Adam's two moments and its scratch.
 pub const CRITIC_COPIES: u64 = 6;
 /// Activation values kept per hidden unit, batch row and critic in one update (forward
 /// output, LayerNorm statistics and output, their gradients, the target pass).

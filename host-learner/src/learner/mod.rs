@@ -7,6 +7,7 @@
 //! * `by_hand`: one member's forward and backward written out over CPU memory (the
 //!   learner's passes on the CPU);
 //! * `parallel`: the critics' per-member work split over CPU threads;
+//! * `simd`: loops compiled for AVX-512 or AVX2 where the CPU has them;
 //! * [`update`]: the [`Learner`] and its schedule (`G` critic iterations per episode, actor
 //!   and targets every `D`-th);
 //! * [`transition`]: transitions from per-decision records and execution reports;
@@ -24,6 +25,7 @@ pub mod optim;
 mod parallel;
 pub mod replay;
 pub mod rng;
+mod simd;
 #[cfg(test)]
 mod test_support;
 /// Transitions are built in `host-core`, where the episode log lives (no libtorch).

@@ -391,10 +391,12 @@ impl Actor {
 
     /// `z [B, Z]`, `s [B, S]`, `reference [B, 2n, A]` -> the chunk `a [B, 2n, A]`.
     pub fn forward(&self, z: &Tensor, s: &Tensor, reference: &Tensor) -> Tensor {
-        let batch = reference.size()[0];
-        let input = Tensor::cat(&[z, s, &reference.reshape([batch, -1])], 1);
-        let residual = self.mlp.forward(&input).squeeze_dim(0).tanh() * self.bound;
-        reference + residual.reshape([batch, self.span, self.trainable])
+        let residual = self
+            .mlp
+            .forward(&Self::input(z, s, reference))
+            .squeeze_dim(0)
+            .tanh();
+        self.chunk(reference, &residual)
     }
 
     /// The actor's network (one member).
@@ -422,8 +424,8 @@ impl Actor {
         Tensor::cat(&[z, s, &reference.reshape([batch, -1])], 1)
     }
 
-    /// The chunk `ā + bound · t` from `t = tanh(f(·))`, `[B, 2n·A]` (the network's
-    /// output through tanh).
+    /// The chunk `ā + bound · t`, `[B, 2n, A]`, from the network's output through tanh
+    /// `t = tanh(f(·))`, `[B, 2n·A]`.
     pub fn chunk(&self, reference: &Tensor, tanh_out: &Tensor) -> Tensor {
         let batch = reference.size()[0];
         reference + (tanh_out * self.bound).reshape([batch, self.span, self.trainable])

@@ -18,6 +18,7 @@
 //! shifts) to update each of them once for all critics.
 
 use super::nets::sorted_variables;
+use super::simd::vectorised;
 use tch::{Device, Kind, Tensor, nn};
 
 /// Values per block of the update: 128 Ki floats, 512 KiB per tensor, 2.5 MiB for the
@@ -265,42 +266,27 @@ impl AdamSlice {
     }
 }
 
-/// One Adam step over plain memory, the same arithmetic as the block-by-block libtorch
-/// operations: `m ← m + (1−β1)(g − m)`, `v ← v + (1−β2)(g² − v)`,
-/// `p ← p + m / (√v·scale + offset)`, in float32. With AVX2 the loop is compiled for it
-/// (the arithmetic and its rounding are the same; only the vector width differs).
-fn fused_update(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, the only requirement of the function.
-        unsafe { fused_update_avx2(step, p, m, v, g) };
-        return;
-    }
-    fused_update_portable(step, p, m, v, g);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn fused_update_avx2(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-    fused_update_portable(step, p, m, v, g);
-}
-
-#[inline(always)]
-fn fused_update_portable(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-    let w1 = (1.0 - step.beta1) as f32;
-    let w2 = (1.0 - step.beta2) as f32;
-    let scale = step.scale as f32;
-    let offset = step.offset as f32;
-    for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
-        *m += w1 * (g - *m);
-        *v += w2 * (g * g - *v);
-        *p += *m / (v.sqrt() * scale + offset);
+vectorised! {
+    /// One Adam step over plain memory, the same arithmetic as the block-by-block libtorch
+    /// operations: `m ← m + (1−β1)(g − m)`, `v ← v + (1−β2)(g² − v)`,
+    /// `p ← p + m / (√v·scale + offset)`, in float32.
+    fused_update(step: &AdamStep, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        let w1 = (1.0 - step.beta1) as f32;
+        let w2 = (1.0 - step.beta2) as f32;
+        let scale = step.scale as f32;
+        let offset = step.offset as f32;
+        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            *m += w1 * (g - *m);
+            *v += w2 * (g * g - *v);
+            *p += *m / (v.sqrt() * scale + offset);
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learner::rng::LearnerRng;
     use tch::{Device, Kind};
 
     #[test]
@@ -380,20 +366,20 @@ mod tests {
     fn the_fused_cpu_pass_equals_the_block_by_block_operations() {
         // More values than one block, and not a multiple of it.
         let n = BLOCK * 2 + 777;
+        // Draws from a stream of the test's own: libtorch's global generator is shared
+        // with (and reseeded by) the tests running alongside.
+        let normal = |rng: &mut LearnerRng| {
+            let mut values = vec![0f32; n as usize];
+            rng.fill_normal(&mut values);
+            Tensor::from_slice(&values)
+        };
         let run = |fused: bool, steps: usize| {
-            tch::manual_seed(11);
+            let mut rng = LearnerRng::from_seed(11);
             let vs = nn::VarStore::new(Device::Cpu);
-            let p = vs.root().var(
-                "p",
-                &[n],
-                nn::Init::Randn {
-                    mean: 0.0,
-                    stdev: 1.0,
-                },
-            );
+            let p = vs.root().var_copy("p", &normal(&mut rng));
             let mut adam = Adam::new(&vs, 0.01);
             for _ in 0..steps {
-                let g = Tensor::randn([n], (Kind::Float, Device::Cpu));
+                let g = normal(&mut rng);
                 let step = adam.begin_step();
                 let slice = adam.slice(0, None);
                 if fused {

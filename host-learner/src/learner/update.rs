@@ -397,11 +397,7 @@ impl Learner {
         let jobs: Vec<CriticJob> = (0..mlp.members())
             .map(|i| CriticJob {
                 net: mlp.member(i, true),
-                slices: self
-                    .critic_slots
-                    .iter()
-                    .map(|slot| self.critic_opt.slice(slot.index(), Some(i)))
-                    .collect(),
+                slices: self.critic_slices(i),
                 x: x.shallow_clone(),
                 y: y.shallow_clone(),
             })
@@ -444,12 +440,11 @@ impl Learner {
         // Tensors are not `Sync`: each job carries its own handle of the input.
         let jobs: Vec<(MemberMlp, Vec<AdamSlice>, Tensor)> = (0..mlp.members())
             .map(|i| {
-                let slices = self
-                    .critic_slots
-                    .iter()
-                    .map(|slot| self.critic_opt.slice(slot.index(), Some(i)))
-                    .collect();
-                (mlp.member(i, false), slices, x.shallow_clone())
+                (
+                    mlp.member(i, false),
+                    self.critic_slices(i),
+                    x.shallow_clone(),
+                )
             })
             .collect();
         let (slots, pool) = (&self.critic_slots, &self.workspaces);
@@ -482,6 +477,14 @@ impl Learner {
         results
             .into_iter()
             .fold((0.0, 0.0), |(loss, q), (l, m)| (loss + l, q + m))
+    }
+
+    /// Critic `i`'s rows of each stacked variable in the optimiser, in `critic_slots` order.
+    fn critic_slices(&self, i: i64) -> Vec<AdamSlice> {
+        self.critic_slots
+            .iter()
+            .map(|slot| self.critic_opt.slice(slot.index(), Some(i)))
+            .collect()
     }
 
     /// The staged small vectors' updates, once every critic's rows are staged.
@@ -1282,16 +1285,33 @@ mod tests {
         assert!(value_grad_on_committed(CommittedInput::Actor) > 0.0);
     }
 
+    /// Two equal perturbed learners and a batch of `rows` rows: the one to check, running
+    /// its passes by `pass`, and the one to write the step out plainly with.
+    fn fast_and_plain(
+        config: LearnerConfig,
+        pass: MemberPass,
+        rows: usize,
+    ) -> (Learner, Learner, Batch) {
+        let (mut fast, batch) = perturbed_learner_on_rows(config.clone(), rows);
+        fast.set_member_pass(pass);
+        let (plain, _) = perturbed_learner_on_rows(config, rows);
+        (fast, plain, batch)
+    }
+
     fn critic_step_matches_autograd(config: LearnerConfig) {
         for (pass, rows) in PASSES {
-            critic_step_matches_autograd_by(config.clone(), pass, rows);
+            let (fast, plain, batch) = fast_and_plain(config.clone(), pass, rows);
+            critic_step_matches_autograd_by(fast, plain, batch, pass, rows);
         }
     }
 
-    fn critic_step_matches_autograd_by(config: LearnerConfig, pass: MemberPass, rows: usize) {
-        let (mut fast, batch) = perturbed_learner_on_rows(config.clone(), rows);
-        fast.set_member_pass(pass);
-        let (mut plain, _) = perturbed_learner_on_rows(config, rows);
+    fn critic_step_matches_autograd_by(
+        mut fast: Learner,
+        mut plain: Learner,
+        batch: Batch,
+        pass: MemberPass,
+        rows: usize,
+    ) {
         // The same step written the direct way: the whole ensemble batched, the target
         // subset gathered from every target critic's output, one backward of the summed
         // loss.
@@ -1369,14 +1389,18 @@ mod tests {
 
     fn actor_step_matches_autograd(config: LearnerConfig) {
         for (pass, rows) in PASSES {
-            actor_step_matches_autograd_by(config.clone(), pass, rows);
+            let (fast, plain, batch) = fast_and_plain(config.clone(), pass, rows);
+            actor_step_matches_autograd_by(fast, plain, batch, pass, rows);
         }
     }
 
-    fn actor_step_matches_autograd_by(config: LearnerConfig, pass: MemberPass, rows: usize) {
-        let (mut fast, batch) = perturbed_learner_on_rows(config.clone(), rows);
-        fast.set_member_pass(pass);
-        let (mut plain, _) = perturbed_learner_on_rows(config, rows);
+    fn actor_step_matches_autograd_by(
+        mut fast: Learner,
+        mut plain: Learner,
+        batch: Batch,
+        pass: MemberPass,
+        rows: usize,
+    ) {
         // Eq. 5 the direct way: the batched actor and critics, critics frozen, one backward.
         plain.critic_vs.freeze();
         plain.actor_opt.zero_grad();
