@@ -8,10 +8,14 @@
 //! - [`executor`]: the budgeted handover schedule of the timing model (`docs/timing.md`) at the frame rate, the tail
 //!   fallback and the safe stop; [`S1Executor`] for the paper's platform.
 //! - [`limiter`] and [`braking`]: position, velocity, acceleration and jerk limits that
-//!   hold for any command sequence.
+//!   hold for any command sequence, at a cost bounded by the code (closed forms and a
+//!   fixed number of Newton steps); `reference` (feature `reference`) the bisecting
+//!   algorithm it replaced, for the tests and benchmarks.
 //! - [`servo`], [`interpolate`], [`can_out`]: servo-rate interpolation, limiting and CAN
 //!   packing; [`S1ServoExecutor`].
 //! - [`counters`]: telemetry; [`time`]: `Instant`, `Duration` and the fixed-rate clock.
+//! - `adversary` (feature `adversary`): a hostile host that drives the executor, the
+//!   stream its worst ticks are measured on, on a workstation and on a microcontroller.
 #![no_std]
 #![warn(clippy::indexing_slicing, clippy::expect_used, clippy::panic)]
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::indexing_slicing))]
@@ -21,12 +25,17 @@
 #[cfg(smoothrl_nostd_canary)]
 extern crate std;
 
+#[cfg(feature = "adversary")]
+pub mod adversary;
 pub mod braking;
 pub mod can_out;
 pub mod counters;
 pub mod executor;
+mod fmath;
 pub mod interpolate;
 pub mod limiter;
+#[cfg(any(test, feature = "reference"))]
+pub mod reference;
 pub mod reject;
 pub mod servo;
 pub mod time;

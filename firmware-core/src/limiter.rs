@@ -17,25 +17,44 @@
 //!
 //! - A command that is already feasible is issued bitwise unchanged and counts no clamp.
 //! - Otherwise the jerk is taken at the interval's end nearest the command, except that it
-//!   backs off (bisection) as far as needed not to overshoot the command path: the error
-//!   against the command (which is assumed to keep its current velocity and acceleration)
-//!   must be able to brake to zero without crossing it. The plain closest position would
-//!   ring around a moving command for ever after a transient; this converges onto it.
-//! - If that jerk leaves the admissible set, the admissible jerk nearest it is found by
-//!   bisection toward the braking step, which is always admissible (a position clamp).
+//!   backs off as far as needed not to overshoot the command path: the error against the
+//!   command (which is assumed to keep its current velocity and acceleration) must be able
+//!   to brake to zero without crossing it. The plain closest position would ring around a
+//!   moving command for ever after a transient; this converges onto it.
+//! - If that jerk leaves the admissible set, the admissible jerk nearest it, toward the
+//!   braking step (always admissible: a position clamp), is taken.
+//!
+//! # Cost
+//!
+//! Both edges (no overshoot, admissible) are where a braking reach, piecewise affine in the
+//! jerk, meets a bound. They are solved by at most [`EDGE_STEPS`] Newton steps on the
+//! reach and its slope (see [`crate::braking`]), each landing on the edge once it is on the
+//! edge's affine piece, with a bisection in place of any step that would leave the
+//! bracket; every jerk issued has been checked on the safe side of its edge, so an edge
+//! not met within the steps costs closeness, never a limit. A reach is a closed form of a
+//! few dozen operations. So a step costs at most a fixed number of operations, whatever
+//! its input: the worst case is a property of this code. The previous algorithm, kept in
+//! `crate::reference` (feature `reference`) for the tests, bisected both.
 //!
 //! The trajectory is computed in `f64`, so the limits hold on it to `f64` rounding; each
-//! issued `f32` is the nearest rounding of its `f64` position (half an `f32` ulp).
+//! issued `f32` is the nearest rounding of its `f64` position (half an `f32` ulp). `f32`
+//! would not do: at 600 Hz a full jerk step moves a position by `J·dt³`, below an `f32` ulp
+//! of a position of a few units.
 //!
 //! A non-finite command (the executor never passes one: chunks are checked on arrival) is
 //! replaced by the braking step and counted as a position clamp.
 
-use crate::braking::Axis;
+use crate::braking::{Affine, Axis, Sloped};
 use protocol::{Action, ClampCounts, Limits};
 
-/// Bisection steps for the edge of the position constraint: the jerk found is within
-/// `2·Q / 2^24` of the exact edge, far below any actuator's resolution.
-const BISECTION_STEPS: u32 = 24;
+/// Margin evaluations of the search for a jerk at an edge, after the two at the ends of
+/// its interval. On the streams of the tests and benchmarks, Newton needs two at most.
+pub const EDGE_STEPS: u32 = 8;
+
+/// How far inside an edge, relative to the size of the positions involved, a Newton step
+/// aims (`2^-40`): far above the rounding of a reach, far below any actuator's resolution.
+/// A search stops at a margin between it and twice it.
+pub const EDGE_AIM: f64 = 1.0 / (1u64 << 40) as f64;
 
 /// Which limit changed a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -101,12 +120,12 @@ pub struct Kinematics {
 /// The per-dimension state `(p, u, w)` in per-step units; copied to replay a window.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct KinState<const D: usize> {
-    p: [f64; D],
-    u: [f64; D],
-    w: [f64; D],
+    pub(crate) p: [f64; D],
+    pub(crate) u: [f64; D],
+    pub(crate) w: [f64; D],
     /// The last command and its per-step velocity: the path being tracked.
-    cmd_p: [f64; D],
-    cmd_u: [f64; D],
+    pub(crate) cmd_p: [f64; D],
+    pub(crate) cmd_u: [f64; D],
 }
 
 /// The limiter of `D` dimensions at one rate.
@@ -282,6 +301,16 @@ impl<const D: usize> Limiter<D> {
     /// Whether the current state is admissible (inside every limit and able to brake
     /// inside the range), to a relative tolerance `tol` for rounding.
     pub fn is_admissible(&self, tol: f64) -> bool {
+        self.is_admissible_by(tol, Axis::highest_reach, Axis::lowest_reach)
+    }
+
+    /// [`Self::is_admissible`] with the given reach functions.
+    pub(crate) fn is_admissible_by(
+        &self,
+        tol: f64,
+        highest_reach: impl Fn(&Axis, f64, f64, f64) -> f64,
+        lowest_reach: impl Fn(&Axis, f64, f64, f64) -> f64,
+    ) -> bool {
         let s = &self.state;
         self.axes
             .iter()
@@ -291,9 +320,15 @@ impl<const D: usize> Limiter<D> {
                 w.abs() <= ax.w_max * (1.0 + tol)
                     && u + ax.kill_gain(w.max(0.0)) <= ax.u_max * (1.0 + tol)
                     && u - ax.kill_gain((-w).max(0.0)) >= -ax.u_max * (1.0 + tol)
-                    && ax.highest_reach(p, u, w) <= ax.hi + span
-                    && ax.lowest_reach(p, u, w) >= ax.lo - span
+                    && highest_reach(ax, p, u, w) <= ax.hi + span
+                    && lowest_reach(ax, p, u, w) >= ax.lo - span
             })
+    }
+
+    /// The axes and the state, for the reference limiter.
+    #[cfg(any(test, feature = "reference"))]
+    pub(crate) fn parts_mut(&mut self) -> (&[Axis; D], &mut KinState<D>) {
+        (&self.axes, &mut self.state)
     }
 
     pub(crate) fn snapshot(&self) -> KinState<D> {
@@ -362,9 +397,8 @@ fn step_axis_slow(
     (path_u, path_w): (f64, f64),
 ) -> Option<Clamp> {
     let (p0, u0, w0) = (*p, *u, *w);
-    let safe = ax.brake_step(u0, w0);
     if !target.is_finite() {
-        apply(p, u, w, safe);
+        apply(p, u, w, ax.brake_step(u0, w0));
         return Some(Clamp::Position);
     }
     let base = p0 + u0 + w0;
@@ -393,83 +427,218 @@ fn step_axis_slow(
 
     if lo.0.partial_cmp(&hi.0).is_none_or(|o| o.is_gt()) {
         // Empty only through rounding at the edge of the admissible set: brake.
-        apply(p, u, w, safe);
+        apply(p, u, w, ax.brake_step(u0, w0));
         return Some(Clamp::Position);
     }
-    // Relative to the command: where the dimension ends up after jerk `x`, as an error
-    // state against the command path (assumed to go on with its current acceleration).
-    let error = |x: f64| {
-        let w1 = w0 + x;
-        let u1 = u0 + w1;
-        (x - wanted, u1 - path_u, w1 - path_w)
+    let path = Path {
+        u0,
+        w0,
+        wanted,
+        path_u,
+        path_w,
     };
+    let path_scale = base.abs() + target.abs() + path_u.abs() + path_w.abs() + ax.reach();
     let (q, clamp) = if wanted < lo.0 {
         // Above the command and held back: the jerk nearest it that will not overshoot
         // below it (the closest one would ring around a moving command).
-        let no_overshoot = |x: f64| {
-            let (ep, eu, ew) = error(x);
-            ax.lowest_reach(ep, eu, ew) >= 0.0
-        };
-        (first_true_from(lo.0, hi.0, no_overshoot), Some(lo.1))
+        let q = edge(
+            (lo.0, hi.0),
+            |x| path.overshoot::<f64>(ax, x, true),
+            |x| path.overshoot::<Sloped>(ax, x, true),
+            path_scale,
+            ax.q_max,
+        );
+        (q, Some(lo.1))
     } else if wanted > hi.0 {
-        let no_overshoot = |x: f64| {
-            let (ep, eu, ew) = error(x);
-            ax.highest_reach(ep, eu, ew) <= 0.0
-        };
-        (first_true_from(hi.0, lo.0, no_overshoot), Some(hi.1))
+        let q = edge(
+            (hi.0, lo.0),
+            |x| path.overshoot::<f64>(ax, x, false),
+            |x| path.overshoot::<Sloped>(ax, x, false),
+            path_scale,
+            ax.q_max,
+        );
+        (q, Some(hi.1))
     } else {
         (wanted, None)
     };
-    if can_brake_inside(ax, p0, u0, w0, q) {
+    let from = (p0, u0, w0);
+    let (above, below) = (
+        outside::<f64>(ax, from, q, true),
+        outside::<f64>(ax, from, q, false),
+    );
+    if above <= 0.0 && below <= 0.0 {
         match clamp {
             None => set_position(p, u, w, target),
             Some(_) => apply(p, u, w, q),
         }
         return clamp;
     }
-    // Bisect toward the braking step for the admissible jerk closest to the command.
-    let (mut good, mut bad) = (safe, q);
-    for _ in 0..BISECTION_STEPS {
-        let mid = 0.5 * (good + bad);
-        if can_brake_inside(ax, p0, u0, w0, mid) {
-            good = mid;
-        } else {
-            bad = mid;
-        }
-    }
-    apply(p, u, w, good);
+    // The admissible jerk nearest `q` toward the braking step, which is always admissible.
+    // Only the side that `q` passes matters: moving toward the braking step brings that
+    // side in and, the reaches being monotone in the jerk, keeps the other side inside as
+    // it is at the braking step.
+    let top = above > below;
+    let side = |x: f64| outside::<Sloped>(ax, from, x, top);
+    let range_scale = ax.lo.abs() + ax.hi.abs() + ax.reach();
+    let safe = ax.brake_step(u0, w0);
+    let mut at_safe = side(safe);
+    at_safe.value = at_safe.value.min(0.0);
+    apply(
+        p,
+        u,
+        w,
+        newton_edge((q, side(q)), (safe, at_safe), side, range_scale, ax.q_max),
+    );
     Some(Clamp::Position)
 }
 
-/// The point nearest `near` on the segment to `far` where `ok` holds, for `ok` false near
-/// `near` and true from some point on (`far` itself when `ok` holds nowhere).
-fn first_true_from(near: f64, far: f64, ok: impl Fn(f64) -> bool) -> f64 {
-    if ok(near) {
+/// The command path a slow step tracks, from the state `(u0, w0)` before the step.
+struct Path {
+    u0: f64,
+    w0: f64,
+    /// The jerk that would issue the command.
+    wanted: f64,
+    /// The command's own per-step velocity and acceleration.
+    path_u: f64,
+    path_w: f64,
+}
+
+impl Path {
+    /// How far the error against the command path after jerk `x` (the path assumed to go on
+    /// with its current acceleration) overshoots zero while braking: above it, or below it
+    /// when `below` (`<= 0`: it does not).
+    #[inline(always)]
+    fn overshoot<T: Affine>(&self, ax: &Axis, x: f64, below: bool) -> T {
+        let w1 = self.w0 + x;
+        let u1 = self.u0 + w1;
+        let (ep, eu, ew) = (
+            T::along(x - self.wanted),
+            T::along(u1 - self.path_u),
+            T::along(w1 - self.path_w),
+        );
+        if below {
+            ax.reach_up(-ep, -eu, -ew)
+        } else {
+            ax.reach_up(ep, eu, ew)
+        }
+    }
+}
+
+/// How far the braking law from the state after jerk `x` passes the top of the range
+/// (`top`) or its bottom (`<= 0`: it stays inside); minus infinity where that side is
+/// beyond any braking law's reach.
+#[inline(always)]
+fn outside<T: Affine>(ax: &Axis, (p0, u0, w0): (f64, f64, f64), x: f64, top: bool) -> T {
+    let w1 = w0 + x;
+    let u1 = u0 + w1;
+    let p1 = p0 + u1;
+    let (ps, us, ws) = (T::along(p1), T::along(u1), T::along(w1));
+    if top && !ax.deep_below_top(p1) {
+        ax.reach_up(ps, us, ws) - T::constant(ax.hi)
+    } else if !top && !ax.deep_above_bottom(p1) {
+        ax.reach_up(-ps, -us, -ws) + T::constant(ax.lo)
+    } else {
+        T::constant(f64::NEG_INFINITY)
+    }
+}
+
+/// The jerk nearest `near` on the segment to `far` at which the margin is `<= 0`, for a
+/// margin monotone along the segment: `near` if it holds there, `far` if it holds nowhere.
+/// `value` is the margin, `sloped` the margin with its slope (needed only by a search);
+/// `scale` the size of the positions it is computed from.
+#[inline(always)]
+fn edge(
+    (near, far): (f64, f64),
+    value: impl Fn(f64) -> f64,
+    sloped: impl Fn(f64) -> Sloped,
+    scale: f64,
+    q_max: f64,
+) -> f64 {
+    if value(near) <= 0.0 {
         return near;
     }
-    if !ok(far) {
+    if value(far) > 0.0 {
         return far;
     }
-    let (mut bad, mut good) = (near, far);
-    for _ in 0..BISECTION_STEPS {
-        let mid = 0.5 * (good + bad);
-        if ok(mid) {
-            good = mid;
-        } else {
-            bad = mid;
+    newton_edge(
+        (near, sloped(near)),
+        (far, sloped(far)),
+        sloped,
+        scale,
+        q_max,
+    )
+}
+
+/// From `bad` (margin > 0) toward `good` (margin <= 0), both with their slopes: up to
+/// [`EDGE_STEPS`] evaluations, each at the root of the cubic that matches the margin and
+/// its slope at the two ends of the bracket (found by Newton steps on the cubic, started
+/// from the secant), aiming at a margin of `-EDGE_AIM·scale`. On one affine piece the cubic
+/// is the piece's line and the root is exact. Returns the point nearest the edge at which
+/// the margin was seen `<= 0` (`good` if none was).
+#[inline(always)]
+fn newton_edge(
+    (mut bad, mut at_bad): (f64, Sloped),
+    (mut good, mut at_good): (f64, Sloped),
+    margin: impl Fn(f64) -> Sloped,
+    scale: f64,
+    q_max: f64,
+) -> f64 {
+    let aim = EDGE_AIM * scale;
+    // Converged in the jerk: far below the resolution of any actuator.
+    let close = EDGE_AIM * q_max;
+    let mut last: Option<(f64, Sloped)> = None;
+    // The smaller margin of the bracket's ends before the last two steps: two steps that
+    // do not halve it (a jump in the margin, which no model crosses) are followed by a
+    // bisection.
+    let mut gaps = [f64::INFINITY; 2];
+    for _ in 0..EDGE_STEPS {
+        let width = (good - bad).abs();
+        if at_good.value >= -2.0 * aim || width <= close {
+            return good;
         }
+        let inside = |y: f64| (y - bad) * (good - y) > 0.0;
+        let gap = at_bad.value.min(-at_good.value);
+        let next = if gap > 0.5 * gaps[0] {
+            0.5 * (bad + good)
+        } else {
+            let newton = last
+                .map(|(x, at)| x - (at.value + aim) / at.slope)
+                .filter(|&y| inside(y));
+            match newton {
+                Some(y) => y,
+                None => bad + two_line_root(at_bad, at_good, good - bad, -aim) * (good - bad),
+            }
+        };
+        gaps = [gaps[1], gap];
+        let at = margin(next);
+        if at.value <= 0.0 {
+            (good, at_good) = (next, at);
+        } else {
+            (bad, at_bad) = (next, at);
+        }
+        last = Some((next, at));
     }
     good
 }
 
-/// Whether jerk `q` from `(p, u, w)` leads to a state whose braking laws stay in range.
-/// The state reached must already meet the velocity and acceleration constraints.
-fn can_brake_inside(ax: &Axis, p: f64, u: f64, w: f64, q: f64) -> bool {
-    let w1 = w + q;
-    let u1 = u + w1;
-    let p1 = p + u1;
-    ax.deep_inside(p1)
-        || (ax.highest_reach(p1, u1, w1) <= ax.hi && ax.lowest_reach(p1, u1, w1) >= ax.lo)
+/// Where in `(0, 1)` along a bracket of length `span` the margin takes the value `level`,
+/// from the values and slopes at its ends `a` (at 0) and `b` (at 1). A margin of two
+/// affine pieces is the larger of the two end lines where it is convex (its slope rises),
+/// the smaller where it is concave, so its root is the last or the first of the two lines'
+/// roots: exact on two pieces, a point on the near side of the edge on more. Where that is
+/// outside the bracket, the secant's point; the middle where that is too.
+#[inline(always)]
+fn two_line_root(a: Sloped, b: Sloped, span: f64, level: f64) -> f64 {
+    let (fa, fb) = (a.value - level, b.value - level);
+    let (da, db) = (a.slope * span, b.slope * span);
+    let ta = -fa / da;
+    let tb = 1.0 - fb / db;
+    let t = if da <= db { ta.max(tb) } else { ta.min(tb) };
+    if t > 1.0 / 64.0 && t < 63.0 / 64.0 {
+        return t;
+    }
+    let t = fa / (fa - fb);
+    if t > 0.0 && t < 1.0 { t } else { 0.5 }
 }
 
 #[cfg(test)]

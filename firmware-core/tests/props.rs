@@ -1,11 +1,15 @@
 //! Property tests: for any command or chunk sequence the issued stream stays inside every
-//! limit, and a stream already inside the limits is issued bitwise unchanged.
+//! limit, and a stream already inside the limits is issued bitwise unchanged; the limiter
+//! and the reference it replaced (`firmware_core::reference`) both keep every limit, and
+//! from the same state they issue the same position to a stated tolerance.
 #![allow(
     clippy::unwrap_used,
     clippy::indexing_slicing,
     clippy::needless_range_loop
 )]
 
+use firmware_core::braking::Axis;
+use firmware_core::reference::{self, ReferenceLimiter};
 use firmware_core::{Event, Executor, Limiter, ServoExecutor};
 use proptest::prelude::*;
 use protocol::can::{CanLayout, CanMode, ChannelScale, NodeGroup};
@@ -60,6 +64,51 @@ fn command() -> impl Strategy<Value = f32> {
 
 fn commands(len: usize) -> impl Strategy<Value = Vec<[f32; D]>> {
     proptest::collection::vec(proptest::array::uniform3(command()), len)
+}
+
+/// The hostile streams of `firmware_core::adversary` for limits `l`: every frame at a
+/// bound, the bound changing every `period` frames; `f32::MAX`, just above the range and
+/// just below it, frame after frame (with a phase); or draws from the extremes, the bounds
+/// and the range, every frame.
+fn adversarial(
+    l: &Limits<D>,
+    kind: u8,
+    period: usize,
+    phase: usize,
+    draws: &[[f32; D]],
+) -> Vec<[f32; D]> {
+    (0..draws.len())
+        .map(|t| {
+            let mut frame = [0.0f32; D];
+            for (d, x) in frame.iter_mut().enumerate() {
+                let (lo, hi) = (l.position_min.0[d], l.position_max.0[d]);
+                *x = match kind % 3 {
+                    0 => {
+                        if (t / period).is_multiple_of(2) {
+                            hi
+                        } else {
+                            lo
+                        }
+                    }
+                    1 => match (t + phase) % 3 {
+                        0 => f32::MAX,
+                        1 => hi + 0.1,
+                        _ => lo - 0.1,
+                    },
+                    _ => match (draws[t][d].to_bits() % 8, draws[t][d]) {
+                        (0, _) => f32::MAX,
+                        (1, _) => -f32::MAX,
+                        (2, _) => hi + 0.1,
+                        (3, _) => lo - 0.1,
+                        (4, _) => hi,
+                        (5, _) => lo,
+                        (_, v) => lo + (hi - lo) * (v.abs() % 1.0),
+                    },
+                };
+            }
+            frame
+        })
+        .collect()
 }
 
 /// Checks positions `x` (one dimension, step `dt`) against the limits of dimension `d`
@@ -426,6 +475,120 @@ proptest! {
         }
         if feasible {
             prop_assert_eq!(servo.frames().counters().servo_clamps.total(), 0);
+        }
+    }
+}
+
+/// Per-step units of the jerk limit of dimension `d` at `rate`.
+fn q_max(l: &Limits<D>, d: usize, rate: f64) -> f64 {
+    f64::from(l.jerk_max.0[d]) / (rate * rate * rate)
+}
+
+/// From the same state, the limiter and the reference issue positions this close (in units
+/// of the per-step jerk limit `Q`) at every step: both solve the same edges, the reference
+/// by bisection to `2Q/2^24`, the limiter by Newton steps to `2^-40` of the positions
+/// involved (see `limiter::EDGE_AIM`), which in jerk is below `1e-5 Q` at 600 Hz.
+const SAME_EDGE: f64 = 1e-5;
+/// Except where the reach of the error against the command jumps (an error state beyond
+/// the velocity and acceleration limits, after a command jumped by more than the limits
+/// allow): no Newton step crosses a jump, so the limiter falls back to bisecting it for
+/// its remaining steps and stops short of it, on the side away from the command, by up to
+/// this much. It happens in about one step in a million of random and hostile streams.
+const AT_A_JUMP: f64 = 1.0 / 64.0;
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    #[test]
+    fn limiter_and_reference_keep_every_limit_on_hostile_streams(
+        c in case(),
+        kind in 0u8..4,
+        period in 1usize..12,
+        phase in 0usize..3,
+        draws in commands(240),
+        servo in any::<bool>(),
+    ) {
+        let rate = if servo { 600.0 } else { 30.0 };
+        let dt = 1.0 / rate;
+        let cmds = if kind == 3 { draws.clone() } else { adversarial(&c.limits, kind, period, phase, &draws) };
+        let mut new = Limiter::new(&c.limits, rate, &c.initial).unwrap();
+        let mut old = ReferenceLimiter(new);
+        let (mut out, mut clamps) = (Action([0.0; D]), ClampCounts::default());
+        let mut paths = [vec![Vec::new(); D], vec![Vec::new(); D]];
+        for cmd in &cmds {
+            new.step(&Action(*cmd), &mut out, &mut clamps);
+            old.step(&Action(*cmd), &mut out, &mut clamps);
+            prop_assert!(new.is_admissible(1e-9));
+            prop_assert!(old.is_admissible(1e-9));
+            for d in 0..D {
+                paths[0][d].push(new.positions()[d]);
+                paths[1][d].push(old.0.positions()[d]);
+            }
+        }
+        prop_assert!(clamps != ClampCounts::default());
+        for (which, path) in ["limiter", "reference"].iter().zip(&paths) {
+            for d in 0..D {
+                let x = prepend_rest(f64::from(c.initial.0[d]), path[d].clone());
+                let scale = x.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+                let tiny = 1e-13 * scale;
+                let tol = [tiny, 2.0 * tiny / dt, 4.0 * tiny / (dt * dt), 8.0 * tiny / (dt * dt * dt)];
+                check_stream(&x, &c.limits, d, dt, tol, which);
+            }
+        }
+    }
+
+    #[test]
+    fn limiter_issues_what_the_reference_does_from_the_same_state(
+        c in case(),
+        kind in 0u8..4,
+        period in 1usize..12,
+        phase in 0usize..3,
+        draws in commands(240),
+        servo in any::<bool>(),
+    ) {
+        let rate = if servo { 600.0 } else { 30.0 };
+        let cmds = if kind == 3 { draws.clone() } else { adversarial(&c.limits, kind, period, phase, &draws) };
+        // The reference drives; at every step the limiter steps from the same state.
+        let mut old = ReferenceLimiter(Limiter::new(&c.limits, rate, &c.initial).unwrap());
+        let (mut out, mut clamps) = (Action([0.0; D]), ClampCounts::default());
+        let mut at_jumps = 0usize;
+        for (t, cmd) in cmds.iter().enumerate() {
+            let mut new = old.0;
+            new.step(&Action(*cmd), &mut out, &mut clamps);
+            old.step(&Action(*cmd), &mut out, &mut clamps);
+            for d in 0..D {
+                let q = q_max(&c.limits, d, rate);
+                let gap = (new.positions()[d] - old.0.positions()[d]).abs();
+                prop_assert!(gap <= AT_A_JUMP * q, "step {} dim {}: {} Q apart", t, d, gap / q);
+                if gap > SAME_EDGE * q {
+                    at_jumps += 1;
+                }
+            }
+        }
+        prop_assert!(at_jumps <= 2, "{} steps apart by more than {} Q", at_jumps, SAME_EDGE);
+    }
+
+    #[test]
+    fn closed_form_reaches_match_the_bisecting_ones(
+        (lo, hi, v, a, j) in (0.01f64..5.0, 0.01f64..5.0, 0.05f64..5.0, 0.2f64..50.0, 1.0f64..500.0),
+        servo in any::<bool>(),
+        (p, u, w) in (-1.0f64..1.0, -1.0f64..1.0, -1.0f64..1.0),
+        wild in prop_oneof![Just(1.0f64), Just(30.0), Just(1e6)],
+    ) {
+        let dt = if servo { 1.0 / 600.0 } else { 1.0 / 30.0 };
+        let ax = Axis::new(-lo, hi, v, a, j, dt);
+        // Inside the velocity and acceleration limits (real states), and far beyond them
+        // (the errors against a far-off command).
+        for (p, u, w) in [
+            (p * hi, u * ax.u_max, w * ax.w_max),
+            (p * wild, u * ax.u_max * wild, w * ax.w_max * wild),
+        ] {
+            let scale = 1.0 + p.abs() + (u.abs() + w.abs()) * (1.0 + ax.u_max / ax.w_max + ax.w_max / ax.q_max).powi(2);
+            // Rounding only: relative to the positions involved and to the reach itself.
+            let (new, old) = (ax.highest_reach(p, u, w), reference::highest_reach(&ax, p, u, w));
+            prop_assert!((new - old).abs() <= 1e-9 * (scale + old.abs()), "highest {} vs {} from {:?}", new, old, (p, u, w));
+            let (new, old) = (ax.lowest_reach(p, u, w), reference::lowest_reach(&ax, p, u, w));
+            prop_assert!((new - old).abs() <= 1e-9 * (scale + old.abs()), "lowest {} vs {} from {:?}", new, old, (p, u, w));
         }
     }
 }
