@@ -156,7 +156,8 @@ fn reference(root: &Path, options: Options) -> Result<Value> {
     )
 }
 
-fn machine() -> String {
+/// The CPU model and the number of logical CPUs.
+pub(crate) fn machine() -> String {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let model = cpuinfo
         .lines()
@@ -207,8 +208,12 @@ fn summary_row(step: &str, flops: f64, sgemm_gflops: f64, ours: Timing, theirs: 
     )
 }
 
-/// `cargo xtask bench-compare [--passes N] [--threads N] [--warmup N] [--iters N]`.
+/// `cargo xtask bench-compare [--passes N] [--threads N] [--warmup N] [--iters N]`, or
+/// `cargo xtask bench-compare executor ...` (see `bench_executor`).
 pub fn run(root: &Path, args: &[String]) -> Result<()> {
+    if args.first().map(String::as_str) == Some("executor") {
+        return crate::bench_executor::run(root, &args[1..]);
+    }
     let options = parse_options(args)?;
     let load_before = load_average();
     let mut ours_passes = Vec::new();

@@ -5,9 +5,12 @@
 //! - `cargo xtask test`   setup if needed, then the whole suite, with a summary.
 //! - `cargo xtask fuzz --hours H`  runs every fuzz target, `H` hours in all.
 //! - `cargo xtask vm-test BIN [ARGS...]`  runs one test binary inside the vcan micro-VM.
-//! - `cargo xtask bench-compare`  times the learner's steps against the PyTorch reference.
+//! - `cargo xtask bench-compare`  times the learner's steps against the PyTorch reference;
+//!   `cargo xtask bench-compare executor` the executor's decision frame against Ruckig.
 
 mod bench_compare;
+mod bench_executor;
+mod cortex_m7;
 mod fuzz;
 mod process;
 mod setup;
@@ -23,8 +26,8 @@ usage: cargo xtask <command>
 commands:
   setup              install libtorch (and, where the kernel has no vcan, QEMU and a kernel)
   train [ARGS...]    setup, then `smoothrl train` (extra ARGS are passed on)
-  test               setup, then fmt, clippy, all tests, the no_std proof, the vcan tests
-                     and a short run of every fuzz target
+  test               setup, then fmt, clippy, all tests, the no_std proof, the Cortex-M7
+                     firmware on QEMU, the vcan tests and a short run of every fuzz target
   fuzz --hours H     run every cargo-fuzz target in fuzz/ (nightly), H hours in all split
                      evenly, on fuzz/corpus/<target> and the tracked seeds fuzz/seeds/<target>
   vm-test BIN [ARGS...]
@@ -32,13 +35,17 @@ commands:
   bench-compare [--passes N] [--threads N] [--warmup N] [--iters N]
                      time the learner's critic and actor steps against the PyTorch eager
                      reference (host-learner/bench-ref), with the machine's sgemm floor
+  bench-compare executor [--passes N] [--ticks N] [--samples N] [--callgrind-ticks N]
+                     the executor's worst decision-frame tick against Ruckig (PyPI ruckig,
+                     installed into .deps/python), then its instructions per tick:
+                     callgrind here, the Cortex-M7 firmware on QEMU
   help               this text";
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let root = workspace_root();
     let result = match args.first().map(String::as_str) {
-        Some("setup") => setup::run(&root).map(|_| ()),
+        Some("setup") => setup::for_tests(&root).map(|_| ()),
         Some("train") => suite::train(&root, &args[1..]),
         Some("test") => suite::test(&root),
         Some("fuzz") => fuzz::command(&root, &args[1..]),

@@ -15,6 +15,19 @@
 //!    their dependencies never replace the versions `cantools` was installed with.
 //! 6. `pkg-config` and `libudev-dev` (Linux): the gamepad of `host-operator` (gilrs, in
 //!    the default build) links libudev and finds it with pkg-config at build time.
+//!
+//! For the test suite only ([`for_tests`], not for training):
+//!
+//! 7. the `thumbv7em-none-eabihf` Rust target (`rustup target add`) and Debian's
+//!    `qemu-system-arm` (QEMU's ARM system emulator: the `mps2-an500` Cortex-M7 board
+//!    model and its few shared libraries): the Cortex-M7 firmware (`cortex-m7/`) is built
+//!    for that target and run on that model. Neither is an error when it cannot be had:
+//!    the step says it skipped, and why.
+//!
+//! For `cargo xtask bench-compare executor` only ([`ensure_ruckig`]):
+//!
+//! 8. python `ruckig` in `.deps/python`: the jerk-limited trajectory generator the
+//!    executor's decision frame is compared with.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::vm::MicroVm;
@@ -35,6 +48,85 @@ pub struct Environment {
     pub vm: Option<MicroVm>,
     /// `cargo fuzz` on a nightly toolchain, or why it cannot run here.
     pub fuzzer: Result<(), String>,
+    /// QEMU's ARM system emulator, with the Cortex-M target installed, or why not.
+    pub cortex_m: Result<PathBuf, String>,
+}
+
+/// The Rust target of the Cortex-M7 firmware (Cortex-M4F/M7, hard-float ABI).
+pub const CORTEX_M_TARGET: &str = "thumbv7em-none-eabihf";
+
+/// [`run`], then what only the test suite needs: the Cortex-M target and QEMU for ARM.
+pub fn for_tests(root: &Path) -> Result<Environment> {
+    let mut env = run(root)?;
+    env.cortex_m = ensure_cortex_m();
+    match &env.cortex_m {
+        Ok(qemu) => say(format!(
+            "cortex-m: {CORTEX_M_TARGET} installed, {} found",
+            qemu.display()
+        )),
+        Err(reason) => say(format!("cortex-m: {reason}")),
+    }
+    Ok(env)
+}
+
+/// The `thumbv7em-none-eabihf` target (rustup) and `qemu-system-arm` (apt), installed
+/// where missing; why not, where they cannot be had.
+fn ensure_cortex_m() -> Result<PathBuf, String> {
+    let installed = quiet_stdout(Command::new("rustup").args(["target", "list", "--installed"]))
+        .unwrap_or_default();
+    if !installed.lines().any(|line| line.trim() == CORTEX_M_TARGET) {
+        say(format!("cortex-m: rustup target add {CORTEX_M_TARGET}"));
+        let added = status(Command::new("rustup").args(["target", "add", CORTEX_M_TARGET]))
+            .unwrap_or(false);
+        if !added {
+            return Err(format!(
+                "`rustup target add {CORTEX_M_TARGET}` failed (it needs rustup and the \
+                 network)"
+            ));
+        }
+    }
+    if let Some(qemu) = which("qemu-system-arm") {
+        return Ok(qemu);
+    }
+    Apt::default().install("qemu-system-arm").map_err(|error| {
+        format!(
+            "qemu-system-arm is missing and could not be installed ({error:#}); on Debian: \
+             `apt-get install qemu-system-arm`"
+        )
+    })?;
+    which("qemu-system-arm")
+        .ok_or_else(|| "qemu-system-arm installed, yet no qemu-system-arm on PATH".to_owned())
+}
+
+/// The PyPI release of Ruckig the executor is compared with, pinned.
+pub const RUCKIG_PACKAGE: &str = "ruckig==0.19.4";
+
+/// Python `ruckig` under `.deps/python` (`bench-compare executor` sets `PYTHONPATH` to it),
+/// installed with pip when missing. Only the comparison needs it.
+pub fn ensure_ruckig(root: &Path) -> Result<PathBuf> {
+    let target = root.join(".deps/python");
+    let found = fs::read_dir(&target).ok().is_some_and(|entries| {
+        entries.filter_map(|e| e.ok()).any(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with("ruckig") && (name.ends_with(".so") || name == "ruckig")
+        })
+    });
+    if found {
+        say(format!("ruckig: {} found", target.display()));
+        return Ok(target);
+    }
+    say(format!(
+        "ruckig: installing {RUCKIG_PACKAGE} from PyPI into {}",
+        target.display()
+    ));
+    if !pip_install("python3", &target, &[RUCKIG_PACKAGE])? {
+        bail!(
+            "ruckig: `python3 -m pip install --target {} {RUCKIG_PACKAGE}` failed; the \
+             executor's comparison runs it as the peer",
+            target.display()
+        );
+    }
+    Ok(target)
 }
 
 /// Runs every setup step and reports what it found.
@@ -57,7 +149,11 @@ pub fn run(root: &Path) -> Result<Environment> {
     ensure_openpi_python(root)?;
     let fuzzer = ensure_fuzzer()?;
     say("setup: done");
-    Ok(Environment { vm, fuzzer })
+    Ok(Environment {
+        vm,
+        fuzzer,
+        cortex_m: Err("set up for the test suite only (`cargo xtask setup` or `test`)".into()),
+    })
 }
 
 /// Debian's `can-utils` (`candump`): the vcan tests record the bus with it and decode the

@@ -75,7 +75,7 @@ pub fn train(root: &Path, extra: &[String]) -> Result<()> {
 /// `cargo xtask test`: every check, run to the end, then a summary; an error if any failed.
 pub fn test(root: &Path) -> Result<()> {
     let started = Instant::now();
-    let env = setup::run(root)?;
+    let env = setup::for_tests(root)?;
     let mut suite = Suite::default();
 
     suite.run("cargo fmt --check", || {
@@ -84,14 +84,17 @@ pub fn test(root: &Path) -> Result<()> {
                 .current_dir(root)
                 .args(["fmt", "--all", "--", "--check"]),
         )?;
-        // The no_std proof is a workspace of its own.
-        plain(cargo().current_dir(root).args([
-            "fmt",
-            "--manifest-path",
-            "nostd-proof/Cargo.toml",
-            "--",
-            "--check",
-        ]))
+        // The no_std proof and the Cortex-M7 firmware are workspaces of their own.
+        for manifest in ["nostd-proof/Cargo.toml", "cortex-m7/Cargo.toml"] {
+            plain(cargo().current_dir(root).args([
+                "fmt",
+                "--manifest-path",
+                manifest,
+                "--",
+                "--check",
+            ]))?;
+        }
+        Ok(Counts::default())
     });
     suite.run("cargo clippy -D warnings (and with defmt)", || {
         plain(cargo().current_dir(root).args([
@@ -127,6 +130,13 @@ pub fn test(root: &Path) -> Result<()> {
     suite.run("no_std proof rejects a std leak (canary)", || {
         nostd_canary(root)
     });
+    match &env.cortex_m {
+        Ok(qemu) => suite.run(
+            "Cortex-M7 firmware: the adversarial ticks on QEMU mps2-an500 (-icount)",
+            || cortex_m7(root, qemu),
+        ),
+        Err(reason) => suite.skip("Cortex-M7 firmware on QEMU", reason),
+    }
     suite.run(vcan_step_name(&env), || vcan_tests(root, &env));
     match &env.fuzzer {
         Ok(()) => suite.run(
@@ -329,6 +339,40 @@ fn nostd_canary(root: &Path) -> StepResult {
         bail!("the canary build failed for another reason than the std leak:\n{stderr}");
     }
     say("canary: the proof failed as it must (duplicate `panic_impl`: std was linked)");
+    Ok(Counts::default())
+}
+
+/// Servo ticks of the Cortex-M7 run in the suite: every host behaviour once.
+const CORTEX_M7_TICKS: u64 = 36_000;
+
+/// Clippy on the firmware, then the firmware on QEMU: it must finish, pass its own checks
+/// (every kind of call measured, nothing mispredicted or lost) and see every behaviour.
+/// Its instruction counts are printed, not checked (they are a benchmark's).
+fn cortex_m7(root: &Path, qemu: &Path) -> StepResult {
+    let dir = root.join("cortex-m7");
+    plain(
+        cargo()
+            .current_dir(&dir)
+            .args(["clippy", "--release", "--target-dir", "target/fpv5-d16"])
+            .args(["--", "-D", "warnings"])
+            .env("RUSTFLAGS", "-C link-arg=-Tlink.x -C target-cpu=cortex-m7"),
+    )?;
+    let fpu = crate::cortex_m7::Fpu::Double;
+    let elf = crate::cortex_m7::build(root, fpu, CORTEX_M7_TICKS)?;
+    let report = crate::cortex_m7::run(qemu, &elf, Duration::from_secs(600))?;
+    let seen = report.tally.get("behaviours_seen").copied().unwrap_or(0);
+    if seen < 6 {
+        bail!("the Cortex-M7 run saw {seen} of the 6 host behaviours");
+    }
+    if report.tally.get("clamps").copied().unwrap_or(0) == 0 {
+        bail!("the Cortex-M7 run clamped nothing: the stream was not hostile");
+    }
+    say(crate::cortex_m7::summary(&report, fpu));
+    say(format!(
+        "cortex-m7: {} ticks emulated in {:.1} s",
+        CORTEX_M7_TICKS,
+        report.elapsed.as_secs_f64()
+    ));
     Ok(Counts::default())
 }
 
