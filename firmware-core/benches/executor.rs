@@ -5,24 +5,26 @@
 //! limiter and CAN FD packing (a frame step every 20th tick).
 //!
 //! `executor/tick_clamping` and `executor/servo_tick_clamping`: the same ticks with every
-//! dimension of every frame clamped, on the limiter's most expensive path. A command the
-//! limiter can issue as it is takes the fast path (a few comparisons); any other takes the
-//! slow path, whose cost is in its reach computations. Those bisect over the steps of a
-//! braking profile, and the ones against the command path (the overshoot check) bisect over
-//! as many steps as the error against the command needs to brake: the larger the command's
-//! own jumps, the longer. So the costliest commands are the largest finite ones jumping
-//! every frame. The chunk stream here repeats `f32::MAX`, `position_max + 0.1`,
-//! `position_min - 0.1` frame after frame. Of every periodic stream of period up to 4 over
-//! {`±f32::MAX`, just outside either bound, 0}, each run for 1200 frames through a
-//! one-dimension limiter with these limits and counted in instructions (cachegrind), none
-//! cost more (within 2 %: its mirror image); per dimension and step it costs about 130 times
-//! a feasible command (the fast path). It keeps every dimension at or near the velocity
-//! limit, with acceleration, jerk and position clamps in between. Before timing, the
-//! benchmark checks from the `ExecReport`s that each window clamped all 31 dimensions on all
-//! 6 frames (a step counts at most one clamp per dimension), that velocity, acceleration,
-//! jerk and position clamps all occur, and that every dimension moves alike; for the servo
-//! stage also that every dimension's setpoints reach the velocity limit. After timing it
-//! checks that every window of the timed run was clamped throughout.
+//! dimension of every frame clamped. A command the limiter can issue as it is takes the
+//! fast path (a few comparisons); any other takes the slow path, whose cost is in its
+//! braking reaches. The chunk stream here repeats `f32::MAX`, `position_max + 0.1`,
+//! `position_min - 0.1` frame after frame: found as the costliest periodic stream for the
+//! bisecting limiter this crate had before (`src/reference.rs`), whose reaches bisected
+//! over as many steps as the error against the command needed to brake; it is still the
+//! adversarial host's costliest (`src/adversary.rs`, the `Extremes` episodes hold the
+//! worst decision frames of `examples/tick_instructions.rs`). It keeps every dimension at or
+//! near the velocity limit, with acceleration, jerk and position clamps in between. Before
+//! timing, the benchmark checks from the `ExecReport`s that each window clamped all 31
+//! dimensions on all 6 frames (a step counts at most one clamp per dimension), that
+//! velocity, acceleration, jerk and position clamps all occur, and that every dimension
+//! moves alike; for the servo stage also that every dimension's setpoints reach the
+//! velocity limit. After timing it checks that every window of the timed run was clamped
+//! throughout.
+//!
+//! `executor/decision_frame_clamping`: only the decision frames of that stream (each plans
+//! a window of 6 frames through the limiter), timed one by one. Its peer, Ruckig computing
+//! a whole trajectory for the same machine, runs in `cargo xtask bench-compare executor`,
+//! which times both in one run.
 #![allow(missing_docs, clippy::unwrap_used)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -225,6 +227,40 @@ fn bench(c: &mut Criterion) {
         counters.frames,
         counters.handovers,
         counters.clamps.total()
+    );
+
+    // Decision frames only (the clock goes on from the last benchmark's): the frames
+    // between them run too, but only the decision frames' times are summed.
+    c.bench_function("executor/decision_frame_clamping", |b| {
+        b.iter_custom(|iters| {
+            let mut timed = std::time::Duration::ZERO;
+            let mut done = 0;
+            while done < iters {
+                let now = Instant::from_micros(frame * 1_000_000 / 30);
+                frame += 1;
+                let started = std::time::Instant::now();
+                let out = exec.tick(black_box(now), &state);
+                let took = started.elapsed();
+                let decision = out.issued.and_then(|i| i.episode_frame);
+                if decision.is_some_and(|f| f.is_multiple_of(S1_BUDGET as u32)) {
+                    timed += took;
+                    done += 1;
+                }
+                let request = chunk_request(out.events);
+                black_box(out.issued);
+                if let Some((seq, at)) = request {
+                    exec.on_chunk(&extreme_chunk(seq, at)).unwrap();
+                }
+            }
+            timed
+        })
+    });
+    let counters = exec.counters();
+    assert_eq!(counters.late_chunks, 0);
+    assert_eq!(
+        counters.clamps.total(),
+        counters.handovers * FULL_WINDOW,
+        "a window of the timed decision frames was not clamped throughout"
     );
 
     let servo_executor = || {

@@ -6,8 +6,9 @@ targets.
 
     PYTHONPATH=.deps/python python3 firmware-core/benches/ruckig_peer.py --samples 5000
 
-Prints one JSON line: the percentiles of Ruckig's own `calculation_duration` (the C++ time
-of `calculate`, microseconds) and of the wall time of the Python call around it.
+Ruckig runs online, as on a robot: each `update` with a new input computes the whole
+trajectory and reports its own `calculation_duration` (the C++ time, microseconds). Prints
+one JSON line with its percentiles and those of the wall time of the Python call.
 `cargo xtask bench-compare executor` runs it next to `examples/tick_latency.rs`.
 """
 
@@ -37,9 +38,10 @@ def main():
     args = parser.parse_args()
     rng = random.Random(args.seed)
 
-    otg = ruckig.Ruckig(DOFS)
+    # Control cycle of the S1 frames (30 Hz); it does not change the calculation.
+    otg = ruckig.Ruckig(DOFS, 1.0 / 30.0)
     inp = ruckig.InputParameter(DOFS)
-    traj = ruckig.Trajectory(DOFS)
+    out = ruckig.OutputParameter(DOFS)
     inp.max_velocity = [V_MAX] * DOFS
     inp.max_acceleration = [A_MAX] * DOFS
     inp.max_jerk = [J_MAX] * DOFS
@@ -55,12 +57,12 @@ def main():
         inp.target_velocity = [rng.uniform(-0.5, 0.5) * V_MAX for _ in range(DOFS)]
         inp.target_acceleration = [0.0] * DOFS
         start = time.perf_counter()
-        result = otg.calculate(inp, traj)
+        result = otg.update(inp, out)
         call_us.append((time.perf_counter() - start) * 1e6)
-        if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        if result not in (ruckig.Result.Working, ruckig.Result.Finished) or not out.new_calculation:
             failed += 1
             continue
-        calc_us.append(traj.calculation_duration)
+        calc_us.append(out.calculation_duration)
 
     print(
         json.dumps(

@@ -24,7 +24,8 @@ const USAGE: &str = "\
 usage: cargo xtask <command>
 
 commands:
-  setup              install libtorch (and, where the kernel has no vcan, QEMU and a kernel)
+  setup              install libtorch (and, where the kernel has no vcan, QEMU and a kernel),
+                     and for the tests the thumbv7em-none-eabihf target and qemu-system-arm
   train [ARGS...]    setup, then `smoothrl train` (extra ARGS are passed on)
   test               setup, then fmt, clippy, all tests, the no_std proof, the Cortex-M7
                      firmware on QEMU, the vcan tests and a short run of every fuzz target
