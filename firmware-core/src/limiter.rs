@@ -570,11 +570,13 @@ fn edge(
 }
 
 /// From `bad` (margin > 0) toward `good` (margin <= 0), both with their slopes: up to
-/// [`EDGE_STEPS`] evaluations, each at the root of the cubic that matches the margin and
-/// its slope at the two ends of the bracket (found by Newton steps on the cubic, started
-/// from the secant), aiming at a margin of `-EDGE_AIM·scale`. On one affine piece the cubic
-/// is the piece's line and the root is exact. Returns the point nearest the edge at which
-/// the margin was seen `<= 0` (`good` if none was).
+/// [`EDGE_STEPS`] evaluations aiming at a margin of `-EDGE_AIM·scale`. Each is a Newton step
+/// from the last point evaluated (exact once that point is on the edge's affine piece);
+/// where it would leave the bracket, the root of the two end lines ([`two_line_root`]);
+/// and a bisection after two steps that did not halve the smaller margin of the bracket's
+/// ends (a jump in the margin, which no line crosses). Returns the point nearest the edge
+/// at which the margin was seen `<= 0` (`good` if none was), so every jerk it gives is on
+/// the safe side of its edge.
 #[inline(always)]
 fn newton_edge(
     (mut bad, mut at_bad): (f64, Sloped),
