@@ -22,7 +22,7 @@ fn shapes() -> Shapes {
         z_dim: 1,
         state_dim: 1,
         action_dim: D,
-        budget: N,
+        region_frames: N,
         trainable_dims: vec![0, 1],
     }
 }

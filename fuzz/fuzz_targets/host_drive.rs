@@ -15,7 +15,7 @@ use host_core::transition::{Shapes, transitions_from_log};
 use host_core::{Action, EpisodeInfo, EpisodePhase, NoOperator, Reset, ZeroActor};
 use libfuzzer_sys::arbitrary::{Result, Unstructured};
 use libfuzzer_sys::fuzz_target;
-use protocol::s1::{ACTION_DIMS, BUDGET, STATE_DIMS};
+use protocol::s1::{ACTION_DIMS, REGION_FRAMES, STATE_DIMS};
 use protocol::{
     ChunkRequest, ClampCounts, ControllerMessage, EpisodeEnd, ExecReport, Limits, Outcome,
     ReportFlags, S1ControllerMessage, State,
@@ -49,13 +49,13 @@ fn value(u: &mut Unstructured<'_>) -> Result<f32> {
     })
 }
 
-fn actions(u: &mut Unstructured<'_>) -> Result<[Action; BUDGET]> {
-    let mut out = [Action::ZERO; BUDGET];
+fn actions(u: &mut Unstructured<'_>) -> Result<[Action; REGION_FRAMES]> {
+    let mut out = [Action::ZERO; REGION_FRAMES];
     if u.ratio(1u8, 2)? {
         return Ok(out);
     }
     for _ in 0..u.int_in_range(0u8..=6)? {
-        let (f, d) = (u.choose_index(BUDGET)?, u.choose_index(ACTION_DIMS)?);
+        let (f, d) = (u.choose_index(REGION_FRAMES)?, u.choose_index(ACTION_DIMS)?);
         out[f].0[d] = value(u)?;
     }
     Ok(out)
@@ -71,7 +71,7 @@ fn message(u: &mut Unstructured<'_>, next: u32) -> Result<S1ControllerMessage> {
         0..=3 => {
             let seq = near_u32(u, next)?;
             let frame = if u.ratio(7u8, 8)? {
-                seq.wrapping_mul(BUDGET as u32)
+                seq.wrapping_mul(REGION_FRAMES as u32)
             } else {
                 u.arbitrary()?
             };
@@ -150,7 +150,7 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
     for (i, r) in summary.requests.iter().enumerate() {
         assert_eq!(r.episode, EPISODE);
         assert_eq!(r.seq as usize, i);
-        assert_eq!(u64::from(r.frame), u64::from(r.seq) * BUDGET as u64);
+        assert_eq!(u64::from(r.frame), u64::from(r.seq) * REGION_FRAMES as u64);
         assert!(
             r.state
                 .0

@@ -5,9 +5,9 @@
 //! the robot: `[0, n)` was committed by the previous chunk. The tail `[2n, H)` carries the
 //! last frame's residual, so a late successor falls back onto a continuous tail.
 
-use crate::episode::EpisodeInfo;
+use crate::episode_log::EpisodeInfo;
 use core::fmt;
-use protocol::s1::{BUDGET, HORIZON, RESIDUAL_BOUND, TRAINABLE, TRAINABLE_DIMS};
+use protocol::s1::{HORIZON, REGION_FRAMES, RESIDUAL_BOUND, TRAINABLE, TRAINABLE_DIMS};
 use protocol::{S1Chunk, S1ChunkRequest};
 
 /// Everything an actor (or an operator) may look at when a chunk comes in.
@@ -24,11 +24,11 @@ pub struct DecisionInput<'a> {
 /// A residual over chunk frames `[0, 2n)`, trainable dims only (order of
 /// [`TRAINABLE_DIMS`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ResidualChunk(pub [[f32; TRAINABLE]; 2 * BUDGET]);
+pub struct ResidualChunk(pub [[f32; TRAINABLE]; 2 * REGION_FRAMES]);
 
 impl ResidualChunk {
     /// No correction.
-    pub const ZERO: Self = Self([[0.0; TRAINABLE]; 2 * BUDGET]);
+    pub const ZERO: Self = Self([[0.0; TRAINABLE]; 2 * REGION_FRAMES]);
 
     /// Every entry clamped to ±[`RESIDUAL_BOUND`] (NaN becomes zero).
     pub fn clamped(mut self) -> Self {
@@ -46,8 +46,8 @@ impl ResidualChunk {
     /// frame's value to the tail `[2n, H)`.
     pub fn apply_to(&self, chunk: &mut S1Chunk) {
         let r = self.clamped();
-        for i in BUDGET..HORIZON {
-            let row = &r.0[i.min(2 * BUDGET - 1)];
+        for i in REGION_FRAMES..HORIZON {
+            let row = &r.0[i.min(2 * REGION_FRAMES - 1)];
             for (j, &d) in TRAINABLE_DIMS.iter().enumerate() {
                 chunk.frames[i].0[d] += row[j];
             }
@@ -112,12 +112,12 @@ mod tests {
             frames: [Action::ZERO; HORIZON],
             intervention: Intervention::None,
         };
-        let mut r = ResidualChunk([[1.0; TRAINABLE]; 2 * BUDGET]);
+        let mut r = ResidualChunk([[1.0; TRAINABLE]; 2 * REGION_FRAMES]);
         r.0[0][0] = f32::NAN;
         r.apply_to(&mut chunk);
         for (i, f) in chunk.frames.iter().enumerate() {
             for d in 0..protocol::s1::ACTION_DIMS {
-                let expected = if i >= BUDGET && TRAINABLE_DIMS.contains(&d) {
+                let expected = if i >= REGION_FRAMES && TRAINABLE_DIMS.contains(&d) {
                     RESIDUAL_BOUND
                 } else {
                     0.0

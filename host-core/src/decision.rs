@@ -7,7 +7,7 @@
 //! result is the chunk to send and its [`DecisionEntry`] for the log.
 
 use crate::actor::{Actor, DecisionInput};
-use crate::episode::DecisionEntry;
+use crate::episode_log::DecisionEntry;
 use crate::operator::Operator;
 use crate::policy::{BasePolicy, PolicyError};
 use protocol::S1ChunkRequest;

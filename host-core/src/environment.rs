@@ -2,7 +2,7 @@
 //! real robot behind its controller.
 
 use crate::actor::Actor;
-use crate::episode::{EpisodeInfo, EpisodeLog};
+use crate::episode_log::{EpisodeInfo, EpisodeLog};
 use crate::operator::Operator;
 use core::fmt;
 

@@ -13,7 +13,7 @@
 //! * [`operator`]: [`Operator`], a person who may intervene (absolute or residual) and
 //!   labels the episode's outcome.
 //! * [`decision`]: the one decision pipeline (policy, actor, operator) every loop runs.
-//! * [`episode`]: the episode log, every decision with its reference chunk, the actor's
+//! * [`episode_log`]: the episode log, every decision with its reference chunk, the actor's
 //!   output and the intervention flag, and the controller's execution reports.
 //! * [`environment`]: [`Environment`], something that runs whole episodes (a simulated
 //!   robot in process, a real-time robot behind a controller) and has an evaluation set.
@@ -31,7 +31,7 @@
 pub mod actor;
 pub mod decision;
 pub mod environment;
-pub mod episode;
+pub mod episode_log;
 pub mod operator;
 pub mod policy;
 pub mod scripted;
@@ -41,7 +41,7 @@ pub mod transition;
 pub use actor::{Actor, ActorError, DecisionInput, ResidualChunk, ZeroActor};
 pub use decision::{Decided, decide};
 pub use environment::{EnvError, Environment};
-pub use episode::{
+pub use episode_log::{
     ArmSmoothness, DecisionEntry, EpisodeInfo, EpisodeLog, EpisodePhase, LogError, Reset,
 };
 pub use operator::{NoOperator, Operator};

@@ -8,7 +8,7 @@
 
 use crate::Action;
 use crate::actor::DecisionInput;
-use crate::episode::EpisodeInfo;
+use crate::episode_log::EpisodeInfo;
 use protocol::{Intervention, Outcome, S1Chunk};
 
 /// A person who may intervene and who labels the outcome.

@@ -1,6 +1,6 @@
 //! The frozen base policy as the host sees it: a request in, a reference chunk out.
 
-use crate::episode::EpisodeInfo;
+use crate::episode_log::EpisodeInfo;
 use core::fmt;
 use core::time::Duration;
 use protocol::{S1Chunk, S1ChunkRequest};

@@ -13,11 +13,11 @@ use crate::Action;
 use crate::actor::Actor;
 use crate::decision::decide;
 use crate::environment::{EnvError, Environment};
-use crate::episode::{EpisodeInfo, EpisodeLog, EpisodePhase, Reset};
+use crate::episode_log::{EpisodeInfo, EpisodeLog, EpisodePhase, Reset};
 use crate::operator::Operator;
 use crate::policy::{BasePolicy, Inference, PolicyError};
 use core::time::Duration;
-use protocol::s1::{BUDGET, HORIZON};
+use protocol::s1::{HORIZON, REGION_FRAMES};
 use protocol::{Chunk, ClampCounts, ExecReport, Intervention, ReportFlags, S1ChunkRequest};
 
 /// The scripted base policy: a ramp towards the configuration's target, short of it by a
@@ -45,7 +45,7 @@ impl BasePolicy for ScriptedPolicy {
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
         let aim = self.target - SCRIPTED_ERROR;
         let mut frames = [Action::ZERO; HORIZON];
-        let mut last = request.committed[BUDGET - 1];
+        let mut last = request.committed[REGION_FRAMES - 1];
         for (i, f) in frames.iter_mut().enumerate() {
             *f = match request.committed.get(i) {
                 Some(c) => *c,
@@ -79,6 +79,11 @@ pub struct ScriptedEnvironment {
     policy: ScriptedPolicy,
 }
 
+/// Salts the run seed for the held-out set's episodes ("HELD"), apart from training's.
+const HELD_OUT_SALT: u64 = 0x4845_4C44;
+/// Fibonacci hashing's multiplier (2^64 / φ): spreads consecutive run seeds apart.
+const SEED_SPREAD: u64 = 0x9E37_79B9_7F4A_7C15;
+
 impl ScriptedEnvironment {
     /// Decisions per episode.
     pub const DECISIONS: u32 = 8;
@@ -89,7 +94,7 @@ impl ScriptedEnvironment {
 
     fn info(seed: u64, index: u32, phase: EpisodePhase) -> EpisodeInfo {
         let mixed = seed
-            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_mul(SEED_SPREAD)
             .wrapping_add(u64::from(index));
         EpisodeInfo {
             episode: index,
@@ -118,7 +123,7 @@ impl Environment for ScriptedEnvironment {
         (0..Self::CONFIGURATIONS)
             .map(|c| EpisodeInfo {
                 reset: Reset::Varied,
-                ..Self::info(run_seed ^ 0x4845_4C44, 2000 + c, EpisodePhase::Evaluation)
+                ..Self::info(run_seed ^ HELD_OUT_SALT, 2000 + c, EpisodePhase::Evaluation)
             })
             .collect()
     }
@@ -145,7 +150,7 @@ impl Environment for ScriptedEnvironment {
         self.policy.begin(episode);
         actor.begin(episode);
         operator.begin(episode);
-        let n = BUDGET as u32;
+        let n = REGION_FRAMES as u32;
         let mut source = [Action::ZERO; HORIZON];
         let mut source_first = 0u32;
         let mut decisions = Vec::new();
@@ -154,8 +159,8 @@ impl Environment for ScriptedEnvironment {
         for k in 0..Self::DECISIONS {
             let t_k = k * n;
             let offset = (t_k - source_first) as usize;
-            let mut committed = [Action::ZERO; BUDGET];
-            committed.copy_from_slice(&source[offset..offset + BUDGET]);
+            let mut committed = [Action::ZERO; REGION_FRAMES];
+            committed.copy_from_slice(&source[offset..offset + REGION_FRAMES]);
             let mut state = protocol::State([0.0; protocol::s1::STATE_DIMS]);
             state.0[..3].copy_from_slice(&committed[0].0[..3]);
             let request = S1ChunkRequest {
@@ -181,7 +186,7 @@ impl Environment for ScriptedEnvironment {
             source_first = t_k;
             decisions.push(decided.entry);
         }
-        let last = source[BUDGET - 1];
+        let last = source[REGION_FRAMES - 1];
         let reached = (last.0[0] - target_of(episode.configuration)).abs() <= Self::TOLERANCE;
         let outcome = label.unwrap_or(if reached {
             protocol::Outcome::Success

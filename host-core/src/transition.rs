@@ -26,7 +26,7 @@
 //! A transition whose window contains an off-schedule handover (the report of `k−1` or of
 //! `k` is late, fallback or rejected) is kept but marked `excluded`; training skips it.
 
-use crate::episode::EpisodeLog;
+use crate::episode_log::EpisodeLog;
 use protocol::messages::Outcome;
 use protocol::messages::{Action, ChunkRequest, ExecReport, Intervention, ReportFlags};
 use serde::{Deserialize, Serialize};
@@ -46,8 +46,12 @@ pub struct Shapes {
     pub state_dim: usize,
     /// Action dimensions per frame on the wire (S1: 31).
     pub action_dim: usize,
-    /// Latency budget `n` in frames; the objective spans `2n` frames.
-    pub budget: usize,
+    /// `n`, the length in frames of each region the objective spans: the committed region
+    /// `[0, n)` and the execution region `[n, 2n)`. Decision `k` is at frame `k·n`: the
+    /// latency budget (`protocol::LoopConfig::budget_frames`) is `n` frames too.
+    /// Checkpoints written before it had this name call it `budget`.
+    #[serde(alias = "budget")]
+    pub region_frames: usize,
     /// The action dimensions the actor corrects and the critics see, ascending.
     pub trainable_dims: Vec<usize>,
 }
@@ -59,7 +63,7 @@ impl Shapes {
             z_dim,
             state_dim: protocol::s1::STATE_DIMS,
             action_dim: protocol::s1::ACTION_DIMS,
-            budget: protocol::s1::BUDGET,
+            region_frames: protocol::s1::REGION_FRAMES,
             trainable_dims: protocol::s1::TRAINABLE_DIMS.to_vec(),
         }
     }
@@ -71,7 +75,7 @@ impl Shapes {
 
     /// Frames of the objective span, `2n`.
     pub fn span(&self) -> usize {
-        2 * self.budget
+        2 * self.region_frames
     }
 
     /// Actor input width: `[z, s, ā[0,2n)]` on the trainable dims.
@@ -94,12 +98,15 @@ impl Shapes {
         shape_at_most("z_dim", self.z_dim, MAX_SHAPE_DIM)?;
         shape_at_most("state_dim", self.state_dim, MAX_SHAPE_DIM)?;
         shape_at_most("action_dim", self.action_dim, MAX_SHAPE_DIM)?;
-        shape_at_most("budget", self.budget, MAX_SHAPE_DIM)?;
+        shape_at_most("region_frames", self.region_frames, MAX_SHAPE_DIM)?;
         if self.action_dim == 0 {
             return Err(invalid_shape("action_dim", "must be at least 1".to_owned()));
         }
-        if self.budget == 0 {
-            return Err(invalid_shape("budget", "must be at least 1".to_owned()));
+        if self.region_frames == 0 {
+            return Err(invalid_shape(
+                "region_frames",
+                "must be at least 1".to_owned(),
+            ));
         }
         if self.trainable_dims.is_empty() {
             return Err(invalid_shape(
@@ -122,7 +129,7 @@ impl Shapes {
     }
 }
 
-/// Ceiling of each of the shapes' sizes (`z_dim`, `state_dim`, `action_dim`, `budget`).
+/// Ceiling of each of the shapes' sizes (`z_dim`, `state_dim`, `action_dim`, `region_frames`).
 pub const MAX_SHAPE_DIM: usize = 1 << 20;
 
 /// Why shapes, a record or a transition were refused.
@@ -230,7 +237,7 @@ impl Transition {
     /// Checks every field's length against `shapes`, then that every value is finite.
     pub fn check(&self, shapes: &Shapes) -> Result<()> {
         let d = shapes.action_dim;
-        let n = shapes.budget;
+        let n = shapes.region_frames;
         let fields: [(&str, usize, usize); 10] = [
             ("state", self.state.len(), shapes.state_dim),
             ("z", self.z.len(), shapes.z_dim),
@@ -388,7 +395,7 @@ impl TransitionBuilder {
 
     /// Records decision `k`; returns the transitions this releases (in order of `k`).
     pub fn push_decision(&mut self, decision: Decision) -> Result<Vec<Transition>> {
-        let n = self.shapes.budget;
+        let n = self.shapes.region_frames;
         let d = self.shapes.action_dim;
         let expected_frame = u64::from(decision.seq) * n as u64;
         if u64::from(decision.frame) != expected_frame {
@@ -421,7 +428,11 @@ impl TransitionBuilder {
     /// Records the report of decision `k`'s execution window; returns released transitions.
     pub fn push_report(&mut self, report: WindowReport) -> Result<Vec<Transition>> {
         let d = self.shapes.action_dim;
-        check_len("report issued", report.issued.len(), self.shapes.budget * d)?;
+        check_len(
+            "report issued",
+            report.issued.len(),
+            self.shapes.region_frames * d,
+        )?;
         if report.seq.saturating_add(1) < self.next_release
             || self.reports.contains_key(&report.seq)
         {
@@ -486,13 +497,14 @@ impl TransitionBuilder {
 
     /// Frames before this belong to released transitions.
     fn closed_frames(&self) -> u64 {
-        u64::from(self.next_release) * self.shapes.budget as u64 + self.shapes.budget as u64
+        u64::from(self.next_release) * self.shapes.region_frames as u64
+            + self.shapes.region_frames as u64
     }
 
     /// Decision `k`, its committed region and its execution window were all recorded (and,
     /// given an episode end, the window lies before it).
     fn own_window_done(&self, k: u32, end: u64) -> bool {
-        let n = self.shapes.budget as u64;
+        let n = self.shapes.region_frames as u64;
         let committed_known = k == 0 || self.reports.contains_key(&(k - 1));
         self.decisions.contains_key(&k)
             && committed_known
@@ -525,7 +537,7 @@ impl TransitionBuilder {
         let k = self.next_release;
         self.decisions = self.decisions.split_off(&k);
         self.reports = self.reports.split_off(&k.saturating_sub(1));
-        let first_open = u64::from(k) * self.shapes.budget as u64;
+        let first_open = u64::from(k) * self.shapes.region_frames as u64;
         self.rewards = self
             .rewards
             .split_off(&u32::try_from(first_open).unwrap_or(u32::MAX));
@@ -533,7 +545,7 @@ impl TransitionBuilder {
 
     /// Transition `k`; bootstrapping from decision `k+2`, or terminal when `end` is given.
     fn build(&self, k: u32, end: Option<u64>) -> Option<Transition> {
-        let n = self.shapes.budget;
+        let n = self.shapes.region_frames;
         let d = self.shapes.action_dim;
         let decision = self.decisions.get(&k)?;
         let own = self.reports.get(&k)?;
@@ -691,7 +703,7 @@ mod tests {
             z_dim: 1,
             state_dim: 1,
             action_dim: 2,
-            budget: 2,
+            region_frames: 2,
             trainable_dims: vec![0, 1],
         }
     }

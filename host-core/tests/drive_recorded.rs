@@ -6,7 +6,7 @@ use host_core::scripted::ScriptedPolicy;
 use host_core::session::{PeerValueError, drive_recorded};
 use host_core::transition::{Shapes, transitions_from_log};
 use host_core::{Action, EpisodeInfo, EpisodePhase, NoOperator, Reset, ZeroActor};
-use protocol::s1::{BUDGET, STATE_DIMS};
+use protocol::s1::{REGION_FRAMES, STATE_DIMS};
 use protocol::{
     ChunkRequest, ClampCounts, ControllerMessage, ExecReport, ReportFlags, S1ControllerMessage,
     State,
@@ -25,10 +25,10 @@ fn info() -> EpisodeInfo {
     }
 }
 
-fn issued(seq: u32) -> [Action; BUDGET] {
-    let mut frames = [Action::ZERO; BUDGET];
+fn issued(seq: u32) -> [Action; REGION_FRAMES] {
+    let mut frames = [Action::ZERO; REGION_FRAMES];
     for (i, f) in frames.iter_mut().enumerate() {
-        f.0[0] = 0.01 * (seq as f32 * BUDGET as f32 + i as f32);
+        f.0[0] = 0.01 * (seq as f32 * REGION_FRAMES as f32 + i as f32);
     }
     frames
 }
@@ -39,11 +39,11 @@ fn request(seq: u32) -> S1ControllerMessage {
     ControllerMessage::ChunkRequest(ChunkRequest {
         episode: EPISODE,
         seq,
-        frame: seq * BUDGET as u32,
+        frame: seq * REGION_FRAMES as u32,
         state: State(state),
         // Window k−1, as the controller issued it.
         committed: if seq == 0 {
-            [Action::ZERO; BUDGET]
+            [Action::ZERO; REGION_FRAMES]
         } else {
             issued(seq - 1)
         },
@@ -76,7 +76,7 @@ fn run(messages: Vec<S1ControllerMessage>) -> host_core::session::EpisodeSummary
         &info(),
         None,
         // Undecided until the last report: the frame limit ends it.
-        DECISIONS * BUDGET as u32,
+        DECISIONS * REGION_FRAMES as u32,
         messages,
         &mut ScriptedPolicy::default(),
         &mut ZeroActor,

@@ -16,7 +16,7 @@ use host_core::{
 };
 use protocol::auth::hello_tag;
 use protocol::framing::{S1_HOST_FRAME_MAX, encode_sealed};
-use protocol::s1::{ACTION_DIMS, BUDGET, STATE_DIMS};
+use protocol::s1::{ACTION_DIMS, REGION_FRAMES, STATE_DIMS};
 use protocol::{
     Action, AuthError, ChunkRequest, ControllerMessage, EpisodeEnd, HandshakeError, Hello,
     HelloReply, HostMessage, Key, Limits, LoopConfig, Nonce, Outcome, PROTOCOL_VERSION, Role,
@@ -73,9 +73,9 @@ fn request(episode: u32, seq: u32) -> S1ControllerMessage {
     ControllerMessage::ChunkRequest(ChunkRequest {
         episode,
         seq,
-        frame: seq * BUDGET as u32,
+        frame: seq * REGION_FRAMES as u32,
         state: State([0.0; STATE_DIMS]),
-        committed: [Action::ZERO; BUDGET],
+        committed: [Action::ZERO; REGION_FRAMES],
     })
 }
 
@@ -245,7 +245,7 @@ fn a_peer_without_the_key_and_replayed_or_forged_frames_never_reach_the_pipeline
     let n = encode(&request(3, 1), &mut plain).unwrap();
     good.send_raw(&plain[..n]);
     // The controller ends the episode (sealed, counter after the altered frame's).
-    good.abort(3, BUDGET as u32);
+    good.abort(3, REGION_FRAMES as u32);
 
     let (summary, seen, link, peers) = host.join().unwrap();
     assert_eq!(
@@ -418,7 +418,7 @@ fn bad_values_and_out_of_sequence_steps_are_refused_at_the_boundary() {
         ControllerMessage::ExecReport(ExecReport {
             episode: 2,
             seq,
-            issued: [Action([x; ACTION_DIMS]); BUDGET],
+            issued: [Action([x; ACTION_DIMS]); REGION_FRAMES],
             clamps: ClampCounts::default(),
             flags: ReportFlags::default(),
         })
@@ -445,7 +445,7 @@ fn bad_values_and_out_of_sequence_steps_are_refused_at_the_boundary() {
         report(0, 0.5),
         ControllerMessage::EpisodeEnd(EpisodeEnd {
             episode: 2,
-            frame: 2 * BUDGET as u32,
+            frame: 2 * REGION_FRAMES as u32,
             outcome: Outcome::Aborted,
         }),
     ] {

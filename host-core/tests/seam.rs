@@ -6,7 +6,7 @@ use host_core::{
     Actor, ActorError, DecisionInput, Environment, EpisodePhase, LogError, NoOperator, Operator,
     ResidualChunk, ZeroActor,
 };
-use protocol::s1::{BUDGET, TRAINABLE_DIMS};
+use protocol::s1::{REGION_FRAMES, TRAINABLE_DIMS};
 use protocol::{Intervention, Outcome, S1Chunk};
 
 /// Corrects the scripted policy's systematic error on dim 0.
@@ -16,7 +16,7 @@ impl Actor for Corrector {
     fn residual(&mut self, _input: &DecisionInput<'_>) -> Result<ResidualChunk, ActorError> {
         let mut r = ResidualChunk::ZERO;
         assert_eq!(TRAINABLE_DIMS[0], 0);
-        for row in r.0.iter_mut().skip(BUDGET) {
+        for row in r.0.iter_mut().skip(REGION_FRAMES) {
             row[0] = SCRIPTED_ERROR;
         }
         Ok(r)
@@ -44,7 +44,7 @@ impl Operator for Teleop {
     }
 
     fn intervene(&mut self, _input: &DecisionInput<'_>, chunk: &mut S1Chunk) -> Intervention {
-        for f in chunk.frames.iter_mut().skip(BUDGET) {
+        for f in chunk.frames.iter_mut().skip(REGION_FRAMES) {
             f.0[0] = -1.0;
         }
         Intervention::Absolute
@@ -68,7 +68,7 @@ fn an_actor_that_corrects_the_systematic_error_turns_failures_into_successes() {
         assert_eq!(log.decisions.len() as u32, ScriptedEnvironment::DECISIONS);
         // The log keeps the base chunk beside what was sent.
         for d in &log.decisions {
-            assert_eq!(d.reference.frames[..BUDGET], d.request.committed[..]);
+            assert_eq!(d.reference.frames[..REGION_FRAMES], d.request.committed[..]);
             assert_eq!(d.intervention, Intervention::None);
         }
         // Window k − 1 is what request k committed.
@@ -78,7 +78,7 @@ fn an_actor_that_corrects_the_systematic_error_turns_failures_into_successes() {
         }
     }
     let d = &corrected.decisions[2];
-    let added = d.chunk.frames[BUDGET].0[0] - d.reference.frames[BUDGET].0[0];
+    let added = d.chunk.frames[REGION_FRAMES].0[0] - d.reference.frames[REGION_FRAMES].0[0];
     assert!((added - SCRIPTED_ERROR).abs() < 1e-6, "{added}");
     assert!(d.residual.is_some());
 }

@@ -13,7 +13,7 @@ use crate::learner::config::LearnerConfig;
 use crate::learner::nets::{Actor, sorted_variables};
 use crate::learner::{LearnerError, LearnerRng, Result, Shapes};
 use host_core::{ActorError, DecisionInput, ResidualChunk};
-use protocol::s1::{BUDGET, TRAINABLE, TRAINABLE_DIMS};
+use protocol::s1::{REGION_FRAMES, TRAINABLE, TRAINABLE_DIMS};
 use std::rc::Rc;
 use tch::{Device, Tensor, nn};
 
@@ -107,7 +107,7 @@ impl PolicyNet {
         state: &[f32],
         reference: &[Action],
     ) -> Result<ResidualChunk> {
-        let span = 2 * BUDGET;
+        let span = 2 * REGION_FRAMES;
         for (what, expected, actual) in [
             ("RL token", self.z_dim, z.len()),
             ("state", self.state_dim, state.len()),
@@ -177,7 +177,7 @@ impl host_core::Actor for NetActor {
         &mut self,
         input: &DecisionInput<'_>,
     ) -> std::result::Result<ResidualChunk, ActorError> {
-        let reference = &input.reference.frames[..2 * BUDGET];
+        let reference = &input.reference.frames[..2 * REGION_FRAMES];
         let mut out = match &self.net {
             Some(net) => net
                 .residual(input.token, &input.request.state.0, reference)
@@ -185,7 +185,7 @@ impl host_core::Actor for NetActor {
             None => ResidualChunk::ZERO,
         };
         if let Some((rng, std)) = self.noise.as_mut() {
-            let mut eps = [0.0f32; 2 * BUDGET * TRAINABLE];
+            let mut eps = [0.0f32; 2 * REGION_FRAMES * TRAINABLE];
             rng.fill_normal(&mut eps);
             for (x, e) in out.0.iter_mut().flatten().zip(eps) {
                 *x += *std * e;

@@ -20,7 +20,7 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const N: usize = protocol::s1::BUDGET;
+const N: usize = protocol::s1::REGION_FRAMES;
 const D: usize = protocol::s1::ACTION_DIMS;
 const S: usize = protocol::s1::STATE_DIMS;
 

@@ -7,7 +7,7 @@ use crate::mapping::{Command, Effect, Mapper};
 use crate::source::{Flow, InputSource, Moment};
 use crate::teleop::{TeleopSource, VelocityTarget};
 use host_core::{DecisionInput, EpisodeInfo, Operator};
-use protocol::s1::{BUDGET, TRAINABLE_DIMS};
+use protocol::s1::{REGION_FRAMES, TRAINABLE_DIMS};
 use protocol::{Intervention, Outcome, S1Chunk};
 use std::io::Write;
 use std::time::Duration;
@@ -26,7 +26,7 @@ pub fn apply_command(
     match command {
         Command::None => Intervention::None,
         Command::Residual(r) => {
-            for frame in chunk.frames.iter_mut().skip(BUDGET) {
+            for frame in chunk.frames.iter_mut().skip(REGION_FRAMES) {
                 for (x, &d) in r.iter().zip(TRAINABLE_DIMS.iter()) {
                     frame.0[d] += x;
                 }
@@ -34,7 +34,7 @@ pub fn apply_command(
             Intervention::Residual
         }
         Command::Absolute(velocity) => {
-            let frames: &mut [Action] = &mut chunk.frames[BUDGET..];
+            let frames: &mut [Action] = &mut chunk.frames[REGION_FRAMES..];
             teleop.targets(input, velocity, frames);
             Intervention::Absolute
         }

@@ -30,7 +30,7 @@ use crate::Action;
 use crate::config::{PoseMap, UdpPoseConfig};
 use crate::teleop::TeleopSource;
 use host_core::DecisionInput;
-use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ};
+use protocol::s1::{ACTION_DIMS, FRAME_RATE_HZ, REGION_FRAMES};
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -394,7 +394,7 @@ impl TeleopSource for UdpPoseSource {
         _velocity: &[f32; ACTION_DIMS],
         frames: &mut [Action],
     ) {
-        let start = input.request.committed[BUDGET - 1];
+        let start = input.request.committed[REGION_FRAMES - 1];
         lock(&self.follower).write_frames(&start, Instant::now(), frames);
     }
 

@@ -13,7 +13,7 @@ use crate::config::{TeleopConfig, TeleopKind};
 use crate::keyboard::DeviceError;
 use crate::pose_stream::UdpPoseSource;
 use host_core::DecisionInput;
-use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ};
+use protocol::s1::{ACTION_DIMS, FRAME_RATE_HZ, REGION_FRAMES};
 
 /// Writes an absolute intervention's frames.
 pub trait TeleopSource {
@@ -71,7 +71,7 @@ impl TeleopSource for VelocityTarget {
         velocity: &[f32; ACTION_DIMS],
         frames: &mut [Action],
     ) {
-        let start = input.request.committed[BUDGET - 1];
+        let start = input.request.committed[REGION_FRAMES - 1];
         let dt = 1.0 / FRAME_RATE_HZ as f32;
         for (i, frame) in frames.iter_mut().enumerate() {
             let t = (i + 1) as f32 * dt;

@@ -11,7 +11,7 @@ use host_operator::{
     Axis, Button, Command, GamepadMode, HumanOperator, InputEvent, Mapper, OperatorConfig,
     script_operator,
 };
-use protocol::s1::{ACTION_DIMS, BUDGET, FRAME_RATE_HZ, TRAINABLE_DIMS};
+use protocol::s1::{ACTION_DIMS, FRAME_RATE_HZ, REGION_FRAMES, TRAINABLE_DIMS};
 use protocol::{Action, Intervention, Outcome};
 
 /// Watches frames `from..to` one by one; the frame the episode was decided at, and how.
@@ -90,9 +90,12 @@ fn the_intervene_key_holds_the_pose_until_pressed_again() {
         assert_eq!(flag, Intervention::Absolute);
         let (request, _) = request(1, seq);
         // Committed frames untouched; from n on, the last committed pose, every dim.
-        assert_eq!(chunk.frames[..BUDGET], reference.frames[..BUDGET]);
-        for f in &chunk.frames[BUDGET..] {
-            assert_eq!(*f, request.committed[BUDGET - 1]);
+        assert_eq!(
+            chunk.frames[..REGION_FRAMES],
+            reference.frames[..REGION_FRAMES]
+        );
+        for f in &chunk.frames[REGION_FRAMES..] {
+            assert_eq!(*f, request.committed[REGION_FRAMES - 1]);
         }
     }
     let (flag, reference, chunk) = decide(&mut op, 1, 3);
@@ -118,7 +121,11 @@ fn the_sticks_intervene_only_while_the_dead_man_button_is_held() {
     let g = OperatorConfig::default().gamepad;
     for (i, (a, b)) in chunk.frames.iter().zip(&reference.frames).enumerate() {
         for d in 0..ACTION_DIMS {
-            let expected = if i >= BUDGET && d == 0 { g.gain } else { 0.0 };
+            let expected = if i >= REGION_FRAMES && d == 0 {
+                g.gain
+            } else {
+                0.0
+            };
             assert!(
                 (a.0[d] - b.0[d] - expected).abs() < 1e-6,
                 "frame {i} dim {d}"
@@ -128,7 +135,7 @@ fn the_sticks_intervene_only_while_the_dead_man_button_is_held() {
     // 0.55 past a 0.1 dead zone is half deflection; right stick Y onto dim 10.
     let (flag, reference, chunk) = decide(&mut op, 1, 2);
     assert_eq!(flag, Intervention::Residual);
-    let delta = |d: usize| chunk.frames[BUDGET].0[d] - reference.frames[BUDGET].0[d];
+    let delta = |d: usize| chunk.frames[REGION_FRAMES].0[d] - reference.frames[REGION_FRAMES].0[d];
     assert!((delta(0) - 0.5 * g.gain).abs() < 1e-6, "{}", delta(0));
     assert!((delta(10) + g.gain).abs() < 1e-6, "{}", delta(10));
     assert_eq!(delta(1), 0.0);
@@ -245,7 +252,7 @@ fn absolute_mode_integrates_the_sticks_into_a_target_from_where_the_robot_is() {
     .expect("script");
     let (start, chunk) = first_absolute_chunk(&mut op);
     let dt = 1.0 / FRAME_RATE_HZ as f32;
-    for (i, f) in chunk.frames[BUDGET..].iter().enumerate() {
+    for (i, f) in chunk.frames[REGION_FRAMES..].iter().enumerate() {
         let t = (i + 1) as f32 * dt;
         for d in 0..ACTION_DIMS {
             let v = match d {

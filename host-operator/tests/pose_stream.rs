@@ -10,7 +10,7 @@ use host_operator::{
     HumanOperator, OperatorConfig, OperatorError, PoseCounters, ScriptSource, TeleopKind,
     UdpPoseSource, script_operator,
 };
-use protocol::s1::{ACTION_DIMS, BUDGET};
+use protocol::s1::{ACTION_DIMS, REGION_FRAMES};
 use std::net::UdpSocket;
 use std::time::{Duration, Instant};
 
@@ -79,7 +79,7 @@ fn the_operator_follows_the_leader_and_bad_datagrams_change_nothing() {
     let script = ScriptSource::parse("1 reset key enter\n1 0 key i\n").expect("script");
     let mut op = HumanOperator::with_teleop(config, Box::new(script), Box::new(source));
     let (start, chunk) = first_absolute_chunk(&mut op);
-    for frame in &chunk.frames[BUDGET..] {
+    for frame in &chunk.frames[REGION_FRAMES..] {
         for d in 0..ACTION_DIMS {
             let want = match d {
                 0 => 0.3,

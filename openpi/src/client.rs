@@ -5,7 +5,7 @@ use crate::connection::Connection;
 use crate::error::OpenpiError;
 use crate::msgpack::{Dtype, NdArray, get, unpack};
 use host_core::{BasePolicy, EpisodeInfo, Inference, PolicyError};
-use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON, STATE_DIMS};
+use protocol::s1::{ACTION_DIMS, HORIZON, REGION_FRAMES, STATE_DIMS};
 use protocol::{Action, Chunk, Intervention, S1ChunkRequest};
 use rmpv::Value;
 use std::time::{Duration, Instant};
@@ -377,7 +377,7 @@ pub fn build_request(
         map.push((Value::from("s1/frame"), Value::from(request.frame)));
         let seed = episode.map_or(u64::from(request.episode), |e| e.seed);
         map.push((Value::from("s1/seed"), Value::from(seed)));
-        if let Ok(a) = NdArray::from_f32(vec![BUDGET, ACTION_DIMS], &committed) {
+        if let Ok(a) = NdArray::from_f32(vec![REGION_FRAMES, ACTION_DIMS], &committed) {
             map.push((Value::from("s1/committed"), a.to_value()));
         }
     }
@@ -447,10 +447,10 @@ fn read_actions(
         }
     };
     let values = finite_f32(&array, key)?;
-    let held = request.committed[BUDGET - 1];
+    let held = request.committed[REGION_FRAMES - 1];
     let mut frames = [Action::<ACTION_DIMS>::ZERO; HORIZON];
     for (i, frame) in frames.iter_mut().enumerate() {
-        if reply.keep_committed && i < BUDGET {
+        if reply.keep_committed && i < REGION_FRAMES {
             *frame = request.committed[i];
             continue;
         }
@@ -519,6 +519,6 @@ pub fn zero_request() -> S1ChunkRequest {
         seq: 0,
         frame: 0,
         state: protocol::State([0.0; STATE_DIMS]),
-        committed: [Action::ZERO; BUDGET],
+        committed: [Action::ZERO; REGION_FRAMES],
     }
 }

@@ -10,7 +10,7 @@ use openpi::client::zero_request;
 use openpi::msgpack::{Dtype, NdArray, pack};
 use openpi::rmpv::Value;
 use openpi::{ClientConfig, OpenpiError, OpenpiPolicy};
-use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
+use protocol::s1::{ACTION_DIMS, HORIZON, REGION_FRAMES};
 use std::time::Duration;
 use support::{Step, reply, reply_bytes, seq_of, start};
 
@@ -28,7 +28,7 @@ fn config(url: &str) -> ClientConfig {
 fn request(seq: u32) -> protocol::S1ChunkRequest {
     let mut r = zero_request();
     r.seq = seq;
-    r.frame = seq * BUDGET as u32;
+    r.frame = seq * REGION_FRAMES as u32;
     for (i, a) in r.committed.iter_mut().enumerate() {
         a.0 = [i as f32 * 0.01; ACTION_DIMS];
     }
@@ -91,9 +91,9 @@ fn a_good_reply_becomes_the_reference_chunk_and_token() {
     let chunk = inference.reference;
     assert_eq!((chunk.seq, chunk.first_frame), (3, 18));
     // The committed region is kept, the rest is the reply.
-    assert_eq!(chunk.frames[..BUDGET], r.committed[..]);
+    assert_eq!(chunk.frames[..REGION_FRAMES], r.committed[..]);
     assert!(
-        chunk.frames[BUDGET..]
+        chunk.frames[REGION_FRAMES..]
             .iter()
             .all(|f| f.0 == [0.25; ACTION_DIMS])
     );
@@ -442,9 +442,9 @@ fn the_configured_map_scale_and_offset_place_a_narrow_reply_on_s1_dims() {
     let mut policy = OpenpiPolicy::new(ClientConfig::from_toml_str(&text).unwrap()).unwrap();
     let r = request(1);
     let inference = policy.infer(&r).unwrap();
-    let f = inference.reference.frames[BUDGET + 2];
+    let f = inference.reference.frames[REGION_FRAMES + 2];
     assert_eq!(f.0[0], 2.0 * 7.0 + 0.5);
     assert_eq!(f.0[28], 1.0);
-    assert_eq!(f.0[5], r.committed[BUDGET - 1].0[5]);
+    assert_eq!(f.0[5], r.committed[REGION_FRAMES - 1].0[5]);
     assert!(inference.token.is_empty());
 }

@@ -15,7 +15,7 @@ use openpi::client::build_request;
 use openpi::config::ImageKey;
 use openpi::msgpack::{Dtype, NdArray, NpScalar, get, pack, unpack};
 use openpi::rmpv::Value;
-use protocol::s1::{ACTION_DIMS, BUDGET};
+use protocol::s1::{ACTION_DIMS, REGION_FRAMES};
 use std::path::Path;
 use support::openpi_python;
 
@@ -112,7 +112,7 @@ fn openpi_requests_decode_and_ours_are_the_same_bytes() {
     );
     assert_eq!(get(&m, "s1/seed").and_then(Value::as_u64), Some(77));
     let committed = array(&m, "s1/committed");
-    assert_eq!(committed.shape(), &[BUDGET, ACTION_DIMS]);
+    assert_eq!(committed.shape(), &[REGION_FRAMES, ACTION_DIMS]);
     assert_eq!(
         pack(&our_request()),
         bytes,

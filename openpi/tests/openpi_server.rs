@@ -12,7 +12,7 @@ use firmware_core::{Event, S1Executor};
 use host_core::BasePolicy;
 use openpi::probe::probe;
 use openpi::{ClientConfig, OpenpiError, OpenpiPolicy};
-use protocol::s1::{ACTION_DIMS, BUDGET};
+use protocol::s1::{ACTION_DIMS, REGION_FRAMES};
 use protocol::{Action, EpisodeStart, FaultKind, Limits, State};
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -184,7 +184,7 @@ fn a_policy_that_raises_surfaces_its_traceback_and_the_episode_safe_stops() {
     assert_eq!(accepted, 3);
     // Chunk 2 (first frame 12) covers frames up to 12 + 32: the stop comes within it.
     let stop = stop.expect("no safe stop");
-    assert!(stop > 3 * BUDGET as u32 && stop <= 12 + 32, "{stop}");
+    assert!(stop > 3 * REGION_FRAMES as u32 && stop <= 12 + 32, "{stop}");
     assert!(
         matches!(policy.last_error(), Some(OpenpiError::Server { text }) if text.contains("ValueError"))
             || matches!(policy.last_error(), Some(OpenpiError::Backoff { .. }))

@@ -12,8 +12,13 @@ use crate::config::LoopConfig;
 pub const ACTION_DIMS: usize = 31;
 /// State dimensions sent with each chunk request.
 pub const STATE_DIMS: usize = 64;
-/// Latency budget `n` in frames.
+/// Latency budget `n` in frames: a chunk is requested `n` frames before its handover.
 pub const BUDGET: usize = 6;
+/// Frames of each region of a chunk's objective, `n`: the committed region `[0, n)` and
+/// the execution region `[n, 2n)`; decision `k` is at frame `k·n`. Under the timing model
+/// it equals the latency budget [`BUDGET`]; this name is for lengths and offsets of the
+/// regions, that one for deadlines.
+pub const REGION_FRAMES: usize = BUDGET;
 /// Base chunk horizon `H` in frames.
 pub const HORIZON: usize = 32;
 /// Control frame rate in Hz.

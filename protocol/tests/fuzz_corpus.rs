@@ -15,7 +15,7 @@
 #![allow(clippy::unwrap_used, clippy::indexing_slicing)]
 
 use protocol::framing::{self, S1_CONTROLLER_FRAME_MAX, S1_HOST_FRAME_MAX};
-use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON, STATE_DIMS};
+use protocol::s1::{ACTION_DIMS, HORIZON, REGION_FRAMES, STATE_DIMS};
 use protocol::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -49,12 +49,12 @@ fn limits() -> Limits<ACTION_DIMS> {
 fn chunk(seq: u32, intervention: Intervention) -> S1Chunk {
     let mut frames = [Action::ZERO; HORIZON];
     for (i, f) in frames.iter_mut().enumerate() {
-        *f = action(seq * BUDGET as u32 + i as u32);
+        *f = action(seq * REGION_FRAMES as u32 + i as u32);
     }
     Chunk {
         episode: 3,
         seq,
-        first_frame: seq * BUDGET as u32,
+        first_frame: seq * REGION_FRAMES as u32,
         frames,
         intervention,
     }
@@ -134,9 +134,9 @@ fn controller_messages() -> Vec<(&'static str, S1ControllerMessage)> {
     for (i, x) in state.0.iter_mut().enumerate() {
         *x = (i as f32 - 32.0) * 0.03125;
     }
-    let mut committed = [Action::ZERO; BUDGET];
-    let mut issued = [Action::ZERO; BUDGET];
-    for i in 0..BUDGET {
+    let mut committed = [Action::ZERO; REGION_FRAMES];
+    let mut issued = [Action::ZERO; REGION_FRAMES];
+    for i in 0..REGION_FRAMES {
         committed[i] = action(12 + i as u32);
         issued[i] = action(18 + i as u32);
     }

@@ -23,13 +23,13 @@ use super::{RESET_EPISODE_BASE, min_jerk};
 use crate::Action;
 use crate::actor::Actor;
 use crate::decision::decide;
-use crate::episode::{DecisionEntry, EpisodeInfo, EpisodeLog};
+use crate::episode_log::{DecisionEntry, EpisodeInfo, EpisodeLog};
 use crate::operator::Operator;
 use crate::policy::BasePolicy;
 use core::fmt;
 use protocol::auth::{hello_tag, verify_hello_tag};
 use protocol::framing::S1_CONTROLLER_FRAME_MAX;
-use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
+use protocol::s1::{ACTION_DIMS, HORIZON, REGION_FRAMES};
 use protocol::{
     Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, Fault, FaultKind, HandshakeError, Hello,
     HelloReply, HostMessage, Intervention, Key, Lateness, Limits, LoopConfig, Outcome, Role,
@@ -778,7 +778,7 @@ struct EpisodeDrive {
     /// Chunks waiting for their delay: (send at, chunk, delay), sorted by send time.
     queue: Vec<(Instant, S1Chunk, Duration)>,
     /// The first request's committed region: the hold window `[0, n)`.
-    hold: Option<[Action; BUDGET]>,
+    hold: Option<[Action; REGION_FRAMES]>,
     /// The first episode frame not yet confirmed issued.
     next_frame: u32,
     decided: Option<Outcome>,
@@ -921,7 +921,7 @@ impl EpisodeDrive {
                 got: r.seq,
             });
         }
-        let frame = r.seq.checked_mul(BUDGET as u32);
+        let frame = r.seq.checked_mul(REGION_FRAMES as u32);
         if frame != Some(r.frame) {
             return Err(PeerValueError::Frame {
                 expected: frame.unwrap_or(u32::MAX),
@@ -1008,7 +1008,7 @@ impl EpisodeDrive {
         {
             // The hold window [0, n) was issued: it is the plant's first window.
             self.decided = driver.on_frames(0, &h);
-            self.next_frame = BUDGET as u32;
+            self.next_frame = REGION_FRAMES as u32;
         }
         if let Some(prev) = s.reports.last()
             && prev.seq.checked_add(1) == Some(r.seq)
@@ -1027,7 +1027,7 @@ impl EpisodeDrive {
     }
 
     fn on_report(&mut self, rep: S1ExecReport, driver: &mut dyn Driver) {
-        let n = BUDGET as u32;
+        let n = REGION_FRAMES as u32;
         let s = &mut self.summary;
         s.late = s.late.saturating_add(u32::from(rep.flags.late));
         s.fallback = s.fallback.saturating_add(u32::from(rep.flags.fallback));
@@ -1130,7 +1130,7 @@ fn listen_with(addr: &str, key: Option<&Key>) -> Result<TcpListener, HostError> 
 
 /// The frame-by-frame issued actions of `summary`'s reports, keyed by episode frame.
 pub fn issued_frames(summary: &EpisodeSummary) -> Vec<(u32, [f32; ACTION_DIMS])> {
-    let n = BUDGET as u32;
+    let n = REGION_FRAMES as u32;
     summary
         .reports
         .iter()

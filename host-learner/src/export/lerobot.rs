@@ -252,7 +252,7 @@ pub fn episode_rows(
     shapes: &Shapes,
     terminal: f32,
 ) -> Result<EpisodeRows, String> {
-    let n = shapes.budget;
+    let n = shapes.region_frames;
     let d = shapes.action_dim;
     let s = shapes.state_dim;
     let Some(last) = transitions.len().checked_sub(1) else {
@@ -421,7 +421,7 @@ struct Feature {
 
 /// The data file's columns, in order.
 fn features(shapes: &Shapes) -> Vec<Feature> {
-    let n = shapes.budget;
+    let n = shapes.region_frames;
     let scalar = |key, kind, description: String| Feature {
         key,
         kind,
@@ -1159,7 +1159,7 @@ mod tests {
             z_dim: 1,
             state_dim: 2,
             action_dim: 3,
-            budget: 2,
+            region_frames: 2,
             trainable_dims: vec![0],
         }
     }

@@ -69,7 +69,7 @@ impl Batch {
             row.check(shapes)?;
         }
         let b = rows.len() as i64;
-        let n = shapes.budget as i64;
+        let n = shapes.region_frames as i64;
         let a = shapes.trainable() as i64;
         let flat = |f: &dyn Fn(&Transition) -> &[f32]| -> Vec<f32> {
             rows.iter().flat_map(|r| f(r).iter().copied()).collect()
@@ -110,7 +110,7 @@ impl Batch {
     /// {0, 1}, about one transition in ten terminal.
     pub fn synthetic(shapes: &Shapes, size: usize, rng: &mut LearnerRng, device: Device) -> Self {
         let b = size as i64;
-        let n = shapes.budget as i64;
+        let n = shapes.region_frames as i64;
         let a = shapes.trainable() as i64;
         let mut normal = |dims: &[i64], scale: f64| {
             let count = dims.iter().product::<i64>() as usize;

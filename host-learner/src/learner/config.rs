@@ -137,7 +137,9 @@ impl LearnerConfig {
     /// the committed frames.
     pub fn critic_input(&self, shapes: &Shapes) -> usize {
         match self.committed_input {
-            CommittedInput::None => shapes.critic_input() - shapes.budget * shapes.trainable(),
+            CommittedInput::None => {
+                shapes.critic_input() - shapes.region_frames * shapes.trainable()
+            }
             CommittedInput::Replay | CommittedInput::Actor => shapes.critic_input(),
         }
     }

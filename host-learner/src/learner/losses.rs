@@ -76,9 +76,9 @@ pub fn q_term(
     committed: &Tensor,
     chunk: &Tensor,
     reference: &Tensor,
-    budget: i64,
+    n: i64,
 ) -> Tensor {
-    q_values(critics, z, state, committed, chunk, reference, budget).mean(Kind::Float)
+    q_values(critics, z, state, committed, chunk, reference, n).mean(Kind::Float)
 }
 
 /// Every critic's `Q` for every sample, before [`q_term`]'s mean.
@@ -89,12 +89,12 @@ pub fn q_values(
     committed: &Tensor,
     chunk: &Tensor,
     reference: &Tensor,
-    budget: i64,
+    n: i64,
 ) -> Tensor {
-    let executed = chunk.narrow(1, budget, budget);
+    let executed = chunk.narrow(1, n, n);
     let committed = match critics.committed_input() {
         // The `no-truncation` ablation: the actor's own committed frames, gradient and all.
-        CommittedInput::Actor => chunk.narrow(1, 0, budget),
+        CommittedInput::Actor => chunk.narrow(1, 0, n),
         CommittedInput::Replay | CommittedInput::None => committed.detach(),
     };
     critics.forward(CriticArgs {
@@ -121,8 +121,8 @@ pub fn bc_term(chunk: &Tensor, target: &Tensor) -> Tensor {
 }
 
 /// The sequence the robot executes over `[0, 2n)`: `sg[ã[0,n)] ++ a[n,2n)`.
-pub fn executed_sequence(committed: &Tensor, chunk: &Tensor, budget: i64) -> Tensor {
-    Tensor::cat(&[committed.detach(), chunk.narrow(1, budget, budget)], 1)
+pub fn executed_sequence(committed: &Tensor, chunk: &Tensor, n: i64) -> Tensor {
+    Tensor::cat(&[committed.detach(), chunk.narrow(1, n, n)], 1)
 }
 
 /// `Σ_k w_k ‖Δ^k x‖²` with `Δ` the difference between consecutive frames of `x [B, F, A]`.
@@ -180,7 +180,7 @@ pub fn actor_loss(
     critics: &CriticEnsemble,
     batch: &Batch,
     chunk: &Tensor,
-    budget: i64,
+    n: i64,
     weights: ActorWeights,
 ) -> ActorLoss {
     let values = q_values(
@@ -190,12 +190,12 @@ pub fn actor_loss(
         &batch.committed,
         chunk,
         &batch.reference,
-        budget,
+        n,
     );
     let q = values.mean(Kind::Float);
     let bc = bc_term(chunk, &batch.target);
     let smooth = smoothness_term(
-        &executed_sequence(&batch.committed, chunk, budget),
+        &executed_sequence(&batch.committed, chunk, n),
         weights.orders,
     );
     let q_weight = if weights.q_normalised {

@@ -593,7 +593,7 @@ mod tests {
             z_dim: 3,
             state_dim: 2,
             action_dim: 4,
-            budget: 2,
+            region_frames: 2,
             trainable_dims: vec![0, 2],
         };
         let config = LearnerConfig {

@@ -80,7 +80,9 @@ struct StoredLayout {
     z_dim: usize,
     state_dim: usize,
     action_dim: usize,
-    budget: usize,
+    /// `n` ([`Shapes::region_frames`]), stored under its earlier name.
+    #[serde(rename = "budget")]
+    region_frames: usize,
 }
 
 impl StoredLayout {
@@ -89,7 +91,7 @@ impl StoredLayout {
             z_dim: shapes.z_dim,
             state_dim: shapes.state_dim,
             action_dim: shapes.action_dim,
-            budget: shapes.budget,
+            region_frames: shapes.region_frames,
         }
     }
 
@@ -100,7 +102,7 @@ impl StoredLayout {
             z_dim: self.z_dim,
             state_dim: self.state_dim,
             action_dim: self.action_dim,
-            budget: self.budget,
+            region_frames: self.region_frames,
             trainable_dims: (0..self.action_dim).collect(),
         }
     }
@@ -799,7 +801,7 @@ mod tests {
                 .collect()
         };
         let d = s.action_dim;
-        let n = s.budget;
+        let n = s.region_frames;
         Transition {
             seq,
             frame: seq * n as u32,
@@ -1122,9 +1124,14 @@ mod tests {
                 shapes.z_dim,
                 shapes.state_dim,
                 shapes.action_dim,
-                shapes.budget
+                shapes.region_frames
             ),
-            (want.z_dim, want.state_dim, want.action_dim, want.budget)
+            (
+                want.z_dim,
+                want.state_dim,
+                want.action_dim,
+                want.region_frames
+            )
         );
         let episodes = store.episodes().expect("episodes");
         assert_eq!(episodes.len(), 2);
@@ -1143,11 +1150,11 @@ mod tests {
         let path = dir.path().join("r.sqlite");
         ReplayStore::open(&path, &tiny_shapes()).expect("create");
         let other = Shapes {
-            budget: 3,
+            region_frames: 3,
             ..tiny_shapes()
         };
-        let err = ReplayStore::open(&path, &other).expect_err("other budget");
-        assert!(err.to_string().contains("budget"), "{err}");
+        let err = ReplayStore::open(&path, &other).expect_err("other region length");
+        assert!(err.to_string().contains("region_frames"), "{err}");
     }
 
     /// Child half of the SIGKILL test: does nothing unless the parent set the variable.

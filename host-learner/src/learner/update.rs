@@ -241,7 +241,7 @@ impl Learner {
     /// autograd graph is built: the target networks run under `no_grad` (by hand on the
     /// CPU), the subset through views of the stacked target weights.
     pub fn td_target(&self, batch: &Batch, subset: &Tensor, clipped_noise: &Tensor) -> Tensor {
-        let n = self.shapes.budget as i64;
+        let n = self.shapes.region_frames as i64;
         tch::no_grad(|| {
             let chunk = match self.member_pass {
                 MemberPass::ByHand => {
@@ -510,7 +510,7 @@ impl Learner {
     /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
         let _threads = self.one_intra_op_thread();
-        let n = self.shapes.budget as i64;
+        let n = self.shapes.region_frames as i64;
         let weights = self.actor_weights();
         // The actor's network by hand leaves autograd only the losses from its output
         // through tanh on: the chunk is built from a leaf there.
@@ -675,7 +675,7 @@ impl Learner {
 
     /// The actor loss's weights from the configuration.
     pub fn actor_weights(&self) -> ActorWeights {
-        let frames_dims = (2 * self.shapes.budget * self.shapes.trainable_dims.len()).max(1);
+        let frames_dims = (2 * self.shapes.region_frames * self.shapes.trainable_dims.len()).max(1);
         ActorWeights {
             q: self.config.w_q,
             q_normalised: self.config.q_normalised,
@@ -780,10 +780,10 @@ pub(crate) fn target_committed(
     input: CommittedInput,
     next_committed: &Tensor,
     smoothed: &Tensor,
-    budget: i64,
+    n: i64,
 ) -> Tensor {
     match input {
-        CommittedInput::Actor => smoothed.narrow(1, 0, budget),
+        CommittedInput::Actor => smoothed.narrow(1, 0, n),
         CommittedInput::Replay | CommittedInput::None => next_committed.shallow_clone(),
     }
 }
@@ -1089,7 +1089,7 @@ mod tests {
             ..tiny_config()
         };
         let shapes = Shapes {
-            budget: 1,
+            region_frames: 1,
             ..tiny_shapes()
         };
         let mut l = Learner::new(config, shapes.clone(), Device::Cpu).expect("learner");
@@ -1213,7 +1213,7 @@ mod tests {
         let first = l.critics().mlp().stacked()[0].size();
         assert_eq!(
             first[1] as usize,
-            shapes.critic_input() - shapes.budget * shapes.trainable()
+            shapes.critic_input() - shapes.region_frames * shapes.trainable()
         );
         assert_eq!(none.critic_input(&shapes), first[1] as usize);
     }
@@ -1237,7 +1237,7 @@ mod tests {
         };
         let (mut with, batch) = perturbed_learner_with(offset);
         let (mut without, _) = perturbed_learner_with(tiny_config());
-        let n = with.shapes.budget as i64;
+        let n = with.shapes.region_frames as i64;
         let x = with.critics.input(batch.critic_args());
         let b = batch.size();
         let k = batch.z.size()[1] + batch.state.size()[1];
@@ -1262,7 +1262,7 @@ mod tests {
                 ..tiny_config()
             };
             let (l, batch) = perturbed_learner_with(config);
-            let n = l.shapes.budget as i64;
+            let n = l.shapes.region_frames as i64;
             let chunk = l
                 .actor
                 .forward(&batch.z, &batch.state, &batch.reference)
@@ -1316,7 +1316,7 @@ mod tests {
         // subset gathered from every target critic's output, one backward of the summed
         // loss.
         let (subset, noise) = plain.draw_target_randomness(&batch);
-        let n = plain.shapes.budget as i64;
+        let n = plain.shapes.region_frames as i64;
         let y = tch::no_grad(|| {
             let chunk =
                 plain
@@ -1383,7 +1383,7 @@ mod tests {
         let (a, b) = (with.actor_step(&batch), without.actor_step(&batch));
         assert!((a.loss - b.loss).abs() > 1e-6, "{a:?} vs {b:?}");
         let weights = with.actor_weights();
-        let frames_dims = 2 * with.shapes.budget * with.shapes.trainable_dims.len();
+        let frames_dims = 2 * with.shapes.region_frames * with.shapes.trainable_dims.len();
         assert!((weights.bc * frames_dims as f64 - config.w_bc).abs() < 1e-12);
     }
 
@@ -1407,7 +1407,7 @@ mod tests {
         let chunk = plain
             .actor
             .forward(&batch.z, &batch.state, &batch.reference);
-        let n = plain.shapes.budget as i64;
+        let n = plain.shapes.region_frames as i64;
         let loss = losses::actor_loss(&plain.critics, &batch, &chunk, n, plain.actor_weights());
         loss.total.backward();
         let want = grads_of(&plain.actor_vs);

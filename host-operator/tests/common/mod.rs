@@ -3,7 +3,7 @@
 
 use host_core::{DecisionInput, EpisodeInfo, EpisodePhase, Operator, Reset};
 use host_operator::HumanOperator;
-use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
+use protocol::s1::{ACTION_DIMS, HORIZON, REGION_FRAMES};
 use protocol::{Action, Chunk, Intervention, S1Chunk, S1ChunkRequest, State};
 
 /// Episode `episode`'s info (an online episode on the nominal configuration 0).
@@ -20,7 +20,7 @@ pub fn info(episode: u32) -> EpisodeInfo {
 /// Request `seq` of an episode: committed frames at distinct poses, the policy's chunk at
 /// others.
 pub fn request(episode: u32, seq: u32) -> (S1ChunkRequest, S1Chunk) {
-    let mut committed = [Action::<ACTION_DIMS>::ZERO; BUDGET];
+    let mut committed = [Action::<ACTION_DIMS>::ZERO; REGION_FRAMES];
     for (i, a) in committed.iter_mut().enumerate() {
         for (d, x) in a.0.iter_mut().enumerate() {
             *x = 0.01 * d as f32 + 0.001 * i as f32;
@@ -29,7 +29,7 @@ pub fn request(episode: u32, seq: u32) -> (S1ChunkRequest, S1Chunk) {
     let request = S1ChunkRequest {
         episode,
         seq,
-        frame: seq * BUDGET as u32,
+        frame: seq * REGION_FRAMES as u32,
         state: State([0.0; protocol::s1::STATE_DIMS]),
         committed,
     };
@@ -73,6 +73,9 @@ pub fn first_absolute_chunk(op: &mut HumanOperator) -> (Action<ACTION_DIMS>, S1C
     let (flag, reference, chunk) = decide(op, 1, 0);
     assert_eq!(flag, Intervention::Absolute);
     let (request, _) = request(1, 0);
-    assert_eq!(chunk.frames[..BUDGET], reference.frames[..BUDGET]);
-    (request.committed[BUDGET - 1], chunk)
+    assert_eq!(
+        chunk.frames[..REGION_FRAMES],
+        reference.frames[..REGION_FRAMES]
+    );
+    (request.committed[REGION_FRAMES - 1], chunk)
 }
