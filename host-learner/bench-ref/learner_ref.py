@@ -1,6 +1,6 @@
 """PyTorch eager reference of the learner's critic step and actor step, for timing.
 
-The same math as host-learner/src/learner/{update,nets,losses,optim}.rs at the S1 sizes
+The same math as host-learner/src/learner/{rule,update,nets,backend/adam}.rs at the S1 sizes
 (z 256, s 64, 20 trainable of 31 action dims, n = 6, N = 10 critics, M = 2, batch 256,
 3 x 512 LayerNorm MLPs), written the fastest way plain eager PyTorch allows: each
 ensemble layer is one baddbmm, the target path runs under torch.no_grad, the critics'

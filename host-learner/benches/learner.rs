@@ -26,7 +26,10 @@ fn setup() -> (Learner, Batch) {
         Err(e) => panic!("SMOOTHRL_BENCH_DEVICE: {e}"),
     };
     let shapes = Shapes::s1(256);
-    let config = LearnerConfig::default();
+    let config = match LearnerConfig::default().validate() {
+        Ok(config) => config,
+        Err(e) => panic!("the default configuration: {e}"),
+    };
     let batch_size = config.batch_size;
     let learner = match Learner::new(config, shapes.clone(), device) {
         Ok(learner) => learner,

@@ -1,15 +1,18 @@
-//! The SmoothRL host learner: actor–critic ensemble, replay, training and serving, written
-//! against the host seam (`host-core`), never against a particular robot or simulator.
+//! The SmoothRL learning core: the residual actor and the REDQ critic ensemble, the
+//! learning rule (Eq. 4–5, Algorithm 1) and its update, the replay store and checkpoints,
+//! written against the host seam (`host-core`), never against a particular robot or
+//! simulator.
 //!
-//! The `smoothrl` binary (its own crate) chooses the environment and calls this library.
+//! * [`learner`]: the rule ([`learner::rule`]), its configuration and ablations, the
+//!   networks, the update with its backends, replay and checkpoints;
+//! * [`net_actor`]: the trained actor in an episode, as the seam's `Actor`;
+//! * [`device`]: choosing the libtorch device.
+//!
+//! Runs, reports, studies, dataset export and serving are the `smoothrl` crate's library,
+//! built on this one.
 
 pub mod device;
-pub mod episode;
-pub mod export;
 pub mod learner;
-pub mod report;
-pub mod serve;
-pub mod study;
-pub mod train;
+pub mod net_actor;
 
 pub use device::{DeviceChoice, libtorch_summary};

@@ -1,12 +1,10 @@
-//! `smoothrl`: the SmoothRL command-line tool. It parses arguments and calls the library.
+//! `smoothrl`: the SmoothRL command-line tool. It parses arguments and calls the library
+//! (`smoothrl::cli`).
 
 use clap::{Parser, Subcommand};
-mod cli;
-mod study;
-
-use cli::{
-    EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs, eval,
-    export, keygen, policy, replay, serve, train,
+use smoothrl::cli::{
+    self, EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs,
+    eval, export, keygen, policy, replay, serve, train,
 };
 use std::process::ExitCode;
 
@@ -34,7 +32,7 @@ enum Command {
     /// Write a new random link key to FILE (mode 0600; never overwrites).
     Keygen(KeygenArgs),
     /// Train every (task, seed, condition), resumably, and pool them with intervals.
-    Study(study::StudyArgs),
+    Study(cli::study::StudyArgs),
     /// Talk to an openpi policy server.
     #[command(subcommand)]
     Policy(PolicyCommand),
@@ -76,7 +74,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Export(args)) => export(&args),
         Some(Command::Keygen(args)) => keygen(&args),
-        Some(Command::Study(args)) => study::study(&args),
+        Some(Command::Study(args)) => cli::study::study(&args),
         Some(Command::Policy(command)) => policy(&command),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));

@@ -151,7 +151,7 @@ fn ensure_cantools(root: &Path) -> Result<()> {
 /// datasets' parquet files with pyarrow and its task table with pandas.
 pub const PYARROW_PACKAGES: [&str; 2] = ["pyarrow==26.0.1", "pandas==3.1.2"];
 
-/// Python `pyarrow` and `pandas` under `.deps/python` (host-learner's export test sets
+/// Python `pyarrow` and `pandas` under `.deps/python` (smoothrl's export test sets
 /// `PYTHONPATH` to it), installed with pip when missing.
 fn ensure_pyarrow(root: &Path) -> Result<()> {
     let target = root.join(".deps/python");

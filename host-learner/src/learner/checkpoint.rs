@@ -89,7 +89,7 @@ impl Learner {
         }
         let meta = Meta {
             format: FORMAT,
-            config: self.config().clone(),
+            config: self.config().to_config(),
             shapes: self.shapes().clone(),
             counters: self.counters,
             rng: self.rng.state(),
@@ -198,12 +198,16 @@ impl Learner {
         }
         // The sizes come from the file: checked against their ceilings and the memory
         // budget (by `Learner::new`) before anything is allocated for them.
-        let mut learner = Learner::new(meta.config, meta.shapes, device).map_err(|e| match e {
-            LearnerError::InvalidConfig { .. } | LearnerError::Shape { .. } => {
-                error(path, format!("its metadata: {e}"))
-            }
-            e => e,
-        })?;
+        let mut learner = meta
+            .config
+            .validate()
+            .and_then(|config| Learner::new(config, meta.shapes, device))
+            .map_err(|e| match e {
+                LearnerError::InvalidConfig { .. } | LearnerError::Shape { .. } => {
+                    error(path, format!("its metadata: {e}"))
+                }
+                e => e,
+            })?;
         let targets = learner.state_tensors();
         tch::no_grad(|| -> Result<()> {
             for (name, mut dst) in targets {

@@ -1,6 +1,11 @@
 //! Hyper-parameters of the learning rule (loadable from TOML) and the tensor shapes it
 //! runs on.
 //!
+//! A [`LearnerConfig`] is the keys as written: parsed from TOML, changed by an ablation
+//! ([`super::ablation`]), given the run's seed. [`LearnerConfig::validate`] then checks
+//! every value, once, into a [`ValidConfig`], which cannot be changed: the learner, the
+//! rule and the runs hold only that.
+//!
 //! Defaults are the paper's values where §4.3 gives them (`G`, `D`, batch, 3 × 512,
 //! correction bound 0.05, 50 seed episodes) and standard TD3 / REDQ practice where it
 //! says only "standard off-policy actor-critic practice"; each such choice is noted on
@@ -101,20 +106,23 @@ pub struct LearnerConfig {
 
 /// What the critics take for the committed frames `[0, n)` of a chunk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
 pub enum CommittedInput {
-    /// The method: `Q(z, s, ã[0,n), a[n,2n))` with `ã` the frames already committed (the
-    /// replay's, and the next decision's for the target), and the actor's value gradient
-    /// truncated to its `a[n,2n)`.
+    /// The method (`"recorded"`): `Q(z, s, ã[0,n), a[n,2n))` with `ã` the frames the robot
+    /// really issued (the replay's, and the next decision's for the target), and the
+    /// actor's value gradient truncated to its `a[n,2n)`.
     #[default]
-    Replay,
-    /// The `no-committed` ablation: `Q(z, s, a[n,2n))`, no committed frames at all.
-    None,
-    /// The `no-truncation` ablation: in the actor step and the TD target the critics get
-    /// the (target) actor's own `a[0,n)` in place of `ã`, and the value gradient flows
-    /// through the actor's whole `[0, 2n)` output. The critics still learn on the
-    /// replay's `ã`, what was really committed.
-    Actor,
+    #[serde(rename = "recorded", alias = "replay")]
+    Recorded,
+    /// The `no-committed` ablation (`"none"`): `Q(z, s, a[n,2n))`, no committed frames at
+    /// all.
+    #[serde(rename = "none")]
+    Omitted,
+    /// The `no-truncation` ablation (`"actor-untruncated"`): in the actor step and the TD
+    /// target the critics get the (target) actor's own `a[0,n)` in place of `ã`, and the
+    /// value gradient flows through the actor's whole `[0, 2n)` output. The critics still
+    /// learn on the replay's `ã`, what was really committed.
+    #[serde(rename = "actor-untruncated", alias = "actor")]
+    ActorUntruncated,
 }
 
 /// How the critics take the action frames of their input.
@@ -137,10 +145,10 @@ impl LearnerConfig {
     /// the committed frames.
     pub fn critic_input(&self, shapes: &Shapes) -> usize {
         match self.committed_input {
-            CommittedInput::None => {
+            CommittedInput::Omitted => {
                 shapes.critic_input() - shapes.region_frames * shapes.trainable()
             }
-            CommittedInput::Replay | CommittedInput::Actor => shapes.critic_input(),
+            CommittedInput::Recorded | CommittedInput::ActorUntruncated => shapes.critic_input(),
         }
     }
 }
@@ -166,7 +174,7 @@ impl Default for LearnerConfig {
             w_q: 1.0,
             bc_per_frame: false,
             q_normalised: false,
-            committed_input: CommittedInput::Replay,
+            committed_input: CommittedInput::Recorded,
             critic_actions: CriticActions::Absolute,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
@@ -180,11 +188,12 @@ impl Default for LearnerConfig {
 
 impl LearnerConfig {
     /// Parses TOML text; keys left out keep their defaults, unknown keys are an error.
+    /// The values are checked by [`LearnerConfig::validate`].
     pub fn from_toml_str(text: &str) -> Result<Self> {
         Self::parse(text, PathBuf::from("<string>"))
     }
 
-    /// Reads and parses a TOML file, then validates it.
+    /// Reads and parses a TOML file (checked by [`LearnerConfig::validate`]).
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|source| LearnerError::Io {
             path: path.to_owned(),
@@ -194,10 +203,7 @@ impl LearnerConfig {
     }
 
     fn parse(text: &str, path: PathBuf) -> Result<Self> {
-        let config: Self =
-            toml::from_str(text).map_err(|source| LearnerError::Toml { path, source })?;
-        config.validate()?;
-        Ok(config)
+        toml::from_str(text).map_err(|source| LearnerError::Toml { path, source })
     }
 
     /// The standard deviation of the target noise in action units.
@@ -210,8 +216,9 @@ impl LearnerConfig {
         self.target_noise_clip * self.correction_bound
     }
 
-    /// Checks every value once, so the update code can rely on them.
-    pub fn validate(&self) -> Result<()> {
+    /// Checks every value, once: the checked configuration the learner is built from.
+    /// Apply ablations and the run's seed before, since a [`ValidConfig`] cannot change.
+    pub fn validate(self) -> Result<ValidConfig> {
         positive_int(
             "critic_iterations_per_episode",
             self.critic_iterations_per_episode,
@@ -260,7 +267,28 @@ impl LearnerConfig {
         for w in self.w_k {
             non_negative("w_k", w)?;
         }
-        Ok(())
+        Ok(ValidConfig(self))
+    }
+}
+
+/// A [`LearnerConfig`] that [`LearnerConfig::validate`] accepted: the only way to make
+/// one. It reads as the configuration it holds and cannot be changed; to try other values,
+/// take a copy ([`ValidConfig::to_config`]) and validate that.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidConfig(LearnerConfig);
+
+impl ValidConfig {
+    /// A copy of the keys, to change and validate again.
+    pub fn to_config(&self) -> LearnerConfig {
+        self.0.clone()
+    }
+}
+
+impl std::ops::Deref for ValidConfig {
+    type Target = LearnerConfig;
+
+    fn deref(&self) -> &LearnerConfig {
+        &self.0
     }
 }
 
@@ -392,6 +420,11 @@ fn non_negative(field: &'static str, value: f64) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// TOML text parsed, then validated.
+    fn checked(text: &str) -> Result<ValidConfig> {
+        LearnerConfig::from_toml_str(text).and_then(LearnerConfig::validate)
+    }
+
     #[test]
     fn defaults_are_the_papers_values() {
         let c = LearnerConfig::default();
@@ -404,7 +437,7 @@ mod tests {
         assert_eq!(c.seed_episodes, 50);
         assert!((c.target_noise_std() - 0.01).abs() < 1e-12);
         assert!((c.target_noise_limit() - 0.025).abs() < 1e-12);
-        c.validate().expect("defaults are valid");
+        c.clone().validate().expect("defaults are valid");
         let s = Shapes::s1(256);
         s.validate().expect("S1 shapes are valid");
         assert_eq!(s.trainable(), 20);
@@ -429,7 +462,7 @@ mod tests {
             ("hidden_width = 4611686018427387904", "hidden_width"),
             ("batch_size = 4611686018427387904", "batch_size"),
         ] {
-            let err = LearnerConfig::from_toml_str(text).expect_err(text);
+            let err = checked(text).expect_err(text);
             assert!(
                 matches!(err, LearnerError::InvalidConfig { field: f, .. } if f == field),
                 "{text}: {err}"
@@ -447,7 +480,9 @@ mod tests {
             hidden_width: MAX_HIDDEN_WIDTH,
             ..LearnerConfig::default()
         };
-        big.validate().expect("each size is within its ceiling");
+        big.clone()
+            .validate()
+            .expect("each size is within its ceiling");
         let err = big.memory_bytes(&shapes).expect_err("over the budget");
         assert!(err.to_string().contains("memory budget"), "{err}");
         let huge_shapes = Shapes {
@@ -466,7 +501,7 @@ mod tests {
 
     #[test]
     fn bad_values_name_the_field() {
-        let err = LearnerConfig::from_toml_str("critic_subset = 11\n").expect_err("M > N");
+        let err = checked("critic_subset = 11\n").expect_err("M > N");
         assert!(
             err.to_string().contains("critic_subset") && err.to_string().contains("10"),
             "{err}"
@@ -478,7 +513,7 @@ mod tests {
             "w_bc = nan",
             "batch_size = 0",
         ] {
-            let err = LearnerConfig::from_toml_str(text).expect_err(text);
+            let err = checked(text).expect_err(text);
             let field = text.split(' ').next().unwrap_or_default();
             assert!(err.to_string().contains(field), "{text}: {err}");
         }

@@ -14,14 +14,11 @@
 //!   forward and backward by hand on the same views (`by_hand`).
 
 use super::config::{CommittedInput, CriticActions, LearnerConfig, Shapes};
+use super::seeds::{ACTOR_INIT, CRITIC_INIT};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::nn::{self, Init};
 use tch::{Device, Kind, Tensor};
-
-/// Seed offsets of the actor's and the critics' initial weights (mixed with the run seed).
-const ACTOR_INIT: u64 = 0xAC70_0000_0000_0001;
-const CRITIC_INIT: u64 = 0xC417_0000_0000_0002;
 
 /// LayerNorm's epsilon (PyTorch's default).
 const LAYER_NORM_EPS: f64 = 1e-5;
@@ -449,7 +446,7 @@ pub struct CriticArgs<'a> {
 }
 
 /// The REDQ ensemble of `N` critics `Q_i(z, s, ã[0,n), a[n,2n))` (or, with
-/// [`CommittedInput::None`], `Q_i(z, s, a[n,2n))`).
+/// [`CommittedInput::Omitted`], `Q_i(z, s, a[n,2n))`).
 #[derive(Debug)]
 pub struct CriticEnsemble {
     mlp: EnsembleMlp,
@@ -519,13 +516,13 @@ impl CriticEnsemble {
 
     /// The critics' input `[z, s, ã[0,n), a[n,2n)]`, `[B, Z + S + 2n·A]` (the frames as
     /// [`Self::actions`] gives them); without the committed frames
-    /// ([`CommittedInput::None`]) `[z, s, a[n,2n)]`, and `x.committed` is not read.
+    /// ([`CommittedInput::Omitted`]) `[z, s, a[n,2n)]`, and `x.committed` is not read.
     pub fn input(&self, x: CriticArgs<'_>) -> Tensor {
         let n = x.executed.size()[1];
         let executed = self.actions(x.executed, x.reference, n);
         match self.committed {
-            CommittedInput::None => Tensor::cat(&[x.z, x.state, &executed], 1),
-            CommittedInput::Replay | CommittedInput::Actor => Tensor::cat(
+            CommittedInput::Omitted => Tensor::cat(&[x.z, x.state, &executed], 1),
+            CommittedInput::Recorded | CommittedInput::ActorUntruncated => Tensor::cat(
                 &[
                     x.z,
                     x.state,
@@ -547,8 +544,8 @@ impl CriticEnsemble {
         reference: &Tensor,
     ) -> Tensor {
         match self.committed {
-            CommittedInput::None => Tensor::cat(&[z, s], 1),
-            CommittedInput::Replay | CommittedInput::Actor => {
+            CommittedInput::Omitted => Tensor::cat(&[z, s], 1),
+            CommittedInput::Recorded | CommittedInput::ActorUntruncated => {
                 Tensor::cat(&[z, s, &self.actions(committed, reference, 0)], 1)
             }
         }

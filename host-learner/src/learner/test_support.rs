@@ -29,7 +29,8 @@ pub(crate) fn tiny_config() -> LearnerConfig {
 }
 
 pub(crate) fn tiny_learner() -> Learner {
-    Learner::new(tiny_config(), tiny_shapes(), Device::Cpu).expect("tiny learner")
+    let config = tiny_config().validate().expect("a valid configuration");
+    Learner::new(config, tiny_shapes(), Device::Cpu).expect("tiny learner")
 }
 
 /// Makes every target critic a constant: member `i` outputs `values[i]` whatever its input.

@@ -1,15 +1,16 @@
 //! The learner: actor, critic ensemble, their targets and optimisers, and the update
-//! schedule of Algorithm 1 (Process 2).
+//! schedule of Algorithm 1 (process 2). Each step is the rule's ([`super::rule`]) with the
+//! networks evaluated by the learner's [`Backend`].
 
+use super::backend::adam::Adam;
+use super::backend::{Backend, Slot, Trained, optimiser_slots};
 use super::batch::Batch;
-use super::by_hand::{self, Input, WorkspacePool, floats};
-use super::config::{CommittedInput, LearnerConfig, Shapes};
+use super::config::{Shapes, ValidConfig};
 use super::error::{LearnerError, Result};
-use super::losses::{self, ActorWeights};
-use super::nets::{Actor, CriticArgs, CriticEnsemble, EnsembleMlp, MemberMlp, soft_update};
-use super::optim::{Adam, AdamSlice, AdamStep};
-use super::parallel::{IntraOpThreads, compute_then_finish};
+use super::nets::{Actor, CriticEnsemble, soft_update};
 use super::rng::LearnerRng;
+use super::rule::{self, ActorWeights, GatheredValue, Rule, ValueTerm};
+use super::seeds::LEARNER_STREAM;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
@@ -60,9 +61,11 @@ pub struct IterationStats {
 /// Actor, critics, targets and optimisers on one libtorch device.
 #[derive(Debug)]
 pub struct Learner {
-    config: LearnerConfig,
+    config: ValidConfig,
     shapes: Shapes,
     device: Device,
+    /// The rule's constants, from `config` and `shapes`.
+    rule: Rule,
     pub(crate) actor_vs: nn::VarStore,
     actor: Actor,
     pub(crate) actor_target_vs: nn::VarStore,
@@ -73,34 +76,20 @@ pub struct Learner {
     critic_targets: CriticEnsemble,
     pub(crate) actor_opt: Adam,
     pub(crate) critic_opt: Adam,
-    /// For each of the actor's and the critics' stacked tensors ([`EnsembleMlp::stacked`]
+    /// For each of the actor's and the critics' stacked tensors ([`super::nets::EnsembleMlp::stacked`]
     /// order), its variable in the optimiser and how it is updated.
     actor_slots: Vec<Slot>,
     critic_slots: Vec<Slot>,
     pub(crate) rng: LearnerRng,
     pub(crate) counters: Counters,
-    /// CPU threads the critics' per-member work is split over ([`Learner::set_threads`]).
-    threads: usize,
-    /// How each critic's forward and backward is computed.
-    member_pass: MemberPass,
-    /// The by-hand passes' buffers, kept from step to step.
-    workspaces: WorkspacePool,
-}
-
-/// How a step computes each critic's forward and backward.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum MemberPass {
-    /// libtorch operations and autograd (any device).
-    Autograd,
-    /// Written out by hand over CPU memory ([`by_hand`]), the CPU default.
-    ByHand,
+    /// How the networks are computed: the executor and the threads.
+    backend: Backend,
 }
 
 impl Learner {
     /// Fresh networks for `shapes` on `device`, targets equal to them, seeded by
     /// `config.seed`.
-    pub fn new(config: LearnerConfig, shapes: Shapes, device: Device) -> Result<Self> {
-        config.validate()?;
+    pub fn new(config: ValidConfig, shapes: Shapes, device: Device) -> Result<Self> {
         shapes.validate()?;
         // Refuse sizes beyond the memory budget before any tensor is allocated.
         config.memory_bytes(&shapes)?;
@@ -124,8 +113,9 @@ impl Learner {
         let critic_opt = Adam::new(&critic_vs, config.critic_lr);
         let actor_slots = optimiser_slots(&actor_opt, actor.mlp())?;
         let critic_slots = optimiser_slots(&critic_opt, critics.mlp())?;
-        let rng = LearnerRng::from_seed(config.seed ^ 0x5EED_0F5A_1007);
+        let rng = LearnerRng::from_seed(config.seed ^ LEARNER_STREAM);
         Ok(Self {
+            rule: Rule::new(&config, &shapes),
             config,
             shapes,
             device,
@@ -143,12 +133,7 @@ impl Learner {
             critic_slots,
             rng,
             counters: Counters::default(),
-            threads: default_threads(device),
-            member_pass: match device {
-                Device::Cpu => MemberPass::ByHand,
-                _ => MemberPass::Autograd,
-            },
-            workspaces: WorkspacePool::default(),
+            backend: Backend::new(device),
         })
     }
 
@@ -162,23 +147,28 @@ impl Learner {
     /// sums over them keep their order, so on the CPU the result is bitwise the same for
     /// any split (a test checks it).
     pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.max(1);
+        self.backend.set_threads(threads);
     }
 
     /// The threads the critics' work is split over.
     pub fn threads(&self) -> usize {
-        self.threads
+        self.backend.threads()
     }
 
-    /// Chooses how the critics' passes are computed (tests compare the two).
+    /// How the steps compute the networks (tests compare the executors).
     #[cfg(test)]
-    pub(crate) fn set_member_pass(&mut self, pass: MemberPass) {
-        self.member_pass = pass;
+    pub(crate) fn backend_mut(&mut self) -> &mut Backend {
+        &mut self.backend
     }
 
     /// The hyper-parameters.
-    pub fn config(&self) -> &LearnerConfig {
+    pub fn config(&self) -> &ValidConfig {
         &self.config
+    }
+
+    /// The rule's constants.
+    pub fn rule(&self) -> &Rule {
+        &self.rule
     }
 
     /// The shapes.
@@ -228,7 +218,7 @@ impl Learner {
 
     /// `γ^{2n}`: the discount of one backup over the objective span.
     pub fn span_discount(&self) -> f64 {
-        self.config.gamma.powi(self.shapes.span() as i32)
+        self.rule.span_discount
     }
 
     /// Whether the replay holds enough episodes to start training (the base-only seed).
@@ -236,115 +226,36 @@ impl Learner {
         complete_episodes >= u64::from(self.config.seed_episodes)
     }
 
-    /// The TD target `y [B, 1]` for `batch`, with an explicit critic subset (int64
-    /// indices) and clipped noise `[B, 2n, A]`. No gradient flows through it, and no
-    /// autograd graph is built: the target networks run under `no_grad` (by hand on the
-    /// CPU), the subset through views of the stacked target weights.
+    /// The rule's TD target `y [B, 1]` for `batch` ([`rule::td_target`]), with an
+    /// explicit critic subset (int64 indices) and clipped noise `[B, 2n, A]`. No gradient
+    /// flows through it, and no autograd graph is built: the target networks run under
+    /// `no_grad` (by hand on the CPU), the subset through views of the stacked target
+    /// weights.
     pub fn td_target(&self, batch: &Batch, subset: &Tensor, clipped_noise: &Tensor) -> Tensor {
-        let n = self.shapes.region_frames as i64;
         tch::no_grad(|| {
-            let chunk = match self.member_pass {
-                MemberPass::ByHand => {
-                    let input =
-                        Actor::input(&batch.next_z, &batch.next_state, &batch.next_reference);
-                    let parts = self
-                        .forward_in_row_parts(|| self.actor_target.mlp().member(0, false), &input);
-                    let chunk = self
-                        .actor_target
-                        .chunk(&batch.next_reference, &row_parts_output(&parts).tanh());
-                    for part in parts {
-                        self.workspaces.give_back(part.ws);
-                    }
-                    chunk
-                }
-                MemberPass::Autograd => self.actor_target.forward_member(
-                    &self.actor_target.mlp().member(0, false),
-                    &batch.next_z,
-                    &batch.next_state,
-                    &batch.next_reference,
-                ),
-            };
-            let smoothed = losses::smoothed_target_action(
-                &chunk,
-                &batch.next_reference,
+            rule::td_target(
+                batch,
+                &self.rule,
                 clipped_noise,
-                self.actor_target.bound(),
-            );
-            let committed = target_committed(
-                self.critic_targets.committed_input(),
-                &batch.next_committed,
-                &smoothed,
-                n,
-            );
-            let args = CriticArgs {
-                z: &batch.next_z,
-                state: &batch.next_state,
-                committed: &committed,
-                executed: &smoothed.narrow(1, n, n),
-                reference: &batch.next_reference,
-            };
-            let q = match self.member_pass {
-                MemberPass::ByHand => self.target_values_by_hand(subset, args),
-                MemberPass::Autograd => self.critic_targets.forward_members(subset, args),
-            };
-            losses::critic_target(&batch.reward, &batch.done, self.span_discount(), &q)
+                || {
+                    self.backend.target_chunk(
+                        &self.actor_target,
+                        &batch.next_z,
+                        &batch.next_state,
+                        &batch.next_reference,
+                    )
+                },
+                |args| {
+                    self.backend
+                        .target_values(&self.critic_targets, subset, args)
+                },
+            )
         })
-    }
-
-    /// The target critics in `subset` (int64 indices) on `args`, `[M, B, 1]`, by hand on
-    /// the CPU ([`by_hand`]), split over [`Learner::threads`].
-    fn target_values_by_hand(&self, subset: &Tensor, args: CriticArgs<'_>) -> Tensor {
-        let indices = Vec::<i64>::try_from(subset.reshape([-1]))
-            .unwrap_or_else(|e| panic!("the target subset must be an int64 vector: {e}"));
-        let x = self.critic_targets.input(args);
-        let rows = x.size()[0];
-        let mlp = self.critic_targets.mlp();
-        let pool = &self.workspaces;
-        // Tensors are not `Sync`: each job carries its own handle of the input.
-        let jobs: Vec<(MemberMlp, Tensor)> = indices
-            .iter()
-            .map(|&i| (mlp.member(i, false), x.shallow_clone()))
-            .collect();
-        let compute = |(net, x): (MemberMlp, Tensor)| {
-            let mut ws = pool.take(rows, &net);
-            by_hand::forward(&net, Input::Whole(&x), &mut ws);
-            let q = ws.output().copy();
-            pool.give_back(ws);
-            q
-        };
-        Tensor::stack(&compute_then_finish(self.threads, jobs, compute, |q| q), 0)
-    }
-
-    /// One network's forward by hand ([`by_hand`]) on `x`'s rows in [`ROW_PARTS`] parts,
-    /// split over [`Learner::threads`]; `net` gives the network's views for each part.
-    fn forward_in_row_parts(&self, net: impl Fn() -> MemberMlp, x: &Tensor) -> Vec<RowPart> {
-        let rows = x.size()[0];
-        let per_part = (rows + ROW_PARTS - 1) / ROW_PARTS;
-        let jobs: Vec<(MemberMlp, Tensor)> = (0..ROW_PARTS)
-            .map(|k| k * per_part)
-            .filter(|&start| start < rows)
-            .map(|start| (net(), x.narrow(0, start, per_part.min(rows - start))))
-            .collect();
-        let pool = &self.workspaces;
-        let compute = |(net, x): (MemberMlp, Tensor)| {
-            let mut ws = pool.take(x.size()[0], &net);
-            by_hand::forward(&net, Input::Whole(&x), &mut ws);
-            RowPart { net, x, ws }
-        };
-        compute_then_finish(self.threads, jobs, compute, |p| p)
-    }
-
-    /// By hand on the CPU, one libtorch intra-op thread for a step's length: the step
-    /// splits its work over [`Learner::threads`] threads itself ([`IntraOpThreads`]).
-    fn one_intra_op_thread(&self) -> Option<IntraOpThreads> {
-        (self.member_pass == MemberPass::ByHand).then(|| IntraOpThreads::set(1))
     }
 
     /// Draws this batch's subset `M` (one subset per batch, as REDQ does) and clipped noise.
     pub fn draw_target_randomness(&mut self, batch: &Batch) -> (Tensor, Tensor) {
-        let members = self
-            .rng
-            .subset(self.config.critics, self.config.critic_subset);
+        let members = self.rng.subset(self.rule.critics, self.rule.subset);
         let members: Vec<i64> = members.into_iter().map(|m| m as i64).collect();
         let subset = Tensor::from_slice(&members).to_device(self.device);
         let dims = [
@@ -352,35 +263,32 @@ impl Learner {
             self.shapes.span() as i64,
             self.shapes.trainable() as i64,
         ];
-        let noise = losses::clipped_noise(
+        let noise = rule::clipped_noise(
             &mut self.rng,
             &dims,
-            self.config.target_noise_std(),
-            self.config.target_noise_limit(),
+            self.rule.target_noise_std,
+            self.rule.target_noise_clip,
             self.device,
         );
         (subset, noise)
     }
 
-    /// One gradient step of every critic towards the TD target (Algorithm 1, lines 24–28).
-    ///
-    /// The loss `Σ_i mean_B (Q_i − y)²` is a sum of one term per critic, so each critic's
-    /// gradient is its own term's: the critics run one by one (split over
-    /// [`Learner::threads`]), each forward and backward through views of its rows of the
-    /// stacked weights (by hand on the CPU, module `by_hand`; through autograd elsewhere), then
-    /// each critic's rows of the weight matrices get their Adam update from its gradient;
-    /// the small vectors' gradients are staged and updated once for all critics. Every
-    /// variable gets exactly one update of one Adam step, as a whole-ensemble step would
-    /// give.
+    /// One gradient step of every critic towards the TD target (Algorithm 1, lines 24–28):
+    /// draw `M` and `ε`, build `y` ([`rule::td_target`]), and take one Adam step of each
+    /// critic on its term of [`rule::critic_loss`] (the backend runs them member by
+    /// member, split over [`Learner::threads`]).
     pub fn critic_step(&mut self, batch: &Batch) -> CriticStats {
-        let _threads = self.one_intra_op_thread();
+        let _threads = self.backend.step_threads();
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
         let x = self.critics.input(batch.critic_args());
-        let (loss, q_sum) = match self.member_pass {
-            MemberPass::ByHand => self.critics_by_hand(&x, &y),
-            MemberPass::Autograd => self.critics_by_autograd(&x, &y),
+        let step = self.critic_opt.begin_step();
+        let critics = Trained {
+            mlp: self.critics.mlp(),
+            opt: &self.critic_opt,
+            slots: &self.critic_slots,
         };
+        let (loss, q_sum) = self.backend.fit_critics(critics, &step, &x, &y);
         self.counters.critic_steps += 1;
         CriticStats {
             loss,
@@ -389,304 +297,90 @@ impl Learner {
         }
     }
 
-    /// [`Learner::critic_step`]'s forwards, backwards and updates through autograd: the
-    /// summed loss and the summed per-critic mean prediction.
-    fn critics_by_autograd(&mut self, x: &Tensor, y: &Tensor) -> (f64, f64) {
-        let mlp = self.critics.mlp();
-        let step = self.critic_opt.begin_step();
-        let jobs: Vec<CriticJob> = (0..mlp.members())
-            .map(|i| CriticJob {
-                net: mlp.member(i, true),
-                slices: self.critic_slices(i),
-                x: x.shallow_clone(),
-                y: y.shallow_clone(),
-            })
-            .collect();
-        let slots = &self.critic_slots;
-        let results = compute_then_finish(
-            self.threads,
-            jobs,
-            CriticJob::compute,
-            |(slices, grads, stats): (Vec<AdamSlice>, Vec<Tensor>, (Tensor, Tensor))| {
-                for ((slot, slice), grad) in slots.iter().zip(&slices).zip(&grads) {
-                    match slot {
-                        Slot::Rows(_) => slice.update(&step, grad),
-                        Slot::Staged(_) => slice.stage(grad),
-                    }
-                }
-                stats
-            },
-        );
-        self.update_staged_critic_slots(&step);
-        // Summed in member order, whatever thread computed each.
-        let (loss, q_sum) = tch::no_grad(|| {
-            let zero = || Tensor::zeros([], (Kind::Float, self.device));
-            results
-                .into_iter()
-                .fold((zero(), zero()), |(loss, q), (l, m)| (loss + l, q + m))
-        });
-        (loss.double_value(&[]), q_sum.double_value(&[]))
-    }
-
-    /// [`Learner::critic_step`]'s forwards, backwards and updates by hand on the CPU
-    /// ([`by_hand`]): each critic is updated right after its backward, as no autograd
-    /// graph holds its weights. The summed loss and the summed per-critic mean prediction.
-    fn critics_by_hand(&mut self, x: &Tensor, y: &Tensor) -> (f64, f64) {
-        let step = self.critic_opt.begin_step();
-        let mlp = self.critics.mlp();
-        let rows = x.size()[0];
-        let targets = y.contiguous();
-        let targets = floats(&targets);
-        // Tensors are not `Sync`: each job carries its own handle of the input.
-        let jobs: Vec<(MemberMlp, Vec<AdamSlice>, Tensor)> = (0..mlp.members())
-            .map(|i| {
-                (
-                    mlp.member(i, false),
-                    self.critic_slices(i),
-                    x.shallow_clone(),
-                )
-            })
-            .collect();
-        let (slots, pool) = (&self.critic_slots, &self.workspaces);
-        let compute = |(net, slices, x): (MemberMlp, Vec<AdamSlice>, Tensor)| {
-            let mut ws = pool.take(rows, &net);
-            by_hand::forward(&net, Input::Whole(&x), &mut ws);
-            // Σ_B (q − y)² / B and its gradient 2(q − y)/B.
-            let (mut loss, mut q_sum) = (0.0f64, 0.0f64);
-            let (q, grad) = ws.output_and_grad();
-            let scale = 2.0 / rows as f32;
-            for ((g, &q), &y) in grad.iter_mut().zip(q).zip(targets) {
-                let d = q - y;
-                loss += f64::from(d * d);
-                q_sum += f64::from(q);
-                *g = scale * d;
-            }
-            by_hand::weight_gradients(&net, &x, &mut ws);
-            for ((slot, slice), grad) in slots.iter().zip(&slices).zip(ws.gradients()) {
-                match slot {
-                    Slot::Rows(_) => slice.update(&step, grad),
-                    Slot::Staged(_) => slice.stage(grad),
-                }
-            }
-            pool.give_back(ws);
-            (loss / rows as f64, q_sum / rows as f64)
-        };
-        let results = compute_then_finish(self.threads, jobs, compute, |r| r);
-        self.update_staged_critic_slots(&step);
-        // Summed in member order, whatever thread computed each.
-        results
-            .into_iter()
-            .fold((0.0, 0.0), |(loss, q), (l, m)| (loss + l, q + m))
-    }
-
-    /// Critic `i`'s rows of each stacked variable in the optimiser, in `critic_slots` order.
-    fn critic_slices(&self, i: i64) -> Vec<AdamSlice> {
-        self.critic_slots
-            .iter()
-            .map(|slot| self.critic_opt.slice(slot.index(), Some(i)))
-            .collect()
-    }
-
-    /// The staged small vectors' updates, once every critic's rows are staged.
-    fn update_staged_critic_slots(&self, step: &AdamStep) {
-        for slot in &self.critic_slots {
-            if let Slot::Staged(index) = *slot {
-                self.critic_opt.update_staged(step, index);
-            }
-        }
-    }
-
-    /// One gradient step of the actor on Eq. 5 (Algorithm 1, line 30). The critics stay
-    /// fixed: they run on views of their weights that take no gradient, and the value
-    /// gradient flows through them to the actor's `a[n,2n)` only (their first layer's
-    /// input gradient is computed for those columns alone).
-    ///
-    /// `−Q` is the mean of one term per critic, so its gradient `g = ∂(−Q)/∂a[n,2n)` is
-    /// gathered critic by critic (split over [`Learner::threads`], summed in critic
-    /// order), each forward and backward while its activations are in cache; it then
-    /// enters the actor's backward as the linear term `⟨a[n,2n), g⟩`, whose gradient is
-    /// `g`, next to the BC and smoothness terms. Under the `no-truncation`
-    /// ablation ([`CommittedInput::Actor`]) the critics take the actor's own `a[0,n)` for
-    /// `ã`, and `g` is the gradient for the whole `a[0,2n)`.
+    /// One gradient step of the actor on Eq. 5 (Algorithm 1, line 30) with the
+    /// configuration's weights: [`Learner::actor_step_with`] of [`Rule::actor`].
     pub fn actor_step(&mut self, batch: &Batch) -> ActorStats {
-        let _threads = self.one_intra_op_thread();
-        let n = self.shapes.region_frames as i64;
-        let weights = self.actor_weights();
-        // The actor's network by hand leaves autograd only the losses from its output
-        // through tanh on: the chunk is built from a leaf there.
-        let (chunk, actor_pass) = match self.member_pass {
-            MemberPass::ByHand => {
-                let input = Actor::input(&batch.z, &batch.state, &batch.reference);
-                let parts = self.forward_in_row_parts(|| self.actor.mlp().member(0, false), &input);
-                let tanh = row_parts_output(&parts).tanh().set_requires_grad(true);
-                let chunk = self.actor.chunk(&batch.reference, &tanh);
-                (chunk, ActorPass::ByHand { tanh, parts })
-            }
-            MemberPass::Autograd => {
-                let net = self.actor.mlp().member(0, true);
-                let chunk =
-                    self.actor
-                        .forward_member(&net, &batch.z, &batch.state, &batch.reference);
-                (chunk, ActorPass::Autograd(net))
-            }
+        let weights = self.rule.actor;
+        self.actor_step_with(batch, &weights)
+    }
+
+    /// One gradient step of the actor on [`rule::actor_loss`] with `weights`: the chunk
+    /// `a = π_θ(z, s, ā)`, the value term of the frozen critics ([`Learner::value_term`]),
+    /// the loss, and one Adam step of the actor on its gradient.
+    pub fn actor_step_with(&mut self, batch: &Batch, weights: &ActorWeights) -> ActorStats {
+        let _threads = self.backend.step_threads();
+        let n = self.rule.n;
+        let pass = self.backend.actor_forward(&self.actor, batch);
+        let value = self.value_term(batch, &pass.chunk, weights.q_normalised);
+        let loss = rule::actor_loss(batch, &pass.chunk, value, n, weights);
+        let step = self.actor_opt.begin_step();
+        let actor = Trained {
+            mlp: self.actor.mlp(),
+            opt: &self.actor_opt,
+            slots: &self.actor_slots,
         };
-        // The actor's frames the critics value (from frame `first`), and the input
-        // columns before them.
-        let (frames, first, fixed) = match self.critics.committed_input() {
-            CommittedInput::Actor => (
+        self.backend.actor_backward(pass, &loss.total, actor, &step);
+        self.counters.actor_steps += 1;
+        loss.stats(weights)
+    }
+
+    /// The value term of Eq. 5 for the actor's `chunk`, gathered critic by critic by the
+    /// backend: the critics stay fixed (views of their weights that take no gradient), and
+    /// `−Q` being the mean of one term per critic, its gradient with respect to the valued
+    /// frames is summed over critics in member order (split over [`Learner::threads`]),
+    /// each critic's forward and backward while its activations are in cache; only the
+    /// valued columns of the critics' first layer get an input gradient. With the
+    /// truncation the valued frames are `a[n,2n)`; under the `no-truncation` ablation
+    /// ([`CommittedInput::ActorUntruncated`](super::CommittedInput::ActorUntruncated)) the whole `a[0,2n)`
+    /// ([`rule::first_valued_frame`]). `with_abs`: also measure `mean |Q|`.
+    fn value_term(&self, batch: &Batch, chunk: &Tensor, with_abs: bool) -> ValueTerm {
+        let n = self.rule.n;
+        let first = rule::first_valued_frame(self.critics.committed_input(), n);
+        // The actor's frames the critics value, and the input columns before them.
+        let (frames, fixed) = if first == 0 {
+            (
                 chunk.shallow_clone(),
-                0,
                 Tensor::cat(&[&batch.z, &batch.state], 1),
-            ),
-            CommittedInput::Replay | CommittedInput::None => (
-                chunk.narrow(1, n, n),
-                n,
+            )
+        } else {
+            (
+                chunk.narrow(1, first, n),
                 self.critics.leading_input(
                     &batch.z,
                     &batch.state,
                     &batch.committed,
                     &batch.reference,
                 ),
-            ),
+            )
         };
         // As the critics take them; an affine map of the frames, so the value gradient
-        // gathered for `varying` enters the actor's backward through it.
+        // gathered for them enters the actor's backward through it.
         let valued = self.critics.actions(&frames, &batch.reference, first);
-        let critics = self.critics.mlp();
-        let members = critics.members();
-        let results = match self.member_pass {
-            MemberPass::ByHand => self.values_by_hand(&fixed, &valued.detach()),
-            MemberPass::Autograd => {
-                let jobs: Vec<ValueJob> = (0..members)
-                    .map(|i| ValueJob {
-                        net: critics.member(i, false),
-                        fixed: fixed.shallow_clone(),
-                        valued: valued.detach(),
-                        with_abs: weights.q_normalised,
-                    })
-                    .collect();
-                compute_then_finish(self.threads, jobs, ValueJob::compute, |r| r)
-            }
-        };
+        let members = self.critics.members();
+        let results =
+            self.backend
+                .value_gradients(self.critics.mlp(), &fixed, &valued.detach(), with_abs);
         // Summed in member order, whatever thread computed each.
-        let (value_grad, q_sum, abs_sum) = tch::no_grad(|| {
-            let mut value_grad = valued.zeros_like();
+        let (gradient_sum, q_sum, abs_sum) = tch::no_grad(|| {
+            let mut gradient_sum = valued.zeros_like();
             let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
             let mut abs_sum = Tensor::zeros([], (Kind::Float, self.device));
             for (grad, q, abs) in results {
-                value_grad += grad;
+                gradient_sum += grad;
                 q_sum += q;
-                if weights.q_normalised {
+                if with_abs {
                     abs_sum += abs;
                 }
             }
-            (value_grad, q_sum, abs_sum)
+            (gradient_sum, q_sum, abs_sum)
         });
-        let q = q_sum / members as f64;
-        let q_weight = if weights.q_normalised {
-            weights.q / losses::q_scale(abs_sum.double_value(&[]) / members as f64)
-        } else {
-            weights.q
-        };
-        let bc = losses::bc_term(&chunk, &batch.target);
-        let smooth = losses::smoothness_term(
-            &losses::executed_sequence(&batch.committed, &chunk, n),
-            weights.orders,
-        );
-        let value_term = (&valued * (value_grad * (-q_weight / members as f64))).sum(Kind::Float);
-        let surrogate = &bc * weights.bc + &smooth * weights.smooth + value_term;
-        let step = self.actor_opt.begin_step();
-        match actor_pass {
-            ActorPass::Autograd(net) => {
-                let grads = Tensor::run_backward(&[&surrogate], &net.parameters(), false, false);
-                for (slot, grad) in self.actor_slots.iter().zip(&grads) {
-                    self.actor_opt.update(&step, slot.index(), Some(0), grad);
-                }
-            }
-            ActorPass::ByHand { tanh, parts } => {
-                // Through tanh: ∂/∂f = ∂/∂t · (1 − t²).
-                let grad_tanh = Tensor::run_backward(&[&surrogate], &[&tanh], false, false);
-                let grad_out = tch::no_grad(|| {
-                    let t = tanh.detach();
-                    let slope: Tensor = 1.0 - &t * &t;
-                    (&grad_tanh[0] * slope).contiguous()
-                });
-                let parts = weight_gradients_in_row_parts(self.threads, parts, &grad_out);
-                if let Some(first) = parts.first() {
-                    for (slot, grad) in self.actor_slots.iter().zip(first.ws.gradients()) {
-                        self.actor_opt.update(&step, slot.index(), Some(0), grad);
-                    }
-                }
-                for part in parts {
-                    self.workspaces.give_back(part.ws);
-                }
-            }
-        }
-        self.counters.actor_steps += 1;
-        let (q, bc, smooth) = (
-            q.double_value(&[]),
-            bc.double_value(&[]),
-            smooth.double_value(&[]),
-        );
-        ActorStats {
-            loss: -q * q_weight + bc * weights.bc + smooth * weights.smooth,
-            q,
-            bc,
-            smooth,
-        }
-    }
-
-    /// Each critic's `∂ mean(Q_i)/∂ valued`, `mean(Q_i)` and `mean |Q_i|` (as
-    /// [`ValueJob::compute`] gives them), by hand on the CPU ([`by_hand`]).
-    fn values_by_hand(&self, fixed: &Tensor, valued: &Tensor) -> Vec<(Tensor, Tensor, Tensor)> {
-        let critics = self.critics.mlp();
-        let rows = fixed.size()[0];
-        let fixed_columns = fixed.size()[1];
-        let pool = &self.workspaces;
-        // Tensors are not `Sync`: each job carries its own handles of the inputs.
-        let jobs: Vec<(MemberMlp, Tensor, Tensor)> = (0..critics.members())
-            .map(|i| {
-                (
-                    critics.member(i, false),
-                    fixed.shallow_clone(),
-                    valued.shallow_clone(),
-                )
-            })
-            .collect();
-        let compute = |(net, fixed, varying): (MemberMlp, Tensor, Tensor)| {
-            let mut ws = pool.take(rows, &net);
-            let input = Input::Split {
-                fixed: &fixed,
-                varying: &varying,
-            };
-            by_hand::forward(&net, input, &mut ws);
-            let (q, grad) = ws.output_and_grad();
-            let count = q.len().max(1) as f64;
-            let q_sum: f64 = q.iter().map(|&q| f64::from(q)).sum();
-            let abs_sum: f64 = q.iter().map(|&q| f64::from(q.abs())).sum();
-            grad.fill((1.0 / count) as f32);
-            let input_grad = by_hand::input_gradient(&net, fixed_columns, &mut ws);
-            pool.give_back(ws);
-            let scalar = |v: f64| Tensor::from(v as f32);
-            (input_grad, scalar(q_sum / count), scalar(abs_sum / count))
-        };
-        compute_then_finish(self.threads, jobs, compute, |r| r)
-    }
-
-    /// The actor loss's weights from the configuration.
-    pub fn actor_weights(&self) -> ActorWeights {
-        let frames_dims = (2 * self.shapes.region_frames * self.shapes.trainable_dims.len()).max(1);
-        ActorWeights {
-            q: self.config.w_q,
-            q_normalised: self.config.q_normalised,
-            bc: if self.config.bc_per_frame {
-                self.config.w_bc / frames_dims as f64
-            } else {
-                self.config.w_bc
-            },
-            smooth: self.config.w_smooth,
-            orders: self.config.w_k,
-        }
+        ValueTerm::Gathered(GatheredValue {
+            valued,
+            gradient_sum,
+            q_sum,
+            abs_sum,
+            members,
+        })
     }
 
     /// `θ⁻ ← τθ + (1−τ)θ⁻`, `φ_i⁻ ← τφ_i + (1−τ)φ_i⁻` (Algorithm 1, lines 31–32).
@@ -712,7 +406,6 @@ impl Learner {
         };
         IterationStats { critic, actor }
     }
-
     /// The `G` iterations owed to one appended episode; `sample` draws each batch.
     pub fn train_on_episode<F>(&mut self, mut sample: F) -> Result<Vec<IterationStats>>
     where
@@ -774,184 +467,12 @@ impl Learner {
     }
 }
 
-/// The committed frames the target critics take: the next decision's `ã` from the replay,
-/// or, under the `no-truncation` ablation, the target actor's own smoothed `a[0,n)`.
-pub(crate) fn target_committed(
-    input: CommittedInput,
-    next_committed: &Tensor,
-    smoothed: &Tensor,
-    n: i64,
-) -> Tensor {
-    match input {
-        CommittedInput::Actor => smoothed.narrow(1, 0, n),
-        CommittedInput::Replay | CommittedInput::None => next_committed.shallow_clone(),
-    }
-}
-
-/// The CPU default of [`Learner::set_threads`]: the building thread's libtorch intra-op
-/// thread count.
-fn default_threads(device: Device) -> usize {
-    match device {
-        Device::Cpu => usize::try_from(tch::get_num_threads()).unwrap_or(1).max(1),
-        _ => 1,
-    }
-}
-
-/// How an actor step runs the actor's network, and what its backward needs.
-enum ActorPass {
-    /// Through autograd, on trainable views.
-    Autograd(MemberMlp),
-    /// By hand ([`by_hand`]): the network's output through tanh (the leaf the losses'
-    /// autograd stops at) and the batch's row parts with their forward values.
-    ByHand { tanh: Tensor, parts: Vec<RowPart> },
-}
-
-/// Batch rows per part when one network's by-hand pass is split by rows: a fixed count,
-/// whatever the threads, so the arithmetic (and each bit of it) does not depend on them.
-const ROW_PARTS: i64 = 2;
-
-/// One part of a batch's rows through one network by hand: the network's views, the
-/// part's input rows and the workspace holding its forward values.
-struct RowPart {
-    net: MemberMlp,
-    x: Tensor,
-    ws: by_hand::Workspace,
-}
-
-/// The network's output over every row, the parts' outputs in row order.
-fn row_parts_output(parts: &[RowPart]) -> Tensor {
-    let outputs: Vec<&Tensor> = parts.iter().map(|p| p.ws.output()).collect();
-    Tensor::cat(&outputs, 0)
-}
-
-/// Each part's parameter gradients from its rows of `grad_out` (`[B, out]`), split over
-/// `threads`, then summed into the first part's (in row order).
-fn weight_gradients_in_row_parts(
-    threads: usize,
-    parts: Vec<RowPart>,
-    grad_out: &Tensor,
-) -> Vec<RowPart> {
-    let mut start = 0;
-    let jobs: Vec<(RowPart, Tensor)> = parts
-        .into_iter()
-        .map(|part| {
-            let rows = part.x.size()[0];
-            let grad = grad_out.narrow(0, start, rows);
-            start += rows;
-            (part, grad)
-        })
-        .collect();
-    let compute = |(mut part, grad): (RowPart, Tensor)| {
-        part.ws.output_and_grad().1.copy_from_slice(floats(&grad));
-        by_hand::weight_gradients(&part.net, &part.x, &mut part.ws);
-        part
-    };
-    let mut parts = compute_then_finish(threads, jobs, compute, |p| p);
-    if let Some((first, rest)) = parts.split_first_mut() {
-        for part in rest {
-            first.ws.add_gradients(&part.ws);
-        }
-    }
-    parts
-}
-
-/// One critic's share of a critic step, movable to another thread.
-struct CriticJob {
-    net: MemberMlp,
-    /// The critic's rows of each stacked variable in the optimiser, in `critic_slots` order.
-    slices: Vec<AdamSlice>,
-    x: Tensor,
-    y: Tensor,
-}
-
-impl CriticJob {
-    /// Forward and backward: the critic's gradients, and its loss and mean prediction.
-    fn compute(self) -> (Vec<AdamSlice>, Vec<Tensor>, (Tensor, Tensor)) {
-        let q = self.net.forward(&self.x);
-        let loss = losses::critic_loss(&q.unsqueeze(0), &self.y);
-        let grads = Tensor::run_backward(&[&loss], &self.net.parameters(), false, false);
-        let stats = tch::no_grad(|| (loss.detach(), q.detach().mean(Kind::Float)));
-        (self.slices, grads, stats)
-    }
-}
-
-/// One critic's share of the value gradient in an actor step, movable to another thread.
-struct ValueJob {
-    net: MemberMlp,
-    /// The input columns before the valued frames.
-    fixed: Tensor,
-    /// The valued frames as the critics take them (no autograd history).
-    valued: Tensor,
-    /// Whether to measure the mean |Q| (for the TD3+BC normalisation).
-    with_abs: bool,
-}
-
-impl ValueJob {
-    /// `∂ mean(Q_i)/∂ valued`, `mean(Q_i)` and, if asked, `mean |Q_i|`.
-    fn compute(self) -> (Tensor, Tensor, Tensor) {
-        let varying = self.valued.set_requires_grad(true);
-        let values = self.net.forward_split(&self.fixed, &varying);
-        let q = values.mean(Kind::Float);
-        let grad = Tensor::run_backward(&[&q], &[&varying], false, false)
-            .into_iter()
-            .next()
-            .unwrap_or_else(|| varying.zeros_like());
-        tch::no_grad(|| {
-            let abs = if self.with_abs {
-                values.detach().abs().mean(Kind::Float)
-            } else {
-                q.zeros_like()
-            };
-            (grad, q.detach(), abs)
-        })
-    }
-}
-
-/// How a stacked tensor's variable is updated in a step that runs member by member.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Slot {
-    /// Row by row, each right after its member's backward (the weight matrices).
-    Rows(usize),
-    /// Gradients staged row by row, then one update of the whole variable (the small
-    /// vectors, whose per-row updates would cost more in calls than in arithmetic).
-    Staged(usize),
-}
-
-impl Slot {
-    /// Rows of at least this many values are updated as they come.
-    const ROW_UPDATE_MIN: i64 = 1 << 14;
-
-    fn index(self) -> usize {
-        match self {
-            Self::Rows(index) | Self::Staged(index) => index,
-        }
-    }
-}
-
-/// For each of `mlp`'s stacked tensors, its variable in `opt` and how it is updated.
-fn optimiser_slots(opt: &Adam, mlp: &EnsembleMlp) -> Result<Vec<Slot>> {
-    mlp.stacked()
-        .into_iter()
-        .map(|t| {
-            let index = opt.index_of(t).ok_or_else(|| LearnerError::Shape {
-                what: "network tensor among the optimiser's variables".to_owned(),
-                expected: 1,
-                actual: 0,
-            })?;
-            let row = t.numel() as i64 / t.size().first().copied().unwrap_or(1).max(1);
-            Ok(if row >= Slot::ROW_UPDATE_MIN {
-                Slot::Rows(index)
-            } else {
-                Slot::Staged(index)
-            })
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learner::config::CriticActions;
+    use crate::learner::LearnerConfig;
+    use crate::learner::backend::Executor;
+    use crate::learner::config::{CommittedInput, CriticActions};
     use crate::learner::nets::weight_fingerprint;
     use crate::learner::test_support::{tiny_config, tiny_learner, tiny_shapes};
 
@@ -968,7 +489,12 @@ mod tests {
                 .collect()
         };
         let alone = fingerprints(
-            &Learner::new(tiny_config(), tiny_shapes(), Device::Cpu).expect("learner"),
+            &Learner::new(
+                tiny_config().validate().expect("valid config"),
+                tiny_shapes(),
+                Device::Cpu,
+            )
+            .expect("learner"),
         );
         // Another thread keeps reseeding and drawing from libtorch's global generator
         // while learners are built.
@@ -985,7 +511,12 @@ mod tests {
             })
         };
         for _ in 0..5 {
-            let again = Learner::new(tiny_config(), tiny_shapes(), Device::Cpu).expect("learner");
+            let again = Learner::new(
+                tiny_config().validate().expect("valid config"),
+                tiny_shapes(),
+                Device::Cpu,
+            )
+            .expect("learner");
             assert_eq!(fingerprints(&again), alone);
         }
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -994,7 +525,12 @@ mod tests {
             seed: tiny_config().seed + 1,
             ..tiny_config()
         };
-        let other = Learner::new(other, tiny_shapes(), Device::Cpu).expect("learner");
+        let other = Learner::new(
+            other.validate().expect("valid config"),
+            tiny_shapes(),
+            Device::Cpu,
+        )
+        .expect("learner");
         assert_ne!(fingerprints(&other), alone, "another seed, other weights");
     }
 
@@ -1067,7 +603,12 @@ mod tests {
             critic_lr: 1e-3,
             ..tiny_config()
         };
-        let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+        let mut l = Learner::new(
+            config.validate().expect("valid config"),
+            tiny_shapes(),
+            Device::Cpu,
+        )
+        .expect("learner");
         let batch = fixed_batch(&mut l, 0.7, 1.0);
         let first = l.critic_step(&batch);
         let mut last = first;
@@ -1092,7 +633,12 @@ mod tests {
             region_frames: 1,
             ..tiny_shapes()
         };
-        let mut l = Learner::new(config, shapes.clone(), Device::Cpu).expect("learner");
+        let mut l = Learner::new(
+            config.validate().expect("valid config"),
+            shapes.clone(),
+            Device::Cpu,
+        )
+        .expect("learner");
         let mut batch = Batch::synthetic(&shapes, 32, l.rng_mut(), Device::Cpu);
         batch.reward = Tensor::full([32, 1], 0.5, (Kind::Float, Device::Cpu));
         batch.done = Tensor::zeros([32, 1], (Kind::Float, Device::Cpu));
@@ -1148,7 +694,12 @@ mod tests {
             ..config
         };
         assert_eq!(128 * 128, Slot::ROW_UPDATE_MIN);
-        let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+        let mut l = Learner::new(
+            config.validate().expect("valid config"),
+            tiny_shapes(),
+            Device::Cpu,
+        )
+        .expect("learner");
         // From a stream of this test's own (libtorch's global generator is shared with
         // the tests running alongside), in name order: the same draws land on the same
         // variables in every learner.
@@ -1174,10 +725,10 @@ mod tests {
     /// Each way of computing the critics' and the actor's passes, and the rows of the
     /// batch it is checked on: by hand, on an even batch and on an odd one (the actor's
     /// rows split in unequal parts), and through autograd (as on a GPU).
-    const PASSES: [(MemberPass, usize); 3] = [
-        (MemberPass::ByHand, 8),
-        (MemberPass::ByHand, 7),
-        (MemberPass::Autograd, 8),
+    const PASSES: [(Executor, usize); 3] = [
+        (Executor::ByHand, 8),
+        (Executor::ByHand, 7),
+        (Executor::Autograd, 8),
     ];
 
     #[test]
@@ -1189,7 +740,7 @@ mod tests {
     /// literal form, and each changes the steps.
     #[test]
     fn the_committed_input_ablations_keep_the_steps_exact_and_change_them() {
-        for committed_input in [CommittedInput::None, CommittedInput::Actor] {
+        for committed_input in [CommittedInput::Omitted, CommittedInput::ActorUntruncated] {
             let config = LearnerConfig {
                 committed_input,
                 ..tiny_config()
@@ -1206,10 +757,15 @@ mod tests {
         // Without the committed frames the critics' first layer is n·A columns narrower.
         let shapes = tiny_shapes();
         let none = LearnerConfig {
-            committed_input: CommittedInput::None,
+            committed_input: CommittedInput::Omitted,
             ..tiny_config()
         };
-        let l = Learner::new(none.clone(), shapes.clone(), Device::Cpu).expect("learner");
+        let l = Learner::new(
+            none.clone().validate().expect("valid config"),
+            shapes.clone(),
+            Device::Cpu,
+        )
+        .expect("learner");
         let first = l.critics().mlp().stacked()[0].size();
         assert_eq!(
             first[1] as usize,
@@ -1222,7 +778,7 @@ mod tests {
     /// their literal form, alone and with `no-truncation`, and the input is what it says.
     #[test]
     fn offset_critic_actions_keep_the_steps_exact_and_measure_from_the_reference() {
-        for committed_input in [CommittedInput::Replay, CommittedInput::Actor] {
+        for committed_input in [CommittedInput::Recorded, CommittedInput::ActorUntruncated] {
             let config = LearnerConfig {
                 critic_actions: CriticActions::Offset,
                 committed_input,
@@ -1268,7 +824,7 @@ mod tests {
                 .forward(&batch.z, &batch.state, &batch.reference)
                 .detach()
                 .set_requires_grad(true);
-            let q = losses::q_values(
+            let q = rule::q_values(
                 &l.critics,
                 &batch.z,
                 &batch.state,
@@ -1281,19 +837,19 @@ mod tests {
             let grad = Tensor::run_backward(&[&q], &[&chunk], false, false);
             grad[0].narrow(1, 0, n).abs().max().double_value(&[])
         };
-        assert_eq!(value_grad_on_committed(CommittedInput::Replay), 0.0);
-        assert!(value_grad_on_committed(CommittedInput::Actor) > 0.0);
+        assert_eq!(value_grad_on_committed(CommittedInput::Recorded), 0.0);
+        assert!(value_grad_on_committed(CommittedInput::ActorUntruncated) > 0.0);
     }
 
     /// Two equal perturbed learners and a batch of `rows` rows: the one to check, running
     /// its passes by `pass`, and the one to write the step out plainly with.
     fn fast_and_plain(
         config: LearnerConfig,
-        pass: MemberPass,
+        pass: Executor,
         rows: usize,
     ) -> (Learner, Learner, Batch) {
         let (mut fast, batch) = perturbed_learner_on_rows(config.clone(), rows);
-        fast.set_member_pass(pass);
+        fast.backend_mut().set_executor(pass);
         let (plain, _) = perturbed_learner_on_rows(config, rows);
         (fast, plain, batch)
     }
@@ -1309,38 +865,30 @@ mod tests {
         mut fast: Learner,
         mut plain: Learner,
         batch: Batch,
-        pass: MemberPass,
+        pass: Executor,
         rows: usize,
     ) {
-        // The same step written the direct way: the whole ensemble batched, the target
-        // subset gathered from every target critic's output, one backward of the summed
-        // loss.
+        // The rule through autograd: the whole ensemble batched, the target subset
+        // gathered from every target critic's output, one backward of the summed loss.
         let (subset, noise) = plain.draw_target_randomness(&batch);
-        let n = plain.shapes.region_frames as i64;
         let y = tch::no_grad(|| {
-            let chunk =
-                plain
-                    .actor_target
-                    .forward(&batch.next_z, &batch.next_state, &batch.next_reference);
-            let smoothed =
-                losses::smoothed_target_action(&chunk, &batch.next_reference, &noise, 0.05);
-            let committed = match plain.config.committed_input {
-                CommittedInput::Actor => smoothed.narrow(1, 0, n),
-                CommittedInput::Replay | CommittedInput::None => batch.next_committed.copy(),
-            };
-            let every = plain.critic_targets.forward(CriticArgs {
-                z: &batch.next_z,
-                state: &batch.next_state,
-                committed: &committed,
-                executed: &smoothed.narrow(1, n, n),
-                reference: &batch.next_reference,
-            });
-            let q = every.index_select(0, &subset);
-            losses::critic_target(&batch.reward, &batch.done, plain.span_discount(), &q)
+            rule::td_target(
+                &batch,
+                plain.rule(),
+                &noise,
+                || {
+                    plain.actor_target.forward(
+                        &batch.next_z,
+                        &batch.next_state,
+                        &batch.next_reference,
+                    )
+                },
+                |args| plain.critic_targets.forward(args).index_select(0, &subset),
+            )
         });
         plain.critic_opt.zero_grad();
         let q = plain.critics.forward(batch.critic_args());
-        let loss = losses::critic_loss(&q, &y);
+        let loss = rule::critic_loss(&q, &y);
         loss.backward();
         let want = grads_of(&plain.critic_vs);
 
@@ -1382,7 +930,7 @@ mod tests {
         let (mut without, _) = perturbed_learner_with(tiny_config());
         let (a, b) = (with.actor_step(&batch), without.actor_step(&batch));
         assert!((a.loss - b.loss).abs() > 1e-6, "{a:?} vs {b:?}");
-        let weights = with.actor_weights();
+        let weights = with.rule().actor;
         let frames_dims = 2 * with.shapes.region_frames * with.shapes.trainable_dims.len();
         assert!((weights.bc * frames_dims as f64 - config.w_bc).abs() < 1e-12);
     }
@@ -1390,32 +938,39 @@ mod tests {
     fn actor_step_matches_autograd(config: LearnerConfig) {
         for (pass, rows) in PASSES {
             let (fast, plain, batch) = fast_and_plain(config.clone(), pass, rows);
-            actor_step_matches_autograd_by(fast, plain, batch, pass, rows);
+            let weights = fast.rule().actor;
+            actor_step_matches_autograd_by(fast, plain, batch, &weights, pass, rows);
         }
     }
 
+    /// The actor gradient of `fast`'s training step with `weights` and of the rule's
+    /// [`rule::actor_loss`] with the same weights through autograd on `plain`.
     fn actor_step_matches_autograd_by(
         mut fast: Learner,
         mut plain: Learner,
         batch: Batch,
-        pass: MemberPass,
+        weights: &ActorWeights,
+        pass: Executor,
         rows: usize,
-    ) {
-        // Eq. 5 the direct way: the batched actor and critics, critics frozen, one backward.
+    ) -> Vec<(String, Tensor)> {
+        // Eq. 5 through autograd: the batched actor and critics, critics frozen, one
+        // backward.
         plain.critic_vs.freeze();
         plain.actor_opt.zero_grad();
         let chunk = plain
             .actor
             .forward(&batch.z, &batch.state, &batch.reference);
-        let n = plain.shapes.region_frames as i64;
-        let loss = losses::actor_loss(&plain.critics, &batch, &chunk, n, plain.actor_weights());
+        let n = plain.rule().n;
+        let value = ValueTerm::through_critics(&plain.critics, &batch, &chunk, n);
+        let loss = rule::actor_loss(&batch, &chunk, value, n, weights);
         loss.total.backward();
         let want = grads_of(&plain.actor_vs);
         let critics_before = weight_fingerprint(&fast.critic_vs);
 
-        let stats = fast.actor_step(&batch);
+        let stats = fast.actor_step_with(&batch, weights);
+        let got = first_step_gradients(&fast.actor_opt);
         assert_close(
-            &first_step_gradients(&fast.actor_opt),
+            &got,
             &want,
             &format!("actor gradient, {pass:?} on {rows} rows"),
         );
@@ -1430,6 +985,47 @@ mod tests {
         // The critics and their optimiser are untouched by the actor step.
         assert_eq!(weight_fingerprint(&fast.critic_vs), critics_before);
         assert_eq!(fast.critic_opt.steps(), 0);
+        got
+    }
+
+    /// The swap test: a loss weight changed through the rule's public [`ActorWeights`]
+    /// changes the update training computes, on every executor, and the changed update is
+    /// still the rule's.
+    #[test]
+    fn changing_a_loss_weight_in_the_rule_changes_the_training_update() {
+        for (pass, rows) in PASSES {
+            let (fast, plain, batch) = fast_and_plain(tiny_config(), pass, rows);
+            let configured = fast.rule().actor;
+            let as_configured =
+                actor_step_matches_autograd_by(fast, plain, batch, &configured, pass, rows);
+            for swapped in [
+                ActorWeights {
+                    bc: configured.bc * 3.0,
+                    ..configured
+                },
+                ActorWeights {
+                    smooth: 0.0,
+                    ..configured
+                },
+                ActorWeights {
+                    q: 0.0,
+                    ..configured
+                },
+            ] {
+                let (fast, plain, batch) = fast_and_plain(tiny_config(), pass, rows);
+                let changed =
+                    actor_step_matches_autograd_by(fast, plain, batch, &swapped, pass, rows);
+                let moved = as_configured
+                    .iter()
+                    .zip(&changed)
+                    .map(|((_, a), (_, b))| (a - b).abs().max().double_value(&[]))
+                    .fold(0.0, f64::max);
+                assert!(
+                    moved > 1e-6,
+                    "{pass:?}: {swapped:?} left the gradient as it was"
+                );
+            }
+        }
     }
 
     /// Every value of every network, in a fixed order.
@@ -1471,7 +1067,12 @@ mod tests {
                 q_normalised: true,
                 ..tiny_config()
             };
-            let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+            let mut l = Learner::new(
+                config.validate().expect("valid config"),
+                tiny_shapes(),
+                Device::Cpu,
+            )
+            .expect("learner");
             l.set_threads(threads);
             assert_eq!(l.threads(), threads);
             let shapes = tiny_shapes();

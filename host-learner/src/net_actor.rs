@@ -1,17 +1,16 @@
-//! The actor in an episode, and the transitions an episode's log yields.
+//! The trained actor in the loop: a copy of its network for the rollout ([`PolicyNet`],
+//! loaded from the learner's published [`ActorSnapshot`]s) as the seam's
+//! [`host_core::Actor`] ([`NetActor`]).
 //!
-//! The actor enters any [`host_core::Environment`] as a [`host_core::Actor`]
-//! ([`NetActor`]): per decision it reads `z`, `s` and the base chunk `ā[0,2n)` and returns
-//! a bounded residual on the trainable dims; the loop adds only `[n, 2n)` (the committed
-//! region `[0, n)` was issued by the previous chunk).
-//!
-//! Transitions come from the log's [`protocol::ExecReport`]s, i.e. what the controller
-//! issued, never from the chunks the host sent; windows reported late, as a fallback or
-//! rejected are marked excluded by the [`TransitionBuilder`](crate::learner::TransitionBuilder).
+//! Per decision it reads `z`, `s` and the base chunk `ā[0,2n)` and returns a bounded
+//! residual on the trainable dims; the loop adds only `[n, 2n)` (the committed region
+//! `[0, n)` was issued by the previous chunk). The transitions an episode's log yields
+//! come from the controller's execution reports (`crate::learner::transition`), never
+//! from what this actor proposed.
 
 use crate::learner::config::LearnerConfig;
 use crate::learner::nets::{Actor, sorted_variables};
-use crate::learner::{LearnerError, LearnerRng, Result, Shapes};
+use crate::learner::{Learner, LearnerError, LearnerRng, Result, Shapes};
 use host_core::{ActorError, DecisionInput, ResidualChunk};
 use protocol::s1::{REGION_FRAMES, TRAINABLE, TRAINABLE_DIMS};
 use std::rc::Rc;
@@ -63,6 +62,16 @@ impl PolicyNet {
             z_dim: shapes.z_dim,
             state_dim: shapes.state_dim,
         }
+    }
+
+    /// A network holding `learner`'s current actor.
+    pub fn of_learner(learner: &Learner) -> Result<Self> {
+        let mut net = Self::new(learner.shapes(), learner.config());
+        net.load(&ActorSnapshot::of(
+            learner.var_stores()[0],
+            learner.counters().actor_steps,
+        )?)?;
+        Ok(net)
     }
 
     /// Actor steps of the loaded weights.
@@ -195,11 +204,10 @@ impl host_core::Actor for NetActor {
     }
 }
 
-pub use host_core::transition::{episode_transitions, terminal_reward, transitions_from_log};
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learner::transition::transitions_from_log;
     use host_core::EpisodeLog;
     use host_core::scripted::ScriptedEnvironment;
     use host_core::{Environment, NoOperator};

@@ -14,8 +14,8 @@
 //! autograd through the batched ensemble. Nothing here runs on a GPU; there the learner
 //! keeps autograd.
 
-use super::nets::MemberMlp;
 use super::simd::vectorised;
+use crate::learner::nets::MemberMlp;
 use std::sync::Mutex;
 use tch::{Device, Kind, Tensor};
 

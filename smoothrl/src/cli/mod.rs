@@ -1,7 +1,14 @@
-//! The `smoothrl` subcommands: each parses its arguments, chooses the environment (the
-//! simulator's task) and calls the learner's library.
+//! The `smoothrl` subcommands: each takes its parsed arguments, chooses the environment
+//! (the simulator's task, or a robot behind an openpi policy server) and calls the library
+//! ([`crate::run`], [`crate::serve`], [`crate::export`], [`crate::study`]).
 
+pub mod study;
+
+use crate::report::Report;
+use crate::run::{self, EvalPoint, Observer, RunError, RunOptions, load_checkpoint, report_of};
+use crate::serve::{LearnOptions, ServeOptions};
 use anyhow::Context;
+use clap::builder::PossibleValue;
 use clap::{Args, Subcommand, ValueEnum};
 use hil_sim::base_policy::{LatencyModel, TOKEN_DIMS};
 use hil_sim::environment::{SimEnvironment, SimulatorSettings, TrainingExecution};
@@ -10,12 +17,8 @@ use hil_sim::operator::{InterventionChoice, OperatorSettings};
 use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use host_learner::device::DeviceChoice;
-use host_learner::learner::{CommittedInput, LearnerConfig};
-use host_learner::report::Report;
-use host_learner::serve::{LearnOptions, ServeOptions};
-use host_learner::train::{
-    self, EvalPoint, Observer, RunError, RunOptions, load_checkpoint, policy_of, report_of,
-};
+use host_learner::learner::{Ablation, LearnerConfig, TrainingConditions};
+use host_learner::net_actor::PolicyNet;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -78,8 +81,8 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
     /// A named change to the method (each is also a config key).
-    #[arg(long, value_enum, default_value_t = Ablation::Default)]
-    pub ablation: Ablation,
+    #[arg(long, value_enum, default_value = "default")]
+    pub ablation: AblationArg,
     /// Output folder [default: runs/<task>-seed<seed>, with `-<ablation>` appended for an
     /// ablation].
     #[arg(long)]
@@ -158,7 +161,7 @@ pub struct ExportArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// `robot_type` written into the dataset's `meta/info.json`.
-    #[arg(long, default_value = host_learner::export::lerobot::ROBOT_TYPE)]
+    #[arg(long, default_value = crate::export::lerobot::ROBOT_TYPE)]
     pub robot_type: String,
 }
 
@@ -211,7 +214,8 @@ pub struct ServeArgs {
     /// Skip the move to each task's start pose before its episode.
     #[arg(long)]
     pub no_reset: bool,
-    /// Probability that a base-policy inference overruns the budget [default: S1's 0.02].
+    /// Probability that a base-policy inference overruns the latency budget [default: S1's
+    /// 0.02].
     #[arg(long)]
     pub overrun_probability: Option<f64>,
     /// Seconds to wait for the controller to connect.
@@ -286,7 +290,8 @@ pub struct ProbeArgs {
     /// `--url`.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Seconds to wait for each reply (the probe measures, so it waits past the budget).
+    /// Seconds to wait for each reply (the probe measures, so it waits past the latency
+    /// budget).
     #[arg(long, default_value_t = 10.0)]
     pub timeout_s: f64,
 }
@@ -412,17 +417,27 @@ fn writable_out(dir: &Path) -> Result<(), RunError> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     set_threads(args.threads);
     let device = args.device.resolve()?;
-    let run_config = match &args.config {
+    let RunConfig {
+        learner: mut config,
+        mut episodes,
+    } = match &args.config {
         Some(path) => load_run_config(path)?,
         None => RunConfig::default(),
     };
-    let RunConfig {
-        learner: config,
+    // The run's seed and the ablation change the keys as written; then they are checked,
+    // once.
+    config.seed = args.seed;
+    args.ablation.0.apply(&mut config, &mut episodes);
+    let config = config
+        .validate()
+        .with_context(|| config_source(&args.config))?;
+    episodes.operator.validate()?;
+    let SimulatedEpisodes {
         operator,
         simulator,
-    } = args.ablation.apply(run_config);
+    } = episodes;
     let out = args.out.clone().unwrap_or_else(|| {
-        let suffix = match args.ablation {
+        let suffix = match args.ablation.0 {
             Ablation::Default => String::new(),
             a => format!("-{}", a.name()),
         };
@@ -436,7 +451,6 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     eval_at.sort_unstable();
     eval_at.dedup();
     let options = RunOptions {
-        seed: args.seed,
         episodes: args.episodes,
         eval_at,
         config,
@@ -445,7 +459,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         resume: args.resume,
         sync_updates: args.sync_updates,
     };
-    train::validate(&options)?;
+    run::validate(&options)?;
     writable_out(&out)?;
     println!(
         "smoothrl train: task {}, seed {}, ablation {}, {} episodes, evaluation at 0,{}, \
@@ -479,7 +493,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         None => &mut NoOperator,
     };
     let mut progress = Progress::new();
-    let summary = train::train(&options, env.get(), operator, &mut progress);
+    let summary = run::train(&options, env.get(), operator, &mut progress);
     progress.done();
     env.print_policy_counters();
     let summary = summary?;
@@ -524,10 +538,14 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         None => kind.eval_size() as u32,
     });
     let learn = if args.learn {
-        let config = match &args.config {
+        let mut config = match &args.config {
             Some(path) => load_run_config(path)?.learner,
             None => LearnerConfig::default(),
         };
+        config.seed = args.seed;
+        let config = config
+            .validate()
+            .with_context(|| config_source(&args.config))?;
         let out = args.out.clone().unwrap_or_else(|| {
             PathBuf::from(format!("runs/{}-serve-seed{}", kind.name(), args.seed))
         });
@@ -555,7 +573,6 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         task: kind.name().to_owned(),
         token_dims: TOKEN_DIMS,
         episodes: specs,
-        seed: args.seed,
         accept_timeout,
         key,
         checkpoint: args.checkpoint.clone(),
@@ -581,8 +598,7 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let world = SimWorld::new(kind);
     let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);
     let mut watcher = PlantWatcher::new(world);
-    let report =
-        host_learner::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
+    let report = crate::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
     print!("{report}");
     Ok(())
 }
@@ -677,8 +693,7 @@ fn serve_robot(
     let mut operator = human_operator(args)?;
     println!("{banner}; a real robot, outcomes from the operator");
     let mut policy = openpi_policy(url, args.policy_config.as_deref())?;
-    let report =
-        host_learner::serve::serve(options, &mut policy, &mut operator, &AtomicBool::new(false));
+    let report = crate::serve::serve(options, &mut policy, &mut operator, &AtomicBool::new(false));
     if let Some(line) = operator.teleop_report() {
         println!("{line}");
     }
@@ -714,7 +729,7 @@ fn print_policy_counters(policy: &openpi::OpenpiPolicy) {
 pub fn replay(command: &ReplayCommand) -> anyhow::Result<()> {
     let ReplayCommand::Check(args) = command;
     let file = if args.dir.is_dir() {
-        train::replay_path(&args.dir)
+        run::replay_path(&args.dir)
     } else {
         args.dir.clone()
     };
@@ -742,7 +757,7 @@ pub fn replay(command: &ReplayCommand) -> anyhow::Result<()> {
 /// folder. Prints progress on stderr (every 10 % of the episodes), then the episodes left
 /// out with their reasons and a summary line.
 pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
-    use host_learner::export::lerobot;
+    use crate::export::lerobot;
     let ExportFormat::Lerobot = args.format;
     let options = lerobot::ExportOptions {
         robot_type: args.robot_type.clone(),
@@ -766,7 +781,7 @@ pub fn export(args: &ExportArgs) -> anyhow::Result<()> {
 /// Refuses to write an evaluation's report into a folder holding a training run (its
 /// replay store or checkpoint), whose `report.json` it would overwrite.
 fn not_a_run_folder(out: &Path) -> anyhow::Result<()> {
-    if train::replay_path(out).exists() || train::checkpoint_dir(out).exists() {
+    if run::replay_path(out).exists() || run::checkpoint_dir(out).exists() {
         anyhow::bail!(
             "--out {} holds a training run; eval does not write over its report: choose \
              another --out",
@@ -809,7 +824,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                 let cumulative = (c.episodes + seed).saturating_sub(1).max(1);
                 u32::try_from(cumulative).unwrap_or(u32::MAX)
             });
-            (Some(Rc::new(policy_of(&loaded.learner)?)), episodes)
+            (
+                Some(Rc::new(PolicyNet::of_learner(&loaded.learner)?)),
+                episodes,
+            )
         }
         None => (None, 0),
     };
@@ -821,7 +839,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     )?;
     let mut progress = Progress::new();
     progress.start(0, 0);
-    let point = train::evaluate(env.get(), args.seed, episodes, net.as_ref(), &mut progress);
+    let point = run::evaluate(env.get(), args.seed, episodes, net.as_ref(), &mut progress);
     progress.done();
     env.print_policy_counters();
     let point = point?;
@@ -834,70 +852,80 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A run's configuration: the learner's, the simulated operator's and the simulator's.
+/// A run's configuration as written: the learner's keys and the simulated episodes'.
+/// Nothing in it is checked yet: ablations and the run's seed change it first.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct RunConfig {
     /// Learner hyper-parameters (top-level keys).
     pub learner: LearnerConfig,
+    /// How the simulated training episodes run.
+    pub episodes: SimulatedEpisodes,
+}
+
+/// How the simulator runs the training episodes: who intervenes and whether the robot
+/// pauses at chunk boundaries. The ablations that change them reach them as
+/// [`TrainingConditions`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SimulatedEpisodes {
     /// The simulated operator (`[operator]`).
     pub operator: OperatorSettings,
     /// The simulator (`[simulator]`).
     pub simulator: SimulatorSettings,
 }
 
-/// A named change to the default method (`--ablation`), each the same as a config key.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Ablation {
-    /// The method as configured.
-    Default,
-    /// Train with synchronous execution, evaluate asynchronously
-    /// (`[simulator] training_execution = "synchronous"`).
-    Sync,
-    /// No value term in the actor loss (`w_q = 0`).
-    BcOnly,
-    /// No smoothness penalty (`w_smooth = 0`).
-    NoSmooth,
-    /// The value gradient through the actor's whole `[0, 2n)`, the critics on its own
-    /// committed frames (`committed_input = "actor"`).
-    NoTruncation,
-    /// The critics without the committed frames (`committed_input = "none"`).
-    NoCommitted,
-    /// Nobody intervenes (`[operator] intervention = "none"`).
-    NoOperator,
-}
-
-impl Ablation {
-    /// Its name on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Default => "default",
-            Self::Sync => "sync",
-            Self::BcOnly => "bc-only",
-            Self::NoSmooth => "no-smooth",
-            Self::NoTruncation => "no-truncation",
-            Self::NoCommitted => "no-committed",
-            Self::NoOperator => "no-operator",
-        }
+impl TrainingConditions for SimulatedEpisodes {
+    fn synchronous_training(&mut self) {
+        self.simulator.training_execution = TrainingExecution::Synchronous;
     }
 
-    /// `config` with this ablation applied.
-    pub fn apply(self, mut config: RunConfig) -> RunConfig {
-        match self {
-            Self::Default => {}
-            Self::Sync => config.simulator.training_execution = TrainingExecution::Synchronous,
-            Self::BcOnly => config.learner.w_q = 0.0,
-            Self::NoSmooth => config.learner.w_smooth = 0.0,
-            Self::NoTruncation => config.learner.committed_input = CommittedInput::Actor,
-            Self::NoCommitted => config.learner.committed_input = CommittedInput::None,
-            Self::NoOperator => config.operator.intervention = InterventionChoice::None,
-        }
-        config
+    fn no_operator(&mut self) {
+        self.operator.intervention = InterventionChoice::None;
+    }
+}
+
+/// An [`Ablation`] on the command line (`--ablation NAME`): its names and one-line
+/// summaries are [`Ablation::name`] and [`Ablation::summary`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AblationArg(pub Ablation);
+
+impl AblationArg {
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        self.0.name()
+    }
+}
+
+impl ValueEnum for AblationArg {
+    fn value_variants<'a>() -> &'a [Self] {
+        const ALL: [AblationArg; Ablation::ALL.len()] = {
+            let mut all = [AblationArg(Ablation::Default); Ablation::ALL.len()];
+            let mut i = 0;
+            while i < all.len() {
+                all[i] = AblationArg(Ablation::ALL[i]);
+                i += 1;
+            }
+            all
+        };
+        &ALL
+    }
+
+    fn to_possible_value(&self) -> Option<PossibleValue> {
+        Some(PossibleValue::new(self.0.name()).help(self.0.summary()))
+    }
+}
+
+/// Where a run's configuration came from, for its errors.
+fn config_source(path: &Option<PathBuf>) -> String {
+    match path {
+        Some(path) => format!("{}", path.display()),
+        None => "the default configuration".to_owned(),
     }
 }
 
 /// Reads a run's TOML file: learner keys at the top level, the simulated operator's in an
 /// `[operator]` table and the simulator's in a `[simulator]` table (all optional; unknown
-/// keys are an error).
+/// keys are an error). The values are checked once the run's ablation and seed are in
+/// ([`LearnerConfig::validate`], `OperatorSettings::validate`).
 pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -910,22 +938,19 @@ pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
         None => SimulatorSettings::default(),
     };
     let operator = match table.remove("operator") {
-        Some(value) => {
-            let settings: OperatorSettings = value
-                .try_into()
-                .with_context(|| format!("{}: [operator]", path.display()))?;
-            settings.validate()?;
-            settings
-        }
+        Some(value) => value
+            .try_into()
+            .with_context(|| format!("{}: [operator]", path.display()))?,
         None => OperatorSettings::default(),
     };
     let learner = LearnerConfig::from_toml_str(&toml::to_string(&table)?)
         .with_context(|| format!("{}", path.display()))?;
-    learner.validate()?;
     Ok(RunConfig {
         learner,
-        operator,
-        simulator,
+        episodes: SimulatedEpisodes {
+            operator,
+            simulator,
+        },
     })
 }
 
@@ -1049,31 +1074,30 @@ mod tests {
     use super::*;
 
     #[test]
-    fn each_ablation_is_its_name_and_changes_only_its_key() {
-        let base = RunConfig::default();
-        for ablation in Ablation::value_variants() {
-            let parsed = Ablation::from_str(ablation.name(), false).expect("its own name");
+    fn each_ablation_is_its_name_and_the_episode_ones_change_only_their_key() {
+        let base = SimulatedEpisodes::default();
+        for ablation in AblationArg::value_variants() {
+            let parsed = AblationArg::from_str(ablation.name(), false).expect("its own name");
             assert_eq!(parsed, *ablation);
-            let changed = ablation.apply(base.clone());
+            let (mut config, mut episodes) = (LearnerConfig::default(), base.clone());
+            ablation.0.apply(&mut config, &mut episodes);
             let mut expected = base.clone();
-            match ablation {
-                Ablation::Default => {}
+            match ablation.0 {
                 Ablation::Sync => {
                     expected.simulator.training_execution = TrainingExecution::Synchronous
                 }
-                Ablation::BcOnly => expected.learner.w_q = 0.0,
-                Ablation::NoSmooth => expected.learner.w_smooth = 0.0,
                 Ablation::NoOperator => expected.operator.intervention = InterventionChoice::None,
-                Ablation::NoTruncation => expected.learner.committed_input = CommittedInput::Actor,
-                Ablation::NoCommitted => expected.learner.committed_input = CommittedInput::None,
+                _ => {}
             }
-            assert_eq!(changed, expected, "{}", ablation.name());
+            assert_eq!(episodes, expected, "{}", ablation.name());
+            let unchanged = episodes == base && config == LearnerConfig::default();
             assert_eq!(
-                changed == base,
-                *ablation == Ablation::Default,
+                unchanged,
+                ablation.0 == Ablation::Default,
                 "{}",
                 ablation.name()
             );
         }
+        assert_eq!(AblationArg::value_variants().len(), Ablation::ALL.len());
     }
 }

@@ -17,8 +17,8 @@
 //! thread that computed it, and stages the small vectors (biases, LayerNorm gains and
 //! shifts) to update each of them once for all critics.
 
-use super::nets::sorted_variables;
 use super::simd::vectorised;
+use crate::learner::nets::sorted_variables;
 use tch::{Device, Kind, Tensor, nn};
 
 /// Values per block of the update: 128 Ki floats, 512 KiB per tensor, 2.5 MiB for the

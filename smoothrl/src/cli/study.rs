@@ -1,5 +1,5 @@
 //! `smoothrl study`: every (task, seed, condition) as its own training run, `--jobs` at a
-//! time, then the pooled table and plots (`host_learner::study`).
+//! time, then the pooled table and plots ([`crate::study`]).
 //!
 //! Each run is a child `smoothrl train` process writing `<out>/<task>/<condition>/seed<N>`
 //! and its log `train.log` there. A run whose report holds every evaluation point is done;
@@ -8,11 +8,11 @@
 //! same command is run again. The plan (episodes, evaluation points, configuration) is
 //! kept in `plan.json`, and a rerun with another plan is refused rather than mixed in.
 
-use crate::cli::{Ablation, Task};
+use crate::cli::{AblationArg, Task};
+use crate::report::Report;
+use crate::study::{StudyRun, summarise};
 use anyhow::{Context, bail};
 use clap::Args;
-use host_learner::report::Report;
-use host_learner::study::{StudyRun, summarise};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -38,7 +38,7 @@ pub struct StudyArgs {
     pub seeds: String,
     /// Conditions, comma-separated: `default` and ablation names.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "default")]
-    pub ablations: Vec<Ablation>,
+    pub ablations: Vec<AblationArg>,
     /// Runs at a time (each uses one libtorch thread and the rollout's).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
@@ -97,7 +97,7 @@ struct Plan {
 #[derive(Debug, Clone)]
 struct Job {
     task: Task,
-    condition: Ablation,
+    condition: AblationArg,
     seed: u64,
     dir: PathBuf,
 }
@@ -113,7 +113,7 @@ impl Job {
     }
 }
 
-fn run_dir(out: &Path, task: Task, condition: Ablation, seed: u64) -> PathBuf {
+fn run_dir(out: &Path, task: Task, condition: AblationArg, seed: u64) -> PathBuf {
     out.join(task.kind().name())
         .join(condition.name())
         .join(format!("seed{seed}"))

@@ -48,14 +48,14 @@
 //! temporary name and renamed to `out` when complete, so a failed export leaves no partial
 //! dataset behind; an existing, non-empty `out` is refused, never overwritten.
 
-use crate::episode::terminal_reward;
-use crate::learner::{EpisodeRecord, LearnerError, ReplayStore, Shapes, Transition};
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{
     Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
     StringArray,
 };
 use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
+use host_learner::learner::transition::terminal_reward;
+use host_learner::learner::{EpisodeRecord, LearnerError, ReplayStore, Shapes, Transition};
 use parquet::arrow::ArrowWriter;
 use parquet::errors::ParquetError;
 use parquet::file::metadata::KeyValue;
@@ -782,7 +782,7 @@ pub fn export(
     if !run.is_dir() {
         return Err(ExportError::NoRunFolder(run.to_owned()));
     }
-    let replay = crate::train::replay_path(run);
+    let replay = crate::run::replay_path(run);
     if !replay.is_file() {
         return Err(ExportError::NoReplay(replay));
     }

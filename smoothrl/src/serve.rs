@@ -15,11 +15,12 @@
 //! the next episode starts with the new weights; the first `seed_episodes` run the base
 //! policy alone. The learner file is rewritten atomically after every episode.
 
-use crate::episode::{NetActor, PolicyNet, transitions_from_log};
-use crate::learner::{EpisodeMeta, Learner, LearnerConfig, LearnerError, ReplayStore, Shapes};
-use crate::train::{RunError, load_checkpoint, policy_of};
+use crate::run::{RunError, load_checkpoint};
 use host_core::session::{EpisodeSpec, EpisodeSummary, HostError, HostReport, SessionRunner};
 use host_core::{BasePolicy, Operator};
+use host_learner::learner::transition::transitions_from_log;
+use host_learner::learner::{EpisodeMeta, Learner, LearnerError, ReplayStore, Shapes, ValidConfig};
+use host_learner::net_actor::{NetActor, PolicyNet};
 use protocol::{Key, LoopConfig};
 use std::path::PathBuf;
 use std::rc::Rc;
@@ -31,8 +32,9 @@ use std::time::Duration;
 pub struct LearnOptions {
     /// Run folder: `replay.sqlite` and `learner.pt` (it must not hold a run yet).
     pub out: PathBuf,
-    /// Hyper-parameters of a new learner (a `--checkpoint` brings its own).
-    pub config: LearnerConfig,
+    /// Hyper-parameters of a new learner, its seed included (a `--checkpoint` brings its
+    /// own).
+    pub config: ValidConfig,
 }
 
 /// What `smoothrl serve` runs.
@@ -48,8 +50,6 @@ pub struct ServeOptions {
     pub token_dims: usize,
     /// The episodes, in order.
     pub episodes: Vec<EpisodeSpec>,
-    /// Seed of a new learner.
-    pub seed: u64,
     /// How long to wait for the controller (at the start, and after a lost session).
     pub accept_timeout: Duration,
     /// The link key ([`Key::PUBLIC`]: unauthenticated, loopback only).
@@ -109,7 +109,7 @@ impl Learning {
         if self.episodes < self.learner.config().seed_episodes {
             return Ok(None);
         }
-        Ok(Some(policy_of(&self.learner)?))
+        Ok(Some(PolicyNet::of_learner(&self.learner)?))
     }
 
     /// Stores a finished episode, runs its updates (Algorithm 1, process 2) and rewrites
@@ -171,7 +171,7 @@ pub fn serve(
     };
     // Without learning, one copy of the actor serves every episode.
     let fixed = match (&options.learn, &loaded) {
-        (None, Some(learner)) => Some(Rc::new(policy_of(learner)?)),
+        (None, Some(learner)) => Some(Rc::new(PolicyNet::of_learner(learner)?)),
         _ => None,
     };
     let mut learning = match &options.learn {
@@ -179,10 +179,7 @@ pub fn serve(
             let learner = match loaded.take() {
                 Some(learner) => learner,
                 None => Learner::new(
-                    LearnerConfig {
-                        seed: options.seed,
-                        ..learn.config.clone()
-                    },
+                    learn.config.clone(),
                     Shapes::s1(options.token_dims),
                     tch::Device::Cpu,
                 )?,

@@ -1,0 +1,93 @@
+//! Evaluation points: the environment's evaluation set (and its held-out set) once, with
+//! the actor or the base policy alone, no operator and no exploration noise.
+
+use super::{Observer, RunError, RunResult};
+use crate::report::ChunkSmoothness;
+use host_core::{Environment, NoOperator};
+use host_learner::learner::LearnerError;
+use host_learner::net_actor::{NetActor, PolicyNet};
+use serde::{Deserialize, Serialize};
+use std::rc::Rc;
+
+/// One evaluation point's result.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EvalPoint {
+    /// Cumulative training episodes before it (0: the base policy alone).
+    pub episodes: u32,
+    /// Successful episodes.
+    pub successes: u32,
+    /// Evaluation episodes.
+    pub trials: u32,
+    /// RMS end-effector acceleration over the arms, m/s².
+    pub rms_acc: f64,
+    /// RMS end-effector jerk over the arms, m/s³.
+    pub rms_jerk: f64,
+    /// Successful episodes of the held-out set.
+    #[serde(default)]
+    pub held_out_successes: u32,
+    /// Episodes of the held-out set (0: the environment has none).
+    #[serde(default)]
+    pub held_out_trials: u32,
+    /// The right end effector per chunk and across handovers.
+    #[serde(flatten)]
+    pub chunks: ChunkSmoothness,
+}
+
+/// Runs the environment's evaluation set once with `net` in the loop (`None`: the base
+/// policy alone), no exploration noise, no operator.
+pub fn evaluate(
+    env: &mut dyn Environment,
+    seed: u64,
+    episodes: u32,
+    net: Option<&Rc<PolicyNet>>,
+    observer: &mut dyn Observer,
+) -> RunResult<EvalPoint> {
+    let set = env.evaluation_set(seed);
+    let held_out = env.held_out_set(seed);
+    let total = set.len() + held_out.len();
+    let mut successes = 0;
+    let mut held_out_successes = 0;
+    // Sums of squares over the nominal episodes: acceleration, jerk, the right end
+    // effector's per-chunk acceleration and jerk and its handover jerk.
+    let mut squares = [0.0f64; 5];
+    for (i, info) in set.iter().chain(held_out.iter()).enumerate() {
+        observer.evaluating(episodes, i, total);
+        let mut actor = NetActor::new(net.map(Rc::clone), None);
+        let log = env.run_episode(info, &mut actor, &mut NoOperator)?;
+        log.check()
+            .map_err(|e| RunError::Learner(LearnerError::Record(e.to_string())))?;
+        if i < set.len() {
+            successes += u32::from(log.succeeded());
+            // Smoothness on the nominal set: the same episodes at every point.
+            let s = log.smoothness.unwrap_or_default();
+            let values = [
+                s.rms_acc,
+                s.rms_jerk,
+                s.right_chunk_acc,
+                s.right_chunk_jerk,
+                s.right_boundary_jerk,
+            ];
+            for (sum, v) in squares.iter_mut().zip(values) {
+                *sum += v * v;
+            }
+        } else {
+            held_out_successes += u32::from(log.succeeded());
+        }
+    }
+    let n = set.len().max(1) as f64;
+    let [acc, jerk, chunk_acc, chunk_jerk, boundary] = squares.map(|sum| (sum / n).sqrt());
+    Ok(EvalPoint {
+        episodes,
+        successes,
+        trials: set.len() as u32,
+        rms_acc: acc,
+        rms_jerk: jerk,
+        held_out_successes,
+        held_out_trials: held_out.len() as u32,
+        chunks: ChunkSmoothness {
+            right_chunk_acc: chunk_acc,
+            right_chunk_jerk: chunk_jerk,
+            right_boundary_jerk: boundary,
+        },
+    })
+}

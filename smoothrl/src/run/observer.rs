@@ -1,0 +1,21 @@
+//! What a run reports while it goes: a progress bar, log lines, a test's counter.
+
+use super::EvalPoint;
+use host_learner::learner::Counters;
+
+/// What a run reports while it goes (a progress bar, log lines, a test's counter).
+pub trait Observer {
+    /// The run starts at `done` of `total` episodes.
+    fn start(&mut self, _done: u32, _total: u32) {}
+    /// Episode `index` (1-based) is in the replay; `success` of it, the trainer's counters.
+    fn episode(&mut self, _index: u32, _success: bool, _counters: Counters) {}
+    /// An evaluation is running (`done` of `total` episodes).
+    fn evaluating(&mut self, _episodes: u32, _done: usize, _total: usize) {}
+    /// An evaluation point finished.
+    fn evaluated(&mut self, _point: &EvalPoint) {}
+}
+
+/// An observer that reports nothing.
+#[derive(Debug, Default)]
+pub struct Quiet;
+impl Observer for Quiet {}

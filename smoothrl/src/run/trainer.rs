@@ -1,0 +1,243 @@
+//! Algorithm 1's process 2, the trainer, and the link the rollout reaches it through:
+//! inline after each append (`--sync-updates`: exactly reproducible), or on a thread of
+//! its own with channels for the appended episodes, the published weights and barriers.
+
+use super::checkpoint::{self, RunState};
+use super::{RunError, RunResult};
+use host_learner::learner::{Batch, Counters, EpisodeId, Learner, ReplayStore};
+use host_learner::net_actor::ActorSnapshot;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::time::Instant;
+use tokio::sync::{oneshot, watch};
+
+/// Process 2: the learner and its view of the replay.
+pub(super) struct Trainer {
+    pub(super) learner: Learner,
+    pub(super) replay: ReplayStore,
+    pub(super) seed_episodes: u32,
+    pub(super) trained_through: u32,
+    pub(super) snapshot: Arc<ActorSnapshot>,
+    pub(super) publish: watch::Sender<Arc<ActorSnapshot>>,
+    pub(super) progress: Arc<TrainerProgress>,
+    pub(super) consumed: watch::Sender<u32>,
+}
+
+/// Counters the trainer shares with the rollout for progress display.
+#[derive(Debug, Default)]
+pub(super) struct TrainerProgress {
+    pub(super) critic_steps: AtomicU64,
+    pub(super) actor_steps: AtomicU64,
+    pub(super) episodes: AtomicU64,
+    /// Nanoseconds spent in updates.
+    pub(super) update_nanos: AtomicU64,
+}
+
+impl TrainerProgress {
+    /// The trainer's counters as last shared.
+    pub(super) fn counters(&self) -> Counters {
+        Counters {
+            critic_steps: self.critic_steps.load(Ordering::Relaxed),
+            actor_steps: self.actor_steps.load(Ordering::Relaxed),
+            episodes: self.episodes.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl Trainer {
+    /// Algorithm 1, process 2, for the `index`-th appended episode (row `id`).
+    pub(super) fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
+        if index != self.trained_through + 1 {
+            return Err(RunError::Trainer(format!(
+                "episode {index} appended after {}",
+                self.trained_through
+            )));
+        }
+        self.replay.refresh()?;
+        if index >= self.seed_episodes {
+            let limit = self.replay.trainable_len_through(id);
+            let device = self.learner.device();
+            let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
+            let updating = Instant::now();
+            let stats = self.learner.train_on_episode(|rng, count| {
+                let rows = replay.sample_first(rng, count, limit)?;
+                Batch::from_transitions(&shapes, &rows, device)
+            })?;
+            let nanos = u64::try_from(updating.elapsed().as_nanos()).unwrap_or(u64::MAX);
+            self.progress
+                .update_nanos
+                .fetch_add(nanos, Ordering::Relaxed);
+            if stats.iter().any(|s| s.actor.is_some()) {
+                self.publish_snapshot()?;
+            }
+        }
+        self.trained_through = index;
+        let _ = self.consumed.send(index);
+        let c = self.learner.counters();
+        self.progress
+            .critic_steps
+            .store(c.critic_steps, Ordering::Relaxed);
+        self.progress
+            .actor_steps
+            .store(c.actor_steps, Ordering::Relaxed);
+        self.progress.episodes.store(c.episodes, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn publish_snapshot(&mut self) -> RunResult<()> {
+        let steps = self.learner.counters().actor_steps;
+        self.snapshot = Arc::new(ActorSnapshot::of(self.learner.var_stores()[0], steps)?);
+        // No receiver left only means the rollout is gone; it reports why.
+        let _ = self.publish.send(Arc::clone(&self.snapshot));
+        Ok(())
+    }
+
+    /// Writes a checkpoint of the learner as trained so far ([`checkpoint::write`]).
+    fn checkpoint(&self, dir: &Path, state: RunState) -> RunResult<()> {
+        checkpoint::write(dir, &self.learner, self.trained_through, state)
+    }
+}
+
+/// How the rollout reaches the trainer: inline, or over channels to its thread.
+pub(super) enum TrainerLink {
+    Inline(Box<Trainer>),
+    Thread {
+        tx: Option<mpsc::Sender<ToTrainer>>,
+        handle: Option<std::thread::JoinHandle<RunResult<()>>>,
+        snapshots: watch::Receiver<Arc<ActorSnapshot>>,
+        consumed: watch::Receiver<u32>,
+    },
+}
+
+/// What the rollout asks of the trainer's thread.
+pub(super) enum ToTrainer {
+    Appended(u32, EpisodeId),
+    Barrier(oneshot::Sender<Arc<ActorSnapshot>>),
+    Checkpoint(PathBuf, Box<RunState>, oneshot::Sender<RunResult<()>>),
+}
+
+impl TrainerLink {
+    pub(super) fn spawn(
+        mut trainer: Trainer,
+        snapshots: watch::Receiver<Arc<ActorSnapshot>>,
+        consumed: watch::Receiver<u32>,
+    ) -> RunResult<Self> {
+        let (tx, rx) = mpsc::channel::<ToTrainer>();
+        let handle = std::thread::Builder::new()
+            .name("smoothrl-trainer".into())
+            .spawn(move || -> RunResult<()> {
+                while let Ok(msg) = rx.recv() {
+                    match msg {
+                        ToTrainer::Appended(index, id) => trainer.appended(index, id)?,
+                        ToTrainer::Barrier(reply) => {
+                            let _ = reply.send(Arc::clone(&trainer.snapshot));
+                        }
+                        ToTrainer::Checkpoint(dir, state, reply) => {
+                            let _ = reply.send(trainer.checkpoint(&dir, *state));
+                        }
+                    }
+                }
+                Ok(())
+            });
+        let handle = handle.map_err(|e| RunError::Trainer(format!("starting its thread: {e}")))?;
+        Ok(Self::Thread {
+            tx: Some(tx),
+            handle: Some(handle),
+            snapshots,
+            consumed,
+        })
+    }
+
+    /// The trainer's error if its thread has stopped.
+    fn failure(&mut self) -> RunError {
+        if let Self::Thread { tx, handle, .. } = self {
+            tx.take();
+            if let Some(h) = handle.take() {
+                return match h.join() {
+                    Ok(Err(e)) => e,
+                    Ok(Ok(())) => RunError::Trainer("stopped early".into()),
+                    Err(_) => RunError::Trainer("the training thread panicked".into()),
+                };
+            }
+        }
+        RunError::Trainer("stopped".into())
+    }
+
+    fn send(&mut self, msg: ToTrainer) -> RunResult<()> {
+        let sent = match self {
+            Self::Thread { tx: Some(tx), .. } => tx.send(msg).is_ok(),
+            _ => false,
+        };
+        if sent { Ok(()) } else { Err(self.failure()) }
+    }
+
+    pub(super) fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
+        match self {
+            Self::Inline(t) => t.appended(index, id),
+            Self::Thread { handle, .. } => {
+                if handle.as_ref().is_some_and(|h| h.is_finished()) {
+                    return Err(self.failure());
+                }
+                self.send(ToTrainer::Appended(index, id))
+            }
+        }
+    }
+
+    /// The newest published weights, without waiting.
+    pub(super) fn newest(&self) -> Arc<ActorSnapshot> {
+        match self {
+            Self::Inline(t) => Arc::clone(&t.snapshot),
+            Self::Thread { snapshots, .. } => Arc::clone(&snapshots.borrow()),
+        }
+    }
+
+    /// Waits until the trainer has consumed the first `episodes` appended episodes.
+    pub(super) async fn wait_consumed(&mut self, episodes: u32) -> RunResult<()> {
+        let waited = match self {
+            Self::Inline(_) => return Ok(()),
+            Self::Thread { consumed, .. } => consumed.wait_for(|&c| c >= episodes).await.is_ok(),
+        };
+        if waited { Ok(()) } else { Err(self.failure()) }
+    }
+
+    /// Waits until the trainer has consumed every appended episode; its weights then.
+    pub(super) async fn barrier(&mut self) -> RunResult<Arc<ActorSnapshot>> {
+        if let Self::Inline(t) = self {
+            return Ok(Arc::clone(&t.snapshot));
+        }
+        let (reply, answer) = oneshot::channel();
+        self.send(ToTrainer::Barrier(reply))?;
+        match answer.await {
+            Ok(s) => Ok(s),
+            Err(_) => Err(self.failure()),
+        }
+    }
+
+    pub(super) async fn checkpoint(&mut self, dir: PathBuf, state: RunState) -> RunResult<()> {
+        if let Self::Inline(t) = self {
+            return t.checkpoint(&dir, state);
+        }
+        let (reply, answer) = oneshot::channel();
+        self.send(ToTrainer::Checkpoint(dir, Box::new(state), reply))?;
+        match answer.await {
+            Ok(r) => r,
+            Err(_) => Err(self.failure()),
+        }
+    }
+
+    /// Stops the thread and returns its final error, if any.
+    pub(super) fn finish(mut self) -> RunResult<()> {
+        if let Self::Thread { tx, handle, .. } = &mut self {
+            tx.take();
+            if let Some(h) = handle.take() {
+                return match h.join() {
+                    Ok(r) => r,
+                    Err(_) => Err(RunError::Trainer("the training thread panicked".into())),
+                };
+            }
+        }
+        Ok(())
+    }
+}
