@@ -11,16 +11,17 @@ use arrow_array::{Array, RecordBatch};
 use arrow_schema::DataType;
 use host_core::scripted::ScriptedEnvironment;
 use host_core::{Environment, NoOperator};
-use host_learner::episode::{NetActor, transitions_from_log};
-use host_learner::export::lerobot::{self, ExportError, ExportOptions, ExportSummary};
+use host_learner::learner::transition::transitions_from_log;
 use host_learner::learner::{EpisodeMeta, LearnerError, ReplayStore, Shapes, Transition};
+use host_learner::net_actor::NetActor;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use protocol::messages::Outcome;
+use smoothrl::export::lerobot::{self, ExportError, ExportOptions, ExportSummary};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const N: usize = protocol::s1::BUDGET;
+const N: usize = protocol::s1::REGION_FRAMES;
 const D: usize = protocol::s1::ACTION_DIMS;
 const S: usize = protocol::s1::STATE_DIMS;
 

@@ -48,14 +48,14 @@
 //! temporary name and renamed to `out` when complete, so a failed export leaves no partial
 //! dataset behind; an existing, non-empty `out` is refused, never overwritten.
 
-use crate::episode::terminal_reward;
-use crate::learner::{EpisodeRecord, LearnerError, ReplayStore, Shapes, Transition};
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{
     Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
     StringArray,
 };
 use arrow_schema::{ArrowError, DataType, Field, Schema, SchemaRef};
+use host_learner::learner::transition::terminal_reward;
+use host_learner::learner::{EpisodeRecord, LearnerError, ReplayStore, Shapes, Transition};
 use parquet::arrow::ArrowWriter;
 use parquet::errors::ParquetError;
 use parquet::file::metadata::KeyValue;
@@ -252,7 +252,7 @@ pub fn episode_rows(
     shapes: &Shapes,
     terminal: f32,
 ) -> Result<EpisodeRows, String> {
-    let n = shapes.budget;
+    let n = shapes.region_frames;
     let d = shapes.action_dim;
     let s = shapes.state_dim;
     let Some(last) = transitions.len().checked_sub(1) else {
@@ -421,7 +421,7 @@ struct Feature {
 
 /// The data file's columns, in order.
 fn features(shapes: &Shapes) -> Vec<Feature> {
-    let n = shapes.budget;
+    let n = shapes.region_frames;
     let scalar = |key, kind, description: String| Feature {
         key,
         kind,
@@ -782,7 +782,7 @@ pub fn export(
     if !run.is_dir() {
         return Err(ExportError::NoRunFolder(run.to_owned()));
     }
-    let replay = crate::train::replay_path(run);
+    let replay = crate::run::replay_path(run);
     if !replay.is_file() {
         return Err(ExportError::NoReplay(replay));
     }
@@ -1159,7 +1159,7 @@ mod tests {
             z_dim: 1,
             state_dim: 2,
             action_dim: 3,
-            budget: 2,
+            region_frames: 2,
             trainable_dims: vec![0],
         }
     }
