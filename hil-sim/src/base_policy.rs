@@ -1,16 +1,19 @@
 //! The simulated frozen base policy: chunks, inference latency and the RL token.
 //!
-//! It stands in for a fine-tuned VLA run under a real-time-chunking scheduler:
+//! It stands in for a fine-tuned flow-matching VLA (pi0.5-like) run under a
+//! real-time-chunking scheduler:
 //!
 //! * **Perception.** At the first request of an episode it reads the scene from the state's
 //!   task observation and perturbs it once with its perception noise (fixed for the
 //!   episode, as a camera's calibration error would be).
-//! * **Chunks.** It follows the task's [`Skill::Base`] plan for that scene, which carries the
+//! * **Plan.** It follows the task's [`Skill::Base`] plan for that scene, which carries the
 //!   paper's systematic errors. Chunk frame `i` is episode frame `t_k + i`; frames `[0, n)`
 //!   are the committed actions verbatim, and from frame `n` on the chunk joins the plan from
-//!   the last committed action with an offset that decays over `n` frames, so consecutive
-//!   chunks join without a step (what real-time chunking's inpainting achieves). Each chunk
-//!   adds a small smooth offset (its "sampling noise"), ramped in from frame `n`.
+//!   the last committed action with an offset that decays over `n` frames
+//!   ([`join_committed`]: what real-time chunking's inpainting aims at).
+//! * **Faults** ([`VlaFaults`], [`vla_faults`]). Every call samples a new chunk: a smooth
+//!   sampling spread, band-limited roughness and a soft seam mismatch after the committed
+//!   prefix, per task, configured in the simulator's settings.
 //! * **Latency.** Drawn per inference from [`LatencyModel`]; a small fraction overruns the
 //!   `n`-frame budget.
 //! * **RL token.** A fixed random projection (256 × 24, squashed by `tanh`) of what the
@@ -18,7 +21,12 @@
 //!   measured arm positions, plus a little noise. The systematic errors are smooth
 //!   functions of the perceived scene and the phase, so a residual actor reading the token
 //!   can learn the correction ([`SimBasePolicy::oracle_correction`] is that correction, and it
-//!   fits in the ±0.05 bound).
+//!   fits in the ±0.05 bound). The token says nothing of the faults: the actor sees them only
+//!   in the chunk `ā`.
+
+pub mod vla_faults;
+
+pub use vla_faults::{BasePolicySettings, FaultOverride, FaultPreset, FaultsError, VlaFaults};
 
 use crate::clock::{FrameClock, SimDuration};
 use crate::layout::{
@@ -26,7 +34,6 @@ use crate::layout::{
 };
 use crate::rng::{SimRng, Stream};
 use crate::tasks::{Plan, SCENE_FEATURES, Scene, Skill, TaskKind};
-use crate::trajectory::min_jerk;
 use protocol::{Chunk, Intervention, S1Chunk, S1ChunkRequest};
 
 /// Size of the RL token.
@@ -86,15 +93,6 @@ impl LatencyModel {
     }
 }
 
-/// Chunk noise of the policy per task: standard deviation of each chunk's smooth offset.
-fn chunk_sigma(kind: TaskKind) -> f64 {
-    match kind {
-        TaskKind::Toss => 0.0005,
-        TaskKind::PenCap => 0.0002,
-        TaskKind::BoxOpen => 0.00002,
-    }
-}
-
 /// What one inference returns.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Inference {
@@ -119,7 +117,9 @@ struct EpisodeView {
 pub struct SimBasePolicy {
     kind: TaskKind,
     latency: LatencyModel,
+    faults: VlaFaults,
     noise: SimRng,
+    sampling: SimRng,
     latency_rng: SimRng,
     token_rng: SimRng,
     projection: &'static Projection,
@@ -154,12 +154,15 @@ fn projection() -> &'static Projection {
 }
 
 impl SimBasePolicy {
-    /// The policy for `kind`, its noise and latency drawn from episode seed `seed`.
+    /// The policy for `kind` with its calibrated faults ([`VlaFaults::calibrated`]), its
+    /// noise and latency drawn from episode seed `seed`.
     pub fn new(kind: TaskKind, seed: u64) -> Self {
         Self {
             kind,
             latency: LatencyModel::S1,
+            faults: VlaFaults::calibrated(kind),
             noise: SimRng::new(seed, Stream::Policy),
+            sampling: SimRng::new(seed, Stream::Sampling),
             latency_rng: SimRng::new(seed, Stream::Latency),
             token_rng: SimRng::new(seed, Stream::Token),
             projection: projection(),
@@ -174,9 +177,20 @@ impl SimBasePolicy {
         self
     }
 
+    /// Replaces the fault model.
+    pub fn with_faults(mut self, faults: VlaFaults) -> Self {
+        self.faults = faults;
+        self
+    }
+
     /// The task.
     pub fn kind(&self) -> TaskKind {
         self.kind
+    }
+
+    /// The fault model.
+    pub fn faults(&self) -> &VlaFaults {
+        &self.faults
     }
 
     /// The latency model.
@@ -207,12 +221,13 @@ impl SimBasePolicy {
             self.view = None;
         }
         let (kind, noise) = (self.kind, &mut self.noise);
+        let systematic = Skill::Scaled(self.faults.systematic);
         let source = self.camera.as_ref().unwrap_or(&request.state);
         self.view.get_or_insert_with(|| {
             let perceived = Scene::from_state(kind, source).perceived(noise);
             EpisodeView {
                 episode: request.episode,
-                base: perceived.plan(Skill::Base),
+                base: perceived.plan(systematic),
                 ideal: perceived.plan(Skill::Ideal),
                 perceived,
             }
@@ -225,20 +240,8 @@ impl SimBasePolicy {
             let view = self.view(request);
             (join_committed(request, &view.base), view.perceived)
         };
-        // Per-chunk sampling noise: a smooth offset on the Cartesian positions.
-        let sigma = chunk_sigma(self.kind);
-        let mut offset = [0.0f64; ACTION_DIMS];
-        for e in Effector::ALL {
-            for k in 0..3 {
-                offset[e.base() + k] = self.noise.gauss(sigma);
-            }
-        }
-        for (i, frame) in frames.iter_mut().enumerate().skip(BUDGET) {
-            let ramp = min_jerk((i + 1 - BUDGET) as f64 / BUDGET as f64);
-            for (x, o) in frame.0.iter_mut().zip(offset.iter()) {
-                *x += (o * ramp) as f32;
-            }
-        }
+        self.faults
+            .apply(&mut frames, &mut self.noise, &mut self.sampling);
         let latency = self.latency.sample(&mut self.latency_rng);
         let token = self.token(request, &perceived);
         Inference {
@@ -254,10 +257,18 @@ impl SimBasePolicy {
         }
     }
 
-    /// The chunk the policy would give without its chunk noise (its mean output).
+    /// The chunk the policy would give without its faults (its mean output).
     pub fn mean_chunk(&mut self, request: &S1ChunkRequest) -> [Action; HORIZON] {
         let view = self.view(request);
         join_committed(request, &view.base)
+    }
+
+    /// The ideal motion for the scene as this policy perceives it, joined to `request`'s
+    /// committed region: what a chunk would be without systematic error and faults. It
+    /// perceives the scene as [`Self::infer`] does and draws nothing else.
+    pub fn ideal_chunk(&mut self, request: &S1ChunkRequest) -> [Action; HORIZON] {
+        let view = self.view(request);
+        join_committed(request, &view.ideal)
     }
 
     /// The correction that turns this policy's (noise-free) chunk for `request` into the
@@ -272,7 +283,7 @@ impl SimBasePolicy {
             _ => {
                 let scene = Scene::from_state(self.kind, self.scene_source(request));
                 (
-                    join_committed(request, &scene.plan(Skill::Base)),
+                    join_committed(request, &scene.plan(Skill::Scaled(self.faults.systematic))),
                     join_committed(request, &scene.plan(Skill::Ideal)),
                 )
             }
@@ -352,8 +363,10 @@ pub fn budget_span() -> SimDuration {
 /// controller's state already carries what the cameras see.
 impl host_core::BasePolicy for SimBasePolicy {
     fn begin(&mut self, episode: &host_core::EpisodeInfo) {
-        let latency = self.latency;
-        *self = SimBasePolicy::new(self.kind, episode.seed).with_latency(latency);
+        let (latency, faults) = (self.latency, self.faults);
+        *self = SimBasePolicy::new(self.kind, episode.seed)
+            .with_latency(latency)
+            .with_faults(faults);
     }
 
     fn infer(

@@ -8,7 +8,7 @@
 //! training episode uses. Every seed derives from the run seed with SplitMix64, so a run
 //! seed reproduces every episode.
 
-use crate::base_policy::TOKEN_DIMS;
+use crate::base_policy::{BasePolicySettings, FaultsError, TOKEN_DIMS, VlaFaults};
 use crate::episode::ExecutionMode;
 use crate::sim_loop::{CameraPolicy, SimLoop};
 use crate::tasks::{TaskConfig, TaskKind, episode_seed};
@@ -16,13 +16,17 @@ use host_core::{
     Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, Operator, Reset,
 };
 
-/// How the simulator runs training episodes (the `[simulator]` table of a run's TOML file).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+/// How the simulator runs episodes (the `[simulator]` table of a run's TOML file).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimulatorSettings {
     /// Execution of the seed and online episodes; evaluation is always asynchronous, as
     /// deployed. `"synchronous"` is the `sync` ablation.
     pub training_execution: TrainingExecution,
+    /// The simulated base policy's faults per task (`[simulator.base_policy.toss]`, ...):
+    /// the calibrated model unless a table says otherwise. They hold for every episode,
+    /// evaluation included.
+    pub base_policy: BasePolicySettings,
 }
 
 /// Execution of training episodes.
@@ -43,16 +47,24 @@ impl SimulatorSettings {
             TrainingExecution::Asynchronous => ExecutionMode::Asynchronous,
             TrainingExecution::Synchronous => ExecutionMode::Synchronous,
         };
-        SimEnvironment::new(kind).with_training_mode(mode)
+        SimEnvironment::new(kind)
+            .with_training_mode(mode)
+            .with_vla_faults(self.base_policy.faults(kind))
+    }
+
+    /// Checks the ranges once (the base policy's fault models).
+    pub fn validate(&self) -> Result<(), FaultsError> {
+        self.base_policy.validate()
     }
 }
 
 /// One task of the simulator, run in process.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimEnvironment {
     kind: TaskKind,
     mode: ExecutionMode,
     training_mode: ExecutionMode,
+    faults: VlaFaults,
 }
 
 impl SimEnvironment {
@@ -62,7 +74,19 @@ impl SimEnvironment {
             kind,
             mode: ExecutionMode::Asynchronous,
             training_mode: ExecutionMode::Asynchronous,
+            faults: VlaFaults::calibrated(kind),
         }
+    }
+
+    /// The simulated base policy with the fault model `faults` (default: the calibrated one).
+    pub fn with_vla_faults(mut self, faults: VlaFaults) -> Self {
+        self.faults = faults;
+        self
+    }
+
+    /// The simulated base policy's fault model.
+    pub fn vla_faults(&self) -> &VlaFaults {
+        &self.faults
     }
 
     /// The same episodes, training and evaluation, in `mode` (the synchronous baseline).
@@ -103,6 +127,7 @@ impl SimEnvironment {
             EpisodePhase::Seed | EpisodePhase::Online => self.training_mode,
         };
         let mut episode_loop = SimLoop::new(config, episode.seed, mode)
+            .with_vla_faults(self.faults)
             .with_phase(episode.phase)
             .with_actor(actor)
             .with_operator(operator);

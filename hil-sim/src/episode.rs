@@ -152,6 +152,17 @@ impl EpisodeRecord {
         }
     }
 
+    /// `effector`'s mean per-chunk RMS acceleration and jerk over the chunk windows
+    /// `windows` ([`crate::metrics::EffectorSmoothness::mean_per_chunk`]; the smoothing
+    /// ceiling takes [`TaskKind::smoothness_windows`]).
+    pub fn chunk_smoothness(
+        &self,
+        effector: crate::layout::Effector,
+        windows: core::ops::RangeFrom<usize>,
+    ) -> crate::metrics::WindowStats {
+        self.smoothness.effectors[effector as usize].mean_per_chunk(windows)
+    }
+
     /// The learner's log of this episode, run as `info`.
     pub fn log(&self, info: EpisodeInfo) -> EpisodeLog {
         let decisions = (0..self.requests.len())

@@ -49,6 +49,21 @@ impl EffectorSmoothness {
             rms_jerk: rms(|w| w.rms_jerk),
         }
     }
+
+    /// The mean over the chunk windows `windows` (by decision) of each window's RMS
+    /// acceleration and jerk: the per-chunk values the paper's smoothness figure shows,
+    /// averaged. Zero where no window is in the range.
+    pub fn mean_per_chunk(&self, windows: core::ops::RangeFrom<usize>) -> WindowStats {
+        let chosen = self.windows.get(windows).unwrap_or(&[]);
+        if chosen.is_empty() {
+            return WindowStats::default();
+        }
+        let n = chosen.len() as f64;
+        WindowStats {
+            rms_accel: chosen.iter().map(|w| w.rms_accel).sum::<f64>() / n,
+            rms_jerk: chosen.iter().map(|w| w.rms_jerk).sum::<f64>() / n,
+        }
+    }
 }
 
 /// Smoothness of an episode.

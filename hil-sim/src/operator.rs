@@ -402,13 +402,16 @@ impl host_core::Operator for SimOperator {
         };
         let t0 = input.request.frame;
         if helping.from_frame.is_none() {
-            let seen = input.request.committed.iter().enumerate().find(|(i, a)| {
-                let intended = helping.plan.action(t0 + *i as u32);
+            // A person sees the motion, not its jitter: the hand's path over a few frames.
+            let committed = &input.request.committed;
+            let seen = (0..committed.len()).find(|&i| {
+                let intended = helping.plan.action(t0 + i as u32);
                 position_dims().any(|d| {
-                    f64::from((a.0[d] - intended.0[d]).abs()) > self.config.person.visible_deviation
+                    let seen = seen_position(committed, i, d);
+                    (seen - f64::from(intended.0[d])).abs() > self.config.person.visible_deviation
                 })
             });
-            let Some((i, _)) = seen else {
+            let Some(i) = seen else {
                 return Intervention::None;
             };
             helping.from_frame = Some(t0 + i as u32 + helping.reaction);
@@ -443,13 +446,16 @@ impl host_core::Operator for SimOperator {
                 Intervention::Absolute
             }
             InterventionMode::Residual => {
+                // The stick follows the deviation of the motion the person sees (the
+                // chunk's path over a few frames): its hand cannot cancel the jitter.
                 let expert = join_committed(input.request, &helping.plan);
                 let gain = helping.gain;
-                let frames = chunk.frames.iter_mut().zip(expert.iter());
-                for (i, (frame, target)) in frames.enumerate().skip(first) {
+                let seen = chunk.frames;
+                for (i, frame) in chunk.frames.iter_mut().enumerate().skip(first) {
                     let w = ramp(i);
                     for &d in TRAINABLE_DIMS.iter() {
-                        let delta = gain * (target.0[d] - frame.0[d]) + offset[d];
+                        let delta =
+                            gain * (expert[i].0[d] - seen_position(&seen, i, d) as f32) + offset[d];
                         frame.0[d] += w * delta;
                     }
                 }
@@ -476,6 +482,21 @@ impl host_core::Operator for SimOperator {
 const RAMP_FRAMES: usize = 3;
 
 const _: () = assert!(2 * BUDGET <= HORIZON);
+
+/// Frames on each side over which a person's eye averages the hand's path.
+const SEEN_HALF_WIDTH: usize = 2;
+
+/// Dim `d` of `frames[i]` as a person sees it: the mean over the frames within
+/// [`SEEN_HALF_WIDTH`] of it (167 ms), which a 10-14 Hz jitter averages out of.
+fn seen_position(frames: &[Action], i: usize, d: usize) -> f64 {
+    let lo = i.saturating_sub(SEEN_HALF_WIDTH);
+    let hi = (i + SEEN_HALF_WIDTH + 1).min(frames.len());
+    frames[lo..hi]
+        .iter()
+        .map(|a| f64::from(a.0[d]))
+        .sum::<f64>()
+        / (hi - lo) as f64
+}
 
 /// The Cartesian position dims of both arms.
 fn position_dims() -> impl Iterator<Item = usize> {

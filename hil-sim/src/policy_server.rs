@@ -20,7 +20,7 @@
 //! `float32 [256]`, `policy_timing` (`infer_ms`: the drawn latency) and the server's
 //! `server_timing`. The drawn latency is realised as a real wait before the reply.
 
-use crate::base_policy::{LatencyModel, SimBasePolicy};
+use crate::base_policy::{LatencyModel, SimBasePolicy, VlaFaults};
 use crate::environment::SimEnvironment;
 use crate::layout::{OBS_BASE, OBS_DIMS, State};
 use crate::sim_loop::CameraPolicy;
@@ -54,22 +54,34 @@ pub fn scene_value(observed: &State) -> Value {
 pub struct ServedSimPolicy {
     kind: TaskKind,
     latency: LatencyModel,
+    faults: VlaFaults,
     wait: bool,
     policy: SimBasePolicy,
     episode: Option<(u32, u64)>,
 }
 
 impl ServedSimPolicy {
-    /// The policy of `kind` with latency model `latency`; `wait`: realise each drawn
-    /// latency as a real wait before replying.
+    /// The policy of `kind` with latency model `latency` and the task's calibrated faults;
+    /// `wait`: realise each drawn latency as a real wait before replying.
     pub fn new(kind: TaskKind, latency: LatencyModel, wait: bool) -> Self {
         Self {
             kind,
             latency,
+            faults: VlaFaults::calibrated(kind),
             wait,
             policy: SimBasePolicy::new(kind, 0).with_latency(latency),
             episode: None,
         }
+    }
+}
+
+impl ServedSimPolicy {
+    /// Uses `faults` for the chunks' faults (the same model the in-process policy takes
+    /// from the simulator's settings).
+    pub fn with_faults(mut self, faults: VlaFaults) -> Self {
+        self.faults = faults;
+        self.policy = self.policy.with_faults(faults);
+        self
     }
 }
 
@@ -143,7 +155,9 @@ impl ServedPolicy for ServedSimPolicy {
         let started = Instant::now();
         let (request, seed, camera) = parse_request(observation)?;
         if self.episode != Some((request.episode, seed)) {
-            self.policy = SimBasePolicy::new(self.kind, seed).with_latency(self.latency);
+            self.policy = SimBasePolicy::new(self.kind, seed)
+                .with_latency(self.latency)
+                .with_faults(self.faults);
             self.episode = Some((request.episode, seed));
         }
         if let Some(observed) = camera {

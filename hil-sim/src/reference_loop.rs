@@ -21,7 +21,7 @@
 //! Episode length is counted in action frames ([`crate::tasks::TaskKind::episode_frames`]);
 //! pause frames come on top. An episode also ends as soon as its task is decided.
 
-use crate::base_policy::{LatencyModel, SimBasePolicy, budget_span};
+use crate::base_policy::{LatencyModel, SimBasePolicy, VlaFaults, budget_span};
 use crate::clock::FrameClock;
 use crate::episode::{DecisionRecord, EpisodeRecord, Evaluation, ExecutionMode, FrameRecord};
 use crate::layout::{Action, BUDGET, HORIZON, State, proprio_only};
@@ -107,6 +107,12 @@ impl<'a> ReferenceLoop<'a> {
     /// Uses `latency` for the base policy's inference times.
     pub fn with_latency(mut self, latency: LatencyModel) -> Self {
         self.policy = self.policy.with_latency(latency);
+        self
+    }
+
+    /// Gives the base policy the fault model `faults`.
+    pub fn with_vla_faults(mut self, faults: VlaFaults) -> Self {
+        self.policy = self.policy.with_faults(faults);
         self
     }
 

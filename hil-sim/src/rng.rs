@@ -24,6 +24,9 @@ pub enum Stream {
     Token = 5,
     /// Anything a caller derives on its own (benchmarks, tests).
     User = 6,
+    /// The base policy's per-call sampling faults beyond the spread: roughness and seam
+    /// mismatch (`base_policy::vla_faults`).
+    Sampling = 7,
 }
 
 /// A seeded generator for one [`Stream`].

@@ -49,7 +49,7 @@
 //! Everything is simulated time and seeded randomness, so a seed reproduces an episode,
 //! bus traffic included, bit for bit.
 
-use crate::base_policy::{LatencyModel, SimBasePolicy, budget_span};
+use crate::base_policy::{LatencyModel, SimBasePolicy, VlaFaults, budget_span};
 use crate::bus::{
     BusConfig, BusEndpoint, BusError, CanBus, FaultPlan, FaultPlanError, FaultStats, FaultyBus,
     InProcessBus, Micros,
@@ -557,6 +557,15 @@ impl<'a> SimLoop<'a> {
     pub fn with_latency(mut self, latency: LatencyModel) -> Self {
         if let LoopPolicy::Sim(p) = &mut self.policy {
             *p = p.clone().with_latency(latency);
+        }
+        self
+    }
+
+    /// Gives the simulated base policy the fault model `faults` (no effect on a policy given
+    /// by [`Self::with_base_policy`]).
+    pub fn with_vla_faults(mut self, faults: VlaFaults) -> Self {
+        if let LoopPolicy::Sim(p) = &mut self.policy {
+            *p = p.clone().with_faults(faults);
         }
         self
     }

@@ -2,7 +2,7 @@
 //! policy, the cost of pausing, reproducibility, the oracle residual, interventions, late
 //! chunks and smoothness.
 
-use hil_sim::base_policy::LatencyModel;
+use hil_sim::base_policy::{LatencyModel, VlaFaults};
 use hil_sim::episode::{EpisodeRecord, ExecutionMode, FrameRecord};
 use hil_sim::layout::RESIDUAL_BOUND;
 use hil_sim::layout::{BUDGET, Effector, HORIZON, TRAINABLE_DIMS};
@@ -270,9 +270,15 @@ fn a_late_chunk_falls_back_to_the_tail_and_an_exhausted_tail_aborts() {
 
 #[test]
 fn synchronous_execution_pauses_at_every_boundary_and_jerks() {
+    // Without the policy's sampling faults, so that the jerk is the pauses' alone.
     let config = TaskConfig::new(TaskKind::Toss, 7);
-    let a = run_episode(config, 2, ExecutionMode::Asynchronous);
-    let s = run_episode(config, 2, ExecutionMode::Synchronous);
+    let run = |mode| {
+        ReferenceLoop::new(config, 2, mode)
+            .with_vla_faults(VlaFaults::NONE)
+            .run()
+    };
+    let a = run(ExecutionMode::Asynchronous);
+    let s = run(ExecutionMode::Synchronous);
     assert_eq!(a.smoothness.pauses, 0);
     assert_eq!(s.smoothness.pauses as usize, s.decisions.len());
     assert!(s.frames.iter().any(|f| f.paused));

@@ -1,8 +1,8 @@
-//! The simulator's loop on the real stack: calibration of the base policy, the cost of
-//! pausing, reproducibility down to the bus traffic, what the reports say against what the
-//! bus carried, bus faults, late chunks and the safe stop.
+//! The simulator's loop on the real stack (the base policy's calibration is in
+//! `base_policy.rs`): the cost of pausing, reproducibility down to the bus traffic, what
+//! the reports say against what the bus carried, bus faults, late chunks and the safe stop.
 
-use hil_sim::base_policy::LatencyModel;
+use hil_sim::base_policy::{LatencyModel, VlaFaults};
 use hil_sim::bus::{BusConfig, BusEndpoint, CanBus, FaultPlan, FaultRates};
 use hil_sim::clock::SimDuration;
 use hil_sim::episode::ExecutionMode;
@@ -71,21 +71,6 @@ fn setpoint_ticks(frames: &[CanFrame]) -> Vec<[f32; ACTION_DIMS]> {
 }
 
 #[test]
-fn base_policy_success_on_the_real_stack_is_near_the_paper_on_every_task() {
-    for kind in TaskKind::ALL {
-        let (rate, per_seed) = mean_rate(kind, ExecutionMode::Asynchronous, SEEDS);
-        let paper = kind.paper_base_success();
-        assert!(
-            (rate - paper).abs() <= 0.10,
-            "{}: {:.1} % vs paper {:.0} % (per seed {per_seed:?})",
-            kind.name(),
-            100.0 * rate,
-            100.0 * paper
-        );
-    }
-}
-
-#[test]
 fn asynchronous_toss_beats_synchronous_toss_on_the_real_executor() {
     let (async_rate, _) = mean_rate(TaskKind::Toss, ExecutionMode::Asynchronous, SEEDS);
     let (sync_rate, _) = mean_rate(TaskKind::Toss, ExecutionMode::Synchronous, SEEDS);
@@ -121,10 +106,20 @@ fn asynchronous_toss_beats_synchronous_toss_on_the_real_executor() {
         s.stack.nodes.iter().all(|n| n.timeouts == 0),
         "holds keep the drives fed"
     );
+    // The pauses' jerk, without the policy's sampling faults.
+    let smooth = |mode| {
+        SimLoop::new(config, 2, mode)
+            .with_vla_faults(VlaFaults::NONE)
+            .run()
+    };
+    let (a, s) = (
+        smooth(ExecutionMode::Asynchronous),
+        smooth(ExecutionMode::Synchronous),
+    );
     let right = Effector::Right as usize;
     let (ja, js) = (
-        a.record.smoothness.effectors[right].episode.rms_jerk,
-        s.record.smoothness.effectors[right].episode.rms_jerk,
+        a.smoothness.effectors[right].episode.rms_jerk,
+        s.smoothness.effectors[right].episode.rms_jerk,
     );
     assert!(js > 2.0 * ja, "sync jerk {js} vs async {ja}");
 }
@@ -203,8 +198,14 @@ fn reports_are_what_the_bus_carried_and_what_the_next_request_committed() {
     for kind in TaskKind::ALL {
         for index in [0, 3] {
             let config = TaskConfig::new(kind, index);
+            // Configuration 0 with the plan alone, 3 with the policy's sampling faults.
+            let faults = match index {
+                0 => VlaFaults::NONE,
+                _ => VlaFaults::calibrated(kind),
+            };
             let lp = SimLoop::with_stack_config(config, 7, ExecutionMode::Asynchronous, roomy())
-                .expect("valid stack");
+                .expect("valid stack")
+                .with_vla_faults(faults);
             let (episode, frames) = run_watched(lp);
             let record = &episode.record;
             let ticks = setpoint_ticks(&frames);
@@ -233,7 +234,14 @@ fn reports_are_what_the_bus_carried_and_what_the_next_request_committed() {
                 let next = &record.requests[report.seq as usize + 1];
                 assert_eq!(next.committed, report.issued, "seq {}", report.seq);
             }
-            assert_eq!(episode.stack.executor.clamps.total(), 0, "unclamped");
+            // The plan passes the limits unclamped; the faults' jitter meets the jerk
+            // limit now and then (a real executor limits a real VLA's jitter too).
+            let clamps = episode.stack.executor.clamps;
+            if index == 0 {
+                assert_eq!(clamps.total(), 0, "unclamped");
+            } else {
+                assert_eq!(clamps.position + clamps.velocity, 0, "{clamps:?}");
+            }
         }
     }
 

@@ -7,7 +7,7 @@
 //! request the actor sees keeps the controller's proprioception only. Both hold the same
 //! [`SimWorld`].
 
-use crate::base_policy::{LatencyModel, SimBasePolicy};
+use crate::base_policy::{LatencyModel, SimBasePolicy, VlaFaults};
 use crate::layout::Action;
 use crate::rng::{SimRng, Stream};
 use crate::tasks::{Plant, Task, TaskConfig, TaskKind, episode_seed};
@@ -58,6 +58,7 @@ impl SimWorld {
 pub struct PlantPolicy {
     world: SimWorld,
     latency: LatencyModel,
+    faults: VlaFaults,
     policy: SimBasePolicy,
     delay: Option<DelayOverride>,
 }
@@ -67,10 +68,12 @@ pub struct PlantPolicy {
 pub type DelayOverride = Box<dyn FnMut(u32, Duration) -> Option<Duration> + Send>;
 
 impl PlantPolicy {
-    /// The policy of `world`'s task with the S1 latency model.
+    /// The policy of `world`'s task with the S1 latency model and the task's calibrated
+    /// faults.
     pub fn new(world: SimWorld) -> Self {
         let policy = SimBasePolicy::new(world.kind, 0);
         Self {
+            faults: *policy.faults(),
             world,
             latency: LatencyModel::S1,
             policy,
@@ -82,6 +85,13 @@ impl PlantPolicy {
     pub fn with_latency(mut self, latency: LatencyModel) -> Self {
         self.latency = latency;
         self.policy = self.policy.with_latency(latency);
+        self
+    }
+
+    /// Uses `faults` for the chunks' faults.
+    pub fn with_faults(mut self, faults: VlaFaults) -> Self {
+        self.faults = faults;
+        self.policy = self.policy.with_faults(faults);
         self
     }
 
@@ -98,7 +108,9 @@ impl PlantPolicy {
 impl BasePolicy for PlantPolicy {
     fn begin(&mut self, episode: &EpisodeInfo) {
         self.world.begin(episode);
-        self.policy = SimBasePolicy::new(self.world.kind, episode.seed).with_latency(self.latency);
+        self.policy = SimBasePolicy::new(self.world.kind, episode.seed)
+            .with_latency(self.latency)
+            .with_faults(self.faults);
     }
 
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {

@@ -132,9 +132,11 @@ impl Scene {
 
     /// Lateral offset of the blade from the seam the motion aims for under `skill`, m.
     pub fn aim_offset(&self, skill: Skill) -> f64 {
-        match skill {
-            Skill::Ideal => 0.0,
-            Skill::Base => LEFT_BIAS + LEFT_BIAS_SLOPE * (self.seam[1] + 0.04) / 0.06,
+        let k = skill.error_scale();
+        if k == 0.0 {
+            0.0
+        } else {
+            (k * LEFT_BIAS) + (k * LEFT_BIAS_SLOPE) * (self.seam[1] + 0.04) / 0.06
         }
     }
 

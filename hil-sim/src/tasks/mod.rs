@@ -107,6 +107,16 @@ impl TaskKind {
         }
     }
 
+    /// The chunk windows (by decision) over which the smoothing ceiling is measured: toss
+    /// from the window that holds the swing's start (the throw), the others over the whole
+    /// episode.
+    pub fn smoothness_windows(self) -> core::ops::RangeFrom<usize> {
+        match self {
+            Self::Toss => toss::SWING_START as usize / crate::layout::BUDGET..,
+            Self::PenCap | Self::BoxOpen => 0..,
+        }
+    }
+
     /// Tolerance scale of the task, m: deviations of this size matter (operator threshold).
     pub fn precision(self) -> f64 {
         match self {
@@ -163,12 +173,26 @@ impl TaskConfig {
 }
 
 /// Which motion a plan describes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Skill {
     /// The motion that succeeds for the scene.
     Ideal,
-    /// The frozen base policy's motion, with its systematic errors.
+    /// The frozen base policy's motion, with the task's systematic errors.
     Base,
+    /// The base policy's motion with its systematic errors scaled by this factor (0: the
+    /// ideal motion, 1: [`Skill::Base`]).
+    Scaled(f64),
+}
+
+impl Skill {
+    /// How much of the task's systematic error the motion carries.
+    pub fn error_scale(self) -> f64 {
+        match self {
+            Self::Ideal => 0.0,
+            Self::Base => 1.0,
+            Self::Scaled(k) => k,
+        }
+    }
 }
 
 /// Why an episode failed.

@@ -167,9 +167,12 @@ impl Scene {
         let home_l = HOME[Effector::Left as usize];
         let home_r = HOME[Effector::Right as usize];
         let meet = self.meeting_point();
-        let gain = match skill {
-            Skill::Ideal => 1.0,
-            Skill::Base => ADAPTATION,
+        // The part of the variation it does not adapt to, scaled (k = 1: ADAPTATION).
+        let k = skill.error_scale();
+        let gain = if k == 0.0 {
+            1.0
+        } else {
+            ADAPTATION + (1.0 - k) * (1.0 - ADAPTATION)
         };
         // Where the hand goes for the cap, and where it believes the pen tip will be.
         let grasp = CAP_MEAN + (self.cap - CAP_MEAN) * gain;

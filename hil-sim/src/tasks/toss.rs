@@ -61,6 +61,9 @@ pub const BIN_HEIGHT: f64 = 0.30;
 pub const BIN_OPENING: [f64; 2] = [0.12, 0.07];
 /// Object footprint: along the throw, across it, m.
 pub const OBJECT_SIZE: [f64; 2] = [0.07, 0.06];
+/// Gripper aperture (1 closed) below which the fingers have begun to part and the object
+/// follows the hand only on average.
+pub const PARTING_APERTURE: f64 = 0.99;
 /// Largest gripper-to-object distance at which a grasp holds, m.
 pub const GRASP_TOLERANCE: f64 = 0.025;
 
@@ -199,18 +202,18 @@ impl Scene {
     pub fn release(&self, skill: Skill) -> (f64, f64) {
         let speed = release_speed(self.distance());
         let bearing = self.bearing();
-        match skill {
-            Skill::Ideal => (speed, bearing),
-            Skill::Base => {
-                let mid = release_speed(BIN_DISTANCES[1]);
-                let speed = speed + SPEED_REGRESSION * (mid - speed) + SPEED_BIAS * speed;
-                let object_step = (self.object[1] - OBJECTS[1][1]) / 0.08;
-                let bearing = bearing
-                    + SIDE_DRIFT * (bearing / BIN_BEARING).clamp(-1.0, 1.0)
-                    + OBJECT_DRIFT * object_step;
-                (speed, bearing)
-            }
+        let k = skill.error_scale();
+        if k == 0.0 {
+            return (speed, bearing);
         }
+        // Each error's size times k, so that k = 1 computes exactly what the errors are.
+        let mid = release_speed(BIN_DISTANCES[1]);
+        let speed = speed + (k * SPEED_REGRESSION) * (mid - speed) + (k * SPEED_BIAS) * speed;
+        let object_step = (self.object[1] - OBJECTS[1][1]) / 0.08;
+        let bearing = bearing
+            + (k * SIDE_DRIFT) * (bearing / BIN_BEARING).clamp(-1.0, 1.0)
+            + (k * OBJECT_DRIFT) * object_step;
+        (speed, bearing)
     }
 
     /// The motion for this scene under `skill`.
@@ -381,6 +384,9 @@ pub struct Toss {
     frame: u32,
     landing: Option<[f64; 2]>,
     release: Option<(Vec3, Vec3)>,
+    /// The hand's velocity summed over the sub-steps since the fingers began to part, and
+    /// their count.
+    parting: (Vec3, u32),
 }
 
 impl Toss {
@@ -401,6 +407,7 @@ impl Toss {
             frame: 0,
             landing: None,
             release: None,
+            parting: (Vec3::zeros(), 0),
         }
     }
 
@@ -447,6 +454,7 @@ impl Plant for Toss {
         let status = &mut self.status;
         let landing = &mut self.landing;
         let release = &mut self.release;
+        let parting = &mut self.parting;
         step_body(&mut self.body, issued, |body, j| {
             let grip = body.measured(RIGHT_GRIPPER);
             let crossing = gripper_crossing(grip_before, grip);
@@ -455,6 +463,12 @@ impl Plant for Toss {
                 return;
             }
             let hand = body.world(Effector::Right);
+            if grip >= PARTING_APERTURE {
+                *parting = (Vec3::zeros(), 0);
+            } else if matches!(*object, Object::Held { .. }) {
+                parting.0 += body.velocity(Effector::Right);
+                parting.1 += 1;
+            }
             match (*object, crossing) {
                 (Object::OnTable, Some(true)) => {
                     let offset = scene.object - hand;
@@ -466,7 +480,11 @@ impl Plant for Toss {
                 }
                 (Object::Held { offset }, Some(false)) => {
                     let p = body.holding(Effector::Right, &offset);
-                    let v = body.velocity(Effector::Right);
+                    let v = if parting.1 > 0 {
+                        parting.0 / f64::from(parting.1)
+                    } else {
+                        body.velocity(Effector::Right)
+                    };
                     *release = Some((p, v));
                     match landing_error(&scene, p, v) {
                         Some((err, t)) => {
