@@ -56,6 +56,27 @@ impl SimulatorSettings {
     pub fn validate(&self) -> Result<(), FaultsError> {
         self.base_policy.validate()
     }
+
+    /// The `[simulator]` table of a run's TOML file `text`, checked (the defaults where it
+    /// has none; the file's other tables are its other readers'). What `hil-policy-server`
+    /// and `hil-host` read with `--simulator-settings`, so that they serve the same base
+    /// policy as the in-process runs of that file.
+    pub fn from_run_toml(text: &str) -> Result<Self, String> {
+        let mut table: toml::Table = toml::from_str(text).map_err(|e| e.to_string())?;
+        let settings: Self = match table.remove("simulator") {
+            Some(value) => value.try_into().map_err(|e| format!("[simulator]: {e}"))?,
+            None => Self::default(),
+        };
+        settings.validate().map_err(|e| e.to_string())?;
+        Ok(settings)
+    }
+
+    /// [`Self::from_run_toml`] of the file at `path`.
+    pub fn from_run_file(path: &std::path::Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("reading {}: {e}", path.display()))?;
+        Self::from_run_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
 }
 
 /// One task of the simulator, run in process.
@@ -221,5 +242,50 @@ impl Environment for SimEnvironment {
         operator: &mut dyn Operator,
     ) -> Result<EpisodeLog, EnvError> {
         self.run_with_policy(episode, actor, operator, None)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_file_sets_the_base_policys_faults_per_task() {
+        let text = r#"
+            w_smooth = 0.5
+            [operator]
+            target_success = 0.5
+            [simulator]
+            training_execution = "synchronous"
+            [simulator.base_policy.toss]
+            roughness_m = 0.0
+            [simulator.base_policy.box-open]
+            preset = "tidy"
+        "#;
+        let settings = SimulatorSettings::from_run_toml(text).unwrap_or_default();
+        assert_eq!(settings.training_execution, TrainingExecution::Synchronous);
+        let toss = settings.base_policy.faults(TaskKind::Toss);
+        assert_eq!(toss.roughness_m, 0.0);
+        assert_eq!(toss.seam_m, VlaFaults::calibrated(TaskKind::Toss).seam_m);
+        assert_eq!(
+            settings.base_policy.faults(TaskKind::BoxOpen),
+            VlaFaults::tidy(TaskKind::BoxOpen)
+        );
+        assert_eq!(
+            *settings.environment(TaskKind::Toss).vla_faults(),
+            toss,
+            "the environment runs the model the file gives"
+        );
+        // No table: the calibrated models.
+        let plain = SimulatorSettings::from_run_toml("w_q = 1.0").unwrap_or_default();
+        assert_eq!(plain, SimulatorSettings::default());
+        for bad in [
+            "[simulator.base_policy.toss]\nroughness = 0.0",
+            "[simulator.base_policy.tosss]\nroughness_m = 0.0",
+            "[simulator.base_policy.pen-cap]\nseam_m = -1.0",
+            "[simulator.base_policy.toss]\nroughness_band_hz = [3.0, 20.0]",
+        ] {
+            assert!(SimulatorSettings::from_run_toml(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -11,9 +11,11 @@
 //! * [`geometry`]: vectors, orientations and poses (`nalgebra`); the 6D rotation dims.
 //! * [`body`], [`trajectory`]: how the end effectors follow issued frames; keyframed motion.
 //! * [`tasks`]: `toss`, `pen-cap`, `box-open` — plants, evaluation sets, success rules.
-//! * [`base_policy`]: chunks with the paper's systematic errors, latency, the RL token.
-//! * [`operator`]: simulated human interventions and their settings; [`oracle`]: the ideal
-//!   bounded correction, as an actor.
+//! * [`base_policy`]: chunks with the paper's systematic errors and a flow-matching VLA's
+//!   sampling faults ([`base_policy::vla_faults`]: spread, roughness, seam mismatch),
+//!   latency, the RL token.
+//! * [`operator`]: simulated human interventions and their settings; [`oracle`]: the two
+//!   ceilings as actors, the ideal bounded correction and the smoothing a residual can do.
 //! * [`episode`]: what an episode produced ([`episode::EpisodeRecord`], its seam log) and
 //!   success over an evaluation set.
 //! * [`environment`]: a task as the learner's environment.

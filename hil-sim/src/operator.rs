@@ -404,11 +404,13 @@ impl host_core::Operator for SimOperator {
         if helping.from_frame.is_none() {
             // A person sees the motion, not its jitter: the hand's path over a few frames.
             let committed = &input.request.committed;
+            let intended: Vec<Action> = (0..committed.len())
+                .map(|i| helping.plan.action(t0 + i as u32))
+                .collect();
             let seen = (0..committed.len()).find(|&i| {
-                let intended = helping.plan.action(t0 + i as u32);
                 position_dims().any(|d| {
-                    let seen = seen_position(committed, i, d);
-                    (seen - f64::from(intended.0[d])).abs() > self.config.person.visible_deviation
+                    seen_deviation(committed, &intended, i, d).abs()
+                        > self.config.person.visible_deviation
                 })
             });
             let Some(i) = seen else {
@@ -454,9 +456,8 @@ impl host_core::Operator for SimOperator {
                 for (i, frame) in chunk.frames.iter_mut().enumerate().skip(first) {
                     let w = ramp(i);
                     for &d in TRAINABLE_DIMS.iter() {
-                        let delta =
-                            gain * (expert[i].0[d] - seen_position(&seen, i, d) as f32) + offset[d];
-                        frame.0[d] += w * delta;
+                        let deviation = -seen_deviation(&seen, &expert, i, d) as f32;
+                        frame.0[d] += w * (gain * deviation + offset[d]);
                     }
                 }
                 Intervention::Residual
@@ -486,16 +487,18 @@ const _: () = assert!(2 * BUDGET <= HORIZON);
 /// Frames on each side over which a person's eye averages the hand's path.
 const SEEN_HALF_WIDTH: usize = 2;
 
-/// Dim `d` of `frames[i]` as a person sees it: the mean over the frames within
-/// [`SEEN_HALF_WIDTH`] of it (167 ms), which a 10-14 Hz jitter averages out of.
-fn seen_position(frames: &[Action], i: usize, d: usize) -> f64 {
+/// How far dim `d` of `frames[i]` strays from `intended[i]` as a person sees it: the mean
+/// deviation over the frames within [`SEEN_HALF_WIDTH`] of it (167 ms), which a 10-14 Hz
+/// jitter averages out of while a stray of the path stays.
+fn seen_deviation(frames: &[Action], intended: &[Action], i: usize, d: usize) -> f64 {
     let lo = i.saturating_sub(SEEN_HALF_WIDTH);
-    let hi = (i + SEEN_HALF_WIDTH + 1).min(frames.len());
-    frames[lo..hi]
-        .iter()
-        .map(|a| f64::from(a.0[d]))
+    let hi = (i + SEEN_HALF_WIDTH + 1)
+        .min(frames.len())
+        .min(intended.len());
+    (lo..hi)
+        .map(|j| f64::from(frames[j].0[d] - intended[j].0[d]))
         .sum::<f64>()
-        / (hi - lo) as f64
+        / (hi - lo).max(1) as f64
 }
 
 /// The Cartesian position dims of both arms.

@@ -173,7 +173,7 @@ mod tests {
         let oracle = SmoothingOracle::new(SMOOTHING_JERK_WEIGHT);
         // Constant acceleration has no third difference: it passes untouched.
         let x = |t: usize| 0.01 + 0.002 * t as f64 + 0.0007 * (t * t) as f64;
-        let committed = core::array::from_fn(|i| x(i));
+        let committed = core::array::from_fn(&x);
         let free = core::array::from_fn(|i| x(BUDGET + i));
         let e = oracle.smooth(&committed, &free);
         for (a, b) in e.iter().zip(free.iter()) {

@@ -16,6 +16,10 @@
 //!   [`SimBasePolicy`] is reseeded per episode in process), and the committed region the
 //!   chunk joins.
 //!
+//! The chunks carry the same faults as in process ([`VlaFaults`], the task's calibrated
+//! model unless [`ServedSimPolicy::with_faults`] gives another: `hil-policy-server
+//! --simulator-settings FILE` reads a run's `[simulator.base_policy]` tables).
+//!
 //! The reply: `actions` `float32 [32, 31]` (frame 0 is the request's frame), `rl_token`
 //! `float32 [256]`, `policy_timing` (`infer_ms`: the drawn latency) and the server's
 //! `server_timing`. The drawn latency is realised as a real wait before the reply.

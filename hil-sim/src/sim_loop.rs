@@ -177,9 +177,10 @@ impl Default for StackConfig {
 
 /// The S1 simulation's executor limits, per dimension group.
 ///
-/// Loose enough that the base policy's motions (and the oracle's) pass unclamped, so the
-/// limits shape only what they exist for (operator jumps, braking, bad chunks), tight enough
-/// to be a real robot's: arm and torso positions ±1 m (±0.5 m torso), 3 m/s, 20 m/s²,
+/// Loose enough that the base policy's planned motions (and the oracles') pass unclamped,
+/// so the limits shape what they exist for (operator jumps, braking, bad chunks, and the
+/// policy's jitter, which meets the jerk limit now and then as a real VLA's would), tight
+/// enough to be a real robot's: arm and torso positions ±1 m (±0.5 m torso), 3 m/s, 20 m/s²,
 /// 600 m/s³ (the toss swing peaks near 1.7 m/s, 9 m/s² and 250 m/s³ on a 30 Hz grid);
 /// rotations ±2 in the 6D difference, 3 /s, 20 /s², 600 /s³; grippers 0..1, 30 /s,
 /// 1000 /s², 30 000 /s³ (a release opens within two frames); head ±1.5 rad, 3 rad/s,

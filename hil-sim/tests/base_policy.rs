@@ -149,3 +149,24 @@ fn the_tidy_model_draws_the_chunks_of_the_policy_before_the_fault_model() {
         assert_ne!(chunk_hash(&calibrated), want, "{}", kind.name());
     }
 }
+
+#[test]
+fn the_faults_reach_the_learner_only_through_the_chunk() {
+    // The same episode without faults and with them: at the first decision the robot has
+    // not moved yet, so the request and the token are the same; only `ā` differs, in the
+    // free frames.
+    for kind in TaskKind::ALL {
+        let config = TaskConfig::new(kind, 2);
+        let run = |faults| {
+            SimLoop::new(config, 9, ExecutionMode::Asynchronous)
+                .with_vla_faults(faults)
+                .run()
+        };
+        let (plain, faulty) = (run(VlaFaults::NONE), run(VlaFaults::calibrated(kind)));
+        assert_eq!(plain.requests[0], faulty.requests[0], "{}", kind.name());
+        assert_eq!(plain.tokens[0], faulty.tokens[0], "{}", kind.name());
+        let (a, b) = (&plain.references[0].frames, &faulty.references[0].frames);
+        assert_eq!(a[..hil_sim::layout::BUDGET], b[..hil_sim::layout::BUDGET]);
+        assert_ne!(a[hil_sim::layout::BUDGET..], b[hil_sim::layout::BUDGET..]);
+    }
+}

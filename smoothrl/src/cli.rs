@@ -523,11 +523,12 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         Some(_) => 1,
         None => kind.eval_size() as u32,
     });
+    let run_config = match &args.config {
+        Some(path) => load_run_config(path)?,
+        None => RunConfig::default(),
+    };
     let learn = if args.learn {
-        let config = match &args.config {
-            Some(path) => load_run_config(path)?.learner,
-            None => LearnerConfig::default(),
-        };
+        let config = run_config.learner.clone();
         let out = args.out.clone().unwrap_or_else(|| {
             PathBuf::from(format!("runs/{}-serve-seed{}", kind.name(), args.seed))
         });
@@ -579,7 +580,9 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     println!("{banner}");
     // The simulated world: its plant behind the policy's cameras and the watcher's eyes.
     let world = SimWorld::new(kind);
-    let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);
+    let mut policy = PlantPolicy::new(world.clone())
+        .with_latency(latency)
+        .with_faults(run_config.simulator.base_policy.faults(kind));
     let mut watcher = PlantWatcher::new(world);
     let report =
         host_learner::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
@@ -903,12 +906,15 @@ pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut table: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    let simulator = match table.remove("simulator") {
+    let simulator: SimulatorSettings = match table.remove("simulator") {
         Some(value) => value
             .try_into()
             .with_context(|| format!("{}: [simulator]", path.display()))?,
         None => SimulatorSettings::default(),
     };
+    simulator
+        .validate()
+        .with_context(|| format!("{}: [simulator]", path.display()))?;
     let operator = match table.remove("operator") {
         Some(value) => {
             let settings: OperatorSettings = value

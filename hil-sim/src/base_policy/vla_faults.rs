@@ -159,9 +159,9 @@ impl VlaFaults {
                 systematic: 1.0,
                 spread_m: 0.0001,
                 spread_drift_m: 0.0001,
-                roughness_m: 0.00015,
+                roughness_m: 0.00018,
                 roughness_band_hz: [10.0, 14.0],
-                seam_m: 0.0005,
+                seam_m: 0.0006,
                 seam_decay_frames: 3,
             },
         }

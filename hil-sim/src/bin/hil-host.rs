@@ -3,7 +3,8 @@
 //! arguments and calls `host_core::session::serve` with the simulated world.
 
 use clap::Parser;
-use hil_sim::base_policy::LatencyModel;
+use hil_sim::base_policy::{LatencyModel, VlaFaults};
+use hil_sim::environment::SimulatorSettings;
 use hil_sim::host_core::ZeroActor;
 use hil_sim::host_core::session::{self, ServeConfig};
 use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
@@ -47,6 +48,10 @@ struct Args {
     /// and only a loopback address may be used.
     #[arg(long)]
     key: Option<std::path::PathBuf>,
+    /// A run's TOML file whose `[simulator.base_policy.<task>]` table sets the base
+    /// policy's faults (default: the task's calibrated ones).
+    #[arg(long, value_name = "FILE")]
+    simulator_settings: Option<std::path::PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -80,6 +85,16 @@ fn main() -> ExitCode {
     if let Some(p) = args.overrun_probability {
         latency.overrun_probability = p;
     }
+    let faults = match &args.simulator_settings {
+        Some(path) => match SimulatorSettings::from_run_file(path) {
+            Ok(settings) => settings.base_policy.faults(kind),
+            Err(e) => {
+                eprintln!("hil-host: --simulator-settings {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+        None => VlaFaults::calibrated(kind),
+    };
     let config = ServeConfig {
         listen: args.listen,
         loop_config: hil_sim::protocol::s1::LOOP,
@@ -94,7 +109,9 @@ fn main() -> ExitCode {
         key,
     };
     let world = SimWorld::new(kind);
-    let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);
+    let mut policy = PlantPolicy::new(world.clone())
+        .with_latency(latency)
+        .with_faults(faults);
     let mut watcher = PlantWatcher::new(world);
     let shutdown = AtomicBool::new(false);
     let served = session::serve(

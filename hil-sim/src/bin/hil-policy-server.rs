@@ -5,7 +5,8 @@
 //! `hil_sim::policy_server`.
 
 use clap::Parser;
-use hil_sim::base_policy::{LatencyModel, TOKEN_DIMS};
+use hil_sim::base_policy::{LatencyModel, TOKEN_DIMS, VlaFaults};
+use hil_sim::environment::SimulatorSettings;
 use hil_sim::policy_server::ServedSimPolicy;
 use hil_sim::tasks::TaskKind;
 use openpi::rmpv::Value;
@@ -30,6 +31,10 @@ struct Args {
     /// Reply at once instead of after the drawn latency.
     #[arg(long)]
     no_wait: bool,
+    /// A run's TOML file whose `[simulator.base_policy.<task>]` table sets the policy's
+    /// faults (default: the task's calibrated ones), as for the in-process runs of it.
+    #[arg(long, value_name = "FILE")]
+    simulator_settings: Option<std::path::PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -49,6 +54,16 @@ fn main() -> ExitCode {
         }
         latency.overrun_probability = p;
     }
+    let faults = match &args.simulator_settings {
+        Some(path) => match SimulatorSettings::from_run_file(path) {
+            Ok(settings) => settings.base_policy.faults(kind),
+            Err(e) => {
+                eprintln!("hil-policy-server: --simulator-settings {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+        None => VlaFaults::calibrated(kind),
+    };
     let listener = match TcpListener::bind(&args.listen) {
         Ok(l) => l,
         Err(e) => {
@@ -84,7 +99,7 @@ fn main() -> ExitCode {
     openpi::server::serve(
         listener,
         metadata,
-        move || ServedSimPolicy::new(kind, latency, wait),
+        move || ServedSimPolicy::new(kind, latency, wait).with_faults(faults),
         Arc::new(AtomicBool::new(false)),
     );
     ExitCode::SUCCESS

@@ -17,7 +17,9 @@
 //!
 //! **Base policy errors** (paper §4.5, "similar motion trajectories across different cap
 //! positions"): it adapts only 30 % of the way to the cap's position when grasping (the rest
-//! stays as an in-hand offset) and to the pen tip's meeting point when aligning.
+//! stays as an in-hand offset) and to the pen tip's meeting point when aligning. The
+//! calibrated base policy carries 1.1 times this error (`VlaFaults::systematic`: it adapts
+//! 23 % of the way).
 //!
 //! Episode: 150 frames (5 s).
 

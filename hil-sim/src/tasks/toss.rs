@@ -6,8 +6,11 @@
 //! **Motion.** The right arm approaches, grasps (gripper closed within 2.5 cm of the object
 //! centre), winds up, then swings along a straight line at 40° elevation: a raised-cosine
 //! acceleration over 15 frames (0.5 s), a 5-frame cruise during which the gripper opens, a
-//! follow-through. The object leaves with the hand's position and velocity at the sub-step
-//! at which the gripper aperture crosses one half; its flight is ballistic.
+//! follow-through. The object leaves at the sub-step at which the gripper aperture crosses
+//! one half, from the hand's position then and with the hand's mean velocity over the
+//! fingers' opening (from the moment they begin to part, about 50 ms): a loosening grip
+//! carries the object with the hand's motion over that time, not with one instant's
+//! vibration. Its flight is ballistic.
 //!
 //! **Success.** The object's centre crosses the bin's opening plane (0.30 m) inside the
 //! opening shrunk by half the object's half-extent on each side: the 12 cm × 7 cm opening
@@ -22,6 +25,9 @@
 //! **Base policy errors** (paper §4.5): release speed regresses toward the mid distance's
 //! (overshoots near bins, undershoots far ones) and runs 1 % short overall; the bearing
 //! drifts outward (left/right deviations on opposite sides) and with the object's position.
+//! The constants below are the errors at full size; the calibrated base policy carries
+//! 0.6 of them (`VlaFaults::systematic`), its sampling faults making up the rest of its
+//! failures.
 //!
 //! Episode: 126 frames (4.2 s); the object leaves at frame 97 and lands by frame 116.
 
@@ -61,8 +67,8 @@ pub const BIN_HEIGHT: f64 = 0.30;
 pub const BIN_OPENING: [f64; 2] = [0.12, 0.07];
 /// Object footprint: along the throw, across it, m.
 pub const OBJECT_SIZE: [f64; 2] = [0.07, 0.06];
-/// Gripper aperture (1 closed) below which the fingers have begun to part and the object
-/// follows the hand only on average.
+/// Gripper aperture (1 closed) below which the fingers have begun to part: from then on the
+/// object takes the hand's mean velocity.
 pub const PARTING_APERTURE: f64 = 0.99;
 /// Largest gripper-to-object distance at which a grasp holds, m.
 pub const GRASP_TOLERANCE: f64 = 0.025;
