@@ -296,25 +296,39 @@ mod tests {
             Some(&info),
             &[(SCENE_KEY.to_owned(), scene_value(&observed))],
         );
-        let mut served = ServedSimPolicy::new(kind, LatencyModel::S1, false);
-        let reply = served.infer(&value).unwrap();
-        let actions = NdArray::from_value(get(&reply, "actions").unwrap())
-            .unwrap()
-            .unwrap();
-        // The same policy in process, reseeded and shown the same picture.
-        let mut local = SimBasePolicy::new(kind, 1234);
-        let mut camera = r.state;
-        camera.0[OBS_BASE..OBS_BASE + OBS_DIMS]
-            .copy_from_slice(&observed.0[OBS_BASE..OBS_BASE + OBS_DIMS]);
-        local.see(&camera);
-        let want = local.infer(&r);
-        let got = actions.to_f32().unwrap();
-        let want: Vec<f32> = want.chunk.frames.iter().flat_map(|f| f.0).collect();
-        assert_eq!(got, want);
-        let token = NdArray::from_value(get(&reply, "rl_token").unwrap())
-            .unwrap()
-            .unwrap();
-        assert_eq!(token.shape(), &[crate::base_policy::TOKEN_DIMS]);
+        // The default (calibrated) model and another one given to the server: the same
+        // chunks as the policy in process with that model, and different ones from each.
+        let mut chunks = Vec::new();
+        for faults in [None, Some(VlaFaults::tidy(kind))] {
+            let mut served = ServedSimPolicy::new(kind, LatencyModel::S1, false);
+            if let Some(f) = faults {
+                served = served.with_faults(f);
+            }
+            let reply = served.infer(&value).unwrap();
+            let actions = NdArray::from_value(get(&reply, "actions").unwrap())
+                .unwrap()
+                .unwrap();
+            // The same policy in process, reseeded and shown the same picture.
+            let mut local = SimBasePolicy::new(kind, 1234)
+                .with_faults(faults.unwrap_or(VlaFaults::calibrated(kind)));
+            let mut camera = r.state;
+            camera.0[OBS_BASE..OBS_BASE + OBS_DIMS]
+                .copy_from_slice(&observed.0[OBS_BASE..OBS_BASE + OBS_DIMS]);
+            local.see(&camera);
+            let want = local.infer(&r);
+            let got = actions.to_f32().unwrap();
+            let want: Vec<f32> = want.chunk.frames.iter().flat_map(|f| f.0).collect();
+            assert_eq!(got, want);
+            let token = NdArray::from_value(get(&reply, "rl_token").unwrap())
+                .unwrap()
+                .unwrap();
+            assert_eq!(token.shape(), &[crate::base_policy::TOKEN_DIMS]);
+            chunks.push(got);
+        }
+        assert_ne!(
+            chunks[0], chunks[1],
+            "the server uses the model it was given"
+        );
     }
 
     #[test]

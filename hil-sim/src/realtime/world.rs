@@ -195,3 +195,39 @@ pub fn episode_specs(
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layout::proprio_only;
+
+    /// The real-time host's policy answers the first request of an episode with the chunk
+    /// the in-process policy of the same model gives.
+    #[test]
+    fn the_real_time_policy_is_the_in_process_model() {
+        let kind = TaskKind::PenCap;
+        let spec = &episode_specs(&[TaskConfig::new(kind, 4)], 1, 3, None, false)[0];
+        let task = Task::new(
+            TaskConfig::new(kind, 4),
+            &mut SimRng::new(spec.info.seed, Stream::Task),
+        );
+        let request = S1ChunkRequest {
+            episode: spec.info.episode,
+            seq: 0,
+            frame: 0,
+            state: proprio_only(&task.observe()),
+            committed: [task.hold_action(); crate::layout::BUDGET],
+        };
+        let mut chunks = Vec::new();
+        for faults in [VlaFaults::calibrated(kind), VlaFaults::tidy(kind)] {
+            let mut policy = PlantPolicy::new(SimWorld::new(kind)).with_faults(faults);
+            policy.begin(&spec.info);
+            let served = policy.infer(&request).map(|i| i.reference.frames);
+            let mut local = SimBasePolicy::new(kind, spec.info.seed).with_faults(faults);
+            local.see(&task.observe());
+            assert_eq!(served, Ok(local.infer(&request).chunk.frames));
+            chunks.push(served);
+        }
+        assert_ne!(chunks[0], chunks[1]);
+    }
+}
