@@ -16,11 +16,15 @@
 //!   [`SimBasePolicy`] is reseeded per episode in process), and the committed region the
 //!   chunk joins.
 //!
+//! The chunks carry the same faults as in process ([`VlaFaults`], the task's calibrated
+//! model unless [`ServedSimPolicy::with_faults`] gives another: `hil-policy-server
+//! --simulator-settings FILE` reads a run's `[simulator.base_policy]` tables).
+//!
 //! The reply: `actions` `float32 [32, 31]` (frame 0 is the request's frame), `rl_token`
 //! `float32 [256]`, `policy_timing` (`infer_ms`: the drawn latency) and the server's
 //! `server_timing`. The drawn latency is realised as a real wait before the reply.
 
-use crate::base_policy::{LatencyModel, SimBasePolicy};
+use crate::base_policy::{LatencyModel, SimBasePolicy, VlaFaults};
 use crate::environment::SimEnvironment;
 use crate::layout::{OBS_BASE, OBS_DIMS, State};
 use crate::sim_loop::CameraPolicy;
@@ -54,22 +58,34 @@ pub fn scene_value(observed: &State) -> Value {
 pub struct ServedSimPolicy {
     kind: TaskKind,
     latency: LatencyModel,
+    faults: VlaFaults,
     wait: bool,
     policy: SimBasePolicy,
     episode: Option<(u32, u64)>,
 }
 
 impl ServedSimPolicy {
-    /// The policy of `kind` with latency model `latency`; `wait`: realise each drawn
-    /// latency as a real wait before replying.
+    /// The policy of `kind` with latency model `latency` and the task's calibrated faults;
+    /// `wait`: realise each drawn latency as a real wait before replying.
     pub fn new(kind: TaskKind, latency: LatencyModel, wait: bool) -> Self {
         Self {
             kind,
             latency,
+            faults: VlaFaults::calibrated(kind),
             wait,
             policy: SimBasePolicy::new(kind, 0).with_latency(latency),
             episode: None,
         }
+    }
+}
+
+impl ServedSimPolicy {
+    /// Uses `faults` for the chunks' faults (the same model the in-process policy takes
+    /// from the simulator's settings).
+    pub fn with_faults(mut self, faults: VlaFaults) -> Self {
+        self.faults = faults;
+        self.policy = self.policy.with_faults(faults);
+        self
     }
 }
 
@@ -143,7 +159,9 @@ impl ServedPolicy for ServedSimPolicy {
         let started = Instant::now();
         let (request, seed, camera) = parse_request(observation)?;
         if self.episode != Some((request.episode, seed)) {
-            self.policy = SimBasePolicy::new(self.kind, seed).with_latency(self.latency);
+            self.policy = SimBasePolicy::new(self.kind, seed)
+                .with_latency(self.latency)
+                .with_faults(self.faults);
             self.episode = Some((request.episode, seed));
         }
         if let Some(observed) = camera {
@@ -278,25 +296,39 @@ mod tests {
             Some(&info),
             &[(SCENE_KEY.to_owned(), scene_value(&observed))],
         );
-        let mut served = ServedSimPolicy::new(kind, LatencyModel::S1, false);
-        let reply = served.infer(&value).unwrap();
-        let actions = NdArray::from_value(get(&reply, "actions").unwrap())
-            .unwrap()
-            .unwrap();
-        // The same policy in process, reseeded and shown the same picture.
-        let mut local = SimBasePolicy::new(kind, 1234);
-        let mut camera = r.state;
-        camera.0[OBS_BASE..OBS_BASE + OBS_DIMS]
-            .copy_from_slice(&observed.0[OBS_BASE..OBS_BASE + OBS_DIMS]);
-        local.see(&camera);
-        let want = local.infer(&r);
-        let got = actions.to_f32().unwrap();
-        let want: Vec<f32> = want.chunk.frames.iter().flat_map(|f| f.0).collect();
-        assert_eq!(got, want);
-        let token = NdArray::from_value(get(&reply, "rl_token").unwrap())
-            .unwrap()
-            .unwrap();
-        assert_eq!(token.shape(), &[crate::base_policy::TOKEN_DIMS]);
+        // The default (calibrated) model and another one given to the server: the same
+        // chunks as the policy in process with that model, and different ones from each.
+        let mut chunks = Vec::new();
+        for faults in [None, Some(VlaFaults::tidy(kind))] {
+            let mut served = ServedSimPolicy::new(kind, LatencyModel::S1, false);
+            if let Some(f) = faults {
+                served = served.with_faults(f);
+            }
+            let reply = served.infer(&value).unwrap();
+            let actions = NdArray::from_value(get(&reply, "actions").unwrap())
+                .unwrap()
+                .unwrap();
+            // The same policy in process, reseeded and shown the same picture.
+            let mut local = SimBasePolicy::new(kind, 1234)
+                .with_faults(faults.unwrap_or(VlaFaults::calibrated(kind)));
+            let mut camera = r.state;
+            camera.0[OBS_BASE..OBS_BASE + OBS_DIMS]
+                .copy_from_slice(&observed.0[OBS_BASE..OBS_BASE + OBS_DIMS]);
+            local.see(&camera);
+            let want = local.infer(&r);
+            let got = actions.to_f32().unwrap();
+            let want: Vec<f32> = want.chunk.frames.iter().flat_map(|f| f.0).collect();
+            assert_eq!(got, want);
+            let token = NdArray::from_value(get(&reply, "rl_token").unwrap())
+                .unwrap()
+                .unwrap();
+            assert_eq!(token.shape(), &[crate::base_policy::TOKEN_DIMS]);
+            chunks.push(got);
+        }
+        assert_ne!(
+            chunks[0], chunks[1],
+            "the server uses the model it was given"
+        );
     }
 
     #[test]

@@ -17,7 +17,9 @@
 //!
 //! **Base policy errors** (paper §4.5, "similar motion trajectories across different cap
 //! positions"): it adapts only 30 % of the way to the cap's position when grasping (the rest
-//! stays as an in-hand offset) and to the pen tip's meeting point when aligning.
+//! stays as an in-hand offset) and to the pen tip's meeting point when aligning. The
+//! calibrated base policy carries 1.1 times this error (`VlaFaults::systematic`: it adapts
+//! 23 % of the way).
 //!
 //! Episode: 150 frames (5 s).
 
@@ -167,9 +169,12 @@ impl Scene {
         let home_l = HOME[Effector::Left as usize];
         let home_r = HOME[Effector::Right as usize];
         let meet = self.meeting_point();
-        let gain = match skill {
-            Skill::Ideal => 1.0,
-            Skill::Base => ADAPTATION,
+        // The part of the variation it does not adapt to, scaled (k = 1: ADAPTATION).
+        let k = skill.error_scale();
+        let gain = if k == 0.0 {
+            1.0
+        } else {
+            ADAPTATION + (1.0 - k) * (1.0 - ADAPTATION)
         };
         // Where the hand goes for the cap, and where it believes the pen tip will be.
         let grasp = CAP_MEAN + (self.cap - CAP_MEAN) * gain;
