@@ -9,7 +9,7 @@
 use crate::actor::{Actor, DecisionInput};
 use crate::episode::DecisionEntry;
 use crate::operator::Operator;
-use crate::policy::{BasePolicy, PolicyError};
+use crate::policy::{BasePolicy, Inference, PolicyError};
 use protocol::S1ChunkRequest;
 
 /// What a decision produced.
@@ -28,8 +28,20 @@ pub fn decide(
     operator: &mut dyn Operator,
     request: &S1ChunkRequest,
 ) -> Result<Decided, PolicyError> {
+    decide_with(policy.infer(request), actor, operator, request)
+}
+
+/// The pipeline after the base policy: `inference` (the policy's answer to `request`,
+/// obtained by [`BasePolicy::infer`] or by submitting and polling) corrected by the actor,
+/// then offered to the operator. [`decide`] is this after `policy.infer`.
+pub fn decide_with(
+    inference: Result<Inference, PolicyError>,
+    actor: &mut dyn Actor,
+    operator: &mut dyn Operator,
+    request: &S1ChunkRequest,
+) -> Result<Decided, PolicyError> {
     let request = *request;
-    let inference = policy.infer(&request)?;
+    let inference = inference?;
     let mut chunk = inference.reference;
     let input = DecisionInput {
         request: &request,

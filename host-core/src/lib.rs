@@ -39,13 +39,13 @@ pub mod session;
 pub mod transition;
 
 pub use actor::{Actor, ActorError, DecisionInput, ResidualChunk, ZeroActor};
-pub use decision::{Decided, decide};
+pub use decision::{Decided, decide, decide_with};
 pub use environment::{EnvError, Environment};
 pub use episode::{
     ArmSmoothness, DecisionEntry, EpisodeInfo, EpisodeLog, EpisodePhase, LogError, Reset,
 };
 pub use operator::{NoOperator, Operator};
-pub use policy::{BasePolicy, Inference, PolicyError};
+pub use policy::{BasePolicy, Inference, PolicyError, Submitted};
 pub use protocol;
 pub use transition::{Shapes, Transition, TransitionError};
 

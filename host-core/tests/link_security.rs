@@ -340,7 +340,8 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
         .unwrap();
         (report, policy.seen)
     });
-    // Silent: connects and sends nothing (the handshake deadline, 2 s, drops it).
+    // Silent: connects and sends nothing. Its handshake runs beside the others, so it
+    // delays nobody; when the session starts it is turned away as busy.
     let silent = connect_retrying(addr);
     // Garbage instead of a Hello.
     {
@@ -371,20 +372,29 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
     next.send_raw(&frame);
     next.abort(1, 0);
     let (report, seen) = host.join().unwrap();
-    drop(silent);
+    // The silent peer got the busy refusal when the first session started.
+    let mut reply = HostLink::new(silent).unwrap();
+    assert!(matches!(
+        reply.recv_timeout(WAIT).unwrap(),
+        Some(HostMessage::HelloReply(HelloReply::Rejected(
+            HandshakeError::Busy
+        )))
+    ));
     assert_eq!(report.episodes.len(), 1);
     assert_eq!(report.episodes[0].requests.len(), 1);
     assert_eq!(seen, vec![0, 0], "once per session");
-    assert!(report.peers.busy >= 1, "{:?}", report.peers);
+    // The silent peer and the second controller at least.
+    assert!(report.peers.busy >= 2, "{:?}", report.peers);
     assert_eq!(
         report.peers,
         PeerCounters {
             sessions: 2,
-            refused: 2,
+            refused: 1,
             unauthenticated: 0,
             busy: report.peers.busy,
             lost: 1,
             forged: 0,
+            evicted: 0,
         }
     );
 }
@@ -608,4 +618,73 @@ fn forged_frames_below_the_bound_keep_the_session_and_the_bound_is_a_typed_error
     assert_eq!(counters.auth_rejected, MAX_AUTH_FAILURES);
     assert!(matches!(again, Err(LinkError::Forged { .. })), "{again:?}");
     assert!(matches!(send, Err(LinkError::Forged { .. })), "{send:?}");
+}
+
+#[test]
+fn fifty_idle_sockets_do_not_delay_the_controllers_handshake() {
+    const IDLE: usize = 50;
+    let key = Key::from_bytes([0x42; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let deadline = Duration::from_secs(4);
+    server.handshake_timeout = deadline;
+    let max = server.max_handshakes;
+    let addr = server.local_addr().unwrap();
+    let host = std::thread::spawn(move || {
+        // The baseline: a controller alone.
+        let first = server.next_session(WAIT).unwrap();
+        drop(first);
+        // Then one behind the idle sockets.
+        let second = server.next_session(Duration::from_secs(30)).unwrap();
+        drop(second);
+        server.peers()
+    });
+    let started = std::time::Instant::now();
+    let (_, alone) = Fake::connect(addr, &key);
+    let baseline = started.elapsed();
+    assert_eq!(alone, Ok(()));
+    // The host drops the first session at once and waits for the next controller.
+    std::thread::sleep(Duration::from_millis(50));
+    // Fifty sockets that never send a byte, and a few that drip half a Hello, one byte
+    // every 100 ms.
+    let idle: Vec<TcpStream> = (0..IDLE).map(|_| connect_retrying(addr)).collect();
+    let drip = std::thread::spawn(move || {
+        let mut drippers: Vec<TcpStream> = (0..5).map(|_| connect_retrying(addr)).collect();
+        for _ in 0..20 {
+            for d in &mut drippers {
+                let _ = std::io::Write::write_all(d, &[0x42]);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        drippers
+    });
+    std::thread::sleep(Duration::from_millis(100));
+    let started = std::time::Instant::now();
+    let mut verdict = Fake::connect(addr, &key).1;
+    // The first session may not be gone yet on a slow machine.
+    while verdict == Err(HandshakeError::Busy) {
+        std::thread::sleep(Duration::from_millis(20));
+        verdict = Fake::connect(addr, &key).1;
+    }
+    let behind_idle = started.elapsed();
+    assert_eq!(verdict, Ok(()));
+    eprintln!(
+        "handshake alone {baseline:?}, behind {IDLE} idle and 5 dripping sockets {behind_idle:?}"
+    );
+    // One after another, the idle sockets would have cost a handshake deadline each.
+    assert!(
+        behind_idle < deadline / 2,
+        "the controller's handshake took {behind_idle:?} behind idle sockets (alone: \
+         {baseline:?})"
+    );
+    let peers = host.join().unwrap();
+    drop(idle);
+    drop(drip.join().unwrap());
+    assert_eq!(peers.sessions, 2, "{peers:?}");
+    // At most `max` in flight: the rest were pushed out for newer connections, and those
+    // in flight when the session started were turned away as busy.
+    assert!(
+        peers.evicted >= (IDLE + 1 - max) as u64,
+        "{peers:?} with at most {max} in flight"
+    );
+    assert!(peers.busy >= 1, "{peers:?}");
 }

@@ -4,7 +4,8 @@ use crate::config::ClientConfig;
 use crate::connection::Connection;
 use crate::error::OpenpiError;
 use crate::msgpack::{Dtype, NdArray, get, unpack};
-use host_core::{BasePolicy, EpisodeInfo, Inference, PolicyError};
+use crate::stream::Wait;
+use host_core::{BasePolicy, EpisodeInfo, Inference, PolicyError, Submitted};
 use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON, STATE_DIMS};
 use protocol::{Action, Chunk, Intervention, S1ChunkRequest};
 use rmpv::Value;
@@ -45,9 +46,13 @@ pub struct Counters {
     pub wrong_shape: u64,
     /// Actions or token with NaN or infinity.
     pub non_finite: u64,
+    /// Actions or token beyond the configured magnitude limits.
+    pub out_of_range: u64,
+    /// Replies the server sent while none was owed (out of step with the requests).
+    pub out_of_step: u64,
     /// Replies that are not msgpack maps.
     pub malformed: u64,
-    /// Reply frames over the size cap.
+    /// Reply frames over the size cap, or split into more websocket frames than the cap.
     pub too_large: u64,
 }
 
@@ -62,12 +67,15 @@ pub struct ServerTiming {
 
 /// An openpi policy server (websocket, msgpack-numpy) as a [`BasePolicy`].
 ///
-/// Every request has [`ClientConfig::deadline_ms`] to be answered: a later reply is
-/// reported as an error (the controller then runs its late-chunk path: the previous
-/// chunk's tail, then a safe stop) and discarded when it comes. A lost connection is
-/// reopened on a later request, after a backoff that doubles from `reconnect_min_ms` to
-/// `reconnect_max_ms`. Every unusable reply is a typed [`OpenpiError`] (kept as
-/// [`OpenpiPolicy::last_error`]) and a counter; the next request goes on normally.
+/// Every request has [`ClientConfig::deadline_ms`] to be answered, as a whole, counted
+/// from the request: a later reply is reported as an error (the controller then runs its
+/// late-chunk path: the previous chunk's tail, then a safe stop) and discarded when it
+/// comes. A lost connection is reopened on a later request, after a backoff that doubles
+/// from `reconnect_min_ms` to `reconnect_max_ms`. Every unusable reply is a typed
+/// [`OpenpiError`] (kept as [`OpenpiPolicy::last_error`]) and a counter; the next request
+/// goes on normally. [`BasePolicy::submit`] and [`BasePolicy::poll`] send a request and
+/// read its reply without blocking, so a real-time loop keeps serving its controller
+/// while the request is out.
 pub struct OpenpiPolicy {
     config: ClientConfig,
     conn: Option<Connection>,
@@ -80,6 +88,15 @@ pub struct OpenpiPolicy {
     camera: Vec<(String, Value)>,
     token_dims: Option<usize>,
     timing: ServerTiming,
+    pending: Option<Pending>,
+}
+
+/// The request that is out.
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    request: S1ChunkRequest,
+    started: Instant,
+    deadline: Instant,
 }
 
 impl OpenpiPolicy {
@@ -101,12 +118,13 @@ impl OpenpiPolicy {
             camera: Vec::new(),
             token_dims: None,
             timing: ServerTiming::default(),
+            pending: None,
         })
     }
 
     /// Connects now (if not connected) and returns the server's metadata.
     pub fn connect(&mut self) -> Result<&Value, OpenpiError> {
-        self.ensure_connected()?;
+        self.ensure_connected(Duration::from_millis(self.config.connect_timeout_ms))?;
         Ok(self.metadata.get_or_insert(Value::Map(Vec::new())))
     }
 
@@ -140,6 +158,11 @@ impl OpenpiPolicy {
         self.timing
     }
 
+    /// Whether a request is out (submitted, not yet answered or given up).
+    pub fn is_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
     /// Gives the next requests what the cameras show: `value` under `key` (replacing a
     /// configured zero-filled image of that key). It goes to the policy server only.
     pub fn see(&mut self, key: &str, value: Value) {
@@ -154,7 +177,8 @@ impl OpenpiPolicy {
         build_request(&self.config, request, self.episode.as_ref(), &self.camera)
     }
 
-    fn ensure_connected(&mut self) -> Result<(), OpenpiError> {
+    /// Connects if not connected, the whole opening within `budget`.
+    fn ensure_connected(&mut self, budget: Duration) -> Result<(), OpenpiError> {
         if self.conn.is_some() {
             return Ok(());
         }
@@ -167,8 +191,7 @@ impl OpenpiPolicy {
                 });
             }
         }
-        let timeout = Duration::from_millis(self.config.connect_timeout_ms);
-        match Connection::open(&self.config.url, timeout, self.config.max_reply_bytes) {
+        match Connection::open(&self.config.url, budget, self.config.max_reply_bytes) {
             Ok((conn, metadata)) => {
                 self.counters.connects += 1;
                 self.conn = Some(conn);
@@ -192,35 +215,94 @@ impl OpenpiPolicy {
     }
 
     fn drop_connection(&mut self) {
-        if let Some(conn) = self.conn.take() {
+        if let Some(mut conn) = self.conn.take() {
+            self.counters.discarded_late += conn.take_discarded();
             conn.close();
         }
         self.counters.connection_losses += 1;
         self.schedule_reconnect();
     }
 
-    /// One inference, with the typed error.
+    /// One inference, with the typed error: [`Self::try_submit`], then the reply by the
+    /// request's deadline.
     pub fn try_infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, OpenpiError> {
-        let started = Instant::now();
-        let result = self.exchange(request, started);
-        match &result {
-            Ok(_) => self.counters.ok += 1,
-            Err(e) => {
-                self.count(e);
-                self.last_error = Some(e.clone());
-            }
-        }
-        result
+        self.try_submit(request)?;
+        let result = self.wait_reply();
+        self.record(result)
     }
 
-    fn exchange(
-        &mut self,
-        request: &S1ChunkRequest,
-        started: Instant,
-    ) -> Result<Inference, OpenpiError> {
-        let deadline_ms = self.config.deadline_ms;
-        let deadline = started + Duration::from_millis(deadline_ms);
-        self.ensure_connected()?;
+    /// Sends `request`; its reply is read by [`Self::try_poll`] (or by [`Self::try_infer`]).
+    /// Its deadline counts from now; if the connection must be opened first, that gets at
+    /// most the connect timeout and what is left of the deadline. A request still out is
+    /// abandoned first (its reply, when it comes, is discarded as late).
+    pub fn try_submit(&mut self, request: &S1ChunkRequest) -> Result<(), OpenpiError> {
+        if self.pending.is_some() {
+            self.abandon_pending();
+        }
+        let started = Instant::now();
+        let deadline = started + Duration::from_millis(self.config.deadline_ms);
+        let sent = self.send(request, deadline);
+        match sent {
+            Ok(()) => {
+                self.pending = Some(Pending {
+                    request: *request,
+                    started,
+                    deadline,
+                });
+                Ok(())
+            }
+            Err(e) => self.record(Err(e)).map(|_| ()),
+        }
+    }
+
+    /// The reply to the submitted request, if it has come (`None`: still out, and its
+    /// deadline not passed; also `None` when nothing is out). Never blocks.
+    pub fn try_poll(&mut self) -> Option<Result<Inference, OpenpiError>> {
+        let pending = self.pending?;
+        let conn = self.conn.as_mut()?;
+        let received = conn.recv(Wait::Poll);
+        self.counters.discarded_late += conn.take_discarded();
+        let result = match received {
+            Ok(Some(bytes)) => {
+                self.pending = None;
+                self.accept_reply(&pending, &bytes)
+            }
+            Ok(None) if Instant::now() >= pending.deadline => {
+                conn.abandon();
+                self.pending = None;
+                Err(OpenpiError::Late {
+                    deadline_ms: self.config.deadline_ms,
+                })
+            }
+            Ok(None) => return None,
+            Err(e) => {
+                self.pending = None;
+                self.drop_connection();
+                Err(e)
+            }
+        };
+        Some(self.record(result))
+    }
+
+    /// Gives up the request that is out: its reply, when it comes, is discarded as late.
+    pub fn abandon_pending(&mut self) {
+        if self.pending.take().is_some() {
+            if let Some(conn) = self.conn.as_mut() {
+                conn.abandon();
+            }
+            let e = OpenpiError::Late {
+                deadline_ms: self.config.deadline_ms,
+            };
+            self.count(&e);
+            self.last_error = Some(e);
+        }
+    }
+
+    /// Connects if needed, checks that the server is in step, and sends the request.
+    fn send(&mut self, request: &S1ChunkRequest, deadline: Instant) -> Result<(), OpenpiError> {
+        let connect = Duration::from_millis(self.config.connect_timeout_ms)
+            .min(deadline.saturating_duration_since(Instant::now()));
+        self.ensure_connected(connect)?;
         let value = self.request_value(request);
         let Some(conn) = self.conn.as_mut() else {
             return Err(OpenpiError::Io("not connected".to_owned()));
@@ -230,44 +312,65 @@ impl OpenpiPolicy {
             self.drop_connection();
             return Err(OpenpiError::Unresponsive(owed));
         }
-        if let Err(e) = conn.send(&value) {
+        // Late replies owed are read and discarded; anything more is out of step.
+        let checked = conn.check_in_step(Wait::Poll);
+        self.counters.discarded_late += conn.take_discarded();
+        let sent = checked.and_then(|()| conn.send(&value, deadline));
+        if let Err(e) = sent {
+            // Out of step, a text frame (openpi closes after it), a close, or a broken
+            // socket: this connection is done.
             self.drop_connection();
             return Err(e);
         }
         self.counters.requests += 1;
-        let received = conn.recv(deadline);
-        let bytes = match received {
-            Ok((bytes, stats)) => {
-                self.counters.discarded_late += u64::from(stats.discarded);
-                bytes
-            }
-            Err(OpenpiError::Late { .. }) => return Err(OpenpiError::Late { deadline_ms }),
-            Err(e) => {
-                // A text frame (openpi closes after it), a close, or a broken socket: this
-                // connection is done.
-                self.drop_connection();
-                return Err(e);
-            }
+        Ok(())
+    }
+
+    /// Blocks for the reply of the pending request, until its deadline.
+    fn wait_reply(&mut self) -> Result<Inference, OpenpiError> {
+        let Some(pending) = self.pending.take() else {
+            return Err(OpenpiError::Io("no request is out".to_owned()));
         };
-        let latency = started.elapsed();
-        let (reference, token, timing) = decode_reply(&self.config, &bytes, request)?;
-        self.timing = timing;
-        match self.token_dims {
-            Some(k) if k != token.len() => {
-                return Err(OpenpiError::WrongShape {
-                    key: self.config.reply.token_key.clone(),
-                    shape: vec![token.len()],
-                    expected: format!("[{k}] as in the earlier replies"),
-                });
+        let Some(conn) = self.conn.as_mut() else {
+            return Err(OpenpiError::Io("not connected".to_owned()));
+        };
+        let received = conn.recv(Wait::Until(pending.deadline));
+        self.counters.discarded_late += conn.take_discarded();
+        match received {
+            Ok(Some(bytes)) => self.accept_reply(&pending, &bytes),
+            Ok(None) | Err(OpenpiError::Late { .. }) => Err(OpenpiError::Late {
+                deadline_ms: self.config.deadline_ms,
+            }),
+            Err(e) => {
+                self.drop_connection();
+                Err(e)
             }
-            Some(_) => {}
-            None => self.token_dims = Some(token.len()),
         }
+    }
+
+    /// Decodes and checks the reply of `pending`.
+    fn accept_reply(&mut self, pending: &Pending, bytes: &[u8]) -> Result<Inference, OpenpiError> {
+        let latency = pending.started.elapsed();
+        let (reference, token, timing) =
+            check_reply(&self.config, bytes, &pending.request, &mut self.token_dims)?;
+        self.timing = timing;
         Ok(Inference {
             reference,
             token,
             latency,
         })
+    }
+
+    /// Counts the outcome and keeps its error.
+    fn record(&mut self, result: Result<Inference, OpenpiError>) -> Result<Inference, OpenpiError> {
+        match &result {
+            Ok(_) => self.counters.ok += 1,
+            Err(e) => {
+                self.count(e);
+                self.last_error = Some(e.clone());
+            }
+        }
+        result
     }
 
     fn count(&mut self, e: &OpenpiError) {
@@ -280,11 +383,14 @@ impl OpenpiPolicy {
             OpenpiError::WrongDtype { .. } => c.wrong_dtype += 1,
             OpenpiError::WrongShape { .. } => c.wrong_shape += 1,
             OpenpiError::NonFinite { .. } => c.non_finite += 1,
+            OpenpiError::OutOfRange { .. } => c.out_of_range += 1,
             OpenpiError::Malformed(_) => c.malformed += 1,
-            OpenpiError::TooLarge { .. } => c.too_large += 1,
+            OpenpiError::TooLarge { .. } | OpenpiError::TooFragmented { .. } => c.too_large += 1,
+            OpenpiError::OutOfStep => c.out_of_step += 1,
             // Connection outcomes are counted where they happen.
             OpenpiError::Config(_)
             | OpenpiError::Connect { .. }
+            | OpenpiError::OpenTimeout { .. }
             | OpenpiError::Backoff { .. }
             | OpenpiError::Metadata(_)
             | OpenpiError::Closed { .. }
@@ -299,7 +405,8 @@ impl BasePolicy for OpenpiPolicy {
     /// first request's deadline is not spent on the connection.
     fn begin(&mut self, episode: &EpisodeInfo) {
         self.episode = Some(*episode);
-        if let Err(e) = self.ensure_connected() {
+        if let Err(e) = self.ensure_connected(Duration::from_millis(self.config.connect_timeout_ms))
+        {
             self.last_error = Some(e);
         }
     }
@@ -307,6 +414,45 @@ impl BasePolicy for OpenpiPolicy {
     fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
         self.try_infer(request).map_err(PolicyError::from)
     }
+
+    fn submit(&mut self, request: &S1ChunkRequest) -> Submitted {
+        match self.try_submit(request) {
+            Ok(()) => Submitted::Pending,
+            Err(e) => Submitted::Done(Err(PolicyError::from(e))),
+        }
+    }
+
+    fn poll(&mut self) -> Option<Result<Inference, PolicyError>> {
+        self.try_poll().map(|r| r.map_err(PolicyError::from))
+    }
+
+    fn abandon(&mut self) {
+        self.abandon_pending();
+    }
+}
+
+/// Decodes and checks reply frame `bytes` for `request` as the client checks every reply
+/// ([`decode_reply`]), and that its token has the width of the earlier replies
+/// (`token_dims`, set by the first reply). The probe runs this same check.
+pub fn check_reply(
+    config: &ClientConfig,
+    bytes: &[u8],
+    request: &S1ChunkRequest,
+    token_dims: &mut Option<usize>,
+) -> Result<(protocol::S1Chunk, Vec<f32>, ServerTiming), OpenpiError> {
+    let (reference, token, timing) = decode_reply(config, bytes, request)?;
+    match *token_dims {
+        Some(k) if k != token.len() => {
+            return Err(OpenpiError::WrongShape {
+                key: config.reply.token_key.clone(),
+                shape: vec![token.len()],
+                expected: format!("[{k}] as in the earlier replies"),
+            });
+        }
+        Some(_) => {}
+        None => *token_dims = Some(token.len()),
+    }
+    Ok((reference, token, timing))
 }
 
 /// Decodes reply frame `bytes` for `request` as the client does every reply: the S1
@@ -465,10 +611,19 @@ fn read_actions(
                 }
                 None => held.0[d],
             };
+            let index = row * cols + config.column(d).unwrap_or(0);
             if !x.is_finite() {
                 return Err(OpenpiError::NonFinite {
                     key: key.to_owned(),
-                    index: row * cols + config.column(d).unwrap_or(0),
+                    index,
+                });
+            }
+            if x.abs() > reply.max_abs_action {
+                return Err(OpenpiError::OutOfRange {
+                    key: key.to_owned(),
+                    index,
+                    value: *x,
+                    limit: reply.max_abs_action,
                 });
             }
         }
@@ -490,7 +645,17 @@ fn read_token(config: &ClientConfig, fields: &[(Value, Value)]) -> Result<Vec<f3
     }
     match float_array(fields, key)? {
         Some(a) if a.shape().len() == 1 || a.shape().iter().filter(|&&n| n != 1).count() <= 1 => {
-            finite_f32(&a, key)
+            let values = finite_f32(&a, key)?;
+            let limit = config.reply.max_abs_token;
+            match values.iter().position(|x| x.abs() > limit) {
+                Some(index) => Err(OpenpiError::OutOfRange {
+                    key: key.to_owned(),
+                    index,
+                    value: values[index],
+                    limit,
+                }),
+                None => Ok(values),
+            }
         }
         Some(a) => Err(OpenpiError::WrongShape {
             key: key.to_owned(),

@@ -37,6 +37,16 @@ use thiserror::Error;
 /// The default largest reply frame: 1 MiB, some 250 times an S1 chunk with its token.
 pub const DEFAULT_MAX_REPLY_BYTES: usize = 1 << 20;
 
+/// Longest `deadline_ms` accepted: a minute (S1's budget is 200 ms).
+pub const MAX_DEADLINE_MS: u64 = 60_000;
+/// Longest `connect_timeout_ms` and `reconnect_max_ms` accepted: ten minutes.
+pub const MAX_TIMEOUT_MS: u64 = 600_000;
+/// Largest `max_reply_bytes` accepted: 256 MiB.
+pub const MAX_MAX_REPLY_BYTES: usize = 256 << 20;
+/// Largest magnitude limit accepted for actions and tokens: its square is still far from
+/// overflowing `f32`.
+pub const MAX_MAGNITUDE_LIMIT: f32 = 1.0e6;
+
 /// The client's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -110,6 +120,11 @@ pub struct ReplyConfig {
     /// Frames `[0, n)` of the chunk are the request's committed actions (the executor
     /// runs those anyway), as real-time chunking's inpainting would make them.
     pub keep_committed: bool,
+    /// Largest |S1 action value| accepted (after scale and offset); a larger one refuses
+    /// the reply ([`crate::OpenpiError::OutOfRange`]).
+    pub max_abs_action: f32,
+    /// Largest |RL token value| accepted.
+    pub max_abs_token: f32,
 }
 
 impl Default for ClientConfig {
@@ -151,6 +166,8 @@ impl Default for ReplyConfig {
             scale: Vec::new(),
             offset: Vec::new(),
             keep_committed: true,
+            max_abs_action: 1.0e3,
+            max_abs_token: 1.0e4,
         }
     }
 }
@@ -180,12 +197,21 @@ impl ClientConfig {
         if !self.url.starts_with("ws://") {
             return bad(format!("url {:?}: only ws:// is spoken", self.url));
         }
-        if self.deadline_ms == 0 || self.connect_timeout_ms == 0 {
-            return bad("deadline_ms and connect_timeout_ms must be positive".to_owned());
+        if !(1..=MAX_DEADLINE_MS).contains(&self.deadline_ms) {
+            return bad(format!("deadline_ms must be in 1..={MAX_DEADLINE_MS}"));
         }
-        if self.max_reply_bytes < 1024 {
+        for (name, ms) in [
+            ("connect_timeout_ms", self.connect_timeout_ms),
+            ("reconnect_min_ms", self.reconnect_min_ms.max(1)),
+            ("reconnect_max_ms", self.reconnect_max_ms.max(1)),
+        ] {
+            if !(1..=MAX_TIMEOUT_MS).contains(&ms) {
+                return bad(format!("{name} must be in 1..={MAX_TIMEOUT_MS}"));
+            }
+        }
+        if !(1024..=MAX_MAX_REPLY_BYTES).contains(&self.max_reply_bytes) {
             return bad(format!(
-                "max_reply_bytes {} is too small for any reply",
+                "max_reply_bytes {} must be in 1024..={MAX_MAX_REPLY_BYTES}",
                 self.max_reply_bytes
             ));
         }
@@ -241,6 +267,16 @@ impl ClientConfig {
         if r.scale.iter().chain(&r.offset).any(|x| !x.is_finite()) {
             return bad("reply.scale and reply.offset must be finite".to_owned());
         }
+        for (name, limit) in [
+            ("max_abs_action", r.max_abs_action),
+            ("max_abs_token", r.max_abs_token),
+        ] {
+            if !(limit > 0.0 && limit <= MAX_MAGNITUDE_LIMIT) {
+                return bad(format!(
+                    "reply.{name} {limit} must be in (0, {MAX_MAGNITUDE_LIMIT:e}]"
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -287,6 +323,11 @@ mod tests {
             "[reply]\naction_dims = 7",
             "[reply]\nmin_frames = 33",
             "max_reply_bytes = 10",
+            "deadline_ms = 18446744073709551615",
+            "connect_timeout_ms = 600001",
+            "[reply]\nmax_abs_action = 1e39",
+            "[reply]\nmax_abs_token = 0.0",
+            "[reply]\nmax_abs_token = nan",
         ] {
             assert!(ClientConfig::from_toml_str(bad).is_err(), "{bad}");
         }

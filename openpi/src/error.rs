@@ -4,6 +4,30 @@ use crate::msgpack::WireError;
 use host_core::PolicyError;
 use thiserror::Error;
 
+/// The step of opening a connection that its timeout ran out in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OpenStage {
+    /// Looking up the server's name.
+    Resolve,
+    /// The TCP connection.
+    Tcp,
+    /// The websocket's HTTP upgrade.
+    Upgrade,
+    /// The server's first frame, its metadata.
+    Metadata,
+}
+
+impl core::fmt::Display for OpenStage {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            Self::Resolve => "name lookup",
+            Self::Tcp => "TCP connection",
+            Self::Upgrade => "websocket upgrade",
+            Self::Metadata => "metadata frame",
+        })
+    }
+}
+
 /// Why an inference through the server gave no chunk.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum OpenpiError {
@@ -24,7 +48,16 @@ pub enum OpenpiError {
         /// Time left before the next attempt.
         wait_ms: u64,
     },
-    /// The server's first frame (its metadata) did not come, or is not msgpack.
+    /// Opening the connection (name lookup, TCP, upgrade and metadata together) took
+    /// longer than the connect timeout; `stage` is where it was.
+    #[error("policy server: no {stage} within the {timeout_ms} ms connect timeout")]
+    OpenTimeout {
+        /// Where the time ran out.
+        stage: OpenStage,
+        /// The connect timeout.
+        timeout_ms: u64,
+    },
+    /// The server's first frame (its metadata) is not msgpack.
     #[error("policy server metadata: {0}")]
     Metadata(String),
     /// The server sent a text frame: openpi's server sends the policy's traceback so,
@@ -52,6 +85,19 @@ pub enum OpenpiError {
     /// connection is dropped.
     #[error("the policy server left {0} requests unanswered; connection dropped")]
     Unresponsive(u32),
+    /// The server sent a reply while none was owed: it answers out of step with the
+    /// requests (two replies to one, say), and the connection is dropped, since no later
+    /// reply could be matched to its request.
+    #[error(
+        "the policy server sent a reply no request was waiting for (out of step); connection dropped"
+    )]
+    OutOfStep,
+    /// A reply split into more websocket frames than the cap.
+    #[error("reply split into more than {max} websocket frames")]
+    TooFragmented {
+        /// The cap ([`crate::stream::MAX_FRAGMENTS`]).
+        max: u32,
+    },
     /// A reply frame above the configured size cap.
     #[error("reply frame larger than {max} bytes")]
     TooLarge {
@@ -102,6 +148,20 @@ pub enum OpenpiError {
         /// What was expected.
         expected: String,
     },
+    /// A value beyond the configured magnitude limit (after the configured scale and
+    /// offset, for actions): no joint position, no embedding is that large, and such a
+    /// value would overflow the learner's arithmetic.
+    #[error("reply `{key}` has {value:e} at element {index}, beyond the limit of ±{limit:e}")]
+    OutOfRange {
+        /// The reply key.
+        key: String,
+        /// Row-major element index.
+        index: usize,
+        /// The value.
+        value: f32,
+        /// The configured limit.
+        limit: f32,
+    },
     /// A NaN or infinite value (after the configured scale and offset, for actions).
     #[error("reply `{key}` has a non-finite value at element {index}")]
     NonFinite {
@@ -125,7 +185,10 @@ impl OpenpiError {
                 | Self::WrongDtype { .. }
                 | Self::WrongShape { .. }
                 | Self::NonFinite { .. }
+                | Self::OutOfRange { .. }
                 | Self::TooLarge { .. }
+                | Self::TooFragmented { .. }
+                | Self::OutOfStep
         )
     }
 }

@@ -14,9 +14,12 @@
 //!   policy's `hil-policy-server`).
 //! * [`probe`]: connect, send a few requests, summarise the answers.
 //!
-//! Everything read from a socket is untrusted: reply frames are capped
-//! ([`ClientConfig::max_reply_bytes`]), numpy sizes are checked with checked arithmetic,
-//! and every unusable reply is a typed [`OpenpiError`] and a counter, never a panic.
+//! Everything read from a socket is untrusted: every operation has a deadline as a whole
+//! ([`stream`]), reply frames are capped ([`ClientConfig::max_reply_bytes`]) and so is
+//! their number of websocket fragments, numpy sizes are checked with checked arithmetic,
+//! values are finite and within configured magnitudes, replies are matched to requests,
+//! and every unusable reply is a typed [`OpenpiError`] and a counter, never a panic. The
+//! probe checks replies with the client's own code ([`client::check_reply`]).
 
 pub mod client;
 pub mod config;
@@ -25,9 +28,10 @@ pub mod error;
 pub mod msgpack;
 pub mod probe;
 pub mod server;
+pub mod stream;
 
 pub use client::{Counters, OpenpiPolicy, ServerTiming};
 pub use config::{ClientConfig, ConfigError};
-pub use error::OpenpiError;
+pub use error::{OpenStage, OpenpiError};
 pub use msgpack::{Dtype, NdArray, NpScalar, WireError};
 pub use rmpv;

@@ -1,10 +1,11 @@
 //! `probe`: connect to a server, send a few requests and summarise what it answers.
 
-use crate::client::{build_request, float_array, zero_request};
+use crate::client::{build_request, check_reply, float_array, zero_request};
 use crate::config::ClientConfig;
 use crate::connection::Connection;
 use crate::error::OpenpiError;
-use crate::msgpack::{Dtype, NdArray, NpScalar, get, unpack};
+use crate::msgpack::{Dtype, NdArray, NpScalar, unpack};
+use crate::stream::Wait;
 use rmpv::Value;
 use serde_json::json;
 use std::time::{Duration, Instant};
@@ -63,8 +64,17 @@ pub fn percentile(values: &[f64], p: f64) -> f64 {
     v[rank.clamp(1, v.len()) - 1]
 }
 
+/// How long the probe listens after the last reply for one more that no request asked
+/// for (a server that answers twice is out of step).
+pub const QUIET_AFTER_MS: u64 = 100;
+
 /// Connects to `config.url`, sends `requests` requests (`request`, or by default the
-/// configured mapping's zero-filled S1 request) and waits up to `timeout` for each reply.
+/// configured mapping's zero-filled S1 request) and waits up to `timeout` for each reply
+/// as a whole. Each reply is checked as the client checks it ([`check_reply`]: actions'
+/// shape, dtype, finiteness and magnitude; the token's dtype, finiteness, magnitude and
+/// width), so a server the client would refuse fails the probe with the client's error.
+/// A reply no request asked for, up to [`QUIET_AFTER_MS`] after the last, fails it too
+/// ([`OpenpiError::OutOfStep`]).
 pub fn probe(
     config: &ClientConfig,
     requests: usize,
@@ -76,7 +86,8 @@ pub fn probe(
         Duration::from_millis(config.connect_timeout_ms),
         config.max_reply_bytes,
     )?;
-    let default = build_request(config, &zero_request(), None, &[]);
+    let s1 = zero_request();
+    let default = build_request(config, &s1, None, &[]);
     let request = request.unwrap_or(&default);
     let mut report = ProbeReport {
         metadata: to_json(&metadata),
@@ -85,37 +96,47 @@ pub fn probe(
         latencies_ms: Vec::new(),
     };
     let timeout_ms = u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX);
+    let late = || OpenpiError::Late {
+        deadline_ms: timeout_ms,
+    };
+    let mut token_dims = None;
     for _ in 0..requests.max(1) {
         let start = Instant::now();
-        conn.send(request)?;
-        let (bytes, _) = conn.recv(start + timeout).map_err(|e| match e {
-            OpenpiError::Late { .. } => OpenpiError::Late {
-                deadline_ms: timeout_ms,
-            },
-            other => other,
+        let deadline = start.checked_add(timeout).ok_or_else(|| {
+            OpenpiError::Config(format!("a timeout of {timeout_ms} ms is out of range"))
         })?;
+        conn.check_in_step(Wait::Poll)?;
+        conn.send(request, deadline)?;
+        let bytes = match conn.recv(Wait::Until(deadline)) {
+            Ok(Some(bytes)) => bytes,
+            Ok(None) | Err(OpenpiError::Late { .. }) => return Err(late()),
+            Err(e) => return Err(e),
+        };
         report
             .latencies_ms
             .push(start.elapsed().as_secs_f64() * 1000.0);
-        let reply = unpack(&bytes).map_err(|e| OpenpiError::Malformed(e.to_string()))?;
-        let Value::Map(fields) = &reply else {
-            return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
-        };
-        let key = config.reply.actions_key.as_str();
-        let actions = float_array(fields, key)?.ok_or_else(|| OpenpiError::MissingActions {
-            key: key.to_owned(),
-        })?;
-        report.action_shape = actions.shape().to_vec();
-        report.rl_token_dims = match get(fields, &config.reply.token_key) {
-            Some(v) => match NdArray::from_value(v) {
-                Ok(Some(t)) => t.len(),
-                _ => 0,
-            },
-            None => 0,
-        };
+        let (_, token, _) = check_reply(config, &bytes, &s1, &mut token_dims)?;
+        report.rl_token_dims = token.len();
+        report.action_shape = sent_shape(config, &bytes)?;
     }
+    conn.check_in_step(Wait::Until(
+        Instant::now() + Duration::from_millis(QUIET_AFTER_MS),
+    ))?;
     conn.close();
     Ok(report)
+}
+
+/// The shape of a reply's actions as sent (before any mapping).
+fn sent_shape(config: &ClientConfig, bytes: &[u8]) -> Result<Vec<usize>, OpenpiError> {
+    let reply = unpack(bytes).map_err(|e| OpenpiError::Malformed(e.to_string()))?;
+    let Value::Map(fields) = &reply else {
+        return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
+    };
+    let key = config.reply.actions_key.as_str();
+    let actions = float_array(fields, key)?.ok_or_else(|| OpenpiError::MissingActions {
+        key: key.to_owned(),
+    })?;
+    Ok(actions.shape().to_vec())
 }
 
 /// A msgpack value as JSON: numpy arrays and scalars become
@@ -243,6 +264,7 @@ fn json_array(map: &serde_json::Map<String, serde_json::Value>) -> Result<NdArra
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use crate::msgpack::get;
 
     #[test]
     fn the_line_has_the_documented_keys_in_order() {

@@ -17,25 +17,27 @@
 //! What the host saw becomes an [`EpisodeSummary`], and its [`EpisodeSummary::log`] is the
 //! learner's [`EpisodeLog`].
 
-use super::key::{KeyError, check_unauthenticated, random_nonce};
+use super::handshake::{
+    self, HANDSHAKE_TIMEOUT, Handshake, Handshaken, Handshakes, MAX_HANDSHAKES, Progress,
+};
+use super::key::{KeyError, check_unauthenticated};
 use super::link::{Link, LinkCounters, LinkError};
 use super::{RESET_EPISODE_BASE, min_jerk};
 use crate::Action;
 use crate::actor::Actor;
-use crate::decision::decide;
+use crate::decision::decide_with;
 use crate::episode::{DecisionEntry, EpisodeInfo, EpisodeLog};
 use crate::operator::Operator;
-use crate::policy::BasePolicy;
+use crate::policy::{BasePolicy, Inference, PolicyError, Submitted};
 use core::fmt;
-use protocol::auth::{hello_tag, verify_hello_tag};
 use protocol::framing::S1_CONTROLLER_FRAME_MAX;
 use protocol::s1::{ACTION_DIMS, BUDGET, HORIZON};
 use protocol::{
     Chunk, ControllerMessage, EpisodeEnd, EpisodeStart, Fault, FaultKind, HandshakeError, Hello,
-    HelloReply, HostMessage, Intervention, Key, Lateness, Limits, LoopConfig, Outcome, Role,
-    S1Chunk, S1ChunkRequest, S1ControllerMessage, S1ExecReport, S1HostMessage, SessionKeys,
-    Telemetry, answer_hello,
+    HelloReply, HostMessage, Intervention, Key, Lateness, Limits, LoopConfig, Outcome, S1Chunk,
+    S1ChunkRequest, S1ControllerMessage, S1ExecReport, S1HostMessage, Telemetry,
 };
+use std::collections::VecDeque;
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -210,11 +212,9 @@ pub struct HostSession {
     pub silence_timeout: Duration,
 }
 
-/// How long a connected peer has for the whole handshake (`Hello`, then `Auth`).
-pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(2);
-
 /// Waits up to `timeout` for a controller on `listener` and runs the handshake with it
-/// ([`handshake`], within [`HANDSHAKE_TIMEOUT`]).
+/// ([`handshake()`], within [`HANDSHAKE_TIMEOUT`]). One connection only: a server that must
+/// outlive idle or hostile peers is a [`Server`].
 pub fn accept(
     listener: &TcpListener,
     config: &LoopConfig,
@@ -256,50 +256,18 @@ pub fn handshake(
     key: &Key,
     timeout: Duration,
 ) -> Result<HostSession, HostError> {
-    let deadline = Instant::now() + timeout;
-    let left = || deadline.saturating_duration_since(Instant::now());
-    let mut link = ControllerLink::new(stream).map_err(HostError::Io)?;
-    let hello = match link.recv_timeout(left())? {
-        Some(ControllerMessage::Hello(h)) => h,
-        Some(_) => {
-            return Err(HostError::NoHello(
-                "the controller's first message is not Hello",
-            ));
+    handshake::run(stream, peer, config, key, timeout).map(HostSession::from)
+}
+
+impl From<Handshaken> for HostSession {
+    fn from(done: Handshaken) -> Self {
+        Self {
+            link: done.link,
+            hello: done.hello,
+            peer: Some(done.peer),
+            silence_timeout: Duration::from_secs(5),
         }
-        None => return Err(HostError::NoHello("no Hello in time")),
-    };
-    let nonce = random_nonce()?;
-    let reply = answer_hello(&hello, config, nonce);
-    let msg: S1HostMessage = HostMessage::HelloReply(reply);
-    link.send(&msg)?;
-    if let HelloReply::Rejected(e) = reply {
-        return Err(HostError::Handshake(e));
     }
-    let tag = match link.recv_timeout(left())? {
-        Some(ControllerMessage::Auth(tag)) => tag,
-        Some(_) => {
-            return Err(HostError::NoHello(
-                "the controller's second message is not Auth",
-            ));
-        }
-        None => return Err(HostError::NoHello("no Auth in time")),
-    };
-    if !verify_hello_tag(key, Role::Controller, &hello, &nonce, &tag) {
-        let refusal: S1HostMessage =
-            HostMessage::HelloReply(HelloReply::Rejected(HandshakeError::Unauthenticated));
-        // The peer may be gone already; the refusal is a courtesy.
-        let _ = link.send(&refusal);
-        return Err(HostError::Handshake(HandshakeError::Unauthenticated));
-    }
-    let proof: S1HostMessage = HostMessage::Auth(hello_tag(key, Role::Host, &hello, &nonce));
-    link.send(&proof)?;
-    link.authenticate(SessionKeys::new(key, Role::Host, &hello.nonce, &nonce));
-    Ok(HostSession {
-        link,
-        hello,
-        peer: Some(peer),
-        silence_timeout: Duration::from_secs(5),
-    })
 }
 
 /// What a [`Server`] did with the peers that connected.
@@ -319,6 +287,9 @@ pub struct PeerCounters {
     /// Sessions dropped because the peer kept sending frames that failed authentication
     /// ([`super::link::MAX_AUTH_FAILURES`]; counted in `lost` too).
     pub forged: u64,
+    /// Handshakes closed to make room for a newer connection, with
+    /// [`Server::max_handshakes`] in flight ([`super::handshake::Handshakes`]).
+    pub evicted: u64,
 }
 
 /// Answers every connection with `Rejected(Busy)` and closes it, while a session runs.
@@ -381,16 +352,22 @@ fn refuse(stream: TcpStream, frame: &[u8]) {
     let _ = std::io::Read::read(&mut stream, &mut sink);
 }
 
-/// A host that outlives bad peers: it listens on, one controller session at a time. A
-/// connection whose handshake fails (wrong or no key included) is counted and dropped;
-/// while a session runs, further connections get `Rejected(Busy)`; a session whose link is
-/// lost or silent ends and the next controller is awaited.
+/// A host that outlives bad peers: it listens on, one controller session at a time.
+/// Waiting for a controller, it runs the handshakes of every connection side by side (up
+/// to [`Self::max_handshakes`], each within [`Self::handshake_timeout`]), so idle or slow
+/// sockets cannot delay a real controller; the first to complete gets the session, and
+/// the others still in flight are answered `Rejected(Busy)`. A connection whose handshake
+/// fails (wrong or no key included) is counted and dropped; while a session runs, further
+/// connections get `Rejected(Busy)`; a session whose link is lost or silent ends and the
+/// next controller is awaited.
 pub struct Server {
     listener: TcpListener,
     loop_config: LoopConfig,
     key: Key,
-    /// Deadline of each connection's handshake.
+    /// Deadline of each connection's whole handshake ([`HANDSHAKE_TIMEOUT`] by default).
     pub handshake_timeout: Duration,
+    /// Handshakes in flight at once ([`MAX_HANDSHAKES`] by default).
+    pub max_handshakes: usize,
     /// Silence timeout of each session ([`HostSession::silence_timeout`]).
     pub silence_timeout: Duration,
     peers: PeerCounters,
@@ -409,6 +386,7 @@ impl Server {
             loop_config,
             key,
             handshake_timeout: HANDSHAKE_TIMEOUT,
+            max_handshakes: MAX_HANDSHAKES,
             silence_timeout: Duration::from_secs(5),
             peers: PeerCounters::default(),
             busy: Arc::new(AtomicU64::new(0)),
@@ -427,35 +405,54 @@ impl Server {
     pub fn next_session(&mut self, timeout: Duration) -> Result<HostSession, HostError> {
         self.stop_refusing();
         let deadline = Instant::now() + timeout;
-        loop {
-            let (stream, peer) = accept_stream(&self.listener, deadline)?;
-            match handshake(
-                stream,
-                peer,
-                &self.loop_config,
-                &self.key,
-                self.handshake_timeout,
-            ) {
-                Ok(mut session) => {
-                    session.silence_timeout = self.silence_timeout;
-                    self.peers.sessions += 1;
-                    self.refuser = Some(
-                        BusyRefuser::start(&self.listener, Arc::clone(&self.busy))
-                            .map_err(HostError::Io)?,
-                    );
-                    return Ok(session);
+        self.listener.set_nonblocking(true).map_err(HostError::Io)?;
+        let mut handshakes = Handshakes::new(self.max_handshakes);
+        let result = loop {
+            match self.listener.accept() {
+                Ok((stream, peer)) => {
+                    let started =
+                        Handshake::start(stream, peer, Instant::now(), self.handshake_timeout);
+                    match started {
+                        Ok(h) => handshakes.push(h),
+                        Err(e) => eprintln!("host: refused {peer}: {e}"),
+                    }
+                    // Every connection waiting is taken before the handshakes step.
+                    continue;
                 }
-                Err(HostError::Handshake(HandshakeError::Unauthenticated)) => {
-                    self.peers.unauthenticated += 1;
-                    eprintln!("host: refused {peer}: it does not hold the link key");
-                }
-                Err(e) if e.is_peer_fault() => {
-                    self.peers.refused += 1;
-                    eprintln!("host: refused {peer}: {e}");
-                }
-                Err(e) => return Err(e),
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+                Err(e) => break Err(HostError::Io(e)),
             }
-        }
+            let now = Instant::now();
+            match handshakes.step(&self.loop_config, &self.key, now) {
+                Some(Progress::Done(done)) => break Ok(HostSession::from(done)),
+                Some(Progress::Failed(peer, e)) => match e {
+                    HostError::Handshake(HandshakeError::Unauthenticated) => {
+                        self.peers.unauthenticated += 1;
+                        eprintln!("host: refused {peer}: it does not hold the link key");
+                    }
+                    e if e.is_peer_fault() => {
+                        self.peers.refused += 1;
+                        eprintln!("host: refused {peer}: {e}");
+                    }
+                    e => break Err(e),
+                },
+                None if now > deadline => break Err(HostError::AcceptTimeout),
+                // Far below a frame while peers are in flight; idle, a relaxed poll.
+                None if handshakes.is_empty() => std::thread::sleep(Duration::from_millis(2)),
+                None => std::thread::sleep(Duration::from_micros(200)),
+            }
+        };
+        self.peers.evicted += handshakes.evicted;
+        // The others in flight would be refused as busy a moment later; they are now.
+        self.busy
+            .fetch_add(handshakes.turn_away_all(), Ordering::Relaxed);
+        let mut session = result?;
+        session.silence_timeout = self.silence_timeout;
+        self.peers.sessions += 1;
+        self.refuser = Some(
+            BusyRefuser::start(&self.listener, Arc::clone(&self.busy)).map_err(HostError::Io)?,
+        );
+        Ok(session)
     }
 
     /// The current session ended with a lost or silent link: counts it and stops the busy
@@ -492,8 +489,15 @@ impl Drop for Server {
 
 /// What drives one episode's chunks and decides its end.
 trait Driver {
-    /// The chunk for `request` and the delay to send it after (`None`: no chunk).
-    fn answer(&mut self, request: &S1ChunkRequest) -> Option<(S1Chunk, Duration)>;
+    /// Takes `request` (received at `at`) to answer; its answer comes from [`Self::poll`].
+    fn ask(&mut self, request: &S1ChunkRequest, at: Instant);
+    /// The next answer that is ready, if any.
+    fn poll(&mut self) -> Option<Answer>;
+    /// Whether a request is still being answered (the loop then looks for its answer
+    /// often).
+    fn busy(&self) -> bool;
+    /// The episode is decided: requests still out are given up.
+    fn abandon(&mut self);
     /// The decisions made so far (empty for a reset move).
     fn take_decisions(&mut self) -> Vec<DecisionEntry>;
     /// Issued frames `[first, first + frames.len())`, confirmed; `Some` ends the episode.
@@ -502,7 +506,28 @@ trait Driver {
     fn frames_stepped(&self) -> u32;
 }
 
+/// A driver's answer to one request.
+#[allow(
+    clippy::large_enum_variant,
+    reason = "one per request, moved once into the send queue"
+)]
+enum Answer {
+    /// Send `chunk` at `at` (its request's arrival plus the inference latency, `delay`).
+    Chunk {
+        chunk: S1Chunk,
+        at: Instant,
+        delay: Duration,
+    },
+    /// No chunk for that request (the controller goes on with what it has).
+    Withheld,
+}
+
+/// How often the loop looks for the answer of a request that is out.
+const POLL_WHILE_OUT: Duration = Duration::from_millis(1);
+
 /// A task episode: every request through the decision pipeline, the operator watching.
+/// The base policy's inference is submitted and polled, so the link is served while a
+/// request is out; requests that come meanwhile wait their turn.
 struct TaskDriver<'a> {
     policy: &'a mut dyn BasePolicy,
     actor: &'a mut dyn Actor,
@@ -510,15 +535,103 @@ struct TaskDriver<'a> {
     decisions: Vec<DecisionEntry>,
     limit: u32,
     stepped: u32,
+    /// Requests not answered yet, oldest first, with their arrival; the first one is
+    /// with the policy while `out`.
+    waiting: VecDeque<(S1ChunkRequest, Instant)>,
+    out: bool,
+    ready: VecDeque<Answer>,
+}
+
+impl<'a> TaskDriver<'a> {
+    fn new(
+        policy: &'a mut dyn BasePolicy,
+        actor: &'a mut dyn Actor,
+        operator: &'a mut dyn Operator,
+        limit: u32,
+    ) -> Self {
+        Self {
+            policy,
+            actor,
+            operator,
+            decisions: Vec::new(),
+            limit,
+            stepped: 0,
+            waiting: VecDeque::new(),
+            out: false,
+            ready: VecDeque::new(),
+        }
+    }
+
+    /// Collects the answer of the request that is out, and submits the next one.
+    fn progress(&mut self) {
+        loop {
+            if self.out {
+                let Some(result) = self.policy.poll() else {
+                    return;
+                };
+                self.out = false;
+                if let Some((request, at)) = self.waiting.pop_front() {
+                    self.finish(result, &request, at);
+                }
+            }
+            let Some(&(request, at)) = self.waiting.front() else {
+                return;
+            };
+            match self.policy.submit(&request) {
+                Submitted::Done(result) => {
+                    self.waiting.pop_front();
+                    self.finish(result, &request, at);
+                }
+                Submitted::Pending => self.out = true,
+            }
+        }
+    }
+
+    /// The rest of the pipeline (actor, operator) on the policy's answer.
+    fn finish(
+        &mut self,
+        inference: Result<Inference, PolicyError>,
+        request: &S1ChunkRequest,
+        at: Instant,
+    ) {
+        match decide_with(inference, self.actor, self.operator, request) {
+            Ok(decided) => {
+                let entry = decided.entry;
+                // The latency counts from the request: a policy server's client has
+                // already spent it when it answers.
+                self.ready.push_back(Answer::Chunk {
+                    chunk: entry.chunk,
+                    at: at + entry.latency,
+                    delay: entry.latency,
+                });
+                self.decisions.push(entry);
+            }
+            Err(_) => self.ready.push_back(Answer::Withheld),
+        }
+    }
 }
 
 impl Driver for TaskDriver<'_> {
-    fn answer(&mut self, request: &S1ChunkRequest) -> Option<(S1Chunk, Duration)> {
-        let decided = decide(self.policy, self.actor, self.operator, request).ok()?;
-        let entry = decided.entry;
-        let answer = (entry.chunk, entry.latency);
-        self.decisions.push(entry);
-        Some(answer)
+    fn ask(&mut self, request: &S1ChunkRequest, at: Instant) {
+        self.waiting.push_back((*request, at));
+        self.progress();
+    }
+
+    fn poll(&mut self) -> Option<Answer> {
+        self.progress();
+        self.ready.pop_front()
+    }
+
+    fn busy(&self) -> bool {
+        self.out || !self.waiting.is_empty()
+    }
+
+    fn abandon(&mut self) {
+        if self.out {
+            self.policy.abandon();
+            self.out = false;
+        }
+        self.waiting.clear();
     }
 
     fn take_decisions(&mut self) -> Vec<DecisionEntry> {
@@ -551,6 +664,7 @@ struct ResetDriver {
     target: Action,
     start: Option<Action>,
     stepped: u32,
+    ready: Option<Answer>,
 }
 
 impl ResetDriver {
@@ -570,7 +684,7 @@ impl Driver for ResetDriver {
         Vec::new()
     }
 
-    fn answer(&mut self, request: &S1ChunkRequest) -> Option<(S1Chunk, Duration)> {
+    fn ask(&mut self, request: &S1ChunkRequest, at: Instant) {
         if self.start.is_none() {
             self.start = Some(request.committed[0]);
         }
@@ -589,8 +703,22 @@ impl Driver for ResetDriver {
             intervention: Intervention::None,
         };
         // Answered at once: the move is planned, not inferred.
-        Some((chunk, Duration::ZERO))
+        self.ready = Some(Answer::Chunk {
+            chunk,
+            at,
+            delay: Duration::ZERO,
+        });
     }
+
+    fn poll(&mut self) -> Option<Answer> {
+        self.ready.take()
+    }
+
+    fn busy(&self) -> bool {
+        false
+    }
+
+    fn abandon(&mut self) {}
 
     fn on_frames(&mut self, _first: u32, frames: &[Action]) -> Option<Outcome> {
         self.stepped += frames.len() as u32;
@@ -654,6 +782,7 @@ impl HostSession {
                     target,
                     start: None,
                     stepped: 0,
+                    ready: None,
                 };
                 self.drive(reset.episode, &mut reset)?.frames
             }
@@ -662,14 +791,7 @@ impl HostSession {
         policy.begin(&spec.info);
         actor.begin(&spec.info);
         operator.begin(&spec.info);
-        let mut driver = TaskDriver {
-            policy,
-            actor,
-            operator,
-            decisions: Vec::new(),
-            limit: spec.max_frames,
-            stepped: 0,
-        };
+        let mut driver = TaskDriver::new(policy, actor, operator, spec.max_frames);
         let mut summary = self.drive(episode, &mut driver)?;
         summary.reset_frames = reset_frames;
         Ok(summary)
@@ -687,7 +809,14 @@ impl HostSession {
         drive.limits = Some(self.hello.limits);
         let mut last_heard = Instant::now();
         while drive.decided.is_none() {
-            let wait = drive.send_due(&mut self.link, Instant::now())?;
+            drive.collect(driver);
+            let mut wait = drive.send_due(&mut self.link, Instant::now())?;
+            if driver.busy() {
+                // A request is out: its answer is looked for between short reads, and
+                // the controller's messages (its faults, its safe stop) are read and
+                // handled meanwhile.
+                wait = wait.min(POLL_WHILE_OUT);
+            }
             let Some(msg) = self.link.recv_timeout(wait)? else {
                 if last_heard.elapsed() > self.silence_timeout {
                     return Err(HostError::Silent(last_heard.elapsed()));
@@ -697,6 +826,8 @@ impl HostSession {
             last_heard = Instant::now();
             drive.on_message(msg, driver);
         }
+        // Decided with a request out (a safe stop, a label): its answer is not waited for.
+        driver.abandon();
         let mut s = drive.finish(driver);
         if s.controller_end.is_none() {
             let end: S1HostMessage = HostMessage::EpisodeEnd(EpisodeEnd {
@@ -752,14 +883,7 @@ pub fn drive_recorded(
     policy.begin(info);
     actor.begin(info);
     operator.begin(info);
-    let mut driver = TaskDriver {
-        policy,
-        actor,
-        operator,
-        decisions: Vec::new(),
-        limit: max_frames,
-        stepped: 0,
-    };
+    let mut driver = TaskDriver::new(policy, actor, operator, max_frames);
     let mut drive = EpisodeDrive::new(info.episode);
     drive.limits = limits;
     for msg in messages {
@@ -767,6 +891,13 @@ pub fn drive_recorded(
             break;
         }
         drive.on_message(msg, &mut driver);
+        // Each request is answered before the next message, as a policy that infers in
+        // the call answers it (one that submits answers by its deadline).
+        drive.collect(&mut driver);
+        while driver.busy() {
+            std::thread::sleep(POLL_WHILE_OUT);
+            drive.collect(&mut driver);
+        }
     }
     drive.finish(&mut driver)
 }
@@ -1017,12 +1148,18 @@ impl EpisodeDrive {
             s.committed_mismatches = s.committed_mismatches.saturating_add(1);
         }
         s.requests.push(r);
-        // The latency counts from the request: a policy that blocks for its inference (a
-        // policy server's client) has already spent it when it returns.
-        let asked = Instant::now();
-        match driver.answer(&r) {
-            Some((chunk, d)) => self.queue.push((asked + d, chunk, d)),
-            None => s.withheld = s.withheld.saturating_add(1),
+        driver.ask(&r, Instant::now());
+    }
+
+    /// Queues the chunks the driver has answered, counting the requests it gave none.
+    fn collect(&mut self, driver: &mut dyn Driver) {
+        while let Some(answer) = driver.poll() {
+            match answer {
+                Answer::Chunk { chunk, at, delay } => self.queue.push((at, chunk, delay)),
+                Answer::Withheld => {
+                    self.summary.withheld = self.summary.withheld.saturating_add(1);
+                }
+            }
         }
     }
 

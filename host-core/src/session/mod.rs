@@ -21,14 +21,16 @@
 //!   labels the outcome. Before each episode the host may move the robot to the episode's
 //!   start pose with a short reset episode (a minimum-jerk move from the measured pose).
 
+pub mod handshake;
 pub mod host;
 pub mod key;
 pub mod link;
 
+pub use handshake::{HANDSHAKE_TIMEOUT, MAX_HANDSHAKES};
 pub use host::{
-    ControllerLink, EpisodeSpec, EpisodeSummary, HANDSHAKE_TIMEOUT, HostError, HostReport,
-    HostSession, LISTENING_LINE, PeerCounters, PeerValueError, RESET_FRAMES, STATE_ABS_MAX, Server,
-    accept, drive_recorded, handshake, issued_frames, listen,
+    ControllerLink, EpisodeSpec, EpisodeSummary, HostError, HostReport, HostSession,
+    LISTENING_LINE, PeerCounters, PeerValueError, RESET_FRAMES, STATE_ABS_MAX, Server, accept,
+    drive_recorded, handshake, issued_frames, listen,
 };
 pub use key::{
     KeyError, check_unauthenticated, key_or_public, random_nonce, read_key, write_new_key,
