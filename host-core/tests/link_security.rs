@@ -12,7 +12,8 @@ use host_core::session::{
     Server,
 };
 use host_core::{
-    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, Reset, ZeroActor,
+    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, Reset, Submitted,
+    ZeroActor,
 };
 use protocol::auth::hello_tag;
 use protocol::framing::{S1_HOST_FRAME_MAX, encode_sealed};
@@ -687,4 +688,92 @@ fn fifty_idle_sockets_do_not_delay_the_controllers_handshake() {
         "{peers:?} with at most {max} in flight"
     );
     assert!(peers.busy >= 1, "{peers:?}");
+}
+
+/// A policy server's client in miniature: each request is out for `delay` before its
+/// answer comes, through `submit` and `poll` (as `openpi::OpenpiPolicy` does it).
+struct Slow {
+    delay: Duration,
+    out: Option<(S1ChunkRequest, std::time::Instant)>,
+    inner: ScriptedPolicy,
+    submitted: Vec<u32>,
+    abandoned: u32,
+}
+
+impl BasePolicy for Slow {
+    fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
+        std::thread::sleep(self.delay);
+        self.inner.infer(request)
+    }
+    fn submit(&mut self, request: &S1ChunkRequest) -> Submitted {
+        self.submitted.push(request.seq);
+        self.out = Some((*request, std::time::Instant::now()));
+        Submitted::Pending
+    }
+    fn poll(&mut self) -> Option<Result<Inference, PolicyError>> {
+        let (request, at) = self.out?;
+        if at.elapsed() < self.delay {
+            return None;
+        }
+        self.out = None;
+        Some(self.inner.infer(&request))
+    }
+    fn abandon(&mut self) {
+        self.out = None;
+        self.abandoned += 1;
+    }
+}
+
+#[test]
+fn the_controllers_fault_and_safe_stop_are_handled_while_a_request_is_out() {
+    let key = Key::from_bytes([0x37; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let addr = server.local_addr().unwrap();
+    let out_for = Duration::from_secs(5);
+    let host = std::thread::spawn(move || {
+        let mut session = server.next_session(WAIT).unwrap();
+        let mut policy = Slow {
+            delay: out_for,
+            out: None,
+            inner: ScriptedPolicy::default(),
+            submitted: Vec::new(),
+            abandoned: 0,
+        };
+        let summary = session
+            .run_episode(&spec(4), &mut policy, &mut ZeroActor, &mut NoOperator)
+            .unwrap();
+        (summary, policy.submitted, policy.abandoned)
+    });
+    let (mut controller, verdict) = Fake::connect(addr, &key);
+    assert_eq!(verdict, Ok(()));
+    controller.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 4));
+    let asked = std::time::Instant::now();
+    let first = controller.sealed(&request(4, 0));
+    controller.send_raw(&first);
+    // The chunk does not come; the controller runs its tail, then safe-stops.
+    std::thread::sleep(Duration::from_millis(100));
+    let second = controller.sealed(&request(4, 1));
+    controller.send_raw(&second);
+    let fault = controller.sealed(&ControllerMessage::Fault(protocol::Fault {
+        episode: 4,
+        frame: 2 * BUDGET as u32,
+        kind: protocol::FaultKind::TailExhausted,
+    }));
+    controller.send_raw(&fault);
+    controller.abort(4, 2 * BUDGET as u32);
+    let (summary, submitted, abandoned) = host.join().unwrap();
+    let took = asked.elapsed();
+    // Ended by the controller's safe stop, not by the policy's answer.
+    assert!(
+        took < out_for / 2,
+        "the episode ended {took:?} after the request; the policy was out for {out_for:?}"
+    );
+    assert_eq!(summary.outcome, Outcome::Aborted);
+    assert!(summary.safe_stopped(), "{:?}", summary.faults);
+    assert!(summary.controller_end.is_some());
+    assert_eq!(summary.requests.len(), 2, "both requests were read");
+    // The second request waited its turn behind the first, which was given up.
+    assert_eq!(submitted, vec![0]);
+    assert_eq!(abandoned, 1);
+    assert!(summary.decisions.is_empty() && summary.sent.is_empty());
 }

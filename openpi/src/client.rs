@@ -348,11 +348,15 @@ impl OpenpiPolicy {
         }
     }
 
-    /// Decodes and checks the reply of `pending`.
+    /// Decodes and checks the reply of `pending`. A reply that echoes another request is
+    /// out of step: the connection is dropped (no later reply could be trusted).
     fn accept_reply(&mut self, pending: &Pending, bytes: &[u8]) -> Result<Inference, OpenpiError> {
         let latency = pending.started.elapsed();
-        let (reference, token, timing) =
-            check_reply(&self.config, bytes, &pending.request, &mut self.token_dims)?;
+        let checked = check_reply(&self.config, bytes, &pending.request, &mut self.token_dims);
+        if let Err(OpenpiError::OutOfStep) = checked {
+            self.drop_connection();
+        }
+        let (reference, token, timing) = checked?;
         self.timing = timing;
         Ok(Inference {
             reference,
@@ -466,6 +470,9 @@ pub fn decode_reply(
     let Value::Map(fields) = &reply else {
         return Err(OpenpiError::Malformed("the reply is not a map".to_owned()));
     };
+    if config.request.s1_fields {
+        check_echo(fields, request)?;
+    }
     let timing = server_timing(fields);
     let reference = read_actions(config, fields, request)?;
     let token = read_token(config, fields)?;
@@ -664,6 +671,22 @@ fn read_token(config: &ClientConfig, fields: &[(Value, Value)]) -> Result<Vec<f3
         }),
         None => Ok(Vec::new()),
     }
+}
+
+/// A reply that echoes the request's `s1/episode` and `s1/seq` (this crate's server does;
+/// openpi's stock server does not) must echo this request's: another's is out of step.
+fn check_echo(fields: &[(Value, Value)], request: &S1ChunkRequest) -> Result<(), OpenpiError> {
+    for (key, want) in [
+        ("s1/episode", u64::from(request.episode)),
+        ("s1/seq", u64::from(request.seq)),
+    ] {
+        if let Some(v) = get(fields, key)
+            && v.as_u64() != Some(want)
+        {
+            return Err(OpenpiError::OutOfStep);
+        }
+    }
+    Ok(())
 }
 
 fn server_timing(fields: &[(Value, Value)]) -> ServerTiming {

@@ -88,6 +88,11 @@ pub fn probe(
     )?;
     let s1 = zero_request();
     let default = build_request(config, &s1, None, &[]);
+    // A request of the caller's own is not the S1 request the echo check compares with.
+    let mut check = config.clone();
+    if request.is_some() {
+        check.request.s1_fields = false;
+    }
     let request = request.unwrap_or(&default);
     let mut report = ProbeReport {
         metadata: to_json(&metadata),
@@ -115,7 +120,7 @@ pub fn probe(
         report
             .latencies_ms
             .push(start.elapsed().as_secs_f64() * 1000.0);
-        let (_, token, _) = check_reply(config, &bytes, &s1, &mut token_dims)?;
+        let (_, token, _) = check_reply(&check, &bytes, &s1, &mut token_dims)?;
         report.rl_token_dims = token.len();
         report.action_shape = sent_shape(config, &bytes)?;
     }

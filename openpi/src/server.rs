@@ -1,6 +1,8 @@
 //! The serving side of the same protocol, as openpi's `WebsocketPolicyServer` behaves:
 //! the metadata as the first binary frame; per binary request, the policy's reply map with
-//! `server_timing` (`infer_ms`, and `prev_total_ms` from the second request on); on an
+//! `server_timing` (`infer_ms`, and `prev_total_ms` from the second request on) and the
+//! request's `s1/episode` and `s1/seq` if it had them (so the client can match the reply
+//! to its request); on an
 //! error in the policy, its text as a text frame, then a close with code 1011. `GET
 //! /healthz` answers 200. One thread per connection, each with its own policy.
 
@@ -125,10 +127,16 @@ fn handle<P: ServedPolicy>(
             Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
         };
         let infer_start = Instant::now();
+        let echo = observation.as_ref().map(echo_of).unwrap_or_default();
         let reply = observation.and_then(|o| policy.infer(&o));
         let infer = infer_start.elapsed();
         match reply {
             Ok(mut fields) => {
+                for (key, value) in echo {
+                    if crate::msgpack::get(&fields, key.as_str().unwrap_or_default()).is_none() {
+                        fields.push((key, value));
+                    }
+                }
                 let mut timing = vec![(Value::from("infer_ms"), Value::from(ms(infer)))];
                 if let Some(p) = prev_total {
                     timing.push((Value::from("prev_total_ms"), Value::from(ms(p))));
@@ -153,6 +161,22 @@ fn handle<P: ServedPolicy>(
             }
         }
     }
+}
+
+/// The request's `s1/episode` and `s1/seq`, echoed in its reply so the client can match
+/// the reply to its request (openpi's protocol has no request ids).
+fn echo_of(observation: &Value) -> Vec<(Value, Value)> {
+    let Value::Map(fields) = observation else {
+        return Vec::new();
+    };
+    ["s1/episode", "s1/seq"]
+        .into_iter()
+        .filter_map(|key| {
+            crate::msgpack::get(fields, key)
+                .filter(|v| v.as_u64().is_some())
+                .map(|v| (Value::from(key), v.clone()))
+        })
+        .collect()
 }
 
 /// Flushes a close and waits briefly for the peer's.

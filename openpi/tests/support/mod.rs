@@ -29,6 +29,8 @@ pub enum Step {
     Drop,
     /// Never answers (keeps reading).
     Silence,
+    /// Sends these bytes as a binary frame twice (a server out of step).
+    Twice(Vec<u8>),
 }
 
 pub type Script = dyn Fn(usize, &Value) -> Step + Send + Sync;
@@ -103,6 +105,9 @@ pub fn start(metadata: Value, script: Box<Script>) -> Peer {
                             std::thread::sleep(Duration::from_millis(50));
                             return;
                         }
+                        Step::Twice(b) => ws
+                            .send(Message::Binary(b.clone().into()))
+                            .and_then(|()| ws.send(Message::Binary(b.into()))),
                         Step::Drop => return,
                         Step::Silence => Ok(()),
                     };
