@@ -161,22 +161,23 @@ fn the_probe_gives_up_a_dripping_reply_at_its_timeout() {
     );
 }
 
-/// Upgrades, then answers each request with the first frame of a message and empty
+/// Upgrades, then answers the first request with the first frame of a message and empty
 /// continuation frames, one every 25 ms, never the last.
 fn slow_continuations(stream: TcpStream) {
     let Some(mut ws) = upgrade(stream) else {
         return;
     };
-    while read_request(&mut ws).is_some() {
-        let raw = ws.get_mut();
-        if raw.write_all(&frame(false, 2, &[0x80])).is_err() {
+    if read_request(&mut ws).is_none() {
+        return;
+    }
+    let raw = ws.get_mut();
+    if raw.write_all(&frame(false, 2, &[0x80])).is_err() {
+        return;
+    }
+    loop {
+        std::thread::sleep(Duration::from_millis(25));
+        if raw.write_all(&frame(false, 0, &[])).is_err() {
             return;
-        }
-        loop {
-            std::thread::sleep(Duration::from_millis(25));
-            if raw.write_all(&frame(false, 0, &[])).is_err() {
-                return;
-            }
         }
     }
 }
@@ -424,7 +425,8 @@ fn the_probe_refuses_what_the_client_refuses() {
             .unwrap()
             .to_value(),
     ));
-    let cases: Vec<(&str, Vec<u8>, fn(&OpenpiError) -> bool)> = vec![
+    type Case = (&'static str, Vec<u8>, fn(&OpenpiError) -> bool);
+    let cases: Vec<Case> = vec![
         (
             "NaN actions",
             actions_reply(f32s(vec![HORIZON, ACTION_DIMS], f32::NAN)),
