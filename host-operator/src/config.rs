@@ -29,7 +29,8 @@
 //!                      # "udp": a leader arm's pose stream (crate::pose_stream)
 //!
 //! [teleop.udp]         # only read with source = "udp"
-//! listen = "127.0.0.1:9870"  # the address the datagrams come to (IP:port)
+//! listen = "127.0.0.1:9870"  # the address the datagrams come to (IP:port); loopback unless a key is set
+//! # key = "link.key"   # the project's key file (smoothrl keygen): every datagram authenticated
 //! # sender = "192.168.1.20" # if set, datagrams from any other address are dropped
 //! timeout_ms = 100     # a pose older than this is not followed: the target holds
 //! max_speed = 0.5      # each mapped dim moves towards the pose at most this per second
@@ -44,6 +45,7 @@ use protocol::s1::{ACTION_DIMS, RESIDUAL_BOUND, TRAINABLE_DIMS};
 use serde::Deserialize;
 use std::collections::HashSet;
 use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
 
 /// The whole mapping.
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
@@ -191,8 +193,13 @@ pub enum TeleopKind {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UdpPoseConfig {
-    /// The address the datagrams come to, `IP:port` (port 0: any free port).
+    /// The address the datagrams come to, `IP:port` (port 0: any free port). Without a
+    /// key it must be a loopback address.
     pub listen: String,
+    /// The project's key file (`smoothrl keygen`): every datagram must then carry its MAC
+    /// (format 2, [`crate::pose_stream`]). Without one the stream is unauthenticated and
+    /// listens on loopback only.
+    pub key: Option<PathBuf>,
     /// If set, datagrams from any other address are dropped (and counted).
     pub sender: Option<IpAddr>,
     /// A pose older than this is not followed: the target holds where the robot is.
@@ -208,6 +215,7 @@ impl Default for UdpPoseConfig {
     fn default() -> Self {
         Self {
             listen: "127.0.0.1:9870".to_owned(),
+            key: None,
             sender: None,
             timeout_ms: 100,
             max_speed: 0.5,
@@ -235,8 +243,11 @@ impl UdpPoseConfig {
     /// Checks the address, the numbers and the map (also with `source = "velocity"`, so
     /// a typo shows before anyone switches source).
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.listen.parse::<SocketAddr>().is_err() {
+        let Ok(listen) = self.listen.parse::<SocketAddr>() else {
             return Err(ConfigError::Listen(self.listen.clone()));
+        };
+        if self.key.is_none() && !listen.ip().is_loopback() {
+            return Err(ConfigError::Unauthenticated(self.listen.clone()));
         }
         let out_of_range = |name, value: f32, why| ConfigError::OutOfRange { name, value, why };
         if !(1..=10_000).contains(&self.timeout_ms) {
@@ -308,6 +319,12 @@ pub enum ConfigError {
         /// The dim asked for.
         dim: usize,
     },
+    /// `[teleop.udp] listen` is not a loopback address and no key is set.
+    #[error(
+        "operator mapping: [teleop.udp] listen = {0:?}: without a key the pose stream \
+         listens on loopback only (set [teleop.udp] key to a key file from `smoothrl keygen`)"
+    )]
+    Unauthenticated(String),
     /// `[teleop.udp] listen` is not an `IP:port`.
     #[error(
         "operator mapping: [teleop.udp] listen = {0:?}: not an IP:port (for example 0.0.0.0:9870)"
@@ -404,13 +421,17 @@ impl OperatorConfig {
                 let u = &self.teleop.udp;
                 format!(
                     "operator teleop: leader poses over udp on {} ({} values per datagram, \
-                     timeout {} ms, at most {}/s per dim{})",
+                     timeout {} ms, at most {}/s per dim{}, {})",
                     u.listen,
                     u.mapping().len(),
                     u.timeout_ms,
                     u.max_speed,
                     u.sender
-                        .map_or(String::new(), |s| format!(", only from {s}"))
+                        .map_or(String::new(), |s| format!(", only from {s}")),
+                    u.key.as_ref().map_or_else(
+                        || "unauthenticated: loopback only".to_owned(),
+                        |k| format!("authenticated with {}", k.display())
+                    )
                 )
             }
         }
@@ -485,12 +506,13 @@ mod tests {
     fn the_udp_source_is_chosen_and_mapped_in_the_file() {
         let config = OperatorConfig::from_toml_str(
             "[teleop]\nsource = \"udp\"\n[teleop.udp]\nlisten = \"0.0.0.0:9000\"\n\
-             sender = \"10.0.0.2\"\nmap = [{ dim = 0 }, { dim = 9, scale = -1.0, offset = 0.2 }]\n",
+             key = \"link.key\"\nsender = \"10.0.0.2\"\nmap = [{ dim = 0 }, { dim = 9, scale = -1.0, offset = 0.2 }]\n",
         )
         .expect("valid");
         assert_eq!(config.teleop.source, TeleopKind::Udp);
         let udp = &config.teleop.udp;
         assert_eq!(udp.sender, Some("10.0.0.2".parse().expect("ip")));
+        assert_eq!(udp.key.as_deref(), Some(std::path::Path::new("link.key")));
         assert_eq!(udp.mapping().len(), 2);
         assert_eq!(
             (udp.map[1].dim, udp.map[1].scale, udp.map[1].offset),
@@ -530,6 +552,7 @@ mod tests {
                 "[teleop.udp]\nlisten = \"localhost:9870\"\n",
                 "not an IP:port",
             ),
+            ("[teleop.udp]\nlisten = \"0.0.0.0:9870\"\n", "loopback only"),
             ("[teleop.udp]\ntimeout_ms = 0\n", "timeout_ms"),
             ("[teleop.udp]\nmax_speed = 0.0\n", "max_speed"),
             (

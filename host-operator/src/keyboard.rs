@@ -38,6 +38,14 @@ pub enum DeviceError {
         /// What binding it said.
         source: std::io::Error,
     },
+    /// The leader pose stream's key file could not be read (or is unsafe, or not a key).
+    #[error("leader pose stream on udp {listen}: {source}")]
+    PoseKey {
+        /// `[teleop.udp] listen`.
+        listen: String,
+        /// Why the key was refused.
+        source: host_core::session::KeyError,
+    },
     /// No gamepad: the library failed, or none is connected.
     #[error("gamepad: {0}")]
     Gamepad(String),

@@ -44,11 +44,21 @@ pub fn from_config(config: &TeleopConfig) -> Result<Box<dyn TeleopSource>, Devic
     match config.source {
         TeleopKind::Velocity => Ok(Box::new(VelocityTarget)),
         TeleopKind::Udp => {
-            let source =
-                UdpPoseSource::start(&config.udp).map_err(|source| DeviceError::PoseStream {
+            let key = match &config.udp.key {
+                Some(path) => Some(host_core::session::read_key(path).map_err(|source| {
+                    DeviceError::PoseKey {
+                        listen: config.udp.listen.clone(),
+                        source,
+                    }
+                })?),
+                None => None,
+            };
+            let source = UdpPoseSource::start(&config.udp, key).map_err(|source| {
+                DeviceError::PoseStream {
                     listen: config.udp.listen.clone(),
                     source,
-                })?;
+                }
+            })?;
             Ok(Box::new(source))
         }
     }

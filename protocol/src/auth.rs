@@ -33,6 +33,8 @@ pub const AUTH_OVERHEAD: usize = COUNTER_LEN + TAG_LEN;
 const HELLO_LABEL: &[u8] = b"smoothrl-hello";
 /// Domain separation of the frame tags.
 const FRAME_LABEL: &[u8] = b"smoothrl-frame";
+/// Domain separation of the leader's pose datagrams (`host-operator`'s pose stream).
+const POSE_LABEL: &[u8] = b"smoothrl-pose";
 
 /// The pre-shared key. Its `Debug` does not show it.
 #[derive(Clone, PartialEq, Eq)]
@@ -157,6 +159,20 @@ pub fn verify_hello_tag<const D: usize>(
 fn constant_time_eq(a: &[u8; TAG_LEN], b: &[u8; TAG_LEN]) -> bool {
     let diff = a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y));
     core::hint::black_box(diff) == 0
+}
+
+/// `HMAC(key, "smoothrl-pose" ‖ datagram)`, truncated: the tag a leader arm's pose
+/// datagram carries after its bytes (`host-operator`'s pose stream, format version 2).
+pub fn pose_tag(key: &Key, datagram: &[u8]) -> Tag {
+    let mut mac = key.mac();
+    mac.update(POSE_LABEL);
+    mac.update(datagram);
+    truncate(mac)
+}
+
+/// Whether `tag` is [`pose_tag`] of `datagram` (compared in constant time).
+pub fn verify_pose_tag(key: &Key, datagram: &[u8], tag: &Tag) -> bool {
+    constant_time_eq(&pose_tag(key, datagram).0, &tag.0)
 }
 
 /// Why an authenticated frame was refused.
@@ -402,6 +418,20 @@ mod tests {
                 last: 3
             })
         );
+    }
+
+    #[test]
+    fn pose_tags_bind_key_bytes_and_their_domain() {
+        let key = Key::from_bytes([7; KEY_LEN]);
+        let tag = pose_tag(&key, b"SRLP");
+        assert!(verify_pose_tag(&key, b"SRLP", &tag));
+        assert!(!verify_pose_tag(&key, b"SRLQ", &tag));
+        assert!(!verify_pose_tag(&Key::PUBLIC, b"SRLP", &tag));
+        // Not a frame's or a handshake's tag over the same bytes.
+        let mut mac = key.mac();
+        mac.update(FRAME_LABEL);
+        mac.update(b"SRLP");
+        assert_ne!(truncate(mac), tag);
     }
 
     #[test]
