@@ -3,6 +3,8 @@
 //! - `cargo xtask setup`  installs what the build and tests need (idempotent).
 //! - `cargo xtask train`  setup if needed, then the main job: a simulated training run.
 //! - `cargo xtask test`   setup if needed, then the whole suite, with a summary.
+//! - `cargo xtask test --under-load`  the vcan tests only, with two CPU-bound processes
+//!   beside them.
 //! - `cargo xtask fuzz --hours H`  runs every fuzz target, `H` hours in all.
 //! - `cargo xtask vm-test BIN [ARGS...]`  runs one test binary inside the vcan micro-VM.
 //! - `cargo xtask bench-compare`  times the learner's steps against the PyTorch reference.
@@ -25,6 +27,8 @@ commands:
   train [ARGS...]    setup, then `smoothrl train` (extra ARGS are passed on)
   test               setup, then fmt, clippy, all tests, the no_std proof, the vcan tests
                      and a short run of every fuzz target
+  test --under-load  setup, then the vcan tests only, with two CPU-bound processes beside
+                     them (a loaded machine: every deadline must still hold)
   fuzz --hours H     run every cargo-fuzz target in fuzz/ (nightly), H hours in all split
                      evenly, on fuzz/corpus/<target> and the tracked seeds fuzz/seeds/<target>
   vm-test BIN [ARGS...]
@@ -40,7 +44,17 @@ fn main() -> ExitCode {
     let result = match args.first().map(String::as_str) {
         Some("setup") => setup::run(&root).map(|_| ()),
         Some("train") => suite::train(&root, &args[1..]),
-        Some("test") => suite::test(&root),
+        Some("test") => match args.get(1).map(String::as_str) {
+            None => suite::test(&root),
+            Some("--under-load") if args.len() == 2 => {
+                suite::vcan_under_load(&root, suite::LOAD_PROCESSES)
+            }
+            Some(other) => Err(anyhow::anyhow!(
+                "`test` takes no argument or `--under-load`, not `{other}`\n\n{USAGE}"
+            )),
+        },
+        // The CPU-bound process of `test --under-load` (not for people).
+        Some(suite::BURN_COMMAND) => suite::burn_cpu(),
         Some("fuzz") => fuzz::command(&root, &args[1..]),
         Some("vm-test") => vm_test(&root, &args[1..]),
         Some("bench-compare") => bench_compare::run(&root, &args[1..]),

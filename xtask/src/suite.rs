@@ -146,6 +146,90 @@ pub fn test(root: &Path) -> Result<()> {
     suite.report(started.elapsed())
 }
 
+/// CPU-bound processes beside the vcan tests in `cargo xtask test --under-load`.
+pub const LOAD_PROCESSES: usize = 2;
+
+/// The hidden command a CPU-bound process runs.
+pub const BURN_COMMAND: &str = "__burn-cpu";
+
+/// `cargo xtask test --under-load`: setup, then the vcan tests with `processes` CPU-bound
+/// processes running beside them, as on a machine that trains while it tests. Every
+/// deadline of the link (handshake, silence, the controller's own) must hold there too.
+pub fn vcan_under_load(root: &Path, processes: usize) -> Result<()> {
+    let started = Instant::now();
+    let env = setup::run(root)?;
+    let mut suite = Suite::default();
+    // Built before the load starts: the load is for the tests, not the compiler.
+    let name = format!(
+        "{} beside {processes} CPU-bound processes",
+        vcan_step_name(&env)
+    );
+    suite.run(name, || {
+        let runs = vcan_runs(root)?;
+        let load = CpuLoad::start(processes)?;
+        say(format!(
+            "load: {processes} CPU-bound processes (pids {:?})",
+            load.pids()
+        ));
+        let result = run_vcan(root, &env, &runs);
+        drop(load);
+        result
+    });
+    suite.report(started.elapsed())
+}
+
+/// CPU-bound child processes, ended when dropped.
+struct CpuLoad {
+    children: Vec<std::process::Child>,
+}
+
+impl CpuLoad {
+    fn start(processes: usize) -> Result<Self> {
+        let exe = std::env::current_exe().context("the xtask's own path")?;
+        let mut children = Vec::new();
+        for _ in 0..processes {
+            children.push(
+                Command::new(&exe)
+                    .arg(BURN_COMMAND)
+                    .stdin(std::process::Stdio::null())
+                    .spawn()
+                    .context("starting a CPU-bound process")?,
+            );
+        }
+        Ok(Self { children })
+    }
+
+    fn pids(&self) -> Vec<u32> {
+        self.children.iter().map(std::process::Child::id).collect()
+    }
+}
+
+impl Drop for CpuLoad {
+    fn drop(&mut self) {
+        for child in &mut self.children {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Spins one core until killed, or until the process that started it is gone.
+pub fn burn_cpu() -> Result<()> {
+    let parent = std::os::unix::process::parent_id();
+    let mut x = 0x9e37_79b9_7f4a_7c15u64;
+    loop {
+        let until = Instant::now() + Duration::from_millis(100);
+        while Instant::now() < until {
+            for _ in 0..10_000 {
+                x = std::hint::black_box(x.rotate_left(5) ^ x.wrapping_mul(0x2545_f491_4f6c_dd1d));
+            }
+        }
+        if std::os::unix::process::parent_id() != parent {
+            return Ok(());
+        }
+    }
+}
+
 /// Outcome of one step: passed or not, and the test counts it saw.
 #[derive(Default, Clone, Copy)]
 struct Counts {
@@ -342,6 +426,12 @@ fn vcan_step_name(env: &Environment) -> String {
 /// Builds the vcan test binaries and runs their ignored (vcan) tests on the host's vcan0
 /// or inside the micro-VM.
 fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
+    let runs = vcan_runs(root)?;
+    run_vcan(root, env, &runs)
+}
+
+/// Builds the vcan test binaries; how to run each one's vcan tests.
+fn vcan_runs(root: &Path) -> Result<Vec<TestRun>> {
     let mut binaries = Vec::new();
     let mut packages: Vec<&str> = VCAN_TEST_TARGETS.iter().map(|(p, _)| *p).collect();
     packages.dedup();
@@ -353,7 +443,7 @@ fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
             .collect();
         binaries.extend(build_test_binaries(root, package, &targets)?);
     }
-    let runs: Vec<TestRun> = binaries
+    let runs = binaries
         .into_iter()
         .map(|(name, binary)| TestRun {
             name,
@@ -365,17 +455,22 @@ fn vcan_tests(root: &Path, env: &Environment) -> StepResult {
             ],
         })
         .collect();
+    Ok(runs)
+}
+
+/// Runs the vcan tests of `runs` on the host's vcan0 or inside the micro-VM.
+fn run_vcan(root: &Path, env: &Environment, runs: &[TestRun]) -> StepResult {
     let mut counts = Counts::default();
     match &env.vm {
         None => {
-            for run in &runs {
+            for run in runs {
                 counts.add(counted(
                     Command::new(&run.binary).args(&run.args).current_dir(root),
                 )?);
             }
         }
         Some(vm) => {
-            let outcome = vm.run(root, &runs)?;
+            let outcome = vm.run(root, runs)?;
             outcome.ensure_passed()?;
             counts = Counts::from_libtest(&outcome.console);
             if counts.passed == 0 {
