@@ -193,8 +193,8 @@ impl Rig {
         let listener = TcpListener::bind("127.0.0.1:0").unwrap();
         let addr = listener.local_addr().unwrap().to_string();
         let (controller, lines) = spawn_controller(&addr, &[]);
-        // The handshake gets 15 s, not the 2 s a server allows: under emulation, with the
-        // motors and a listener busy, the controller's `Auth` has been seen to take longer.
+        // The handshake gets 15 s, more than the 10 s a server allows: under emulation, with
+        // the motors and a listener busy, the controller's `Auth` has been seen to take long.
         listener.set_nonblocking(true).unwrap();
         let deadline = Instant::now() + Duration::from_secs(40);
         let (stream, peer) = loop {

@@ -328,6 +328,7 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
         episodes: vec![spec(1)],
         accept_timeout: WAIT,
         key: Key::PUBLIC,
+        handshake_timeout: session::HANDSHAKE_TIMEOUT,
     };
     let host = std::thread::spawn(move || {
         let mut policy = Counting::default();
@@ -508,6 +509,7 @@ fn a_peer_that_keeps_forging_is_disconnected_after_the_bound_and_the_next_one_is
         episodes: vec![spec(4)],
         accept_timeout: WAIT,
         key: key.clone(),
+        handshake_timeout: session::HANDSHAKE_TIMEOUT,
     };
     let host = std::thread::spawn(move || {
         let mut policy = Counting::default();

@@ -259,7 +259,11 @@ impl OpenpiPolicy {
     /// deadline not passed; also `None` when nothing is out). Never blocks.
     pub fn try_poll(&mut self) -> Option<Result<Inference, OpenpiError>> {
         let pending = self.pending?;
-        let conn = self.conn.as_mut()?;
+        let Some(conn) = self.conn.as_mut() else {
+            self.pending = None;
+            let lost = OpenpiError::Io("the connection went while a request was out".to_owned());
+            return Some(self.record(Err(lost)));
+        };
         let received = conn.recv(Wait::Poll);
         self.counters.discarded_late += conn.take_discarded();
         let result = match received {

@@ -1,8 +1,8 @@
 //! The client and the probe against hostile servers of this test's own, over real sockets
 //! on 127.0.0.1: a server that drips its reply a byte at a time, one that sends endless
-//! empty continuation frames (slowly, and as a flood), a slow HTTP upgrade, a slow
-//! metadata frame, a server that answers twice per request, and replies the client must
-//! refuse (which the probe must refuse too). Each deadline is checked to within 20 % of
+//! empty continuation frames (slowly, and as a flood), a TCP connect that hangs, a slow
+//! HTTP upgrade, a slow metadata frame, a server that answers twice per request, and
+//! replies the client must refuse (which the probe must refuse too). Each deadline is checked to within 20 % of
 //! its configured value, counted from the call.
 
 #![allow(clippy::unwrap_used)]
@@ -230,6 +230,34 @@ fn endless_empty_continuation_frames_end_at_the_deadline_or_the_fragment_cap() {
         host_core::PolicyError::BadReply(_)
     ));
     assert_eq!(policy.counters().connection_losses, 1);
+}
+
+#[test]
+fn a_tcp_connect_that_hangs_ends_at_the_connect_timeout() {
+    // A listener that never accepts: once its queue is full, the kernel drops further
+    // connection attempts, which then hang.
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let mut queued = Vec::new();
+    while let Ok(s) = TcpStream::connect_timeout(&addr, Duration::from_millis(200)) {
+        queued.push(s);
+        assert!(queued.len() < 70_000, "the listen queue never filled");
+    }
+    let mut policy = OpenpiPolicy::new(config(&format!("ws://{addr}"))).unwrap();
+    let started = Instant::now();
+    let e = policy.connect().unwrap_err();
+    assert_on_deadline("TCP connect into a full listen queue", started.elapsed());
+    assert!(
+        matches!(
+            e,
+            OpenpiError::OpenTimeout {
+                stage: OpenStage::Tcp,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    drop(queued);
 }
 
 /// Reads the HTTP upgrade request, then drips the response a byte every 50 ms.

@@ -43,6 +43,10 @@ struct Args {
     /// Seconds to wait for the controller (at the start, and after a lost session).
     #[arg(long, default_value_t = 60.0)]
     accept_timeout_s: f64,
+    /// Seconds each connection has for its whole handshake (handshakes run side by side:
+    /// a long deadline delays no other peer).
+    #[arg(long, default_value_t = session::HANDSHAKE_TIMEOUT.as_secs_f64())]
+    handshake_timeout_s: f64,
     /// The link key file (`smoothrl keygen FILE`); without it the link is unauthenticated
     /// and only a loopback address may be used.
     #[arg(long)]
@@ -92,6 +96,7 @@ fn main() -> ExitCode {
         ),
         accept_timeout: Duration::from_secs_f64(args.accept_timeout_s.max(0.0)),
         key,
+        handshake_timeout: Duration::from_secs_f64(args.handshake_timeout_s.clamp(0.001, 3600.0)),
     };
     let world = SimWorld::new(kind);
     let mut policy = PlantPolicy::new(world.clone()).with_latency(latency);

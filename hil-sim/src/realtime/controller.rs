@@ -180,7 +180,8 @@ pub struct ControllerConfig {
     pub key: Key,
     /// How long to keep trying to connect.
     pub connect_timeout: Duration,
-    /// How long to wait for the handshake reply.
+    /// How long to wait for the host's handshake replies (`HelloReply`, then its `Auth`):
+    /// long enough for a loaded or emulated machine, as the host's own deadline.
     pub handshake_timeout: Duration,
     /// How long to wait for every node's first feedback.
     pub feedback_timeout: Duration,
@@ -212,7 +213,7 @@ impl ControllerConfig {
             faults: None,
             key: Key::PUBLIC,
             connect_timeout: Duration::from_secs(10),
-            handshake_timeout: Duration::from_secs(5),
+            handshake_timeout: Duration::from_secs(10),
             feedback_timeout: Duration::from_secs(10),
             duration: None,
             telemetry_every: FRAME_RATE_HZ,

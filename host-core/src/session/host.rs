@@ -1226,7 +1226,7 @@ impl fmt::Display for HostReport {
             f,
             "host: {}/{} succeeded; late {}, fallback {}, safe stops {}; link: {} bad frames, \
              {} refused by authentication; peers: {} sessions, {} lost ({} for forged frames), \
-             {} unauthenticated, {} refused, {} busy",
+             {} unauthenticated, {} refused, {} busy, {} handshakes pushed out",
             self.successes(),
             self.episodes.len(),
             sum(|e| e.late),
@@ -1240,6 +1240,7 @@ impl fmt::Display for HostReport {
             self.peers.unauthenticated,
             self.peers.refused,
             self.peers.busy,
+            self.peers.evicted,
         )
     }
 }

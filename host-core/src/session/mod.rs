@@ -66,6 +66,9 @@ pub struct ServeConfig {
     pub accept_timeout: Duration,
     /// The link key ([`Key::PUBLIC`]: unauthenticated, loopback only).
     pub key: Key,
+    /// Each connection's whole handshake must end by this ([`HANDSHAKE_TIMEOUT`] is the
+    /// usual value); handshakes run side by side, so a long one delays no one.
+    pub handshake_timeout: Duration,
 }
 
 /// Episodes on one controller session at a time ([`Server`]): a peer whose handshake
@@ -161,6 +164,7 @@ pub fn serve(
         config.key.clone(),
         config.accept_timeout,
     )?;
+    runner.server_mut().handshake_timeout = config.handshake_timeout;
     let mut episodes = Vec::new();
     for spec in &config.episodes {
         match runner.run_episode(spec, policy, actor, operator, shutdown)? {
