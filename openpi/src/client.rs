@@ -266,12 +266,21 @@ impl OpenpiPolicy {
         };
         let received = conn.recv(Wait::Poll);
         self.counters.discarded_late += conn.take_discarded();
+        let late = Instant::now() > pending.deadline;
         let result = match received {
+            Ok(Some(_)) if late => {
+                // Come, but polled only after the deadline: late all the same, not used.
+                self.pending = None;
+                self.counters.discarded_late += 1;
+                Err(OpenpiError::Late {
+                    deadline_ms: self.config.deadline_ms,
+                })
+            }
             Ok(Some(bytes)) => {
                 self.pending = None;
                 self.accept_reply(&pending, &bytes)
             }
-            Ok(None) if Instant::now() >= pending.deadline => {
+            Ok(None) if late => {
                 conn.abandon();
                 self.pending = None;
                 Err(OpenpiError::Late {

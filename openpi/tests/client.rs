@@ -448,3 +448,60 @@ fn the_configured_map_scale_and_offset_place_a_narrow_reply_on_s1_dims() {
     assert_eq!(f.0[5], r.committed[BUDGET - 1].0[5]);
     assert!(inference.token.is_empty());
 }
+
+#[test]
+fn a_submitted_request_is_polled_to_its_reply_or_its_deadline_without_blocking() {
+    // Request 0 is answered after 60 ms, request 1 never (within its deadline), request 2
+    // at once; each reply's actions are its request's seq.
+    let peer = start(
+        Value::Map(vec![]),
+        Box::new(|i, r| {
+            let b = reply_bytes(&[HORIZON, ACTION_DIMS], seq_of(r) as f32, 8);
+            match i {
+                0 => Step::After(Duration::from_millis(60), b),
+                1 => Step::After(Duration::from_millis(400), b),
+                _ => Step::Binary(b),
+            }
+        }),
+    );
+    let mut policy = OpenpiPolicy::new(config(&peer.url())).unwrap();
+    policy.connect().unwrap();
+    let poll_until_answer = |policy: &mut OpenpiPolicy| {
+        let started = std::time::Instant::now();
+        let mut polls = 0u32;
+        loop {
+            let polled = std::time::Instant::now();
+            let answer = policy.try_poll();
+            // A poll never waits on the server.
+            assert!(polled.elapsed() < Duration::from_millis(20));
+            polls += 1;
+            if let Some(answer) = answer {
+                return (answer, started.elapsed(), polls);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    };
+    policy.try_submit(&request(0)).unwrap();
+    assert!(policy.is_pending());
+    let (answer, took, polls) = poll_until_answer(&mut policy);
+    assert_eq!(answer.unwrap().reference.frames[HORIZON - 1].0[0], 0.0);
+    assert!(
+        took >= Duration::from_millis(55) && polls > 10,
+        "{took:?} {polls}"
+    );
+    // Past the deadline (150 ms) the poll says late; the reply is discarded when it comes.
+    policy.try_submit(&request(1)).unwrap();
+    let (answer, took, _) = poll_until_answer(&mut policy);
+    assert!(
+        matches!(answer, Err(OpenpiError::Late { .. })),
+        "{answer:?}"
+    );
+    assert!(took >= Duration::from_millis(150), "{took:?}");
+    assert!(!policy.is_pending());
+    std::thread::sleep(Duration::from_millis(350));
+    policy.try_submit(&request(2)).unwrap();
+    let (answer, _, _) = poll_until_answer(&mut policy);
+    assert_eq!(answer.unwrap().reference.frames[HORIZON - 1].0[0], 2.0);
+    let c = policy.counters();
+    assert_eq!((c.ok, c.late, c.discarded_late), (2, 1, 1), "{c:?}");
+}

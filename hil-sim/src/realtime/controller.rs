@@ -1,8 +1,9 @@
 //! The controller process (`hil-controller`): the `firmware-core` executor in real time,
 //! between the host (TCP) and the motor nodes (CAN).
 //!
-//! [`run`] connects to the host, handshakes, waits until every motor node has reported its
-//! position, builds the controller's side (feedback reader, velocity estimate, executor,
+//! [`run`] waits until every motor node has reported its position, connects to the host
+//! and handshakes (so the host, which counts a silent controller as lost, is not kept
+//! waiting on the motors), builds the controller's side (feedback reader, velocity estimate, executor,
 //! CAN output: the same pipeline as the in-process loop's, in `controller_side`) at that
 //! measured pose, then runs a deadline loop, one tick at a time:
 //!
@@ -564,11 +565,13 @@ pub fn run(
     config: &ControllerConfig,
     shutdown: &AtomicBool,
 ) -> Result<ControllerReport, ControllerError> {
-    let link = connect_to_host(config)?;
+    // The motors before the host: once the handshake is done the host counts this side's
+    // silence, and every node's first feedback can take seconds on a loaded machine.
     let mut can = Can::open(config)?;
     let origin = Instant::now();
     // The executor starts where the robot is.
     let feedback = wait_for_feedback(config, &mut can, origin)?;
+    let link = connect_to_host(config)?;
     let initial = protocol::Action(*feedback.measured());
     let side = ControllerSide::new(
         feedback,

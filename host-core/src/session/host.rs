@@ -408,19 +408,18 @@ impl Server {
         self.listener.set_nonblocking(true).map_err(HostError::Io)?;
         let mut handshakes = Handshakes::new(self.max_handshakes);
         let result = loop {
-            match self.listener.accept() {
-                Ok((stream, peer)) => {
-                    let started =
-                        Handshake::start(stream, peer, Instant::now(), self.handshake_timeout);
-                    match started {
-                        Ok(h) => handshakes.push(h),
-                        Err(e) => eprintln!("host: refused {peer}: {e}"),
-                    }
-                    // Every connection waiting is taken before the handshakes step.
-                    continue;
+            // The connections waiting, up to a set's worth per round, so that a flood of
+            // them cannot keep the handshakes from stepping. An accept that fails (out of
+            // file descriptors under a flood, a connection reset before it was taken) is
+            // tried again next round; the accept timeout bounds the wait.
+            for _ in 0..self.max_handshakes.max(1) {
+                let Ok((stream, peer)) = self.listener.accept() else {
+                    break;
+                };
+                match Handshake::start(stream, peer, Instant::now(), self.handshake_timeout) {
+                    Ok(h) => handshakes.push(h),
+                    Err(e) => eprintln!("host: refused {peer}: {e}"),
                 }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
-                Err(e) => break Err(HostError::Io(e)),
             }
             let now = Instant::now();
             match handshakes.step(&self.loop_config, &self.key, now) {
