@@ -1,11 +1,12 @@
 //! The controller process (`hil-controller`): the `firmware-core` executor in real time,
 //! between the host (TCP) and the motor nodes (CAN).
 //!
-//! [`run`] waits until every motor node has reported its position, connects to the host
-//! and handshakes (so the host, which counts a silent controller as lost, is not kept
-//! waiting on the motors), builds the controller's side (feedback reader, velocity estimate, executor,
-//! CAN output: the same pipeline as the in-process loop's, in `controller_side`) at that
-//! measured pose, then runs a deadline loop, one tick at a time:
+//! [`run`] waits until every motor node has reported its position, builds the controller's
+//! side (feedback reader, velocity estimate, executor, CAN output: the same pipeline as the
+//! in-process loop's, in `controller_side`) at that measured pose, sets up its real-time
+//! scheduling, then connects to the host and handshakes (last, so the host, which counts a
+//! silent controller as lost, is not kept waiting on the set-up), then runs a deadline
+//! loop, one tick at a time:
 //!
 //! 1. sleep until tick `k`'s deadline on the monotonic clock (`k / rate` after the start,
 //!    computed from `k`, so rounding never drifts); a loop more than a few ticks late
@@ -565,13 +566,10 @@ pub fn run(
     config: &ControllerConfig,
     shutdown: &AtomicBool,
 ) -> Result<ControllerReport, ControllerError> {
-    // The motors before the host: once the handshake is done the host counts this side's
-    // silence, and every node's first feedback can take seconds on a loaded machine.
     let mut can = Can::open(config)?;
     let origin = Instant::now();
     // The executor starts where the robot is.
     let feedback = wait_for_feedback(config, &mut can, origin)?;
-    let link = connect_to_host(config)?;
     let initial = protocol::Action(*feedback.measured());
     let side = ControllerSide::new(
         feedback,
@@ -582,6 +580,10 @@ pub fn run(
     )
     .map_err(ControllerError::Setup)?;
     let realtime = config.realtime.then(super::rt::setup);
+    // The host last, just before the loop: once the handshake is done the host counts this
+    // side's silence, and the motors' first feedback and the memory lock can take seconds
+    // on a loaded machine.
+    let link = connect_to_host(config)?;
     print_ready(config, realtime.as_ref());
 
     let mut lp = DeadlineLoop::new(config, link, can, side, initial, origin);

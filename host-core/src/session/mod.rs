@@ -126,7 +126,17 @@ impl SessionRunner {
             match current.run_episode(spec, policy, actor, operator) {
                 Ok(summary) => return Ok(Some(summary)),
                 Err(e) if e.is_peer_fault() => {
-                    self.link.add(current.link_counters());
+                    let link = current.link_counters();
+                    eprintln!(
+                        "host: the lost session's link: {} messages in ({} bytes), {} out, \
+                         {} bad frames, {} refused by authentication",
+                        link.messages_in,
+                        link.bytes_in,
+                        link.messages_out,
+                        link.bad_frames,
+                        link.auth_rejected
+                    );
+                    self.link.add(link);
                     self.session = None;
                     self.server.session_lost(&e);
                 }
