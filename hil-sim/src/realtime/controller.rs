@@ -3,10 +3,10 @@
 //!
 //! [`run`] waits until every motor node has reported its position, builds the controller's
 //! side (feedback reader, velocity estimate, executor, CAN output: the same pipeline as the
-//! in-process loop's, in `controller_side`) at that measured pose, sets up its real-time
-//! scheduling, then connects to the host and handshakes (last, so the host, which counts a
-//! silent controller as lost, is not kept waiting on the set-up), then runs a deadline
-//! loop, one tick at a time:
+//! in-process loop's, in `controller_side`) at that measured pose, locks its memory, then
+//! connects to the host and handshakes (after the set-up, so the host, which counts a
+//! silent controller as lost, is not kept waiting on it), takes its real-time priority and
+//! runs a deadline loop, one tick at a time:
 //!
 //! 1. sleep until tick `k`'s deadline on the monotonic clock (`k / rate` after the start,
 //!    computed from `k`, so rounding never drifts); a loop more than a few ticks late
@@ -579,11 +579,17 @@ pub fn run(
         config.output.servo_ratio(),
     )
     .map_err(ControllerError::Setup)?;
-    let realtime = config.realtime.then(super::rt::setup);
-    // The host last, just before the loop: once the handshake is done the host counts this
-    // side's silence, and the motors' first feedback and the memory lock can take seconds
-    // on a loaded machine.
+    let memory = config.realtime.then(super::rt::lock_memory);
+    // The host after the set-up: once the handshake is done the host counts this side's
+    // silence, and the motors' first feedback and the memory lock can take seconds on a
+    // loaded machine. Before `SCHED_FIFO`: the handshake's waits need no real-time
+    // priority, and at one they would take the CPU from other work on a small machine.
     let link = connect_to_host(config)?;
+    let realtime = memory.map(|(memory, memlock_limit)| super::rt::RealtimeSetup {
+        fifo: super::rt::fifo(),
+        memory,
+        memlock_limit,
+    });
     print_ready(config, realtime.as_ref());
 
     let mut lp = DeadlineLoop::new(config, link, can, side, initial, origin);

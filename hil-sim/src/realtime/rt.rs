@@ -52,8 +52,19 @@ fn errno_name() -> String {
 
 /// Locks the process's memory and asks for `SCHED_FIFO` for the calling thread (the
 /// deadline loop's). Refusals are reported, not errors: the loop runs either way.
-#[cfg(unix)]
 pub fn setup() -> RealtimeSetup {
+    let (memory, memlock_limit) = lock_memory();
+    RealtimeSetup {
+        fifo: fifo(),
+        memory,
+        memlock_limit,
+    }
+}
+
+/// Locks the process's memory (`mlockall`): whether future pages are locked too (or the
+/// error name), and `RLIMIT_MEMLOCK` in bytes (`None`: unlimited).
+#[cfg(unix)]
+pub fn lock_memory() -> (Result<bool, String>, Option<u64>) {
     // SAFETY: getrlimit writes one rlimit into the struct it is given.
     let memlock_limit = unsafe {
         let mut l = libc::rlimit {
@@ -83,33 +94,35 @@ pub fn setup() -> RealtimeSetup {
     } else {
         Err(errno_name())
     };
-    let fifo = {
-        // SAFETY: sched_get_priority_max takes a policy only.
-        let max = unsafe { libc::sched_get_priority_max(libc::SCHED_FIFO) };
-        let priority = FIFO_PRIORITY.min(max.max(1));
-        let param = libc::sched_param {
-            sched_priority: priority,
-        };
-        // SAFETY: pid 0 is the calling thread; param outlives the call.
-        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &raw const param) } == 0 {
-            Ok(priority)
-        } else {
-            Err(errno_name())
-        }
+    (memory, memlock_limit)
+}
+
+/// Asks for `SCHED_FIFO` at [`FIFO_PRIORITY`] for the calling thread: the priority got, or
+/// the error name.
+#[cfg(unix)]
+pub fn fifo() -> Result<i32, String> {
+    // SAFETY: sched_get_priority_max takes a policy only.
+    let max = unsafe { libc::sched_get_priority_max(libc::SCHED_FIFO) };
+    let priority = FIFO_PRIORITY.min(max.max(1));
+    let param = libc::sched_param {
+        sched_priority: priority,
     };
-    RealtimeSetup {
-        fifo,
-        memory,
-        memlock_limit,
+    // SAFETY: pid 0 is the calling thread; param outlives the call.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &raw const param) } == 0 {
+        Ok(priority)
+    } else {
+        Err(errno_name())
     }
+}
+
+/// Not a Unix: nothing is locked.
+#[cfg(not(unix))]
+pub fn lock_memory() -> (Result<bool, String>, Option<u64>) {
+    (Err("not supported here".to_owned()), None)
 }
 
 /// Not a Unix: nothing is asked for.
 #[cfg(not(unix))]
-pub fn setup() -> RealtimeSetup {
-    RealtimeSetup {
-        fifo: Err("not supported here".to_owned()),
-        memory: Err("not supported here".to_owned()),
-        memlock_limit: None,
-    }
+pub fn fifo() -> Result<i32, String> {
+    Err("not supported here".to_owned())
 }
