@@ -12,7 +12,8 @@ use host_core::session::{
     Server,
 };
 use host_core::{
-    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, Reset, ZeroActor,
+    BasePolicy, EpisodeInfo, EpisodePhase, Inference, NoOperator, PolicyError, Reset, Submitted,
+    ZeroActor,
 };
 use protocol::auth::hello_tag;
 use protocol::framing::{S1_HOST_FRAME_MAX, encode_sealed};
@@ -327,6 +328,7 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
         episodes: vec![spec(1)],
         accept_timeout: WAIT,
         key: Key::PUBLIC,
+        handshake_timeout: session::HANDSHAKE_TIMEOUT,
     };
     let host = std::thread::spawn(move || {
         let mut policy = Counting::default();
@@ -340,7 +342,8 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
         .unwrap();
         (report, policy.seen)
     });
-    // Silent: connects and sends nothing (the handshake deadline, 2 s, drops it).
+    // Silent: connects and sends nothing. Its handshake runs beside the others, so it
+    // delays nobody; when the session starts it is turned away as busy.
     let silent = connect_retrying(addr);
     // Garbage instead of a Hello.
     {
@@ -371,20 +374,29 @@ fn the_server_outlives_silent_garbage_busy_and_lost_peers() {
     next.send_raw(&frame);
     next.abort(1, 0);
     let (report, seen) = host.join().unwrap();
-    drop(silent);
+    // The silent peer got the busy refusal when the first session started.
+    let mut reply = HostLink::new(silent).unwrap();
+    assert!(matches!(
+        reply.recv_timeout(WAIT).unwrap(),
+        Some(HostMessage::HelloReply(HelloReply::Rejected(
+            HandshakeError::Busy
+        )))
+    ));
     assert_eq!(report.episodes.len(), 1);
     assert_eq!(report.episodes[0].requests.len(), 1);
     assert_eq!(seen, vec![0, 0], "once per session");
-    assert!(report.peers.busy >= 1, "{:?}", report.peers);
+    // The silent peer and the second controller at least.
+    assert!(report.peers.busy >= 2, "{:?}", report.peers);
     assert_eq!(
         report.peers,
         PeerCounters {
             sessions: 2,
-            refused: 2,
+            refused: 1,
             unauthenticated: 0,
             busy: report.peers.busy,
             lost: 1,
             forged: 0,
+            evicted: 0,
         }
     );
 }
@@ -497,6 +509,7 @@ fn a_peer_that_keeps_forging_is_disconnected_after_the_bound_and_the_next_one_is
         episodes: vec![spec(4)],
         accept_timeout: WAIT,
         key: key.clone(),
+        handshake_timeout: session::HANDSHAKE_TIMEOUT,
     };
     let host = std::thread::spawn(move || {
         let mut policy = Counting::default();
@@ -608,4 +621,161 @@ fn forged_frames_below_the_bound_keep_the_session_and_the_bound_is_a_typed_error
     assert_eq!(counters.auth_rejected, MAX_AUTH_FAILURES);
     assert!(matches!(again, Err(LinkError::Forged { .. })), "{again:?}");
     assert!(matches!(send, Err(LinkError::Forged { .. })), "{send:?}");
+}
+
+#[test]
+fn fifty_idle_sockets_do_not_delay_the_controllers_handshake() {
+    const IDLE: usize = 50;
+    let key = Key::from_bytes([0x42; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let deadline = Duration::from_secs(4);
+    server.handshake_timeout = deadline;
+    let max = server.max_handshakes;
+    let addr = server.local_addr().unwrap();
+    let host = std::thread::spawn(move || {
+        // The baseline: a controller alone.
+        let first = server.next_session(WAIT).unwrap();
+        drop(first);
+        // Then one behind the idle sockets.
+        let second = server.next_session(Duration::from_secs(30)).unwrap();
+        drop(second);
+        server.peers()
+    });
+    let started = std::time::Instant::now();
+    let (_, alone) = Fake::connect(addr, &key);
+    let baseline = started.elapsed();
+    assert_eq!(alone, Ok(()));
+    // The host drops the first session at once and waits for the next controller.
+    std::thread::sleep(Duration::from_millis(50));
+    // Fifty sockets that never send a byte, and a few that drip half a Hello, one byte
+    // every 100 ms.
+    let idle: Vec<TcpStream> = (0..IDLE).map(|_| connect_retrying(addr)).collect();
+    let drip = std::thread::spawn(move || {
+        let mut drippers: Vec<TcpStream> = (0..5).map(|_| connect_retrying(addr)).collect();
+        for _ in 0..20 {
+            for d in &mut drippers {
+                let _ = std::io::Write::write_all(d, &[0x42]);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        drippers
+    });
+    std::thread::sleep(Duration::from_millis(100));
+    let started = std::time::Instant::now();
+    let mut verdict = Fake::connect(addr, &key).1;
+    // The first session may not be gone yet on a slow machine.
+    while verdict == Err(HandshakeError::Busy) {
+        std::thread::sleep(Duration::from_millis(20));
+        verdict = Fake::connect(addr, &key).1;
+    }
+    let behind_idle = started.elapsed();
+    assert_eq!(verdict, Ok(()));
+    eprintln!(
+        "handshake alone {baseline:?}, behind {IDLE} idle and 5 dripping sockets {behind_idle:?}"
+    );
+    // One after another, the idle sockets would have cost a handshake deadline each.
+    assert!(
+        behind_idle < deadline / 2,
+        "the controller's handshake took {behind_idle:?} behind idle sockets (alone: \
+         {baseline:?})"
+    );
+    let peers = host.join().unwrap();
+    drop(idle);
+    drop(drip.join().unwrap());
+    assert_eq!(peers.sessions, 2, "{peers:?}");
+    // At most `max` in flight: the rest were pushed out for newer connections, and those
+    // in flight when the session started were turned away as busy.
+    assert!(
+        peers.evicted >= (IDLE + 1 - max) as u64,
+        "{peers:?} with at most {max} in flight"
+    );
+    assert!(peers.busy >= 1, "{peers:?}");
+}
+
+/// A policy server's client in miniature: each request is out for `delay` before its
+/// answer comes, through `submit` and `poll` (as `openpi::OpenpiPolicy` does it).
+struct Slow {
+    delay: Duration,
+    out: Option<(S1ChunkRequest, std::time::Instant)>,
+    inner: ScriptedPolicy,
+    submitted: Vec<u32>,
+    abandoned: u32,
+}
+
+impl BasePolicy for Slow {
+    fn infer(&mut self, request: &S1ChunkRequest) -> Result<Inference, PolicyError> {
+        std::thread::sleep(self.delay);
+        self.inner.infer(request)
+    }
+    fn submit(&mut self, request: &S1ChunkRequest) -> Submitted {
+        self.submitted.push(request.seq);
+        self.out = Some((*request, std::time::Instant::now()));
+        Submitted::Pending
+    }
+    fn poll(&mut self) -> Option<Result<Inference, PolicyError>> {
+        let (request, at) = self.out?;
+        if at.elapsed() < self.delay {
+            return None;
+        }
+        self.out = None;
+        Some(self.inner.infer(&request))
+    }
+    fn abandon(&mut self) {
+        self.out = None;
+        self.abandoned += 1;
+    }
+}
+
+#[test]
+fn the_controllers_fault_and_safe_stop_are_handled_while_a_request_is_out() {
+    let key = Key::from_bytes([0x37; 32]);
+    let mut server = Server::bind("127.0.0.1:0", LoopConfig::S1, key.clone()).unwrap();
+    let addr = server.local_addr().unwrap();
+    let out_for = Duration::from_secs(5);
+    let host = std::thread::spawn(move || {
+        let mut session = server.next_session(WAIT).unwrap();
+        let mut policy = Slow {
+            delay: out_for,
+            out: None,
+            inner: ScriptedPolicy::default(),
+            submitted: Vec::new(),
+            abandoned: 0,
+        };
+        let summary = session
+            .run_episode(&spec(4), &mut policy, &mut ZeroActor, &mut NoOperator)
+            .unwrap();
+        (summary, policy.submitted, policy.abandoned)
+    });
+    let (mut controller, verdict) = Fake::connect(addr, &key);
+    assert_eq!(verdict, Ok(()));
+    controller.expect(|m| matches!(m, HostMessage::EpisodeStart(s) if s.episode == 4));
+    let asked = std::time::Instant::now();
+    let first = controller.sealed(&request(4, 0));
+    controller.send_raw(&first);
+    // The chunk does not come; the controller runs its tail, then safe-stops.
+    std::thread::sleep(Duration::from_millis(100));
+    let second = controller.sealed(&request(4, 1));
+    controller.send_raw(&second);
+    let fault = controller.sealed(&ControllerMessage::Fault(protocol::Fault {
+        episode: 4,
+        frame: 2 * REGION_FRAMES as u32,
+        kind: protocol::FaultKind::TailExhausted,
+    }));
+    controller.send_raw(&fault);
+    controller.abort(4, 2 * REGION_FRAMES as u32);
+    let (summary, submitted, abandoned) = host.join().unwrap();
+    let took = asked.elapsed();
+    // Ended by the controller's safe stop, not by the policy's answer.
+    assert!(
+        took < out_for / 2,
+        "the episode ended {took:?} after the request; the policy was out for {out_for:?}"
+    );
+    assert_eq!(summary.outcome, Outcome::Aborted);
+    assert!(summary.safe_stopped(), "{:?}", summary.faults);
+    assert!(summary.controller_end.is_some());
+    assert_eq!(summary.requests.len(), 2, "both requests were read");
+    // The second request waited its turn behind the first, which was given up.
+    assert_eq!(submitted, vec![0]);
+    assert_eq!(abandoned, 1);
+    assert!(summary.decisions.is_empty() && summary.sent.is_empty());
 }

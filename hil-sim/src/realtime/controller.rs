@@ -1,10 +1,12 @@
 //! The controller process (`hil-controller`): the `firmware-core` executor in real time,
 //! between the host (TCP) and the motor nodes (CAN).
 //!
-//! [`run`] connects to the host, handshakes, waits until every motor node has reported its
-//! position, builds the controller's side (feedback reader, velocity estimate, executor,
-//! CAN output: the same pipeline as the in-process loop's, in `controller_side`) at that
-//! measured pose, then runs a deadline loop, one tick at a time:
+//! [`run`] waits until every motor node has reported its position, builds the controller's
+//! side (feedback reader, velocity estimate, executor, CAN output: the same pipeline as the
+//! in-process loop's, in `controller_side`) at that measured pose, locks its memory, then
+//! connects to the host and handshakes (after the set-up, so the host, which counts a
+//! silent controller as lost, is not kept waiting on it), takes its real-time priority and
+//! runs a deadline loop, one tick at a time:
 //!
 //! 1. sleep until tick `k`'s deadline on the monotonic clock (`k / rate` after the start,
 //!    computed from `k`, so rounding never drifts); a loop more than a few ticks late
@@ -180,7 +182,8 @@ pub struct ControllerConfig {
     pub key: Key,
     /// How long to keep trying to connect.
     pub connect_timeout: Duration,
-    /// How long to wait for the handshake reply.
+    /// How long to wait for the host's handshake replies (`HelloReply`, then its `Auth`):
+    /// long enough for a loaded or emulated machine, as the host's own deadline.
     pub handshake_timeout: Duration,
     /// How long to wait for every node's first feedback.
     pub feedback_timeout: Duration,
@@ -212,7 +215,7 @@ impl ControllerConfig {
             faults: None,
             key: Key::PUBLIC,
             connect_timeout: Duration::from_secs(10),
-            handshake_timeout: Duration::from_secs(5),
+            handshake_timeout: Duration::from_secs(10),
             feedback_timeout: Duration::from_secs(10),
             duration: None,
             telemetry_every: FRAME_RATE_HZ,
@@ -563,7 +566,6 @@ pub fn run(
     config: &ControllerConfig,
     shutdown: &AtomicBool,
 ) -> Result<ControllerReport, ControllerError> {
-    let link = connect_to_host(config)?;
     let mut can = Can::open(config)?;
     let origin = Instant::now();
     // The executor starts where the robot is.
@@ -577,7 +579,17 @@ pub fn run(
         config.output.servo_ratio(),
     )
     .map_err(ControllerError::Setup)?;
-    let realtime = config.realtime.then(super::rt::setup);
+    let memory = config.realtime.then(super::rt::lock_memory);
+    // The host after the set-up: once the handshake is done the host counts this side's
+    // silence, and the motors' first feedback and the memory lock can take seconds on a
+    // loaded machine. Before `SCHED_FIFO`: the handshake's waits need no real-time
+    // priority, and at one they would take the CPU from other work on a small machine.
+    let link = connect_to_host(config)?;
+    let realtime = memory.map(|(memory, memlock_limit)| super::rt::RealtimeSetup {
+        fifo: super::rt::fifo(),
+        memory,
+        memlock_limit,
+    });
     print_ready(config, realtime.as_ref());
 
     let mut lp = DeadlineLoop::new(config, link, can, side, initial, origin);

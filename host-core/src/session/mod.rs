@@ -21,14 +21,16 @@
 //!   labels the outcome. Before each episode the host may move the robot to the episode's
 //!   start pose with a short reset episode (a minimum-jerk move from the measured pose).
 
+pub mod handshake;
 pub mod host;
 pub mod key;
 pub mod link;
 
+pub use handshake::{HANDSHAKE_TIMEOUT, MAX_HANDSHAKES};
 pub use host::{
-    ControllerLink, EpisodeSpec, EpisodeSummary, HANDSHAKE_TIMEOUT, HostError, HostReport,
-    HostSession, LISTENING_LINE, PeerCounters, PeerValueError, RESET_FRAMES, STATE_ABS_MAX, Server,
-    accept, drive_recorded, handshake, issued_frames, listen,
+    ControllerLink, EpisodeSpec, EpisodeSummary, HostError, HostReport, HostSession,
+    LISTENING_LINE, PeerCounters, PeerValueError, RESET_FRAMES, STATE_ABS_MAX, Server, accept,
+    drive_recorded, handshake, issued_frames, listen,
 };
 pub use key::{
     KeyError, check_unauthenticated, key_or_public, random_nonce, read_key, write_new_key,
@@ -64,6 +66,9 @@ pub struct ServeConfig {
     pub accept_timeout: Duration,
     /// The link key ([`Key::PUBLIC`]: unauthenticated, loopback only).
     pub key: Key,
+    /// Each connection's whole handshake must end by this ([`HANDSHAKE_TIMEOUT`] is the
+    /// usual value); handshakes run side by side, so a long one delays no one.
+    pub handshake_timeout: Duration,
 }
 
 /// Episodes on one controller session at a time ([`Server`]): a peer whose handshake
@@ -121,7 +126,17 @@ impl SessionRunner {
             match current.run_episode(spec, policy, actor, operator) {
                 Ok(summary) => return Ok(Some(summary)),
                 Err(e) if e.is_peer_fault() => {
-                    self.link.add(current.link_counters());
+                    let link = current.link_counters();
+                    eprintln!(
+                        "host: the lost session's link: {} messages in ({} bytes), {} out, \
+                         {} bad frames, {} refused by authentication",
+                        link.messages_in,
+                        link.bytes_in,
+                        link.messages_out,
+                        link.bad_frames,
+                        link.auth_rejected
+                    );
+                    self.link.add(link);
                     self.session = None;
                     self.server.session_lost(&e);
                 }
@@ -159,6 +174,7 @@ pub fn serve(
         config.key.clone(),
         config.accept_timeout,
     )?;
+    runner.server_mut().handshake_timeout = config.handshake_timeout;
     let mut episodes = Vec::new();
     for spec in &config.episodes {
         match runner.run_episode(spec, policy, actor, operator, shutdown)? {
