@@ -490,8 +490,11 @@ fn a_submitted_request_is_polled_to_its_reply_or_its_deadline_without_blocking()
         "{took:?} {polls}"
     );
     // Past the deadline (150 ms) the poll says late; the reply is discarded when it comes.
+    // Timed from before the submit: the deadline runs from inside it.
+    let submitted = std::time::Instant::now();
     policy.try_submit(&request(1)).unwrap();
-    let (answer, took, _) = poll_until_answer(&mut policy);
+    let (answer, _, _) = poll_until_answer(&mut policy);
+    let took = submitted.elapsed();
     assert!(
         matches!(answer, Err(OpenpiError::Late { .. })),
         "{answer:?}"
