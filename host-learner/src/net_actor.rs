@@ -8,9 +8,10 @@
 //! come from the controller's execution reports (`crate::learner::transition`), never
 //! from what this actor proposed.
 
+use crate::exploration::Exploration;
 use crate::learner::config::LearnerConfig;
 use crate::learner::nets::{Actor, sorted_variables};
-use crate::learner::{Learner, LearnerError, LearnerRng, Result, Shapes};
+use crate::learner::{Learner, LearnerError, Result, Shapes};
 use host_core::{ActorError, DecisionInput, ResidualChunk};
 use protocol::s1::{REGION_FRAMES, TRAINABLE, TRAINABLE_DIMS};
 use std::rc::Rc;
@@ -167,16 +168,16 @@ impl PolicyNet {
 }
 
 /// The actor as the seam's [`host_core::Actor`]: the network (none: a zero residual, the
-/// base policy's own chunks) plus optional Gaussian exploration noise.
+/// base policy's own chunks) plus optional exploration noise ([`Exploration`]).
 pub struct NetActor {
     net: Option<Rc<PolicyNet>>,
-    noise: Option<(LearnerRng, f32)>,
+    noise: Option<Exploration>,
 }
 
 impl NetActor {
-    /// `net` in the loop (`None`: a zero residual); `noise` adds `N(0, std²)` per entry
-    /// (clamped to the bound by the loop).
-    pub fn new(net: Option<Rc<PolicyNet>>, noise: Option<(LearnerRng, f32)>) -> Self {
+    /// `net` in the loop (`None`: a zero residual); `noise` is added to the residual of
+    /// each episode frame the chunk covers (the loop clamps the sum to the bound).
+    pub fn new(net: Option<Rc<PolicyNet>>, noise: Option<Exploration>) -> Self {
         Self { net, noise }
     }
 }
@@ -193,11 +194,12 @@ impl host_core::Actor for NetActor {
                 .map_err(|e| ActorError(e.to_string()))?,
             None => ResidualChunk::ZERO,
         };
-        if let Some((rng, std)) = self.noise.as_mut() {
-            let mut eps = [0.0f32; 2 * REGION_FRAMES * TRAINABLE];
-            rng.fill_normal(&mut eps);
-            for (x, e) in out.0.iter_mut().flatten().zip(eps) {
-                *x += *std * e;
+        if let Some(noise) = self.noise.as_mut() {
+            let first = input.request.frame as usize;
+            for (i, row) in out.0.iter_mut().enumerate() {
+                for (x, e) in row.iter_mut().zip(noise.at(first + i)) {
+                    *x += e;
+                }
             }
         }
         Ok(out.clamped())

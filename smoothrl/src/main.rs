@@ -3,8 +3,8 @@
 
 use clap::{Parser, Subcommand};
 use smoothrl::cli::{
-    self, EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs, TrainArgs,
-    eval, export, keygen, policy, replay, serve, train,
+    self, DiagnoseArgs, EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs,
+    TrainArgs, diagnose, eval, export, keygen, policy, replay, serve, train,
 };
 use std::process::ExitCode;
 
@@ -22,6 +22,8 @@ enum Command {
     Train(TrainArgs),
     /// Evaluate the base policy, or a checkpoint's actor, on a task's evaluation set.
     Eval(EvalArgs),
+    /// What a run's critic knows: calibration, action ranking, the actor loss's terms.
+    Diagnose(DiagnoseArgs),
     /// Serve the actor (or the base policy) to a real-time controller process over TCP.
     Serve(ServeArgs),
     /// Inspect a run's replay store.
@@ -70,6 +72,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),
+        Some(Command::Diagnose(args)) => diagnose(&args),
         Some(Command::Serve(args)) => serve(&args),
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Export(args)) => export(&args),

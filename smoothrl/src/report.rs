@@ -158,6 +158,19 @@ pub struct Report {
     /// Training success and intervention per 10 training episodes.
     #[serde(default)]
     pub training: Vec<TrainingBlock>,
+    /// What the critic knew at each trained evaluation point (`run::diagnostics`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub critic: Vec<CheckpointDiagnostics>,
+}
+
+/// The critic's diagnostics at one evaluation point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointDiagnostics {
+    /// Cumulative training episodes of the point.
+    pub episodes: u32,
+    /// What was measured.
+    #[serde(flatten)]
+    pub critic: host_learner::learner::diagnostics::CriticDiagnostics,
 }
 
 /// The files [`Report::write`] produced.
@@ -442,6 +455,7 @@ mod tests {
                 rms_jerk: 30.5,
             },
             training: TrainingBlock::blocks(&[(true, true), (false, false), (true, false)], 2),
+            critic: Vec::new(),
         }
     }
 

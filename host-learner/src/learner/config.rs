@@ -94,6 +94,10 @@ pub struct LearnerConfig {
     /// on position targets (0.1 of the bound is 5 mm a frame, 0.15 m/s at 30 Hz), which by
     /// itself spoils most toss releases. Evaluation episodes never explore.
     pub exploration_noise: f64,
+    /// Time constant, in frames, of the exploration noise (`crate::exploration`): 0 draws
+    /// it independently per frame; above 0 it is smooth in time and continuous across the
+    /// chunks' seams. Longer than an episode (or above 1000 frames) is refused.
+    pub exploration_correlation_frames: f64,
     /// How many appended episodes the trainer may still owe updates for when the rollout
     /// starts an online episode. On a robot an episode takes longer than its `G`
     /// updates, so the trainer keeps up by itself; the simulator runs far faster than real
@@ -180,6 +184,7 @@ impl Default for LearnerConfig {
             w_k: [0.1, 1.0, 1.0],
             seed_episodes: 50,
             exploration_noise: 0.0,
+            exploration_correlation_frames: 0.0,
             max_trainer_lag: 1,
             seed: 0,
         }
@@ -264,6 +269,19 @@ impl LearnerConfig {
         non_negative("w_q", self.w_q)?;
         non_negative("w_smooth", self.w_smooth)?;
         non_negative("exploration_noise", self.exploration_noise)?;
+        non_negative(
+            "exploration_correlation_frames",
+            self.exploration_correlation_frames,
+        )?;
+        if self.exploration_correlation_frames > 1000.0 {
+            return Err(invalid(
+                "exploration_correlation_frames",
+                format!(
+                    "{} frames is longer than any episode (at most 1000)",
+                    self.exploration_correlation_frames
+                ),
+            ));
+        }
         for w in self.w_k {
             non_negative("w_k", w)?;
         }

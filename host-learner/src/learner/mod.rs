@@ -23,6 +23,7 @@ pub mod backend;
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod diagnostics;
 pub mod error;
 pub mod nets;
 pub mod replay;

@@ -17,6 +17,7 @@ use hil_sim::operator::{InterventionChoice, OperatorSettings};
 use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_specs};
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use host_learner::device::DeviceChoice;
+use host_learner::learner::diagnostics::CriticDiagnostics;
 use host_learner::learner::{Ablation, LearnerConfig, TrainingConditions};
 use host_learner::net_actor::PolicyNet;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -386,6 +387,13 @@ impl Observer for Progress {
             p.successes,
             p.trials,
             100.0 * f64::from(p.successes) / f64::from(p.trials.max(1))
+        ));
+    }
+
+    fn diagnosed(&mut self, episodes: u32, critic: &CriticDiagnostics) {
+        self.line(&format!(
+            "critic at {episodes} episodes: {}",
+            critic.summary()
         ));
     }
 }
@@ -852,6 +860,70 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         .write(&out)
         .with_context(|| format!("writing the report into {}", out.display()))?;
     println!("{}", report.table());
+    Ok(())
+}
+
+/// `smoothrl diagnose`.
+#[derive(Debug, Args)]
+pub struct DiagnoseArgs {
+    /// A run folder (its `checkpoint/` and `replay.sqlite`).
+    pub run: PathBuf,
+    /// The run's configuration file, for its simulator settings (the simulated base
+    /// policy's faults); without it the calibrated simulator, as `smoothrl eval` uses.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the measurements as JSON instead of the summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `smoothrl diagnose`: what a run's checkpoint's critic knows, measured as the run does
+/// at its evaluation points (`run::diagnostics`): the checkpoint's actor is evaluated on
+/// the run seed's evaluation sets, and the replay's recent episodes are read.
+pub fn diagnose(args: &DiagnoseArgs) -> anyhow::Result<()> {
+    set_threads(2);
+    let ckpt = run::checkpoint_dir(&args.run);
+    let state = run::read_run_state(&ckpt)?;
+    let kind = TaskKind::ALL
+        .into_iter()
+        .find(|k| k.name() == state.task)
+        .with_context(|| format!("{}: unknown task {:?}", ckpt.display(), state.task))?;
+    let simulator = match &args.config {
+        Some(path) => load_run_config(path)?.episodes.simulator,
+        None => SimulatorSettings::default(),
+    };
+    let learner = load_checkpoint(&ckpt, tch::Device::Cpu)?.learner;
+    let net = Rc::new(PolicyNet::of_learner(&learner)?);
+    let mut env = simulator.environment(kind);
+    let mut progress = Progress::new();
+    progress.start(0, 0);
+    let evaluated = run::evaluate_logged(
+        &mut env,
+        state.seed,
+        state.trained_through,
+        Some(&net),
+        &mut progress,
+    );
+    progress.done();
+    let (point, logs) = evaluated?;
+    progress.evaluated(&point);
+    let replay = host_learner::learner::ReplayStore::open_reader(
+        &run::replay_path(&args.run),
+        learner.shapes(),
+    )?;
+    let critic = crate::report::CheckpointDiagnostics {
+        episodes: state.trained_through,
+        critic: run::diagnostics::diagnose(&learner, &logs, &replay)?,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&critic)?);
+    } else {
+        println!(
+            "critic at {} episodes: {}",
+            critic.episodes,
+            critic.critic.summary()
+        );
+    }
     Ok(())
 }
 

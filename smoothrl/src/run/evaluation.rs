@@ -3,14 +3,15 @@
 
 use super::{Observer, RunError, RunResult};
 use crate::report::ChunkSmoothness;
-use host_core::{Environment, NoOperator};
+use host_core::{Environment, EpisodeLog, NoOperator};
 use host_learner::learner::LearnerError;
+use host_learner::learner::diagnostics::CriticDiagnostics;
 use host_learner::net_actor::{NetActor, PolicyNet};
 use serde::{Deserialize, Serialize};
 use std::rc::Rc;
 
 /// One evaluation point's result.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalPoint {
     /// Cumulative training episodes before it (0: the base policy alone).
     pub episodes: u32,
@@ -31,6 +32,10 @@ pub struct EvalPoint {
     /// The right end effector per chunk and across handovers.
     #[serde(flatten)]
     pub chunks: ChunkSmoothness,
+    /// What the critic knew at this point (`None`: the base policy's point, or a run
+    /// folder written before it was measured).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic: Option<CriticDiagnostics>,
 }
 
 /// Runs the environment's evaluation set once with `net` in the loop (`None`: the base
@@ -42,6 +47,18 @@ pub fn evaluate(
     net: Option<&Rc<PolicyNet>>,
     observer: &mut dyn Observer,
 ) -> RunResult<EvalPoint> {
+    Ok(evaluate_logged(env, seed, episodes, net, observer)?.0)
+}
+
+/// [`evaluate`], with the episodes' logs (nominal set first, then the held-out set).
+pub fn evaluate_logged(
+    env: &mut dyn Environment,
+    seed: u64,
+    episodes: u32,
+    net: Option<&Rc<PolicyNet>>,
+    observer: &mut dyn Observer,
+) -> RunResult<(EvalPoint, Vec<EpisodeLog>)> {
+    let mut logs = Vec::new();
     let set = env.evaluation_set(seed);
     let held_out = env.held_out_set(seed);
     let total = set.len() + held_out.len();
@@ -73,10 +90,11 @@ pub fn evaluate(
         } else {
             held_out_successes += u32::from(log.succeeded());
         }
+        logs.push(log);
     }
     let n = set.len().max(1) as f64;
     let [acc, jerk, chunk_acc, chunk_jerk, boundary] = squares.map(|sum| (sum / n).sqrt());
-    Ok(EvalPoint {
+    let point = EvalPoint {
         episodes,
         successes,
         trials: set.len() as u32,
@@ -89,5 +107,7 @@ pub fn evaluate(
             right_chunk_jerk: chunk_jerk,
             right_boundary_jerk: boundary,
         },
-    })
+        critic: None,
+    };
+    Ok((point, logs))
 }

@@ -39,6 +39,7 @@
 //! interface is told).
 
 pub mod checkpoint;
+pub mod diagnostics;
 pub mod error;
 pub mod evaluation;
 pub mod folder;
@@ -49,7 +50,7 @@ mod trainer;
 
 pub use checkpoint::{LoadedCheckpoint, RunState, load_checkpoint, load_learner, read_run_state};
 pub use error::{RunError, RunResult};
-pub use evaluation::{EvalPoint, evaluate};
+pub use evaluation::{EvalPoint, evaluate, evaluate_logged};
 pub use folder::{checkpoint_dir, replay_path};
 pub use observer::{Observer, Quiet};
 pub use report::{TRAINING_BLOCK, report_of};
@@ -263,8 +264,14 @@ async fn run(
         if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
             let snapshot = link.barrier().await?;
             rollout.load(&snapshot)?;
-            let point = evaluate(env, options.seed(), index, Some(&rollout.net), observer)?;
+            let (mut point, logs) =
+                evaluate_logged(env, options.seed(), index, Some(&rollout.net), observer)?;
             observer.evaluated(&point);
+            // What the critic knows, measured on this point's evaluation episodes; it is
+            // part of the point, so the checkpoint holds it with the rest.
+            let critic = link.diagnose(logs).await?;
+            observer.diagnosed(index, &critic);
+            point.critic = Some(critic);
             evaluations.push(point);
             link.checkpoint(ckpt.clone(), run_state(&evaluations))
                 .await?;
@@ -405,6 +412,37 @@ mod tests {
             assert_eq!(state.trained_through, 6);
             assert_eq!(state.counters, summary.counters);
         }
+    }
+
+    #[test]
+    fn every_trained_evaluation_point_has_the_critics_diagnostics() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let options = tiny(dir.path(), 6, vec![5, 6], true);
+        let summary = run_scripted(&options, &mut Watcher::default()).expect("run");
+        let points: Vec<u32> = summary.report.critic.iter().map(|d| d.episodes).collect();
+        assert_eq!(
+            points,
+            [5, 6],
+            "the base policy's point has no trained critic"
+        );
+        for d in &summary.report.critic {
+            assert!(d.critic.calibration.decisions > 0, "{d:?}");
+            let a = d.critic.alignment.as_ref().expect("the watcher intervenes");
+            assert!(a.chunks > 0 && a.correction_rms >= 0.0, "{a:?}");
+            assert!(d.critic.replay_spread.transitions > 0, "{d:?}");
+        }
+        // The checkpoint keeps them with its points (for a resume), and the report file
+        // carries them.
+        let state = read_run_state(&checkpoint_dir(dir.path())).expect("run state");
+        let kept: Vec<u32> = state
+            .evaluations
+            .iter()
+            .filter(|p| p.critic.is_some())
+            .map(|p| p.episodes)
+            .collect();
+        assert_eq!(kept, [5, 6]);
+        let json = std::fs::read_to_string(dir.path().join("report.json")).expect("report");
+        assert!(json.contains("\"critic\"") && json.contains("auc_by_phase"));
     }
 
     #[test]

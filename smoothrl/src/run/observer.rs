@@ -2,6 +2,7 @@
 
 use super::EvalPoint;
 use host_learner::learner::Counters;
+use host_learner::learner::diagnostics::CriticDiagnostics;
 
 /// What a run reports while it goes (a progress bar, log lines, a test's counter).
 pub trait Observer {
@@ -13,6 +14,8 @@ pub trait Observer {
     fn evaluating(&mut self, _episodes: u32, _done: usize, _total: usize) {}
     /// An evaluation point finished.
     fn evaluated(&mut self, _point: &EvalPoint) {}
+    /// The critic's diagnostics at the evaluation point after `episodes` are in.
+    fn diagnosed(&mut self, _episodes: u32, _critic: &CriticDiagnostics) {}
 }
 
 /// An observer that reports nothing.

@@ -2,7 +2,7 @@
 //! into the run folder at each evaluation point and at the end ([`crate::report`]).
 
 use super::{EvalPoint, RunError, RunOptions, RunResult};
-use crate::report::{CheckpointResult, Report, Smoothness, TrainingBlock};
+use crate::report::{CheckpointDiagnostics, CheckpointResult, Report, Smoothness, TrainingBlock};
 use host_learner::learner::ReplayStore;
 use protocol::Outcome;
 
@@ -32,6 +32,15 @@ pub fn report_of(task: &str, seed: u64, points: &[EvalPoint], training: &[(bool,
             rms_jerk: last.map_or(0.0, |p| p.rms_jerk),
         },
         training: TrainingBlock::blocks(training, TRAINING_BLOCK),
+        critic: points
+            .iter()
+            .filter_map(|p| {
+                p.critic.as_ref().map(|critic| CheckpointDiagnostics {
+                    episodes: p.episodes,
+                    critic: critic.clone(),
+                })
+            })
+            .collect(),
     }
 }
 

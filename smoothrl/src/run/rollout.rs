@@ -5,6 +5,7 @@
 use super::RunResult;
 use super::trainer::TrainerLink;
 use host_core::{Environment, EpisodeInfo, EpisodePhase, Operator};
+use host_learner::exploration::Exploration;
 use host_learner::learner::seeds::EXPLORATION_NOISE;
 use host_learner::learner::transition::transitions_from_log;
 use host_learner::learner::{
@@ -61,9 +62,10 @@ impl Rollout {
                 self.load(&newest)?;
             }
             let noise = (self.noise_std > 0.0).then(|| {
-                (
+                Exploration::new(
                     LearnerRng::from_seed(info.seed ^ EXPLORATION_NOISE),
                     self.noise_std,
+                    self.config.exploration_correlation_frames as f32,
                 )
             });
             NetActor::new(Some(Rc::clone(&self.net)), noise)

@@ -4,6 +4,8 @@
 
 use super::checkpoint::{self, RunState};
 use super::{RunError, RunResult};
+use host_core::EpisodeLog;
+use host_learner::learner::diagnostics::CriticDiagnostics;
 use host_learner::learner::{Batch, Counters, EpisodeId, Learner, ReplayStore};
 use host_learner::net_actor::ActorSnapshot;
 use std::path::{Path, PathBuf};
@@ -98,6 +100,12 @@ impl Trainer {
     fn checkpoint(&self, dir: &Path, state: RunState) -> RunResult<()> {
         checkpoint::write(dir, &self.learner, self.trained_through, state)
     }
+
+    /// What the critic knows now, on the evaluation episodes `logs` and the replay as
+    /// trained so far ([`super::diagnostics`]).
+    fn diagnose(&self, logs: &[EpisodeLog]) -> RunResult<CriticDiagnostics> {
+        super::diagnostics::diagnose(&self.learner, logs, &self.replay)
+    }
 }
 
 /// How the rollout reaches the trainer: inline, or over channels to its thread.
@@ -116,6 +124,10 @@ pub(super) enum ToTrainer {
     Appended(u32, EpisodeId),
     Barrier(oneshot::Sender<Arc<ActorSnapshot>>),
     Checkpoint(PathBuf, Box<RunState>, oneshot::Sender<RunResult<()>>),
+    Diagnose(
+        Vec<EpisodeLog>,
+        oneshot::Sender<RunResult<CriticDiagnostics>>,
+    ),
 }
 
 impl TrainerLink {
@@ -136,6 +148,9 @@ impl TrainerLink {
                         }
                         ToTrainer::Checkpoint(dir, state, reply) => {
                             let _ = reply.send(trainer.checkpoint(&dir, *state));
+                        }
+                        ToTrainer::Diagnose(logs, reply) => {
+                            let _ = reply.send(trainer.diagnose(&logs));
                         }
                     }
                 }
@@ -221,6 +236,20 @@ impl TrainerLink {
         }
         let (reply, answer) = oneshot::channel();
         self.send(ToTrainer::Checkpoint(dir, Box::new(state), reply))?;
+        match answer.await {
+            Ok(r) => r,
+            Err(_) => Err(self.failure()),
+        }
+    }
+
+    /// The critic's diagnostics on the evaluation episodes `logs` (after a barrier: the
+    /// trainer has consumed every appended episode).
+    pub(super) async fn diagnose(&mut self, logs: Vec<EpisodeLog>) -> RunResult<CriticDiagnostics> {
+        if let Self::Inline(t) = self {
+            return t.diagnose(&logs);
+        }
+        let (reply, answer) = oneshot::channel();
+        self.send(ToTrainer::Diagnose(logs, reply))?;
         match answer.await {
             Ok(r) => r,
             Err(_) => Err(self.failure()),

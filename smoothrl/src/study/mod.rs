@@ -795,6 +795,7 @@ mod tests {
                 checkpoints,
                 smoothness: Smoothness::default(),
                 training: TrainingBlock::blocks(&[(true, true), (false, true), (true, false)], 10),
+                critic: Vec::new(),
             },
         }
     }
