@@ -243,6 +243,12 @@ impl Axis {
         self.inv_q
     }
 
+    /// `1/2Q`.
+    #[inline(always)]
+    pub(crate) fn half_inv_q(&self) -> f64 {
+        self.half_inv_q
+    }
+
     /// The bound on the distance a braking law travels (see [`Self::deep_inside`]).
     pub(crate) fn reach(&self) -> f64 {
         self.reach
@@ -384,6 +390,10 @@ impl Axis {
     /// [`Self::highest_reach`] for a value or a value with its slope.
     pub(crate) fn reach_up<T: Affine>(&self, p: T, u: T, w: T) -> T {
         let (uv, wv) = (u.value(), w.value());
+        if uv < 0.0 && wv <= 0.0 {
+            // Moving down and not turning: the top is where it is (the case below, early).
+            return p;
+        }
         if self.floor_velocity(uv, wv) >= 0.0 {
             return self.stop_position(p, u, w);
         }

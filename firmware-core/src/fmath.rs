@@ -9,8 +9,16 @@
 //! - [`sqrt_estimate`] is only ever used to *guess* a step count, which the caller then
 //!   checks against the exact predicate and corrects (see [`crate::braking`]): it needs a
 //!   relative error far below the reciprocal of any count, not correct rounding.
+//!
+//! With the feature `fpv5` on 32-bit ARM (a Cortex-M7 with the double-precision FPU,
+//! built with `-C target-cpu=cortex-m7`) each of them is the one FPv5 instruction made for
+//! it, `VRINTM`, `VRINTP` or `VSQRT.F64`, by inline assembly: `core` has no `floor` and the
+//! compiler cannot see one in the integer tricks above. Both ways are exact (the square
+//! root is even correctly rounded), so the feature changes the cost, never a result that
+//! matters.
 
 /// Largest integer not above `x`; exact (NaN and infinities pass through).
+#[cfg(not(all(feature = "fpv5", target_arch = "arm")))]
 #[inline(always)]
 pub(crate) fn floor(x: f64) -> f64 {
     // Below 2^52, adding and removing 2^52 (with the sign of x) rounds x to an integer:
@@ -27,21 +35,75 @@ pub(crate) fn floor(x: f64) -> f64 {
 }
 
 /// Smallest integer not below `x`; exact.
+#[cfg(not(all(feature = "fpv5", target_arch = "arm")))]
 #[inline(always)]
 pub(crate) fn ceil(x: f64) -> f64 {
     -floor(-x)
 }
 
+/// Largest integer not above `x`: `VRINTM.F64`, rounding toward minus infinity.
+#[cfg(all(feature = "fpv5", target_arch = "arm"))]
+#[inline(always)]
+pub(crate) fn floor(x: f64) -> f64 {
+    let r: f64;
+    // SAFETY: the feature promises an FPv5 double-precision FPU, which has VRINTM.F64; it
+    // reads one register and writes another, touching no memory, stack or flags.
+    unsafe {
+        core::arch::asm!(
+            "vrintm.f64 {r}, {x}",
+            r = lateout(dreg_low16) r,
+            x = in(dreg_low16) x,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    r
+}
+
+/// Smallest integer not below `x`: `VRINTP.F64`, rounding toward plus infinity.
+#[cfg(all(feature = "fpv5", target_arch = "arm"))]
+#[inline(always)]
+pub(crate) fn ceil(x: f64) -> f64 {
+    let r: f64;
+    // SAFETY: as in `floor`, with VRINTP.F64.
+    unsafe {
+        core::arch::asm!(
+            "vrintp.f64 {r}, {x}",
+            r = lateout(dreg_low16) r,
+            x = in(dreg_low16) x,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    r
+}
+
 /// The square root of `x >= 0` to a relative error below `1e-12` (negative or NaN: NaN).
-/// x86-64 and AArch64 have it as one instruction (`libm` uses it); elsewhere (32-bit ARM)
-/// [`sqrt_newton`].
+/// x86-64 and AArch64 have it as one instruction (`libm` uses it), and so has an FPv5
+/// double-precision FPU (feature `fpv5`); elsewhere (32-bit ARM) [`sqrt_newton`].
 #[inline(always)]
 pub(crate) fn sqrt_estimate(x: f64) -> f64 {
     #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     {
         libm::sqrt(x)
     }
-    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    #[cfg(all(feature = "fpv5", target_arch = "arm"))]
+    {
+        let r: f64;
+        // SAFETY: as in `floor`, with VSQRT.F64 (NaN for a negative or NaN input).
+        unsafe {
+            core::arch::asm!(
+                "vsqrt.f64 {r}, {x}",
+                r = lateout(dreg_low16) r,
+                x = in(dreg_low16) x,
+                options(pure, nomem, nostack, preserves_flags)
+            );
+        }
+        r
+    }
+    #[cfg(not(any(
+        target_arch = "x86_64",
+        target_arch = "aarch64",
+        all(feature = "fpv5", target_arch = "arm")
+    )))]
     {
         sqrt_newton(x)
     }
@@ -50,7 +112,14 @@ pub(crate) fn sqrt_estimate(x: f64) -> f64 {
 /// The square root from a first guess that halves the exponent (within 6 %), refined by
 /// four Newton steps, each of which squares the relative error: a handful of FPU
 /// operations where `libm` would run an integer routine.
-#[cfg_attr(any(target_arch = "x86_64", target_arch = "aarch64"), allow(dead_code))]
+#[cfg_attr(
+    any(
+        target_arch = "x86_64",
+        target_arch = "aarch64",
+        all(feature = "fpv5", target_arch = "arm")
+    ),
+    allow(dead_code)
+)]
 #[inline(always)]
 pub(crate) fn sqrt_newton(x: f64) -> f64 {
     if !(x > 0.0 && x < f64::INFINITY) {

@@ -133,7 +133,35 @@ pub(crate) struct KinState<const D: usize> {
 pub struct Limiter<const D: usize> {
     axes: [Axis; D],
     state: KinState<D>,
+    /// Per dimension, the range margins last computed for its state (see [`EdgeMemo`]).
+    memos: [EdgeMemo; D],
     dt: f64,
+}
+
+/// The margins `reach - top` and `bottom - reach` of one dimension's state, as computed by
+/// the step that entered it (`+∞` where that step did not compute one), and the state they
+/// belong to: a memo is used only while the state is still, bitwise, that one. Along a
+/// braking law a reach stays where it is, so the margin of the state after the law's
+/// step is the memo's: the admissibility search needs no reach at that end.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct EdgeMemo {
+    at: (f64, f64, f64),
+    top: f64,
+    bottom: f64,
+}
+
+impl EdgeMemo {
+    const UNKNOWN: f64 = f64::INFINITY;
+
+    /// The memo's margins if it belongs to `state`.
+    #[inline(always)]
+    fn margins(&self, state: (f64, f64, f64)) -> (f64, f64) {
+        if self.at == state {
+            (self.top, self.bottom)
+        } else {
+            (Self::UNKNOWN, Self::UNKNOWN)
+        }
+    }
 }
 
 impl<const D: usize> Limiter<D> {
@@ -158,6 +186,11 @@ impl<const D: usize> Limiter<D> {
         let dt = 1.0 / rate_hz;
         let mut axes = [Axis::new(0.0, 0.0, 1.0, 1.0, 1.0, dt); D];
         let mut p = [0.0; D];
+        let mut memos = [EdgeMemo {
+            at: (0.0, 0.0, 0.0),
+            top: EdgeMemo::UNKNOWN,
+            bottom: EdgeMemo::UNKNOWN,
+        }; D];
         let fields = limits
             .position_min
             .0
@@ -167,8 +200,9 @@ impl<const D: usize> Limiter<D> {
             .zip(&limits.acceleration_max.0)
             .zip(&limits.jerk_max.0)
             .zip(&initial.0);
-        for (dim, ((((((&lo, &hi), &v), &a), &j), &x0), (axis, p0))) in
-            fields.zip(axes.iter_mut().zip(p.iter_mut())).enumerate()
+        for (dim, ((((((&lo, &hi), &v), &a), &j), &x0), (axis, (p0, memo)))) in fields
+            .zip(axes.iter_mut().zip(p.iter_mut().zip(memos.iter_mut())))
+            .enumerate()
         {
             let all = [lo, hi, v, a, j];
             if !all.iter().all(|x| x.is_finite()) {
@@ -195,6 +229,7 @@ impl<const D: usize> Limiter<D> {
                 dt,
             );
             *p0 = f64::from(x0);
+            memo.at = (*p0, 0.0, 0.0);
         }
         Ok(Self {
             axes,
@@ -205,6 +240,7 @@ impl<const D: usize> Limiter<D> {
                 cmd_p: p,
                 cmd_u: [0.0; D],
             },
+            memos,
             dt,
         })
     }
@@ -222,11 +258,12 @@ impl<const D: usize> Limiter<D> {
         let dims = self
             .axes
             .iter()
+            .zip(&mut self.memos)
             .zip(s.p.iter_mut().zip(s.u.iter_mut().zip(s.w.iter_mut())))
             .zip(s.cmd_p.iter_mut().zip(s.cmd_u.iter_mut()))
             .zip(command.0.iter().zip(issued.0.iter_mut()));
-        for (((axis, (p, (u, w))), path), (&cmd, out)) in dims {
-            if let Some(kind) = step_axis(axis, (p, u, w), path, f64::from(cmd)) {
+        for ((((axis, memo), (p, (u, w))), path), (&cmd, out)) in dims {
+            if let Some(kind) = step_axis((axis, memo), (p, u, w), path, f64::from(cmd)) {
                 count_clamp(clamps, kind);
             }
             *out = *p as f32;
@@ -240,11 +277,12 @@ impl<const D: usize> Limiter<D> {
         let dims = self
             .axes
             .iter()
+            .zip(&mut self.memos)
             .zip(s.p.iter_mut().zip(s.u.iter_mut().zip(s.w.iter_mut())))
             .zip(s.cmd_p.iter_mut().zip(s.cmd_u.iter_mut()))
             .zip(targets);
-        for (((axis, (p, (u, w))), path), &target) in dims {
-            if let Some(kind) = step_axis(axis, (p, u, w), path, target) {
+        for ((((axis, memo), (p, (u, w))), path), &target) in dims {
+            if let Some(kind) = step_axis((axis, memo), (p, u, w), path, target) {
                 count_clamp(clamps, kind);
             }
         }
@@ -359,7 +397,7 @@ fn set_position(p: &mut f64, u: &mut f64, w: &mut f64, p1: f64) {
 /// `path` is the last command and its per-step velocity, updated here.
 #[inline(always)]
 fn step_axis(
-    ax: &Axis,
+    (ax, memo): (&Axis, &mut EdgeMemo),
     (p, u, w): (&mut f64, &mut f64, &mut f64),
     (cmd_p, cmd_u): (&mut f64, &mut f64),
     target: f64,
@@ -381,7 +419,7 @@ fn step_axis(
         set_position(p, u, w, target);
         return None;
     }
-    let clamp = step_axis_slow(ax, (p, u, w), target, (path_u, path_w));
+    let clamp = step_axis_slow((ax, memo), (p, u, w), target, (path_u, path_w));
     if !target.is_finite() {
         *cmd_p = *p;
         *cmd_u = *u;
@@ -391,7 +429,7 @@ fn step_axis(
 
 #[inline(never)]
 fn step_axis_slow(
-    ax: &Axis,
+    (ax, memo): (&Axis, &mut EdgeMemo),
     (p, u, w): (&mut f64, &mut f64, &mut f64),
     target: f64,
     (path_u, path_w): (f64, f64),
@@ -403,33 +441,11 @@ fn step_axis_slow(
     }
     let base = p0 + u0 + w0;
     let wanted = target - base;
-
-    // The interval of jerks meeting the jerk, acceleration, velocity and range limits,
-    // with the limit that sets each end.
-    let mut lo = (-ax.q_max, Clamp::Jerk);
-    let mut hi = (ax.q_max, Clamp::Jerk);
-    let mut raise = |bound: f64, kind: Clamp| {
-        if bound > lo.0 {
-            lo = (bound, kind);
-        }
-    };
-    raise(-ax.w_max - w0, Clamp::Acceleration);
-    raise(ax.accel_floor(u0) - w0, Clamp::Velocity);
-    raise(ax.lo - base, Clamp::Position);
-    let mut lower = |bound: f64, kind: Clamp| {
-        if bound < hi.0 {
-            hi = (bound, kind);
-        }
-    };
-    lower(ax.w_max - w0, Clamp::Acceleration);
-    lower(ax.accel_ceiling(u0) - w0, Clamp::Velocity);
-    lower(ax.hi - base, Clamp::Position);
-
-    if lo.0.partial_cmp(&hi.0).is_none_or(|o| o.is_gt()) {
+    let Some((lo, hi)) = jerk_interval(ax, u0, w0, base) else {
         // Empty only through rounding at the edge of the admissible set: brake.
         apply(p, u, w, ax.brake_step(u0, w0));
         return Some(Clamp::Position);
-    }
+    };
     let path = Path {
         u0,
         w0,
@@ -443,7 +459,7 @@ fn step_axis_slow(
         // below it (the closest one would ring around a moving command).
         let q = edge(
             (lo.0, hi.0),
-            |x| path.overshoot::<f64>(ax, x, true),
+            |x| path.overshoot_sign(ax, x, true),
             |x| path.overshoot::<Sloped>(ax, x, true),
             path_scale,
             ax.q_max,
@@ -452,7 +468,7 @@ fn step_axis_slow(
     } else if wanted > hi.0 {
         let q = edge(
             (hi.0, lo.0),
-            |x| path.overshoot::<f64>(ax, x, false),
+            |x| path.overshoot_sign(ax, x, false),
             |x| path.overshoot::<Sloped>(ax, x, false),
             path_scale,
             ax.q_max,
@@ -462,34 +478,157 @@ fn step_axis_slow(
         (wanted, None)
     };
     let from = (p0, u0, w0);
-    let (above, below) = (
-        outside::<f64>(ax, from, q, true),
-        outside::<f64>(ax, from, q, false),
-    );
+    // Each side's own braking law from here: every jerk below `L⁺`'s keeps the top of the
+    // range (and every jerk above `L⁻`'s the bottom) without a reach, since the reaches
+    // are monotone in the jerk and do not grow along their own law. Neither law is needed
+    // where the step ends too deep inside for any reach to leave the range on that side.
+    let p1 = base + q;
+    let up = if ax.deep_below_top(p1) {
+        f64::INFINITY
+    } else {
+        ax.brake_up_step(u0, w0)
+    };
+    let down = if ax.deep_above_bottom(p1) {
+        f64::NEG_INFINITY
+    } else {
+        -ax.brake_up_step(-u0, -w0)
+    };
+    let above = if q <= up {
+        f64::NEG_INFINITY
+    } else {
+        outside::<f64>(ax, from, q, true)
+    };
+    let below = if q >= down {
+        f64::NEG_INFINITY
+    } else {
+        outside::<f64>(ax, from, q, false)
+    };
     if above <= 0.0 && below <= 0.0 {
         match clamp {
             None => set_position(p, u, w, target),
             Some(_) => apply(p, u, w, q),
         }
+        *memo = EdgeMemo {
+            at: (*p, *u, *w),
+            top: if above == f64::NEG_INFINITY {
+                EdgeMemo::UNKNOWN
+            } else {
+                above
+            },
+            bottom: if below == f64::NEG_INFINITY {
+                EdgeMemo::UNKNOWN
+            } else {
+                below
+            },
+        };
         return clamp;
     }
     // The admissible jerk nearest `q` toward the braking step, which is always admissible.
     // Only the side that `q` passes matters: moving toward the braking step brings that
     // side in and, the reaches being monotone in the jerk, keeps the other side inside as
-    // it is at the braking step.
+    // it is at the braking step. That side's own law is inside on it too, so the search
+    // starts from whichever of the two is nearer `q`: on a state already braking at the
+    // edge (the usual case near a bound) that point is the edge itself. There the margin
+    // is the one this state was entered with (the law keeps its reach), so where the memo
+    // has it no reach is needed at that end; elsewhere one reach gives it with its slope.
     let top = above > below;
     let side = |x: f64| outside::<Sloped>(ax, from, x, top);
     let range_scale = ax.lo.abs() + ax.hi.abs() + ax.reach();
     let safe = ax.brake_step(u0, w0);
-    let mut at_safe = side(safe);
-    at_safe.value = at_safe.value.min(0.0);
-    apply(
-        p,
-        u,
-        w,
-        newton_edge((q, side(q)), (safe, at_safe), side, range_scale, ax.q_max),
-    );
+    let (good, own) = if top {
+        (safe.max(up), up >= safe)
+    } else {
+        (safe.min(down), down <= safe)
+    };
+    let (memo_top, memo_bottom) = memo.margins(from);
+    let known = if top { memo_top } else { memo_bottom };
+    let at_q = Sloped {
+        value: above.max(below),
+        slope: f64::NAN,
+    };
+    let (x, margin) = if own && known < EdgeMemo::UNKNOWN {
+        let at_good = Sloped {
+            value: known.min(0.0),
+            slope: f64::NAN,
+        };
+        newton_edge(
+            (q, at_q),
+            (good, at_good),
+            None,
+            side,
+            range_scale,
+            ax.q_max,
+        )
+    } else {
+        let mut at_good = side(good);
+        at_good.value = at_good.value.min(0.0);
+        newton_edge(
+            (q, at_q),
+            (good, at_good),
+            Some((good, at_good)),
+            side,
+            range_scale,
+            ax.q_max,
+        )
+    };
+    apply(p, u, w, x);
+    *memo = EdgeMemo {
+        at: (*p, *u, *w),
+        top: if top { margin } else { EdgeMemo::UNKNOWN },
+        bottom: if top { EdgeMemo::UNKNOWN } else { margin },
+    };
     Some(Clamp::Position)
+}
+
+/// The interval of jerks meeting the jerk, acceleration, velocity and range limits, with
+/// the limit that sets each end; `None` where it is empty (only through rounding at the
+/// edge of the admissible set). The velocity limits (a square root each) are computed only
+/// where they might bind: the state after the candidate end is velocity-safe when
+/// `u1 ± kill_gain(w1^∓) <= U` and `kill_gain(y) <= y²/2Q`, with a relative margin far
+/// above rounding so that a skipped limit is one that could not have set the end.
+#[inline(always)]
+fn jerk_interval(ax: &Axis, u0: f64, w0: f64, base: f64) -> Option<((f64, Clamp), (f64, Clamp))> {
+    let room = ax.u_max * (1.0 - 1e-9);
+    let mut lo = (-ax.q_max, Clamp::Jerk);
+    if -ax.w_max - w0 > lo.0 {
+        lo = (-ax.w_max - w0, Clamp::Acceleration);
+    }
+    let range_lo = ax.lo - base;
+    let w1 = w0 + lo.0.max(range_lo);
+    let down = (-w1).max(0.0);
+    // Computed also where the test is NaN (never, on a finite state).
+    let surely_safe = (u0 + w1 - down * down * ax.half_inv_q()).partial_cmp(&-room);
+    if surely_safe.is_none_or(|o| o.is_lt()) {
+        let bound = ax.accel_floor(u0) - w0;
+        if bound > lo.0 {
+            lo = (bound, Clamp::Velocity);
+        }
+    }
+    if range_lo > lo.0 {
+        lo = (range_lo, Clamp::Position);
+    }
+    let mut hi = (ax.q_max, Clamp::Jerk);
+    if ax.w_max - w0 < hi.0 {
+        hi = (ax.w_max - w0, Clamp::Acceleration);
+    }
+    let range_hi = ax.hi - base;
+    let w1 = w0 + hi.0.min(range_hi);
+    let up = w1.max(0.0);
+    let surely_safe = (u0 + w1 + up * up * ax.half_inv_q()).partial_cmp(&room);
+    if surely_safe.is_none_or(|o| o.is_gt()) {
+        let bound = ax.accel_ceiling(u0) - w0;
+        if bound < hi.0 {
+            hi = (bound, Clamp::Velocity);
+        }
+    }
+    if range_hi < hi.0 {
+        hi = (range_hi, Clamp::Position);
+    }
+    if lo.0.partial_cmp(&hi.0).is_none_or(|o| o.is_gt()) {
+        None
+    } else {
+        Some((lo, hi))
+    }
 }
 
 /// The command path a slow step tracks, from the state `(u0, w0)` before the step.
@@ -518,6 +657,23 @@ impl Path {
         );
         if below {
             ax.reach_up(-ep, -eu, -ew)
+        } else {
+            ax.reach_up(ep, eu, ew)
+        }
+    }
+
+    /// [`Self::overshoot`] where only its sign is needed: positive without a reach where
+    /// the braking law's first step alone (a jerk of at least `-Q`) already passes zero, as
+    /// after a command that jumped far (the path then runs off with the jump's speed).
+    #[inline(always)]
+    fn overshoot_sign(&self, ax: &Axis, x: f64, below: bool) -> f64 {
+        let w1 = self.w0 + x;
+        let u1 = self.u0 + w1;
+        let (ep, eu, ew) = (x - self.wanted, u1 - self.path_u, w1 - self.path_w);
+        let (ep, eu, ew) = if below { (-ep, -eu, -ew) } else { (ep, eu, ew) };
+        let first = ep + eu + ew - ax.q_max;
+        if first > 0.0 {
+            first
         } else {
             ax.reach_up(ep, eu, ew)
         }
@@ -563,32 +719,36 @@ fn edge(
     newton_edge(
         (near, sloped(near)),
         (far, sloped(far)),
+        None,
         sloped,
         scale,
         q_max,
     )
+    .0
 }
 
-/// From `bad` (margin > 0) toward `good` (margin <= 0), both with their slopes: up to
-/// [`EDGE_STEPS`] evaluations aiming at a margin of `-EDGE_AIM·scale`. Each is a Newton step
-/// from the last point evaluated (exact once that point is on the edge's affine piece);
+/// From `bad` (margin > 0) toward `good` (margin <= 0), with their slopes where known (NaN
+/// where not): up to [`EDGE_STEPS`] evaluations aiming at a margin of `-EDGE_AIM·scale`.
+/// Each is a Newton step from the last point evaluated (`start` before the first; exact
+/// once that point is on the edge's affine piece);
 /// where it would leave the bracket, the root of the two end lines ([`two_line_root`]);
 /// and a bisection after two steps that did not halve the smaller margin of the bracket's
 /// ends (a jump in the margin, which no line crosses). Returns the point nearest the edge
 /// at which the margin was seen `<= 0` (`good` if none was), so every jerk it gives is on
-/// the safe side of its edge.
+/// the safe side of its edge, with its margin.
 #[inline(always)]
 fn newton_edge(
     (mut bad, mut at_bad): (f64, Sloped),
     (mut good, mut at_good): (f64, Sloped),
+    start: Option<(f64, Sloped)>,
     margin: impl Fn(f64) -> Sloped,
     scale: f64,
     q_max: f64,
-) -> f64 {
+) -> (f64, f64) {
     let aim = EDGE_AIM * scale;
     // Converged in the jerk: far below the resolution of any actuator.
     let close = EDGE_AIM * q_max;
-    let mut last: Option<(f64, Sloped)> = None;
+    let mut last = start;
     // The smaller margin of the bracket's ends before the last two steps: two steps that
     // do not halve it (a jump in the margin, which no model crosses) are followed by a
     // bisection.
@@ -596,7 +756,7 @@ fn newton_edge(
     for _ in 0..EDGE_STEPS {
         let width = (good - bad).abs();
         if at_good.value >= -2.0 * aim || width <= close {
-            return good;
+            return (good, at_good.value);
         }
         let inside = |y: f64| (y - bad) * (good - y) > 0.0;
         let gap = at_bad.value.min(-at_good.value);
@@ -620,7 +780,7 @@ fn newton_edge(
         }
         last = Some((next, at));
     }
-    good
+    (good, at_good.value)
 }
 
 /// Where in `(0, 1)` along a bracket of length `span` the margin takes the value `level`,

@@ -39,6 +39,14 @@ impl Fpu {
         }
     }
 
+    /// Cargo's feature arguments: the FPv5 instructions only where the FPU has them.
+    fn features(self) -> &'static [&'static str] {
+        match self {
+            Fpu::Double => &[],
+            Fpu::Single => &["--no-default-features"],
+        }
+    }
+
     fn target_dir(self) -> &'static str {
         match self {
             Fpu::Double => "target/fpv5-d16",
@@ -154,6 +162,7 @@ pub fn build(root: &Path, fpu: Fpu, ticks: u64) -> Result<PathBuf> {
     command
         .current_dir(&dir)
         .args(["build", "--release", "--target-dir", fpu.target_dir()])
+        .args(fpu.features())
         .env("RUSTFLAGS", fpu.rustflags())
         .env("SMOOTHRL_M7_TICKS", ticks.to_string());
     if !crate::process::status(&mut command)? {
