@@ -465,11 +465,14 @@ proptest! {
             let y = prepend_rest(f64::from(c.initial.0[d]), x[d].clone());
             let s = firmware_core::servo::SERVO_RATE_SLACK * 1.01;
             let l = &c.limits;
+            // The differences of the positions round too: a few ulps of the largest
+            // position, which at 600 Hz is a jerk of about 1e-5 units/s³ at 5 units.
+            let e = 4.0 * f64::EPSILON * y.iter().fold(1.0f64, |m, v| m.max(v.abs()));
             let tol = [
                 1e-9,
-                f64::from(l.velocity_max.0[d]) * s,
-                f64::from(l.acceleration_max.0[d]) * s,
-                f64::from(l.jerk_max.0[d]) * s,
+                f64::from(l.velocity_max.0[d]) * s + 2.0 * e / dt,
+                f64::from(l.acceleration_max.0[d]) * s + 4.0 * e / (dt * dt),
+                f64::from(l.jerk_max.0[d]) * s + 8.0 * e / (dt * dt * dt),
             ];
             check_stream(&y, l, d, dt, tol, "servo");
         }
@@ -556,6 +559,39 @@ proptest! {
             let mut new = old.0;
             new.step(&Action(*cmd), &mut out, &mut clamps);
             old.step(&Action(*cmd), &mut out, &mut clamps);
+            for d in 0..D {
+                let q = q_max(&c.limits, d, rate);
+                let gap = (new.positions()[d] - old.0.positions()[d]).abs();
+                prop_assert!(gap <= AT_A_JUMP * q, "step {} dim {}: {} Q apart", t, d, gap / q);
+                if gap > SAME_EDGE * q {
+                    at_jumps += 1;
+                }
+            }
+        }
+        prop_assert!(at_jumps <= 2, "{} steps apart by more than {} Q", at_jumps, SAME_EDGE);
+    }
+
+    #[test]
+    fn reference_issues_what_the_limiter_does_on_the_limiters_own_stream(
+        c in case(),
+        kind in 0u8..4,
+        period in 1usize..12,
+        phase in 0usize..3,
+        draws in commands(240),
+        servo in any::<bool>(),
+    ) {
+        // The limiter drives, so that what it remembers from step to step (the margins it
+        // entered each state with) is in play; at every step the reference steps from the
+        // same state.
+        let rate = if servo { 600.0 } else { 30.0 };
+        let cmds = if kind == 3 { draws.clone() } else { adversarial(&c.limits, kind, period, phase, &draws) };
+        let mut new = Limiter::new(&c.limits, rate, &c.initial).unwrap();
+        let (mut out, mut clamps) = (Action([0.0; D]), ClampCounts::default());
+        let mut at_jumps = 0usize;
+        for (t, cmd) in cmds.iter().enumerate() {
+            let mut old = ReferenceLimiter(new);
+            old.step(&Action(*cmd), &mut out, &mut clamps);
+            new.step(&Action(*cmd), &mut out, &mut clamps);
             for d in 0..D {
                 let q = q_max(&c.limits, d, rate);
                 let gap = (new.positions()[d] - old.0.positions()[d]).abs();
