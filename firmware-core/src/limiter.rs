@@ -30,11 +30,21 @@
 //! jerk, meets a bound. They are solved by at most [`EDGE_STEPS`] Newton steps on the
 //! reach and its slope (see [`crate::braking`]), each landing on the edge once it is on the
 //! edge's affine piece, with a bisection in place of any step that would leave the
-//! bracket; every jerk issued has been checked on the safe side of its edge, so an edge
-//! not met within the steps costs closeness, never a limit. A reach is a closed form of a
-//! few dozen operations. So a step costs at most a fixed number of operations, whatever
-//! its input: the worst case is a property of this code. The previous algorithm, kept in
-//! `crate::reference` (feature `reference`) for the tests, bisected both.
+//! bracket; every jerk issued is on the safe side of its edge (seen there by a reach, or
+//! short of a braking law's jerk, below), so an edge not met within the steps costs
+//! closeness, never a limit. A reach is a closed form of a few dozen operations. So a step
+//! costs at most a fixed number of operations, whatever its input: the worst case is a
+//! property of this code. The previous algorithm, kept in `crate::reference` (feature
+//! `reference`) for the tests, bisected both.
+//!
+//! Most reaches are not needed. A side of the range is checked only where the step ends
+//! near it and its jerk is beyond that side's braking law (`L⁺` for the top): any jerk
+//! short of the law's keeps that side, since the reach is monotone in the jerk and the
+//! law's own step keeps the reach where it is. For the same reason the margin a state was
+//! entered with (kept per dimension, for as long as the state is bitwise that one) is the
+//! admissibility margin at the law's end of the search, so a search starts with no reach
+//! there. The velocity limit's edges (a square root each) are computed only where a cheap
+//! sufficient test of velocity safety fails at the interval's end.
 //!
 //! The trajectory is computed in `f64`, so the limits hold on it to `f64` rounding; each
 //! issued `f32` is the nearest rounding of its `f64` position (half an `f32` ulp). `f32`
