@@ -169,7 +169,7 @@ fn main() -> ! {
     let Ok(mut servo) = adversary::servo_executor() else {
         fail("the executor's setup was refused");
     };
-    let mut host = Adversary::new(0x5EED_0F7A_11ED);
+    let mut host = Adversary::new(adversary::SEED);
     let mut meter = SysTickMeter {
         counts: Counts::default(),
     };
@@ -222,6 +222,8 @@ fn main() -> ! {
         c.clamps.total(),
         c.can_errors
     );
+    // On a line of its own: the report's other numbers are read as f64.
+    hprintln!("m7 digest setpoints={}", t.setpoints);
     let ok = t.mispredicted == 0 && t.lost == 0 && c.can_errors == 0 && c.events_dropped == 0;
     hprintln!("m7 done ok={}", ok);
     debug::exit(if ok {

@@ -59,7 +59,7 @@ fn main() {
         n.parse().expect("the tick count is a positive integer")
     });
     let mut servo = adversary::servo_executor().unwrap();
-    let mut host = Adversary::new(0x5EED_0F7A_11ED);
+    let mut host = Adversary::new(adversary::SEED);
     for _ in 0..ticks {
         host.step(&mut servo, &mut Route);
     }

@@ -150,7 +150,7 @@ fn main() {
         }
     }
     let mut servo = adversary::servo_executor().unwrap();
-    let mut host = Adversary::new(0x5EED_0F7A_11ED);
+    let mut host = Adversary::new(adversary::SEED);
     let mut timer = Timer::default();
     for _ in 0..ticks {
         host.step(&mut servo, &mut timer);

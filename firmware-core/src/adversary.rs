@@ -250,6 +250,25 @@ pub struct Tally {
     pub mispredicted: u32,
     /// Chunks that found no room on their way (must stay zero).
     pub lost: u32,
+    /// A digest of the bits of every servo setpoint issued, in order (FNV-1a's fold,
+    /// from zero): two runs with the same digest issued, with near certainty, the same
+    /// setpoints bitwise.
+    pub setpoints: u64,
+}
+
+/// The seed of the adversarial stream that the examples, benchmarks and the Cortex-M7
+/// firmware run.
+pub const SEED: u64 = 0x5EED_0F7A_11ED;
+
+/// Folds the bits of `setpoint` into the FNV-1a digest `digest`.
+fn fold_setpoint(digest: u64, setpoint: &Action<31>) -> u64 {
+    setpoint
+        .0
+        .iter()
+        .flat_map(|x| x.to_bits().to_le_bytes())
+        .fold(digest, |h, byte| {
+            (h ^ u64::from(byte)).wrapping_mul(0x0000_0100_0000_01B3)
+        })
 }
 
 /// The adversarial host.
@@ -323,6 +342,9 @@ impl Adversary {
         let state = self.state;
         let out = meter.measure(call, || servo.tick(now, &state));
         core::hint::black_box(out.can_frames.first());
+        if let Some(setpoint) = out.setpoint {
+            self.tally.setpoints = fold_setpoint(self.tally.setpoints, setpoint);
+        }
         let issued = out.frame;
         let was_decision =
             issued.is_some_and(|f| f.episode_frame.is_some_and(|t| t.is_multiple_of(N)));

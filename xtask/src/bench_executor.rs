@@ -248,9 +248,18 @@ pub fn run(root: &Path, args: &[String]) -> Result<()> {
     let qemu = which("qemu-system-arm");
     let mut m7 = Vec::new();
     if let Some(qemu) = &qemu {
+        let here = cortex_m7::host_setpoints(36_000)?;
         for fpu in [Fpu::Double, Fpu::Single] {
             let elf = cortex_m7::build(root, fpu, 36_000)?;
-            m7.push((fpu, cortex_m7::run(qemu, &elf, Duration::from_secs(1200))?));
+            let report = cortex_m7::run(qemu, &elf, Duration::from_secs(1200))?;
+            // Counts of a firmware that computes something else would compare nothing.
+            if report.setpoints != here {
+                bail!(
+                    "the Cortex-M7 firmware ({}) issued other setpoints than this machine",
+                    fpu.label()
+                );
+            }
+            m7.push((fpu, report));
         }
     } else {
         say(

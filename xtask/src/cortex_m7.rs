@@ -77,6 +77,8 @@ pub struct Report {
     pub tally: BTreeMap<String, u64>,
     /// Instructions per SysTick count (the resolution of every count).
     pub per_count: f64,
+    /// The digest of every servo setpoint issued (`adversary::Tally::setpoints`).
+    pub setpoints: u64,
     /// Wall-clock time of the emulation.
     pub elapsed: Duration,
 }
@@ -102,8 +104,10 @@ pub fn parse(console: &str, elapsed: Duration) -> Result<Report> {
         footprint: BTreeMap::new(),
         tally: BTreeMap::new(),
         per_count: 0.0,
+        setpoints: 0,
         elapsed,
     };
+    let mut digest = false;
     let mut done = false;
     for line in console.lines() {
         let Some(rest) = line.trim().strip_prefix("m7 ") else {
@@ -112,6 +116,12 @@ pub fn parse(console: &str, elapsed: Duration) -> Result<Report> {
         let map = pairs(rest);
         if rest.starts_with("calibration") {
             report.per_count = number(&map, "per_count", line)?;
+        } else if rest.starts_with("digest") {
+            report.setpoints = map
+                .get("setpoints")
+                .and_then(|v| v.parse::<u64>().ok())
+                .with_context(|| format!("no digest `setpoints` in `{line}`"))?;
+            digest = true;
         } else if let Some(name) = map.get("call") {
             report.calls.insert(
                 name.clone(),
@@ -141,6 +151,9 @@ pub fn parse(console: &str, elapsed: Duration) -> Result<Report> {
     }
     if !done {
         bail!("the firmware never reported that it was done:\n{console}");
+    }
+    if !digest {
+        bail!("no digest line in the firmware's report");
     }
     if report.per_count.is_nan() || report.per_count <= 0.0 {
         bail!("no calibration line in the firmware's report");
@@ -223,6 +236,19 @@ pub fn run(qemu: &Path, elf: &Path, deadline: Duration) -> Result<Report> {
     parse(&console, elapsed)
 }
 
+/// The digest of the setpoints the adversarial stream's first `ticks` servo ticks issue on
+/// this machine (`adversary::Tally::setpoints`): what the firmware must report.
+pub fn host_setpoints(ticks: u64) -> Result<u64> {
+    use firmware_core::adversary::{self, Adversary, NoMeter};
+    let mut servo = adversary::servo_executor()
+        .map_err(|e| anyhow::anyhow!("the adversarial executor's setup failed: {e:?}"))?;
+    let mut host = Adversary::new(adversary::SEED);
+    for _ in 0..ticks {
+        host.step(&mut servo, &mut NoMeter);
+    }
+    Ok(host.tally().setpoints)
+}
+
 /// The report as a few lines for a user.
 pub fn summary(report: &Report, fpu: Fpu) -> String {
     let mut out = format!(
@@ -263,6 +289,7 @@ m7 call=decision_tick calls=2 max=40000 mean=30000
 m7 call=on_chunk calls=3 max=800 mean=600
 m7 footprint flash=70000 data=8 bss=12 stack_peak=30000 executor=12000 host=400
 m7 tally ticks=120 episodes=1 behaviours_seen=1 mispredicted=0 lost=0
+m7 digest setpoints=18446744073709551557
 m7 done ok=true
 ";
 
@@ -273,6 +300,15 @@ m7 done ok=true
         assert_eq!(r.calls["decision_tick"].max, 40000.0);
         assert_eq!(r.footprint["stack_peak"], 30000);
         assert_eq!(r.tally["mispredicted"], 0);
+        // A digest above 2^53 survives the reading (no f64 on the way).
+        assert_eq!(r.setpoints, 18_446_744_073_709_551_557);
+        assert!(
+            parse(
+                &CONSOLE.replace("m7 digest setpoints=", "m7 digest x="),
+                Duration::ZERO
+            )
+            .is_err()
+        );
         assert!(parse(&CONSOLE.replace("ok=true", "ok=false"), Duration::ZERO).is_err());
         assert!(parse(&CONSOLE.replace("m7 done ok=true\n", ""), Duration::ZERO).is_err());
         let no_decisions =

@@ -346,8 +346,9 @@ fn nostd_canary(root: &Path) -> StepResult {
 const CORTEX_M7_TICKS: u64 = 36_000;
 
 /// Clippy on the firmware, then the firmware on QEMU: it must finish, pass its own checks
-/// (every kind of call measured, nothing mispredicted or lost) and see every behaviour.
-/// Its instruction counts are printed, not checked (they are a benchmark's).
+/// (every kind of call measured, nothing mispredicted or lost), see every behaviour and
+/// issue the same setpoints, bitwise, as the same stream on this machine. Its instruction
+/// counts are printed, not checked (they are a benchmark's).
 fn cortex_m7(root: &Path, qemu: &Path) -> StepResult {
     let dir = root.join("cortex-m7");
     plain(
@@ -367,6 +368,20 @@ fn cortex_m7(root: &Path, qemu: &Path) -> StepResult {
     if report.tally.get("clamps").copied().unwrap_or(0) == 0 {
         bail!("the Cortex-M7 run clamped nothing: the stream was not hostile");
     }
+    // The same stream here: the firmware (its FPU instructions for floor, ceil and square
+    // root included) must have issued every setpoint bitwise as this machine does.
+    let here = crate::cortex_m7::host_setpoints(CORTEX_M7_TICKS)?;
+    if report.setpoints != here {
+        bail!(
+            "the Cortex-M7 run issued other setpoints than this machine (digest {:#018x}, \
+             here {here:#018x})",
+            report.setpoints
+        );
+    }
+    say(format!(
+        "cortex-m7: its {CORTEX_M7_TICKS} servo setpoints are bitwise this machine's (digest \
+         {here:#018x})"
+    ));
     say(crate::cortex_m7::summary(&report, fpu));
     say(format!(
         "cortex-m7: {} ticks emulated in {:.1} s",
