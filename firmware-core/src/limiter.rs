@@ -544,7 +544,14 @@ fn step_axis_slow(
     let top = above > below;
     let side = |x: f64| outside::<Sloped>(ax, from, x, top);
     let range_scale = ax.lo.abs() + ax.hi.abs() + ax.reach();
-    let safe = ax.brake_step(u0, w0);
+    // The braking step is the law of the way the motion goes, computed above where the
+    // step ends near that law's side.
+    let moving_up = u0 > 0.0 || (u0 == 0.0 && w0 >= 0.0);
+    let safe = match (moving_up, up < f64::INFINITY, down > f64::NEG_INFINITY) {
+        (true, true, _) => up,
+        (false, _, true) => down,
+        _ => ax.brake_step(u0, w0),
+    };
     let (good, own) = if top {
         (safe.max(up), up >= safe)
     } else {
