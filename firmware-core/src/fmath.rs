@@ -47,13 +47,14 @@ pub(crate) fn ceil(x: f64) -> f64 {
 pub(crate) fn floor(x: f64) -> f64 {
     let r: f64;
     // SAFETY: the feature promises an FPv5 double-precision FPU, which has VRINTM.F64; it
-    // reads one register and writes another, touching no memory, stack or flags.
+    // reads one register and writes another, touching no memory or stack (it may set the
+    // FPSCR's cumulative exception bits, so the flags are not declared preserved).
     unsafe {
         core::arch::asm!(
             "vrintm.f64 {r}, {x}",
             r = lateout(dreg_low16) r,
             x = in(dreg_low16) x,
-            options(pure, nomem, nostack, preserves_flags)
+            options(pure, nomem, nostack)
         );
     }
     r
@@ -70,7 +71,7 @@ pub(crate) fn ceil(x: f64) -> f64 {
             "vrintp.f64 {r}, {x}",
             r = lateout(dreg_low16) r,
             x = in(dreg_low16) x,
-            options(pure, nomem, nostack, preserves_flags)
+            options(pure, nomem, nostack)
         );
     }
     r
@@ -94,7 +95,7 @@ pub(crate) fn sqrt_estimate(x: f64) -> f64 {
                 "vsqrt.f64 {r}, {x}",
                 r = lateout(dreg_low16) r,
                 x = in(dreg_low16) x,
-                options(pure, nomem, nostack, preserves_flags)
+                options(pure, nomem, nostack)
             );
         }
         r
