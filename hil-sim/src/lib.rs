@@ -18,7 +18,8 @@
 //!   ceilings as actors, the ideal bounded correction and the smoothing a residual can do.
 //! * [`episode`]: what an episode produced ([`episode::EpisodeRecord`], its seam log) and
 //!   success over an evaluation set.
-//! * [`environment`]: a task as the learner's environment.
+//! * [`environment`]: a task as the learner's environment; [`contextual`]: a one-decision
+//!   task with a known best correction, the first check a learner must pass.
 //! * [`metrics`]: smoothness per chunk window.
 //! * [`bus`], [`motors`]: the CAN bus (in-process, SocketCAN, fault injection) and the
 //!   simulated motor nodes on it; the `hil-motors` binary runs the nodes on SocketCAN.
@@ -37,6 +38,7 @@ pub mod base_policy;
 pub mod body;
 pub mod bus;
 pub mod clock;
+pub mod contextual;
 mod controller_side;
 pub mod environment;
 pub mod episode;

@@ -27,6 +27,8 @@ pub enum Stream {
     /// The base policy's per-call sampling faults beyond the spread: roughness and seam
     /// mismatch (`base_policy::vla_faults`).
     Sampling = 7,
+    /// A task's own draw of its outcome (the contextual task's chance of success).
+    Outcome = 8,
 }
 
 /// A seeded generator for one [`Stream`].

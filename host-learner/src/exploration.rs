@@ -13,6 +13,11 @@
 use crate::learner::LearnerRng;
 use protocol::s1::TRAINABLE;
 
+/// Frames of an episode that get exploration noise; later frames get none. The frame
+/// number comes from the controller, so it bounds what one request can make this
+/// allocate and compute (a little over 5 MB, 36 minutes at 30 Hz).
+pub const MAX_EXPLORED_FRAMES: usize = 1 << 16;
+
 /// Smooth (or, with `τ = 0`, white) exploration noise over an episode's frames.
 #[derive(Debug)]
 pub struct Exploration {
@@ -76,8 +81,12 @@ impl Exploration {
         out
     }
 
-    /// The noise of episode frame `frame`, `std` included (the same every time it is asked).
+    /// The noise of episode frame `frame`, `std` included (the same every time it is asked;
+    /// zero from [`MAX_EXPLORED_FRAMES`] on).
     pub fn at(&mut self, frame: usize) -> [f32; TRAINABLE] {
+        if frame >= MAX_EXPLORED_FRAMES {
+            return [0.0; TRAINABLE];
+        }
         while self.frames.len() <= frame {
             let next = self.advance();
             self.frames.push(next);
@@ -134,5 +143,14 @@ mod tests {
             .flat_map(|w| (0..TRAINABLE).map(move |j| (w[1][j] - w[0][j]).abs()))
             .fold(0.0f32, f32::max);
         assert!(step < 0.8, "largest step between frames {step}");
+    }
+
+    #[test]
+    fn a_frame_number_past_the_limit_gets_no_noise_and_allocates_nothing() {
+        let mut e = Exploration::new(LearnerRng::from_seed(3), 1.0, 6.0);
+        assert_eq!(e.at(u32::MAX as usize), [0.0; TRAINABLE]);
+        assert!(e.frames.is_empty());
+        assert_ne!(e.at(MAX_EXPLORED_FRAMES - 1), [0.0; TRAINABLE]);
+        assert_eq!(e.frames.len(), MAX_EXPLORED_FRAMES);
     }
 }

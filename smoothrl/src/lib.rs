@@ -6,6 +6,7 @@
 //! * [`report`]: a run's report (JSON, CSV, the learning-curve plot);
 //! * [`study`]: many runs pooled, with intervals, tables and plots;
 //! * [`export`]: a run's replay as a dataset (LeRobotDataset v3.0);
+//! * [`ladder`]: the checks a learner must pass, from a one-decision task up;
 //! * [`serve`]: the real-time host session with the actor in the loop, learning or not;
 //! * [`cli`]: the subcommands, which choose the environment (the simulator's tasks, or a
 //!   robot behind an openpi policy server) and call the above. The binary only parses
@@ -13,6 +14,7 @@
 
 pub mod cli;
 pub mod export;
+pub mod ladder;
 pub mod report;
 pub mod run;
 pub mod serve;

@@ -137,8 +137,10 @@ impl Learning {
         if self.episodes >= config.seed_episodes && self.reader.trainable_len() > 0 {
             let device = self.learner.device();
             let reader = &self.reader;
-            self.learner
-                .train_on_episode(|rng, count| reader.sample_batch(rng, count, device))?;
+            let trainable = transitions.iter().filter(|t| !t.excluded).count();
+            self.learner.train_on_episode(trainable, |rng, count| {
+                reader.sample_batch(rng, count, device)
+            })?;
         }
         self.learner.save_checkpoint(&self.out.join("learner.pt"))?;
         Ok(())

@@ -24,8 +24,13 @@ pub const S1_TRAINABLE_DIMS: [usize; protocol::s1::TRAINABLE] = protocol::s1::TR
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
-    /// `G`: critic iterations per episode appended to the replay (paper: 5).
+    /// `G`: critic iterations per appended episode, or per appended transition with
+    /// `critic_iterations_per = "transition"` (paper: 5).
     pub critic_iterations_per_episode: u32,
+    /// What `G` counts: `"episode"` (`G` iterations per appended episode, this learner's
+    /// default) or `"transition"` (`G` per appended transition, as Algorithm 1 counts its
+    /// `τ` and REDQ its update-to-data ratio: about 18 times the updates on toss).
+    pub critic_iterations_per: UpdateUnit,
     /// `D`: the actor step and the soft target update run every `D`-th critic iteration
     /// (paper: 5).
     pub actor_delay: u32,
@@ -161,6 +166,7 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
             critic_iterations_per_episode: 5,
+            critic_iterations_per: UpdateUnit::Episode,
             actor_delay: 5,
             batch_size: 256,
             hidden_layers: 3,
@@ -335,6 +341,17 @@ pub const MAX_HIDDEN_WIDTH: usize = 1 << 16;
 pub const MAX_BATCH_SIZE: usize = 1 << 20;
 /// Ceiling of `critic_iterations_per_episode`.
 pub const MAX_CRITIC_ITERATIONS: u32 = 1 << 20;
+
+/// What the update-to-data ratio `G` counts ([`LearnerConfig::critic_iterations_per`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum UpdateUnit {
+    /// `G` critic iterations for each appended episode.
+    #[default]
+    Episode,
+    /// `G` critic iterations for each trainable transition the episode appended.
+    Transition,
+}
 
 impl LearnerConfig {
     /// Bytes the learner plans to hold for `shapes`: parameters × 4 bytes × the copies

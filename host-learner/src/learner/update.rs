@@ -5,7 +5,7 @@
 use super::backend::adam::Adam;
 use super::backend::{Backend, Slot, Trained, optimiser_slots};
 use super::batch::Batch;
-use super::config::{Shapes, ValidConfig};
+use super::config::{Shapes, UpdateUnit, ValidConfig};
 use super::error::{LearnerError, Result};
 use super::nets::{Actor, CriticEnsemble, soft_update};
 use super::rng::LearnerRng;
@@ -406,13 +406,31 @@ impl Learner {
         };
         IterationStats { critic, actor }
     }
-    /// The `G` iterations owed to one appended episode; `sample` draws each batch.
-    pub fn train_on_episode<F>(&mut self, mut sample: F) -> Result<Vec<IterationStats>>
+
+    /// Critic iterations an appended episode of `transitions` trainable transitions is
+    /// owed: `G`, or `G × transitions` when `G` counts transitions.
+    pub fn iterations_for(&self, transitions: usize) -> u64 {
+        let g = u64::from(self.config.critic_iterations_per_episode);
+        match self.config.critic_iterations_per {
+            UpdateUnit::Episode => g,
+            UpdateUnit::Transition => g.saturating_mul(transitions as u64),
+        }
+    }
+
+    /// Algorithm 1's process 2 for one appended episode of `transitions` trainable
+    /// transitions: [`Learner::iterations_for`] critic iterations, each on a batch drawn
+    /// by `sample` (the actor and target updates every `D`-th, as [`Learner::iterate`]).
+    pub fn train_on_episode<F>(
+        &mut self,
+        transitions: usize,
+        mut sample: F,
+    ) -> Result<Vec<IterationStats>>
     where
         F: FnMut(&mut LearnerRng, usize) -> Result<Batch>,
     {
-        let mut stats = Vec::with_capacity(self.config.critic_iterations_per_episode as usize);
-        for _ in 0..self.config.critic_iterations_per_episode {
+        let iterations = self.iterations_for(transitions);
+        let mut stats = Vec::with_capacity(usize::try_from(iterations).unwrap_or(0).min(1 << 16));
+        for _ in 0..iterations {
             let batch = sample(&mut self.rng, self.config.batch_size)?;
             stats.push(self.iterate(&batch));
         }
@@ -583,11 +601,37 @@ mod tests {
         let mut l = tiny_learner();
         let shapes = tiny_shapes();
         let stats = l
-            .train_on_episode(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
+            .train_on_episode(4, |rng, b| {
+                Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu))
+            })
             .expect("training");
         assert_eq!(stats.len(), 5);
         assert_eq!(l.counters().episodes, 1);
         assert!(!l.ready_to_train(49) && l.ready_to_train(50));
+    }
+
+    #[test]
+    fn counted_per_transition_g_runs_for_each_appended_transition() {
+        let config = LearnerConfig {
+            critic_iterations_per: UpdateUnit::Transition,
+            critic_iterations_per_episode: 2,
+            actor_delay: 3,
+            ..tiny_config()
+        }
+        .validate()
+        .expect("valid");
+        let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+        let shapes = tiny_shapes();
+        let stats = l
+            .train_on_episode(4, |rng, b| {
+                Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu))
+            })
+            .expect("training");
+        // 2 per transition × 4 transitions; the actor every 3rd iteration.
+        assert_eq!(stats.len(), 8);
+        assert_eq!(l.counters().critic_steps, 8);
+        assert_eq!(l.counters().actor_steps, 2);
+        assert_eq!(l.iterations_for(0), 0);
     }
 
     fn fixed_batch(l: &mut Learner, reward: f32, done: f32) -> Batch {
@@ -1043,8 +1087,10 @@ mod tests {
             let mut l = tiny_learner();
             let shapes = tiny_shapes();
             for _ in 0..2 {
-                l.train_on_episode(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
-                    .expect("training");
+                l.train_on_episode(4, |rng, b| {
+                    Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu))
+                })
+                .expect("training");
             }
             assert_eq!(l.counters().actor_steps, 2);
             values(&l)
@@ -1079,8 +1125,10 @@ mod tests {
             let mut stats = Vec::new();
             for _ in 0..2 {
                 stats.extend(
-                    l.train_on_episode(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
-                        .expect("training"),
+                    l.train_on_episode(4, |rng, b| {
+                        Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu))
+                    })
+                    .expect("training"),
                 );
             }
             assert_eq!(l.counters().actor_steps, 2);

@@ -301,7 +301,7 @@ mod tests {
     use super::*;
     use host_core::scripted::ScriptedEnvironment;
     use host_core::{DecisionInput, EpisodeInfo, EpisodePhase, NoOperator};
-    use host_learner::learner::LearnerConfig;
+    use host_learner::learner::{LearnerConfig, UpdateUnit};
     use protocol::{Intervention, S1Chunk};
     use std::path::Path;
 
@@ -378,6 +378,32 @@ mod tests {
                 Intervention::None
             }
         }
+    }
+
+    #[test]
+    fn counted_per_transition_the_trainer_runs_g_for_each_appended_transition() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut options = tiny(dir.path(), 5, vec![5], true);
+        options.config = tiny_config(LearnerConfig {
+            critic_iterations_per: UpdateUnit::Transition,
+            ..LearnerConfig::default()
+        });
+        let summary = run_scripted(&options, &mut NoOperator).expect("run");
+        let replay =
+            ReplayStore::open_reader(&replay_path(dir.path()), &scripted_shapes()).expect("replay");
+        let episodes = replay.episodes().expect("episodes");
+        // The trainer starts on the seed_episodes-th (3rd) episode.
+        let transitions: u64 = episodes[2..]
+            .iter()
+            .map(|e| {
+                let rows = replay.episode_transitions(e.id).expect("transitions");
+                rows.iter().filter(|t| !t.excluded).count() as u64
+            })
+            .sum();
+        assert!(transitions > 3, "{transitions}");
+        // G = 2 per transition; the actor every D = 2nd critic iteration.
+        assert_eq!(summary.counters.critic_steps, 2 * transitions);
+        assert_eq!(summary.counters.actor_steps, transitions);
     }
 
     #[test]

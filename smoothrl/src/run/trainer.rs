@@ -6,7 +6,7 @@ use super::checkpoint::{self, RunState};
 use super::{RunError, RunResult};
 use host_core::EpisodeLog;
 use host_learner::learner::diagnostics::CriticDiagnostics;
-use host_learner::learner::{Batch, Counters, EpisodeId, Learner, ReplayStore};
+use host_learner::learner::{Batch, Counters, EpisodeId, Learner, ReplayStore, UpdateUnit};
 use host_learner::net_actor::ActorSnapshot;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -62,8 +62,18 @@ impl Trainer {
             let limit = self.replay.trainable_len_through(id);
             let device = self.learner.device();
             let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
+            // Only a schedule that counts transitions needs the episode's count.
+            let transitions = match self.learner.config().critic_iterations_per {
+                UpdateUnit::Episode => 0,
+                UpdateUnit::Transition => self
+                    .replay
+                    .episode_transitions(id)?
+                    .iter()
+                    .filter(|t| !t.excluded)
+                    .count(),
+            };
             let updating = Instant::now();
-            let stats = self.learner.train_on_episode(|rng, count| {
+            let stats = self.learner.train_on_episode(transitions, |rng, count| {
                 let rows = replay.sample_first(rng, count, limit)?;
                 Batch::from_transitions(&shapes, &rows, device)
             })?;
