@@ -16,6 +16,10 @@
 //! 6. `pkg-config` and `libudev-dev` (Linux): the gamepad of `host-operator` (gilrs, in
 //!    the default build) links libudev and finds it with pkg-config at build time.
 //!
+//! For `cargo xtask train` only step 1 runs ([`for_training`]): training needs libtorch
+//! and nothing else, and `train` builds `smoothrl` without the gamepad, so it needs no
+//! system package either.
+//!
 //! For the test suite only ([`for_tests`], not for training):
 //!
 //! 7. the `thumbv7em-none-eabihf` Rust target (`rustup target add`) and Debian's
@@ -127,6 +131,16 @@ pub fn ensure_ruckig(root: &Path) -> Result<PathBuf> {
         );
     }
     Ok(target)
+}
+
+/// What training needs: libtorch, nothing installed system-wide.
+pub fn for_training(root: &Path) -> Result<()> {
+    ensure_libtorch(root)?;
+    say(
+        "setup for training: done (libtorch only; `cargo xtask setup` installs what the \
+         test suite needs)",
+    );
+    Ok(())
 }
 
 /// Runs every setup step and reports what it found.

@@ -21,17 +21,20 @@ const VCAN_TEST_TARGETS: &[(&str, &str)] = &[
     ("hil-sim", "vcan_faults"),
 ];
 
-/// `cargo xtask train`: setup, then `smoothrl train --task toss --seed 0` (arguments after
-/// `train` replace those defaults or add to them). Release mode: the simulator and the
-/// sample decoding run about an order of magnitude slower in a debug build.
+/// `cargo xtask train`: what training needs ([`setup::for_training`]: libtorch), then
+/// `smoothrl train --task toss --seed 0` (arguments after `train` replace those defaults
+/// or add to them). Release mode: the simulator and the sample decoding run about an order
+/// of magnitude slower in a debug build. Built without the gamepad (`serve --operator
+/// gamepad`), which training does not use and whose build needs libudev.
 pub fn train(root: &Path, extra: &[String]) -> Result<()> {
-    setup::run(root)?;
+    setup::for_training(root)?;
     let mut command = cargo();
     command.current_dir(root).args([
         "run",
         "--release",
         "--package",
         "smoothrl",
+        "--no-default-features",
         "--bin",
         "smoothrl",
         "--",
