@@ -42,6 +42,12 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
         stdout.contains("eval base"),
         "a line per evaluation off a terminal: {stdout}"
     );
+    // Progress in a log, and what the critic knows at each trained point.
+    assert!(stdout.contains("episode 6/6: "), "{stdout}");
+    assert!(
+        stdout.contains("critic at 4 episodes: Q on") && stdout.contains("critic at 6 episodes"),
+        "{stdout}"
+    );
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))
             .expect("json");

@@ -107,23 +107,38 @@ pub struct PhaseAuc {
     pub auc: Option<f64>,
 }
 
-/// How the value gradient ranks the operator's corrections.
+/// How the critic ranks the operator's chunks against an anchor action.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Alignment {
-    /// Intervened chunks measured.
-    pub chunks: usize,
-    /// Mean cosine of `∇_a Q` (at the actor's execution region) with `issued − actor`.
+pub struct Ranking {
+    /// Mean cosine of `∇_a Q` at the anchor with `issued − anchor`.
     pub cos_mean: f64,
     /// Fraction of chunks with a positive cosine.
     pub cos_positive: f64,
-    /// Mean `Q(issued) − Q(actor)` over all chunks.
+    /// Mean `Q(issued) − Q(anchor)` over all chunks.
     pub q_gap: f64,
     /// ... over the chunks of episodes that succeeded (`None`: none).
     pub q_gap_success: Option<f64>,
     /// ... over the chunks of episodes that failed (`None`: none).
     pub q_gap_failure: Option<f64>,
-    /// RMS of the correction `issued − actor` over the execution region, action units.
-    pub correction_rms: f64,
+    /// RMS of `issued − anchor` over the execution region, action units.
+    pub offset_rms: f64,
+}
+
+/// How the critic ranks the operator's chunks (issued on intervened chunks), taken at two
+/// anchors. At the actor's own action the actor loss is near its equilibrium, where the
+/// value gradient balances the BC pull toward the operator's action and the smoothness
+/// term, so there the cosine is negative by construction wherever BC matters; the
+/// question "does the critic prefer the operator's correction?" is answered at the base
+/// policy's action `ā`, where no loss has settled.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Alignment {
+    /// Intervened chunks measured.
+    pub chunks: usize,
+    /// Anchored at the current actor's execution region (`issued − actor` is the
+    /// operator's correction of the actor).
+    pub at_actor: Ranking,
+    /// Anchored at the base policy's reference `ā[n,2n)`.
+    pub at_base: Ranking,
 }
 
 /// RMS per element of each actor-loss term's gradient with respect to the actor's chunk.
@@ -216,16 +231,18 @@ impl CriticDiagnostics {
         match &self.alignment {
             Some(a) => {
                 let gap = |g: Option<f64>| g.map_or_else(|| "-".to_owned(), |g| format!("{g:+.3}"));
-                out += &format!(
-                    "\n  {} intervened chunks (correction {:.1} mm RMS): cos(grad_a Q, correction) {:+.2}, positive on {:.0} %; Q(issued) - Q(actor) {:+.3} (episodes that succeeded {}, failed {})",
-                    a.chunks,
-                    a.correction_rms * 1e3,
-                    a.cos_mean,
-                    a.cos_positive * 100.0,
-                    a.q_gap,
-                    gap(a.q_gap_success),
-                    gap(a.q_gap_failure),
-                );
+                for (anchor, r) in [("the actor", &a.at_actor), ("the base", &a.at_base)] {
+                    out += &format!(
+                        "\n  {} intervened chunks, at {anchor} (issued {:.1} mm RMS away): cos(grad_a Q, issued - {anchor}) {:+.2}, positive on {:.0} %; Q(issued) - Q({anchor}) {:+.3} (episodes that succeeded {}, failed {})",
+                        a.chunks,
+                        r.offset_rms * 1e3,
+                        r.cos_mean,
+                        r.cos_positive * 100.0,
+                        r.q_gap,
+                        gap(r.q_gap_success),
+                        gap(r.q_gap_failure),
+                    );
+                }
             }
             None => out += "\n  no intervened chunks in the recent replay",
         }
@@ -387,15 +404,43 @@ fn alignment(
         return Ok(None);
     }
     let n = learner.shapes().region_frames as i64;
-    let mut cos = Vec::new();
-    let mut gaps = Vec::new();
-    let mut correction_sq = 0.0;
-    let mut correction_count = 0usize;
+    let success: Vec<bool> = intervened.iter().map(|c| c.success).collect();
+    let mut at_actor = RankingSums::default();
+    let mut at_base = RankingSums::default();
     for rows in intervened.chunks(256) {
         let transitions: Vec<Transition> = rows.iter().map(|c| c.transition.clone()).collect();
         let batch = batch_of(learner, &transitions)?;
+        let q_issued = tch::no_grad(|| {
+            learner
+                .critics()
+                .forward(batch.critic_args())
+                .mean_dim(0, false, Kind::Float)
+        });
         let actor = actor_chunk(learner, &batch).narrow(1, n, n);
-        let leaf = actor.detach().set_requires_grad(true);
+        let base = batch.reference.narrow(1, n, n);
+        at_actor.add(learner, &batch, &q_issued, &actor);
+        at_base.add(learner, &batch, &q_issued, &base);
+    }
+    Ok(Some(Alignment {
+        chunks: intervened.len(),
+        at_actor: at_actor.ranking(&success),
+        at_base: at_base.ranking(&success),
+    }))
+}
+
+/// Per-chunk cosines and `Q` gaps at one anchor, gathered over batches.
+#[derive(Default)]
+struct RankingSums {
+    cos: Vec<f64>,
+    gaps: Vec<f64>,
+    offset_sq: f64,
+    offset_count: usize,
+}
+
+impl RankingSums {
+    /// The batch's chunks at `anchor` (`[B, n, A]`, the frames the critics value).
+    fn add(&mut self, learner: &Learner, batch: &Batch, q_issued: &Tensor, anchor: &Tensor) {
+        let leaf = anchor.detach().set_requires_grad(true);
         let args = super::nets::CriticArgs {
             z: &batch.z,
             state: &batch.state,
@@ -403,48 +448,44 @@ fn alignment(
             executed: &leaf,
             reference: &batch.reference,
         };
-        let q_actor = learner
+        let q_anchor = learner
             .critics()
             .forward(args)
             .mean_dim(0, false, Kind::Float);
-        let grads = Tensor::run_backward(&[q_actor.sum(Kind::Float)], &[&leaf], false, false);
+        let grads = Tensor::run_backward(&[q_anchor.sum(Kind::Float)], &[&leaf], false, false);
         let grad = grads[0].reshape([batch.size(), -1]);
-        let correction = (&batch.executed - &actor).reshape([batch.size(), -1]);
-        let dot = (&grad * &correction).sum_dim_intlist(1, false, Kind::Float);
+        let offset = (&batch.executed - anchor.detach()).reshape([batch.size(), -1]);
+        let dot = (&grad * &offset).sum_dim_intlist(1, false, Kind::Float);
         let norms =
-            grad.norm_scalaropt_dim(2, [1], false) * correction.norm_scalaropt_dim(2, [1], false);
-        let c = dot / norms.clamp_min(1e-12);
-        cos.extend(floats(&c));
-        let q_issued = tch::no_grad(|| {
-            learner
-                .critics()
-                .forward(batch.critic_args())
-                .mean_dim(0, false, Kind::Float)
-        });
-        let gap = (q_issued - q_actor.detach()).reshape([-1]);
-        gaps.extend(floats(&gap));
-        correction_sq += correction.square().sum(Kind::Double).double_value(&[]);
-        correction_count += correction.numel();
+            grad.norm_scalaropt_dim(2, [1], false) * offset.norm_scalaropt_dim(2, [1], false);
+        self.cos.extend(floats(&(dot / norms.clamp_min(1e-12))));
+        self.gaps
+            .extend(floats(&(q_issued - q_anchor.detach()).reshape([-1])));
+        self.offset_sq += offset.square().sum(Kind::Double).double_value(&[]);
+        self.offset_count += offset.numel();
     }
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    let split = |want: bool| {
-        let picked: Vec<f64> = intervened
-            .iter()
-            .zip(&gaps)
-            .filter(|(c, _)| c.success == want)
-            .map(|(_, &g)| g)
-            .collect();
-        (!picked.is_empty()).then(|| mean(&picked))
-    };
-    Ok(Some(Alignment {
-        chunks: cos.len(),
-        cos_mean: mean(&cos),
-        cos_positive: cos.iter().filter(|&&c| c > 0.0).count() as f64 / cos.len().max(1) as f64,
-        q_gap: mean(&gaps),
-        q_gap_success: split(true),
-        q_gap_failure: split(false),
-        correction_rms: (correction_sq / correction_count.max(1) as f64).sqrt(),
-    }))
+
+    fn ranking(&self, success: &[bool]) -> Ranking {
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let split = |want: bool| {
+            let picked: Vec<f64> = success
+                .iter()
+                .zip(&self.gaps)
+                .filter(|&(&s, _)| s == want)
+                .map(|(_, &g)| g)
+                .collect();
+            (!picked.is_empty()).then(|| mean(&picked))
+        };
+        Ranking {
+            cos_mean: mean(&self.cos),
+            cos_positive: self.cos.iter().filter(|&&c| c > 0.0).count() as f64
+                / self.cos.len().max(1) as f64,
+            q_gap: mean(&self.gaps),
+            q_gap_success: split(true),
+            q_gap_failure: split(false),
+            offset_rms: (self.offset_sq / self.offset_count.max(1) as f64).sqrt(),
+        }
+    }
 }
 
 fn actor_terms(learner: &Learner, replay: &[Transition]) -> super::Result<TermGradients> {
@@ -634,8 +675,18 @@ mod tests {
             .expect("chunks");
         assert_eq!(a.chunks, 6);
         // No gradient: no cosine; the same Q everywhere: no gap.
-        assert_eq!(a.cos_positive, 0.0);
-        assert!(a.q_gap.abs() < 1e-6 && a.cos_mean.abs() < 1e-6, "{a:?}");
+        for r in [&a.at_actor, &a.at_base] {
+            assert_eq!(r.cos_positive, 0.0);
+            assert!(r.q_gap.abs() < 1e-6 && r.cos_mean.abs() < 1e-6, "{a:?}");
+        }
+        // Issued 0.01·k against a zero reference: the offset from the base is its RMS.
+        let want = (held_out
+            .iter()
+            .map(|d| f64::from(d.transition.executed[0]).powi(2))
+            .sum::<f64>()
+            / 6.0)
+            .sqrt();
+        assert!((a.at_base.offset_rms - want).abs() < 1e-6, "{a:?}");
         let t = actor_terms(
             &learner,
             &held_out

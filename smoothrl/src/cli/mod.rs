@@ -323,7 +323,18 @@ fn task_name(task: Task) -> &'static str {
 /// Progress on a terminal (bars), or one line per evaluation elsewhere.
 struct Progress {
     bar: Option<ProgressBar>,
+    /// The last [`RECENT`] training episodes' outcomes.
+    recent: std::collections::VecDeque<bool>,
+    /// When a plain line last went out (off a terminal).
+    last_line: std::time::Instant,
+    total: u32,
 }
+
+/// Training episodes the running success rate is taken over.
+const RECENT: usize = 10;
+/// Off a terminal, a progress line goes out every [`RECENT`] episodes and after the last,
+/// or after this long.
+const LINE_EVERY: Duration = Duration::from_secs(30);
 
 impl Progress {
     fn new() -> Self {
@@ -336,7 +347,21 @@ impl Progress {
             }
             bar
         });
-        Self { bar }
+        Self {
+            bar,
+            recent: std::collections::VecDeque::with_capacity(RECENT),
+            last_line: std::time::Instant::now(),
+            total: 0,
+        }
+    }
+
+    /// `k/n` successes over the recent training episodes.
+    fn recent_success(&self) -> String {
+        let wins = self.recent.iter().filter(|&&s| s).count();
+        format!(
+            "{wins}/{} of the last episodes succeeded",
+            self.recent.len()
+        )
     }
 
     fn line(&self, text: &str) {
@@ -355,6 +380,7 @@ impl Progress {
 
 impl Observer for Progress {
     fn start(&mut self, done: u32, total: u32) {
+        self.total = total;
         if let Some(bar) = &self.bar {
             bar.set_prefix("episodes");
             bar.set_length(u64::from(total));
@@ -362,11 +388,43 @@ impl Observer for Progress {
         }
     }
 
-    fn episode(&mut self, index: u32, _success: bool, counters: host_learner::learner::Counters) {
-        if let Some(bar) = &self.bar {
-            bar.set_prefix("episodes");
-            bar.set_position(u64::from(index));
-            bar.set_message(fmt_counters(counters));
+    fn episode(
+        &mut self,
+        index: u32,
+        success: Option<bool>,
+        counters: host_learner::learner::Counters,
+    ) {
+        if let Some(success) = success {
+            if self.recent.len() == RECENT {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(success);
+        }
+        match &self.bar {
+            Some(bar) => {
+                bar.set_prefix("episodes");
+                bar.set_position(u64::from(index));
+                bar.set_message(format!(
+                    "{}; {}",
+                    self.recent_success(),
+                    fmt_counters(counters)
+                ));
+            }
+            // In a log: a plain line every few episodes, or after a while.
+            None => {
+                if index as usize % RECENT == 0
+                    || index == self.total
+                    || self.last_line.elapsed() >= LINE_EVERY
+                {
+                    println!(
+                        "episode {index}/{}: {}; {}",
+                        self.total,
+                        self.recent_success(),
+                        fmt_counters(counters)
+                    );
+                    self.last_line = std::time::Instant::now();
+                }
+            }
         }
     }
 

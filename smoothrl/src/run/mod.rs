@@ -260,7 +260,7 @@ async fn run(
         if sync_updates {
             tokio::task::yield_now().await;
         }
-        observer.episode(index, success.unwrap_or(false), progress.counters());
+        observer.episode(index, success, progress.counters());
         if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
             let snapshot = link.barrier().await?;
             rollout.load(&snapshot)?;
@@ -454,7 +454,7 @@ mod tests {
         for d in &summary.report.critic {
             assert!(d.critic.calibration.decisions > 0, "{d:?}");
             let a = d.critic.alignment.as_ref().expect("the watcher intervenes");
-            assert!(a.chunks > 0 && a.correction_rms >= 0.0, "{a:?}");
+            assert!(a.chunks > 0 && a.at_base.offset_rms > 0.0, "{a:?}");
             assert!(d.critic.replay_spread.transitions > 0, "{d:?}");
         }
         // The checkpoint keeps them with its points (for a resume), and the report file

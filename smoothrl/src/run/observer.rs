@@ -8,8 +8,9 @@ use host_learner::learner::diagnostics::CriticDiagnostics;
 pub trait Observer {
     /// The run starts at `done` of `total` episodes.
     fn start(&mut self, _done: u32, _total: u32) {}
-    /// Episode `index` (1-based) is in the replay; `success` of it, the trainer's counters.
-    fn episode(&mut self, _index: u32, _success: bool, _counters: Counters) {}
+    /// Episode `index` (1-based) is in the replay; whether it succeeded (`None`: it was
+    /// already there, a resumed run catching up), the trainer's counters.
+    fn episode(&mut self, _index: u32, _success: Option<bool>, _counters: Counters) {}
     /// An evaluation is running (`done` of `total` episodes).
     fn evaluating(&mut self, _episodes: u32, _done: usize, _total: usize) {}
     /// An evaluation point finished.
