@@ -87,6 +87,7 @@ pub struct OpenpiPolicy {
     episode: Option<EpisodeInfo>,
     camera: Vec<(String, Value)>,
     token_dims: Option<usize>,
+    token_width: Option<usize>,
     timing: ServerTiming,
     pending: Option<Pending>,
 }
@@ -117,6 +118,7 @@ impl OpenpiPolicy {
             episode: None,
             camera: Vec::new(),
             token_dims: None,
+            token_width: None,
             timing: ServerTiming::default(),
             pending: None,
         })
@@ -151,6 +153,21 @@ impl OpenpiPolicy {
     /// The token width the server's replies carry, once one arrived (0: no token).
     pub fn token_dims(&self) -> Option<usize> {
         self.token_dims
+    }
+
+    /// Gives every inference's token `width` values, whatever width the server sends: its
+    /// first `width` values, then zeros. A learner is built for one token width; a stock
+    /// openpi policy sends no token at all, and another policy may send a narrower or a
+    /// wider one. [`Self::token_dims`] still says what the server sends.
+    pub fn with_token_width(mut self, width: usize) -> Self {
+        self.token_width = Some(width);
+        self
+    }
+
+    /// The width every inference's token is given ([`Self::with_token_width`]); `None`:
+    /// the server's own.
+    pub fn token_width(&self) -> Option<usize> {
+        self.token_width
     }
 
     /// The server's timing of the last reply.
@@ -369,8 +386,11 @@ impl OpenpiPolicy {
         if let Err(OpenpiError::OutOfStep) = checked {
             self.drop_connection();
         }
-        let (reference, token, timing) = checked?;
+        let (reference, mut token, timing) = checked?;
         self.timing = timing;
+        if let Some(width) = self.token_width {
+            fit_token(&mut token, width);
+        }
         Ok(Inference {
             reference,
             token,
@@ -470,6 +490,12 @@ pub fn check_reply(
         None => *token_dims = Some(token.len()),
     }
     Ok((reference, token, timing))
+}
+
+/// Makes `token` `width` values long: truncated past `width`, zero-padded below it (an
+/// empty token becomes `width` zeros).
+pub fn fit_token(token: &mut Vec<f32>, width: usize) {
+    token.resize(width, 0.0);
 }
 
 /// Decodes reply frame `bytes` for `request` as the client does every reply: the S1

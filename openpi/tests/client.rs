@@ -242,6 +242,31 @@ fn a_reply_without_a_token_gives_an_empty_one_but_the_width_may_not_change() {
 }
 
 #[test]
+fn a_fitted_token_is_padded_with_zeros_or_truncated_to_the_learners_width() {
+    // Three servers: none (a stock openpi policy), a narrower and a wider token.
+    for sent in [0, 10, 300] {
+        let peer = start(
+            Value::Map(vec![]),
+            Box::new(move |_, _| Step::Binary(reply_bytes(&[HORIZON, ACTION_DIMS], 0.0, sent))),
+        );
+        let mut policy = OpenpiPolicy::new(config(&peer.url()))
+            .unwrap()
+            .with_token_width(256);
+        for seq in 0..2 {
+            let token = policy.infer(&request(seq)).unwrap().token;
+            assert_eq!(token.len(), 256, "server sends {sent}");
+            // The server's values where it sent them (`reply` sends 0.1 × i), zeros after.
+            for (i, &x) in token.iter().enumerate() {
+                let want = if i < sent { i as f32 * 0.1 } else { 0.0 };
+                assert!((x - want).abs() < 1e-6, "server sends {sent}: [{i}] = {x}");
+            }
+        }
+        // What the server sends is still reported as it is.
+        assert_eq!(policy.token_dims(), Some(sent));
+    }
+}
+
+#[test]
 fn a_text_frame_carries_the_traceback_and_the_client_reconnects() {
     let peer = start(
         Value::Map(vec![]),

@@ -2,7 +2,7 @@
 //! policy served over openpi's protocol (`hil-policy-server`'s policy, on a thread here).
 
 mod common;
-use common::{policy_server, smoothrl, stdout_of_success};
+use common::{policy_server, smoothrl, stdout_of_success, stock_openpi_server};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 3\ncritic_iterations_per_episode = 2\nactor_delay = 2\n";
@@ -100,4 +100,66 @@ fn train_and_eval_run_through_the_policy_server() {
     );
     assert!(counters.contains(", 0 late, 0 server errors"), "{counters}");
     assert!(eval_dir.join("report.json").is_file());
+}
+
+/// A stock openpi policy (openpi's own `WebsocketPolicyServer`, replies with `actions`
+/// alone) and one with a 10-dim token: `train` runs past its seed episodes into trained
+/// updates and `eval` runs the trained actor, with the token the start-up line promises.
+#[test]
+fn train_and_eval_run_against_a_stock_openpi_server_without_a_token_or_with_a_narrow_one() {
+    for (token_dims, line) in [
+        (
+            0,
+            "no RL token (`rl_token`): token dims 0, the actor and critic get zeros",
+        ),
+        (
+            10,
+            "an RL token of 10 dims (the learner's 256: these, then zeros)",
+        ),
+    ] {
+        let Some(server) = stock_openpi_server(token_dims) else {
+            return;
+        };
+        let dir = tempfile::tempdir().expect("tempdir");
+        let config = dir.path().join("tiny.toml");
+        std::fs::write(&config, TINY).expect("config");
+        let out_dir = dir.path().join("run");
+        let stdout = stdout_of_success(
+            smoothrl()
+                .args(["train", "--task", "toss", "--seed", "2", "--episodes", "5"])
+                .args([
+                    "--eval-at",
+                    "5",
+                    "--sync-updates",
+                    "--base-policy",
+                    &server.url,
+                ])
+                .arg("--config")
+                .arg(&config)
+                .arg("--out")
+                .arg(&out_dir),
+        );
+        assert!(stdout.contains(line), "{stdout}");
+        assert!(stdout.contains("0 unusable replies"), "{stdout}");
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out_dir.join("report.json")).expect("report"),
+        )
+        .expect("JSON");
+        // Past the seed episodes (3): the learner trained, and the actor was evaluated at 5.
+        let points = report["checkpoints"].as_array().expect("checkpoints");
+        assert_eq!(points.last().expect("a point")["episodes"], 5, "{report}");
+        let trained = &report["critic"][0];
+        assert_eq!(trained["episodes"], 5, "{report}");
+        assert!(trained["actor_terms"]["bc"].as_f64().is_some(), "{report}");
+        let stdout = stdout_of_success(
+            smoothrl()
+                .args(["eval", "--task", "toss", "--seed", "2"])
+                .args(["--base-policy", &server.url, "--checkpoint"])
+                .arg(out_dir.join("checkpoint"))
+                .arg("--out")
+                .arg(dir.path().join("eval")),
+        );
+        assert!(stdout.contains(line), "{stdout}");
+        assert!(dir.path().join("eval/report.json").is_file());
+    }
 }

@@ -1075,8 +1075,9 @@ impl RunEnvironment {
 }
 
 /// The openpi client of the server at `url` with `config`'s mapping: probes the server
-/// once and says what it serves, the RL token's width included (0: the actor and critic
-/// get zeros in its place).
+/// once and says what it serves, the RL token's width included. Every inference's token
+/// is fitted to the learner's `TOKEN_DIMS` (zeros where the server sends fewer values,
+/// the first `TOKEN_DIMS` where it sends more; all zeros without a token).
 fn openpi_policy(url: &str, config: Option<&Path>) -> anyhow::Result<openpi::OpenpiPolicy> {
     let mut config = client_config(config)?;
     config.url = url.to_owned();
@@ -1089,16 +1090,20 @@ fn openpi_policy(url: &str, config: Option<&Path>) -> anyhow::Result<openpi::Ope
             config.reply.token_key
         ),
         k if k == TOKEN_DIMS => format!("an RL token of {k} dims"),
-        k => format!(
-            "an RL token of {k} dims ({} used, the rest zero)",
-            k.min(TOKEN_DIMS)
-        ),
+        k if k < TOKEN_DIMS => {
+            format!("an RL token of {k} dims (the learner's {TOKEN_DIMS}: these, then zeros)")
+        }
+        k => {
+            format!("an RL token of {k} dims (the learner's {TOKEN_DIMS}: the first {TOKEN_DIMS})")
+        }
     };
     println!(
         "base policy: openpi server {url}, metadata {}, actions {:?}, {token}; deadline {} ms",
         report.metadata, report.action_shape, config.deadline_ms
     );
-    Ok(openpi::OpenpiPolicy::new(config)?)
+    // The learner's networks take TOKEN_DIMS values; what the server sends is fitted to
+    // them at this boundary.
+    Ok(openpi::OpenpiPolicy::new(config)?.with_token_width(TOKEN_DIMS))
 }
 
 /// The openpi client configuration: `path`'s TOML, or the S1 default.

@@ -146,3 +146,104 @@ pub fn in_process_controller(addr: &str, key: Key) -> ControllerConfig {
         ..ControllerConfig::s1(addr, "unused")
     }
 }
+
+/// A stock openpi server (`tests/fixtures/stock_openpi_server.py`: openpi's own
+/// `WebsocketPolicyServer`) in front of the simulated toss policy, its replies cut to
+/// `actions` and a token of `token_dims` values (0: none); both stop when dropped.
+pub struct StockServer {
+    /// `ws://127.0.0.1:PORT` of the stock server.
+    pub url: String,
+    child: Child,
+    _upstream: PolicyServer,
+}
+
+impl Drop for StockServer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// `python3` with openpi's python packages (`.deps/python-openpi`, or `OPENPI_PYTHONPATH`)
+/// on its path. Without them the test fails, unless `OPENPI_PYTHON_SKIP=1` makes it a loud
+/// skip (`None`).
+pub fn openpi_python() -> Option<Command> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let path = std::env::var_os("OPENPI_PYTHONPATH")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root.join(".deps/python-openpi"));
+    let probe = Command::new("python3")
+        .env("PYTHONPATH", &path)
+        .args([
+            "-c",
+            "import openpi_client.websocket_client_policy, openpi_server",
+        ])
+        .output();
+    let why = match probe {
+        Ok(o) if o.status.success() => {
+            let mut c = Command::new("python3");
+            c.env("PYTHONPATH", &path);
+            return Some(c);
+        }
+        Ok(o) => String::from_utf8_lossy(&o.stderr).into_owned(),
+        Err(e) => format!("python3: {e}"),
+    };
+    let text = format!(
+        "openpi's python packages are not importable from {} ({}). Run `cargo xtask setup` \
+         or set OPENPI_PYTHONPATH.",
+        path.display(),
+        why.trim()
+    );
+    if std::env::var("OPENPI_PYTHON_SKIP").as_deref() == Ok("1") {
+        eprintln!("\n*** SKIPPED (OPENPI_PYTHON_SKIP=1): {text}\n");
+        return None;
+    }
+    panic!("{text}");
+}
+
+/// Starts a [`StockServer`] and waits until it answers `GET /healthz`.
+pub fn stock_openpi_server(token_dims: usize) -> Option<StockServer> {
+    use std::io::Write;
+    let mut python = openpi_python()?;
+    let upstream = policy_server(false);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/stock_openpi_server.py");
+    let child = python
+        .arg(script)
+        .arg(port.to_string())
+        .arg(&upstream.url)
+        .arg(token_dims.to_string())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("python3 starts");
+    let server = StockServer {
+        url: format!("ws://127.0.0.1:{port}"),
+        child,
+        _upstream: upstream,
+    };
+    let healthy = || {
+        let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) else {
+            return false;
+        };
+        let _ = s.set_read_timeout(Some(std::time::Duration::from_secs(2)));
+        let mut head = [0u8; 12];
+        s.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            .is_ok()
+            && s.read_exact(&mut head).is_ok()
+            && &head == b"HTTP/1.1 200"
+    };
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while !healthy() {
+        assert!(
+            std::time::Instant::now() < until,
+            "the stock openpi server did not come up"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    Some(server)
+}
