@@ -33,6 +33,16 @@ fn shapes() -> Shapes {
 /// (success first), episode 1 has an intervened chunk (decision 2) and episode 2 an
 /// excluded transition (decision 3). Returns the stored transitions of each episode.
 fn build_run(run: &Path, episodes: u32) -> Vec<(Outcome, Vec<Transition>)> {
+    build_run_edited(run, episodes, |_, _| {})
+}
+
+/// [`build_run`], each episode's transitions passed through `edit` (its index, them)
+/// before they are stored.
+fn build_run_edited(
+    run: &Path,
+    episodes: u32,
+    edit: impl Fn(u32, &mut Vec<Transition>),
+) -> Vec<(Outcome, Vec<Transition>)> {
     std::fs::create_dir_all(run).unwrap();
     let mut store = ReplayStore::open(&run.join("replay.sqlite"), &shapes()).unwrap();
     let mut env = ScriptedEnvironment::default();
@@ -53,6 +63,7 @@ fn build_run(run: &Path, episodes: u32) -> Vec<(Outcome, Vec<Transition>)> {
         if e == 2 {
             transitions[3].excluded = true;
         }
+        edit(e, &mut transitions);
         let outcome = if e % 2 == 0 {
             Outcome::Success
         } else {
@@ -453,14 +464,14 @@ fn bad_inputs_and_an_occupied_out_are_typed_errors() {
 fn an_episode_with_a_gap_is_left_out_and_named() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let stored = build_run(&run, 3);
-    // Decision 2 of the second episode loses its transition.
-    let conn = rusqlite::Connection::open(run.join("replay.sqlite")).unwrap();
-    let removed = conn
-        .execute("DELETE FROM transitions WHERE episode = 2 AND seq = 2", [])
-        .unwrap();
-    assert_eq!(removed, 1);
-    drop(conn);
+    // Decision 2 of the second episode has no transition (stored so: a row deleted
+    // behind the store's back would fail its episode's checksum instead).
+    let stored = build_run_edited(&run, 3, |e, transitions| {
+        if e == 1 {
+            let removed = transitions.remove(2);
+            assert_eq!(removed.seq, 2);
+        }
+    });
     let out = dir.path().join("dataset");
     let summary = export(&run, &out).unwrap();
     assert_eq!(summary.episodes, 2);

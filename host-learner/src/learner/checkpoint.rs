@@ -12,11 +12,14 @@
 //! overwriting good weights) and again when one is loaded. [`Learner::save_checkpoint`]
 //! reads the file back and returns its SHA-256; a run records it in its manifest
 //! (`checkpoint/run.json`) and [`Learner::load_checkpoint_verified`] checks it before
-//! parsing. A bare learner file (no manifest, such as `serve --learn`'s `learner.pt`)
-//! carries no checksum of its own: loading it checks its structure (every tensor present
-//! with the configured shape), its metadata's sizes against the memory ceilings, and the
-//! finiteness of every tensor, which catches a truncated or NaN-filled file but not a
-//! finite bit flip.
+//! parsing. Every file also carries a checksum of its own (format 2), so a bare learner
+//! file (no manifest, such as `serve --learn`'s `learner.pt`) proves its contents too: the
+//! `digest` entry is the SHA-256 of the metadata document and of every tensor (name, kind,
+//! shape and bytes, in name order), recomputed on load before anything is allocated for
+//! the learner. Loading then checks the structure (every tensor present with the
+//! configured shape), the metadata's sizes against the memory ceilings, and the finiteness
+//! of every tensor. A file written before the checksum (format 1) loads only with the
+//! SHA-256 its run's manifest records.
 
 use super::config::{LearnerConfig, Shapes};
 use super::error::{LearnerError, Result, first_line};
@@ -30,9 +33,13 @@ use std::io::{Cursor, Write};
 use std::path::Path;
 use tch::{Device, Tensor};
 
-/// Version of the checkpoint layout.
-const FORMAT: u32 = 1;
+/// Version of the checkpoint layout: 2 carries [`DIGEST`].
+const FORMAT: u32 = 2;
+/// The layout before [`DIGEST`]: loaded only with a manifest's SHA-256.
+const FORMAT_WITHOUT_DIGEST: u32 = 1;
 const META: &str = "meta";
+/// The entry holding [`content_digest`] (`uint8 [32]`).
+const DIGEST: &str = "digest";
 
 #[derive(Debug, Serialize, Deserialize)]
 struct Meta {
@@ -102,7 +109,9 @@ impl Learner {
             .into_iter()
             .map(|(name, t)| (name, t.to_device(Device::Cpu)))
             .collect();
+        let digest = content_digest(&json, named.iter().map(|(n, t)| (n.as_str(), t)))?;
         named.push((META.to_owned(), Tensor::from_slice(&json)));
+        named.push((DIGEST.to_owned(), Tensor::from_slice(&digest)));
         let mut bytes = Vec::new();
         Tensor::save_multi_to_stream(&named, &mut bytes)?;
 
@@ -190,11 +199,41 @@ impl Learner {
         let json =
             Vec::<u8>::try_from(meta).map_err(|e| error(path, first_line(&e.to_string())))?;
         let meta: Meta = serde_json::from_slice(&json).map_err(|e| error(path, e.to_string()))?;
-        if meta.format != FORMAT {
-            return Err(error(
-                path,
-                format!("format {} (this build reads {FORMAT})", meta.format),
-            ));
+        match (meta.format, tensors.get(DIGEST)) {
+            (FORMAT, Some(stored)) => {
+                let stored = Vec::<u8>::try_from(stored)
+                    .map_err(|e| error(path, first_line(&e.to_string())))?;
+                let entries = tensors
+                    .iter()
+                    .filter(|(n, _)| n.as_str() != META && n.as_str() != DIGEST)
+                    .map(|(n, t)| (n.as_str(), t));
+                if stored != content_digest(&json, entries)? {
+                    return Err(error(
+                        path,
+                        "its contents do not match the checksum it carries",
+                    ));
+                }
+            }
+            (FORMAT, None) => {
+                return Err(error(
+                    path,
+                    format!("format {FORMAT} without its `{DIGEST}` entry"),
+                ));
+            }
+            (FORMAT_WITHOUT_DIGEST, _) if sha256.is_some() => {}
+            (FORMAT_WITHOUT_DIGEST, _) => {
+                return Err(error(
+                    path,
+                    "written without a checksum of its own (format 1): load it through its \
+                     run's checkpoint folder, whose run.json records one",
+                ));
+            }
+            (other, _) => {
+                return Err(error(
+                    path,
+                    format!("format {other} (this build reads {FORMAT})"),
+                ));
+            }
         }
         // The sizes come from the file: checked against their ceilings and the memory
         // budget (by `Learner::new`) before anything is allocated for them.
@@ -234,6 +273,40 @@ impl Learner {
     }
 }
 
+/// The SHA-256 of a checkpoint's metadata document `json` and its `tensors` (each one's
+/// name, kind, shape and bytes, in name order): what the [`DIGEST`] entry holds.
+fn content_digest<'t>(
+    json: &[u8],
+    tensors: impl Iterator<Item = (&'t str, &'t Tensor)>,
+) -> Result<[u8; 32]> {
+    let mut sorted: Vec<(&str, &Tensor)> = tensors.collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    let mut h = Sha256::new();
+    h.update(b"smoothrl checkpoint 2\0");
+    h.update((json.len() as u64).to_le_bytes());
+    h.update(json);
+    let mut bytes = Vec::new();
+    for (name, t) in sorted {
+        let t = t.f_to_device(Device::Cpu)?.f_contiguous()?;
+        let kind = t.f_kind()?;
+        let numel = t.numel();
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update(format!("{kind:?}").as_bytes());
+        let size = t.size();
+        h.update((size.len() as u64).to_le_bytes());
+        for d in size {
+            h.update(d.to_le_bytes());
+        }
+        bytes.clear();
+        bytes.resize(numel * kind.elt_size_in_bytes(), 0);
+        t.f_copy_data_u8(&mut bytes, numel)?;
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+    }
+    Ok(h.finalize().into())
+}
+
 /// The SHA-256 of `bytes` in lowercase hex.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
@@ -264,6 +337,29 @@ mod tests {
     use super::*;
     use crate::learner::batch::Batch;
     use crate::learner::test_support::{tiny_learner, tiny_shapes};
+
+    /// Recomputes the `digest` entry of an archive edited by a test, so that the checks
+    /// behind the checksum are what the test meets (a crafted file with a valid checksum).
+    fn reseal(tensors: &mut [(String, Tensor)]) {
+        let json = tensors
+            .iter()
+            .find(|(n, _)| n == META)
+            .map(|(_, t)| Vec::<u8>::try_from(t).expect("bytes"))
+            .expect("meta");
+        let digest = content_digest(
+            &json,
+            tensors
+                .iter()
+                .filter(|(n, _)| n != META && n != DIGEST)
+                .map(|(n, t)| (n.as_str(), t)),
+        )
+        .expect("digest");
+        let entry = tensors
+            .iter_mut()
+            .find(|(n, _)| n == DIGEST)
+            .expect("digest entry");
+        entry.1 = Tensor::from_slice(&digest);
+    }
 
     fn same_state(a: &Learner, b: &Learner) {
         let (sa, sb) = (a.state_tensors(), b.state_tensors());
@@ -343,6 +439,7 @@ mod tests {
             .find(|(n, _)| n.starts_with("actor/"))
             .expect("an actor tensor");
         victim.1 = victim.1.fill(f64::INFINITY);
+        reseal(&mut tensors);
         let poisoned = dir.path().join("poisoned.ckpt");
         Tensor::save_multi(&tensors, &poisoned).expect("save archive");
         let err = Learner::load_checkpoint(&poisoned, Device::Cpu).expect_err("inf weights");
@@ -370,6 +467,7 @@ mod tests {
             let mut doc: serde_json::Value = serde_json::from_slice(&json).expect("json");
             doc["config"][key] = value.into();
             meta.1 = Tensor::from_slice(&serde_json::to_vec(&doc).expect("json"));
+            reseal(&mut tensors);
             let edited = dir.path().join(format!("{key}.ckpt"));
             Tensor::save_multi(&tensors, &edited).expect("save archive");
             let err = Learner::load_checkpoint(&edited, Device::Cpu).expect_err(key);
@@ -393,6 +491,86 @@ mod tests {
         let err = Learner::load_checkpoint_verified(&path, Device::Cpu, Some(&sha))
             .expect_err("flipped bit");
         assert!(matches!(err, LearnerError::Checksum { .. }), "{err}");
+    }
+
+    #[test]
+    fn a_bare_learner_file_proves_its_contents_every_flip_found_or_harmless() {
+        use rand::{Rng, SeedableRng};
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("learner.pt");
+        let mut learner = tiny_learner();
+        let shapes = tiny_shapes();
+        for _ in 0..3 {
+            let batch = Batch::synthetic(&shapes, 8, learner.rng_mut(), Device::Cpu);
+            learner.iterate(&batch);
+        }
+        learner.save_checkpoint(&path).expect("save");
+        let original = std::fs::read(&path).expect("read");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let (mut detected, mut harmless) = (0, 0);
+        for trial in 0..40 {
+            let mut bytes = original.clone();
+            let len = rng.gen_range(1..=16usize);
+            let at = rng.gen_range(0..bytes.len() - len);
+            for b in &mut bytes[at..at + len] {
+                *b ^= rng.gen_range(1..=255u8);
+            }
+            let file = dir.path().join(format!("flip-{trial}.pt"));
+            std::fs::write(&file, &bytes).expect("write");
+            match Learner::load_checkpoint(&file, Device::Cpu) {
+                Err(_) => detected += 1,
+                Ok(back) => {
+                    // Padding and other bytes the archive does not read: the same state.
+                    same_state(&learner, &back);
+                    harmless += 1;
+                }
+            }
+            std::fs::remove_file(&file).expect("remove");
+        }
+        eprintln!(
+            "{} bytes: {detected} flips detected, {harmless} changed nothing loaded",
+            original.len()
+        );
+        assert!(detected > 20, "{detected} of 40");
+    }
+
+    #[test]
+    fn a_file_without_its_own_checksum_loads_only_with_a_recorded_one() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("learner.pt");
+        tiny_learner().save_checkpoint(&path).expect("save");
+        // The layout before the checksum: format 1, no `digest` entry.
+        let mut tensors: Vec<(String, Tensor)> = Tensor::load_multi(&path)
+            .expect("archive")
+            .into_iter()
+            .filter(|(n, _)| n != DIGEST)
+            .collect();
+        let meta = tensors
+            .iter_mut()
+            .find(|(n, _)| n == META)
+            .expect("meta entry");
+        let mut doc: serde_json::Value =
+            serde_json::from_slice(&Vec::<u8>::try_from(&meta.1).expect("bytes")).expect("json");
+        doc["format"] = 1.into();
+        meta.1 = Tensor::from_slice(&serde_json::to_vec(&doc).expect("json"));
+        let old = dir.path().join("old.pt");
+        Tensor::save_multi(&tensors, &old).expect("save archive");
+        let err = Learner::load_checkpoint(&old, Device::Cpu).expect_err("no checksum");
+        assert!(err.to_string().contains("without a checksum"), "{err}");
+        let sha = sha256_hex(&std::fs::read(&old).expect("read"));
+        Learner::load_checkpoint_verified(&old, Device::Cpu, Some(&sha)).expect("with run.json's");
+        // Format 2 without its entry is refused, with or without a recorded checksum.
+        doc["format"] = 2.into();
+        let meta = tensors
+            .iter_mut()
+            .find(|(n, _)| n == META)
+            .expect("meta entry");
+        meta.1 = Tensor::from_slice(&serde_json::to_vec(&doc).expect("json"));
+        Tensor::save_multi(&tensors, &old).expect("save archive");
+        let sha = sha256_hex(&std::fs::read(&old).expect("read"));
+        let err = Learner::load_checkpoint_verified(&old, Device::Cpu, Some(&sha))
+            .expect_err("no digest");
+        assert!(err.to_string().contains("without its `digest`"), "{err}");
     }
 
     #[test]

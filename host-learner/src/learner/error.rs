@@ -81,6 +81,28 @@ pub enum LearnerError {
         /// What SQLite's integrity check reported (its first lines).
         report: String,
     },
+    /// A value in the replay store is not what its checksum says (or an episode's rows
+    /// are inconsistent): the store is refused and nothing is appended to it.
+    #[error("replay store {} is damaged: {place}: {report}; nothing is appended to it", path.display())]
+    ReplayContent {
+        /// The database file.
+        path: PathBuf,
+        /// The episode (or row) involved.
+        place: crate::learner::replay::Place,
+        /// What does not match.
+        report: String,
+    },
+    /// The replay store was written without checksums (before format 2): its contents
+    /// cannot be proven, so it is not appended to.
+    #[error(
+        "replay store {} was written without checksums (an earlier format): it is not \
+         appended to; exports still read it, and a new run folder starts a new store",
+        path.display()
+    )]
+    ReplayUnverifiable {
+        /// The database file.
+        path: PathBuf,
+    },
     /// A checkpoint is malformed or does not fit this learner.
     #[error("checkpoint {}: {reason}", path.display())]
     Checkpoint {

@@ -10,11 +10,23 @@
 //! trainer) use [`ReplayStore::open_reader`], which never discards the writer's episode in
 //! flight, and pick up newly completed episodes with [`ReplayStore::refresh`].
 //!
-//! Damage: the writer runs SQLite's `PRAGMA quick_check` when it opens the store
-//! ([`ReplayStore::open_with`] with [`Integrity::Full`] runs the full `integrity_check`);
-//! a store that fails it, or is not an SQLite database at all, is
-//! [`LearnerError::ReplayDamaged`] and is never appended to. [`check_store`] reports what is
-//! wrong with a store (or its counts) without changing it.
+//! Damage: SQLite's integrity check finds damaged pages and b-trees; the checksums
+//! (`replay/digest.rs`: a SHA-256 per transition row over all its values, one per episode
+//! over its row and its rows' digests in order, the schema's in `meta`) find a changed
+//! value in a well-formed row. The writer runs both when it opens the store (`PRAGMA
+//! integrity_check`; [`ReplayStore::open_with`] with [`Integrity::Quick`] runs the cheaper
+//! `quick_check`), before it discards or writes anything: a store that fails is
+//! [`LearnerError::ReplayDamaged`] (pages) or [`LearnerError::ReplayContent`] (a value,
+//! naming the episode) and is never appended to. [`check_store`] reports what is wrong
+//! with a store (or its counts) without changing it.
+//!
+//! A store written before the checksums (no `format` in `meta`) is refused by the writer
+//! ([`LearnerError::ReplayUnverifiable`]) and reported by [`check_store`] as unprovable;
+//! [`ReplayStore::open_read_only`] (the exports) still reads it.
+
+mod digest;
+
+pub use digest::{Mismatch, Place};
 
 use super::batch::Batch;
 use super::config::Shapes;
@@ -41,7 +53,8 @@ CREATE TABLE IF NOT EXISTS episodes (
     interventions INTEGER NOT NULL DEFAULT 0,
     outcome       TEXT,
     transitions   INTEGER NOT NULL DEFAULT 0,
-    complete      INTEGER NOT NULL DEFAULT 0
+    complete      INTEGER NOT NULL DEFAULT 0,
+    digest        BLOB
 );
 CREATE TABLE IF NOT EXISTS transitions (
     id             INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -61,7 +74,8 @@ CREATE TABLE IF NOT EXISTS transitions (
     next_state     BLOB    NOT NULL,
     next_z         BLOB    NOT NULL,
     next_reference BLOB    NOT NULL,
-    next_committed BLOB    NOT NULL
+    next_committed BLOB    NOT NULL,
+    digest         BLOB    NOT NULL
 );
 CREATE INDEX IF NOT EXISTS transitions_by_episode ON transitions(episode);
 ";
@@ -176,6 +190,17 @@ fn is_damage(e: &rusqlite::Error) -> bool {
     )
 }
 
+/// `e` as [`LearnerError::ReplayDamaged`] where SQLite says the file is damaged.
+fn damage(path: &Path, e: LearnerError) -> LearnerError {
+    match e {
+        LearnerError::Sqlite(e) if is_damage(&e) => LearnerError::ReplayDamaged {
+            path: path.to_owned(),
+            report: e.to_string(),
+        },
+        e => e,
+    }
+}
+
 /// Runs `integrity` on `conn`: `Ok(())` when SQLite answers `ok`, else the damage.
 fn integrity(conn: &Connection, path: &Path, integrity: Integrity) -> Result<()> {
     let damaged = |report: String| LearnerError::ReplayDamaged {
@@ -192,6 +217,48 @@ fn integrity(conn: &Connection, path: &Path, integrity: Integrity) -> Result<()>
         Ok(lines) => Err(damaged(lines.join("; "))),
         Err(e) if is_damage(&e) => Err(damaged(e.to_string())),
         Err(e) => Err(e.into()),
+    }
+}
+
+/// Whether the store carries checksums (format 2, its schema as recorded): `Ok(false)`
+/// for a store written before them, an error for an unknown format or a schema that is
+/// not the recorded one.
+fn stored_format(conn: &Connection, path: &Path) -> Result<bool> {
+    let meta = |key: &str| -> rusqlite::Result<Option<String>> {
+        conn.query_row("SELECT value FROM meta WHERE key = ?1", [key], |r| r.get(0))
+            .optional()
+    };
+    match meta("format")?.as_deref() {
+        None => return Ok(false),
+        Some(digest::FORMAT) => {}
+        Some(other) => {
+            return Err(LearnerError::Replay(format!(
+                "{}: store format {other:?}, this build reads {:?}",
+                path.display(),
+                digest::FORMAT
+            )));
+        }
+    }
+    if meta("schema")? != Some(digest::schema_digest(conn)?) {
+        return Err(LearnerError::ReplayContent {
+            path: path.to_owned(),
+            place: Place::Store,
+            report: "its schema does not match the recorded checksum".to_owned(),
+        });
+    }
+    Ok(true)
+}
+
+/// Every checksum of the store at `path` (format 2) recomputed ([`digest::verify`]): the
+/// first mismatch as [`LearnerError::ReplayContent`].
+fn verify_contents(conn: &Connection, path: &Path) -> Result<()> {
+    match digest::verify(conn, 1)?.into_iter().next() {
+        None => Ok(()),
+        Some(m) => Err(LearnerError::ReplayContent {
+            path: path.to_owned(),
+            place: m.place,
+            report: m.what,
+        }),
     }
 }
 
@@ -248,6 +315,19 @@ pub fn check_store(path: &Path, full: bool) -> Result<StoreCheck> {
     if let Err(e) = shapes.validate() {
         out.problems.push(format!("stored layout: {e}"));
         return Ok(out);
+    }
+    match stored_format(&conn, path) {
+        Ok(true) => {
+            for m in digest::verify(&conn, 20).map_err(damaged)? {
+                out.problems.push(format!("{}: {}", m.place, m.what));
+            }
+        }
+        Ok(false) => out.problems.push(
+            "written without checksums (an earlier format): its contents cannot be proven"
+                .to_owned(),
+        ),
+        Err(LearnerError::Sqlite(e)) => return Err(damaged(e)),
+        Err(e) => out.problems.push(e.to_string()),
     }
     let count = |sql: &str| -> Result<u64> {
         let n: i64 = conn.query_row(sql, [], |r| r.get(0)).map_err(damaged)?;
@@ -327,15 +407,17 @@ pub struct ReplayStore {
 
 impl ReplayStore {
     /// Opens (or creates) the store as its one writer: incomplete episodes left by a crash
-    /// are discarded. An existing store is first checked with `PRAGMA quick_check`.
+    /// are discarded. An existing store is first checked with `PRAGMA integrity_check` and
+    /// its checksums, before anything is discarded or written.
     pub fn open(path: &Path, shapes: &Shapes) -> Result<Self> {
-        Self::open_with(path, shapes, Integrity::Quick)
+        Self::open_with(path, shapes, Integrity::Full)
     }
 
     /// [`ReplayStore::open`] with the given integrity check: a store that fails it is
     /// [`LearnerError::ReplayDamaged`] and nothing is written to it.
     pub fn open_with(path: &Path, shapes: &Shapes, check: Integrity) -> Result<Self> {
         let mut store = Self::connect(path, shapes, Some(check))?;
+        verify_contents(&store.conn, path).map_err(|e| damage(path, e))?;
         let tx = store.conn.transaction()?;
         tx.execute(
             "DELETE FROM transitions WHERE episode IN (SELECT id FROM episodes WHERE complete = 0)",
@@ -397,6 +479,11 @@ impl ReplayStore {
             .map_err(|e| LearnerError::Replay(format!("{}: stored layout: {e}", path.display())))?;
         let shapes = layout.shapes();
         shapes.validate()?;
+        // A store written before checksums is still read (its rows' sizes and finiteness
+        // are checked as they are read); one with checksums is proven first.
+        if stored_format(&conn, path)? {
+            verify_contents(&conn, path)?;
+        }
         let mut store = Self {
             conn,
             path: path.to_owned(),
@@ -411,13 +498,7 @@ impl ReplayStore {
 
     fn connect(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
         shapes.validate()?;
-        Self::connect_checked(path, shapes, check).map_err(|e| match e {
-            LearnerError::Sqlite(e) if is_damage(&e) => LearnerError::ReplayDamaged {
-                path: path.to_owned(),
-                report: e.to_string(),
-            },
-            e => e,
-        })
+        Self::connect_checked(path, shapes, check).map_err(|e| damage(path, e))
     }
 
     fn connect_checked(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
@@ -448,9 +529,12 @@ impl ReplayStore {
             .optional()?;
         match stored {
             None => {
+                // A new store: its layout, its format and its schema's digest.
+                let schema = digest::schema_digest(&conn)?;
                 conn.execute(
-                    "INSERT OR IGNORE INTO meta (key, value) VALUES ('layout', ?1)",
-                    [&text],
+                    "INSERT OR IGNORE INTO meta (key, value) VALUES ('layout', ?1), \
+                     ('format', ?2), ('schema', ?3)",
+                    params![text, digest::FORMAT, schema],
                 )?;
             }
             Some(stored) => {
@@ -461,6 +545,11 @@ impl ReplayStore {
                         "{} holds {stored:?}, this learner needs {layout:?}",
                         path.display()
                     )));
+                }
+                if !stored_format(&conn, path)? {
+                    return Err(LearnerError::ReplayUnverifiable {
+                        path: path.to_owned(),
+                    });
                 }
             }
         }
@@ -522,22 +611,16 @@ impl ReplayStore {
             t.check(&self.shapes)?;
         }
         let tx = self.conn.transaction()?;
+        let mut rows = Vec::with_capacity(transitions.len());
         {
             let mut insert = tx.prepare_cached(
                 "INSERT INTO transitions (episode, seq, frame, reward, done, intervened, \
                  excluded, state, z, committed, executed, target, reference, next_state, \
-                 next_z, next_reference, next_committed) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17)",
+                 next_z, next_reference, next_committed, digest) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18)",
             )?;
             for (i, t) in transitions.iter().enumerate() {
-                insert.execute(params![
-                    id.0,
-                    t.seq,
-                    t.frame,
-                    f64::from(t.reward),
-                    t.done,
-                    t.intervened,
-                    t.excluded,
+                let blobs = [
                     blob(&t.state),
                     blob(&t.z),
                     blob(&t.committed),
@@ -548,17 +631,79 @@ impl ReplayStore {
                     blob(&t.next_z),
                     blob(&t.next_reference),
                     blob(&t.next_committed),
+                ];
+                let values = digest::RowValues {
+                    episode: id.0,
+                    seq: i64::from(t.seq),
+                    frame: i64::from(t.frame),
+                    reward: f64::from(t.reward),
+                    done: i64::from(t.done),
+                    intervened: i64::from(t.intervened),
+                    excluded: i64::from(t.excluded),
+                    blobs: blobs.each_ref().map(Vec::as_slice),
+                };
+                let row = digest::row_digest(&values);
+                insert.execute(params![
+                    id.0,
+                    t.seq,
+                    t.frame,
+                    values.reward,
+                    t.done,
+                    t.intervened,
+                    t.excluded,
+                    blobs[0],
+                    blobs[1],
+                    blobs[2],
+                    blobs[3],
+                    blobs[4],
+                    blobs[5],
+                    blobs[6],
+                    blobs[7],
+                    blobs[8],
+                    blobs[9],
+                    &row[..],
                 ])?;
+                rows.push((t.seq, i, row));
                 after_row(i);
             }
         }
+        let stored: Option<(String, i64, i64)> = tx
+            .query_row(
+                "SELECT task, configuration, seed FROM episodes WHERE id = ?1 AND complete = 0",
+                [id.0],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+            )
+            .optional()?;
+        let Some((task, configuration, seed)) = stored else {
+            // Dropping `tx` rolls the inserts back.
+            return Err(LearnerError::Replay(format!(
+                "episode {} is not an episode in flight",
+                id.0
+            )));
+        };
+        // The episode's digest chains its rows by (seq, row id), as `digest::verify` reads
+        // them back; row ids ascend in insertion order.
+        rows.sort_by_key(|&(seq, i, _)| (seq, i));
+        let episode = digest::episode_digest(
+            &digest::EpisodeValues {
+                id: id.0,
+                task: &task,
+                configuration,
+                seed,
+                interventions: i64::from(interventions),
+                outcome: outcome_name(outcome),
+                transitions: transitions.len() as i64,
+            },
+            rows.iter().map(|(_, _, d)| &d[..]),
+        );
         let updated = tx.execute(
-            "UPDATE episodes SET complete = 1, outcome = ?1, interventions = ?2, transitions = ?3 \
-             WHERE id = ?4 AND complete = 0",
+            "UPDATE episodes SET complete = 1, outcome = ?1, interventions = ?2, transitions = ?3, \
+             digest = ?4 WHERE id = ?5 AND complete = 0",
             params![
                 outcome_name(outcome),
                 interventions,
                 transitions.len() as i64,
+                &episode[..],
                 id.0
             ],
         )?;
@@ -823,7 +968,11 @@ mod tests {
     }
 
     fn episode(e: u32) -> Vec<Transition> {
-        (0..4).map(|k| transition(e, k, e == 1 && k == 2)).collect()
+        let mut rows: Vec<Transition> =
+            (0..4).map(|k| transition(e, k, e == 1 && k == 2)).collect();
+        // A negative zero, which SQLite reads back as 0.0 (the checksum must agree).
+        rows[0].reward = -0.0;
+        rows
     }
 
     fn meta(e: u32) -> EpisodeMeta {
@@ -1057,6 +1206,214 @@ mod tests {
         std::fs::write(&junk, vec![7u8; 3 * 4096]).expect("write");
         let err = ReplayStore::open(&junk, &shapes).expect_err("junk");
         assert!(matches!(err, LearnerError::ReplayDamaged { .. }), "{err}");
+    }
+
+    /// Every table's rows as SQLite returns them (the schema included), in rowid order:
+    /// what a flip must leave alone when no check sees it. `sqlite_sequence` (the next
+    /// AUTOINCREMENT id) holds no stored value and is left out.
+    fn dump(path: &Path) -> rusqlite::Result<Vec<String>> {
+        let conn = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+        let mut out = Vec::new();
+        for table in ["sqlite_schema", "meta", "episodes", "transitions"] {
+            let mut stmt = conn.prepare(&format!("SELECT * FROM {table} ORDER BY rowid"))?;
+            let columns = stmt.column_count();
+            let mut rows = stmt.query([])?;
+            while let Some(r) = rows.next()? {
+                let values: Vec<rusqlite::types::Value> = (0..columns)
+                    .map(|i| r.get(i))
+                    .collect::<rusqlite::Result<_>>()?;
+                out.push(format!("{table}: {values:?}"));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Runs `f` on the store's connection behind its back (what a bit flip or another
+    /// program could do to a value in a well-formed row).
+    fn tamper(path: &Path, sql: &str) {
+        let conn = Connection::open(path).expect("open");
+        assert!(conn.execute(sql, []).expect("tamper") >= 1, "{sql}");
+    }
+
+    #[test]
+    fn a_changed_value_is_found_by_its_checksum_and_the_store_is_not_appended_to() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let shapes = tiny_shapes();
+        let cases = [
+            // One float of one blob, the same length.
+            (
+                "UPDATE transitions SET state = CAST(x'0000803f' || substr(state, 5) AS BLOB) \
+                 WHERE episode = 3 AND seq = 2",
+                "does not match its checksum",
+            ),
+            (
+                "UPDATE transitions SET reward = 7.0 WHERE episode = 3 AND seq = 0",
+                "seq 0",
+            ),
+            (
+                "UPDATE transitions SET excluded = 1 WHERE episode = 3 AND seq = 1",
+                "seq 1",
+            ),
+            (
+                "UPDATE episodes SET outcome = 'failure' WHERE id = 3",
+                "its row",
+            ),
+            ("UPDATE episodes SET seed = 5 WHERE id = 3", "its row"),
+            (
+                "DELETE FROM transitions WHERE episode = 3 AND seq = 3",
+                "3 stored",
+            ),
+            // Completion cleared: the writer would otherwise discard it as in flight.
+            (
+                "UPDATE episodes SET complete = 0 WHERE id = 3",
+                "marked in flight",
+            ),
+            (
+                "UPDATE transitions SET episode = 3 WHERE episode = 4 AND seq = 0",
+                "seq 0",
+            ),
+        ];
+        for (i, (sql, why)) in cases.into_iter().enumerate() {
+            let path = dir.path().join(format!("r{i}.sqlite"));
+            {
+                let mut store = ReplayStore::open(&path, &shapes).expect("open");
+                for e in 0..5 {
+                    write_episode(&mut store, e);
+                }
+            }
+            assert!(check_store(&path, true).expect("check").problems.is_empty());
+            tamper(&path, sql);
+            let check = check_store(&path, false).expect("check");
+            assert!(
+                check
+                    .problems
+                    .iter()
+                    .any(|p| p.starts_with("episode 3: ") && p.contains(why)),
+                "{sql}: {:?}",
+                check.problems
+            );
+            let before = dump(&path).expect("dump");
+            let err = ReplayStore::open(&path, &shapes).expect_err(sql);
+            assert!(
+                matches!(
+                    err,
+                    LearnerError::ReplayContent {
+                        place: Place::Episode(3),
+                        ..
+                    }
+                ),
+                "{sql}: {err}"
+            );
+            assert!(err.to_string().contains("episode 3"), "{err}");
+            assert_eq!(dump(&path).expect("dump"), before, "{sql}: nothing written");
+            // The exports refuse it too.
+            assert!(ReplayStore::open_read_only(&path).is_err(), "{sql}");
+        }
+    }
+
+    #[test]
+    fn a_random_flip_campaign_is_detected_or_changes_no_stored_value() {
+        use rand::{Rng, SeedableRng};
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("r.sqlite");
+        let shapes = tiny_shapes();
+        {
+            let mut store = ReplayStore::open(&path, &shapes).expect("open");
+            for e in 0..40 {
+                write_episode(&mut store, e);
+            }
+        }
+        let original = std::fs::read(&path).expect("read");
+        let contents = dump(&path).expect("dump");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(26);
+        let (mut detected, mut unused) = (0, 0);
+        for trial in 0..300 {
+            let mut bytes = original.clone();
+            let len = rng.gen_range(1..=16usize);
+            let at = rng.gen_range(0..bytes.len() - len);
+            for b in &mut bytes[at..at + len] {
+                *b ^= rng.gen_range(1..=255u8);
+            }
+            let file = dir.path().join(format!("flip-{trial}.sqlite"));
+            std::fs::write(&file, &bytes).expect("write");
+            let found = match check_store(&file, true) {
+                Err(_) => true,
+                Ok(check) => !check.problems.is_empty(),
+            };
+            if found {
+                detected += 1;
+                // The writer refuses it before it writes anything.
+                assert!(
+                    ReplayStore::open(&file, &shapes).is_err(),
+                    "flip of {len} bytes at {at}: found by the check, opened by the writer"
+                );
+                assert_eq!(
+                    std::fs::read(&file).expect("read"),
+                    bytes,
+                    "flip at {at}: nothing written"
+                );
+            } else {
+                // Unused space (free bytes in a page, header fields such as the change
+                // counter): every stored value reads back as it was written.
+                assert_eq!(
+                    dump(&file).ok().as_ref(),
+                    Some(&contents),
+                    "flip of {len} bytes at {at} changed the store unseen"
+                );
+                unused += 1;
+            }
+            for suffix in ["", "-wal", "-shm"] {
+                let _ = std::fs::remove_file(format!("{}{suffix}", file.display()));
+            }
+        }
+        eprintln!(
+            "{} bytes: {detected} flips detected, {unused} in unused space",
+            original.len()
+        );
+        assert_eq!(detected + unused, 300);
+        assert!(detected > 100, "{detected} of 300 detected");
+    }
+
+    #[test]
+    fn a_store_without_checksums_is_read_but_not_appended_to() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("r.sqlite");
+        let shapes = tiny_shapes();
+        {
+            let mut store = ReplayStore::open(&path, &shapes).expect("open");
+            write_episode(&mut store, 0);
+        }
+        // What an earlier version wrote: no digest columns, no format or schema in `meta`.
+        {
+            let conn = Connection::open(&path).expect("open");
+            conn.execute_batch(
+                "ALTER TABLE transitions DROP COLUMN digest; \
+                 ALTER TABLE episodes DROP COLUMN digest; \
+                 DELETE FROM meta WHERE key IN ('format', 'schema');",
+            )
+            .expect("old format");
+        }
+        let err = ReplayStore::open(&path, &shapes).expect_err("old");
+        assert!(
+            matches!(err, LearnerError::ReplayUnverifiable { .. }),
+            "{err}"
+        );
+        let check = check_store(&path, true).expect("check");
+        assert_eq!(check.complete_episodes, 1);
+        assert!(
+            check
+                .problems
+                .iter()
+                .any(|p| p.contains("without checksums")),
+            "{:?}",
+            check.problems
+        );
+        let store = ReplayStore::open_read_only(&path).expect("read-only");
+        let episodes = store.episodes().expect("episodes");
+        assert_eq!(
+            store.episode_transitions(episodes[0].id).expect("rows"),
+            episode(0)
+        );
     }
 
     #[test]
