@@ -81,21 +81,26 @@ struct Learning {
     reader: ReplayStore,
     out: PathBuf,
     episodes: u32,
+    /// The folder's lock, held while learning into it.
+    _lock: crate::run::FolderLock,
 }
 
 impl Learning {
     fn open(options: &LearnOptions, learner: Learner) -> Result<Self, ServeError> {
         let out = &options.out;
         let replay_file = out.join("replay.sqlite");
-        if replay_file.exists() {
-            return Err(RunError::RunExists { path: out.clone() }.into());
-        }
         std::fs::create_dir_all(out).map_err(|source| RunError::OutDir {
             path: out.clone(),
             source,
         })?;
+        // One process per folder, checked before the folder's contents are looked at.
+        let lock = crate::run::lock_folder(out)?;
+        if replay_file.exists() {
+            return Err(RunError::RunExists { path: out.clone() }.into());
+        }
         let shapes = learner.shapes().clone();
         Ok(Self {
+            _lock: lock,
             replay: ReplayStore::open(&replay_file, &shapes)?,
             reader: ReplayStore::open_reader(&replay_file, &shapes)?,
             learner,

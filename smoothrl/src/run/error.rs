@@ -26,6 +26,18 @@ pub enum RunError {
         /// The operating system's error.
         source: std::io::Error,
     },
+    /// Another process holds the run folder's lock (`<out>/.lock`).
+    #[error(
+        "{} is in use by another process ({}); wait for it to end or choose another --out",
+        path.display(),
+        match pid { Some(pid) => format!("pid {pid}"), None => "its pid not yet written".to_owned() }
+    )]
+    FolderInUse {
+        /// The run folder.
+        path: PathBuf,
+        /// The holder's process id, as it wrote it into the lock file.
+        pid: Option<u32>,
+    },
     /// `--resume` without a checkpoint (or replay) to resume from.
     #[error(
         "--resume: no checkpoint at {} (nothing to resume); run without --resume to start the run",

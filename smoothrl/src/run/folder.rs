@@ -5,11 +5,12 @@
 //! <out>/replay.sqlite     every episode's transitions (durable; a kill loses at most one)
 //! <out>/checkpoint/       run.json and the learner file it names (super::checkpoint)
 //! <out>/report.json       the evaluation points, also report.csv and learning_curve.png
+//! <out>/.lock             held by the one process using the folder, its pid inside
 //! ```
 
 use super::{RunError, RunResult};
 use host_learner::learner::{EpisodeId, ReplayStore, Shapes};
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 /// `<out>/checkpoint`.
@@ -31,6 +32,49 @@ pub(super) fn prepare_out(out: &Path) -> RunResult<()> {
     write_atomically(&out.join(".writable"), b"")?;
     let _ = std::fs::remove_file(out.join(".writable"));
     Ok(())
+}
+
+/// The run folder's advisory lock, held until dropped: one process per folder, so that a
+/// second one cannot append to the same replay or remove the first one's temporary files.
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: std::fs::File,
+}
+
+/// Takes `<out>/.lock` (an exclusive advisory lock: `flock` on Unix, released by the
+/// kernel when the process ends, a `kill -9` included) and writes this process's pid
+/// into it. Held by another process: [`RunError::FolderInUse`] with the pid it wrote.
+pub fn lock_folder(out: &Path) -> RunResult<FolderLock> {
+    let path = out.join(".lock");
+    let io = |source| RunError::OutDir {
+        path: path.clone(),
+        source,
+    };
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(io)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            // The holder writes its pid right after it locks; a short, bounded read.
+            let mut text = String::new();
+            let _ = (&mut file).take(32).read_to_string(&mut text);
+            return Err(RunError::FolderInUse {
+                path: out.to_owned(),
+                pid: text.trim().parse().ok(),
+            });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+    }
+    file.set_len(0).map_err(io)?;
+    file.write_all(format!("{}\n", std::process::id()).as_bytes())
+        .map_err(io)?;
+    file.sync_all().map_err(io)?;
+    Ok(FolderLock { _file: file })
 }
 
 /// Writes `bytes` to `path` through a temporary file that is synced and renamed over it.

@@ -51,7 +51,7 @@ mod trainer;
 pub use checkpoint::{LoadedCheckpoint, RunState, load_checkpoint, load_learner, read_run_state};
 pub use error::{RunError, RunResult};
 pub use evaluation::{EvalPoint, evaluate, evaluate_logged};
-pub use folder::{checkpoint_dir, replay_path};
+pub use folder::{FolderLock, checkpoint_dir, lock_folder, replay_path};
 pub use observer::{Observer, Quiet};
 pub use report::{TRAINING_BLOCK, report_of};
 
@@ -159,6 +159,8 @@ async fn run(
     let started = Instant::now();
     let out = &options.out;
     prepare_out(out)?;
+    // Held to the end of the run, before anything in the folder is touched.
+    let _lock = lock_folder(out)?;
     let ckpt = checkpoint_dir(out);
     remove_orphan_temps(out);
     remove_orphan_temps(&ckpt);
