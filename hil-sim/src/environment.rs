@@ -73,7 +73,7 @@ impl SimulatorSettings {
 
     /// [`Self::from_run_toml`] of the file at `path`.
     pub fn from_run_file(path: &std::path::Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
+        let text = host_core::config_file::read_config(path)
             .map_err(|e| format!("reading {}: {e}", path.display()))?;
         Self::from_run_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
     }

@@ -29,6 +29,7 @@
 //! The S1 reference platform's facts come from [`protocol::s1`].
 
 pub mod actor;
+pub mod config_file;
 pub mod decision;
 pub mod environment;
 pub mod episode_log;

@@ -201,6 +201,56 @@ fn a_damaged_replay_or_checkpoint_gives_a_short_clear_error() {
     assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
 }
 
+#[test]
+fn a_changed_value_in_the_replay_is_found_and_resume_appends_nothing() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = tiny_config(dir.path());
+    let out = dir.path().join("run");
+    stdout_of_success(
+        smoothrl()
+            .args(["train", "--task", "toss", "--seed", "4", "--episodes", "4"])
+            .args(["--eval-at", "4", "--sync-updates", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out),
+    );
+    // One float of one stored state changed, the row otherwise well-formed: SQLite's own
+    // checks pass it.
+    let db = out.join("replay.sqlite");
+    {
+        let conn = rusqlite::Connection::open(&db).expect("open");
+        let changed = conn
+            .execute(
+                "UPDATE transitions SET state = CAST(x'0000c07f' || substr(state, 5) AS BLOB) \
+                 WHERE id = (SELECT MIN(id) FROM transitions WHERE episode = 2)",
+                [],
+            )
+            .expect("update");
+        assert_eq!(changed, 1);
+    }
+    let before = complete_episodes(&out);
+    assert_eq!(before, 4);
+    let bytes = std::fs::read(&db).expect("read");
+    let check = run(smoothrl().args(["replay", "check"]).arg(&out));
+    let stdout = String::from_utf8_lossy(&check.stdout);
+    assert!(!check.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("episode 2: transition seq 0 (row ") && stdout.contains("checksum"),
+        "{stdout}"
+    );
+    fails_with(
+        smoothrl()
+            .args(["train", "--task", "toss", "--seed", "4", "--episodes", "6"])
+            .args(["--eval-at", "6", "--sync-updates", "--resume", "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(&out),
+        "is damaged: episode 2: transition seq 0",
+    );
+    assert_eq!(complete_episodes(&out), before, "nothing appended");
+    assert_eq!(std::fs::read(&db).expect("read"), bytes, "nothing written");
+}
+
 fn fails_with(cmd: &mut Command, needle: &str) {
     let output = run(cmd);
     let stderr = String::from_utf8_lossy(&output.stderr);
@@ -411,6 +461,27 @@ fn a_kill_9_mid_run_then_resume_completes_and_loses_at_most_the_episode_in_fligh
         std::thread::sleep(Duration::from_millis(10));
         seen = complete_episodes(&out);
     }
+    // A second process on the folder while the first runs: refused, naming the holder.
+    let mut second = smoothrl();
+    args(&mut second);
+    let second = second
+        .arg("--resume")
+        .stderr(Stdio::piped())
+        .output()
+        .expect("second");
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "is in use by another process (pid {})",
+            child.id()
+        )),
+        "{stderr}"
+    );
+    assert!(
+        child.try_wait().expect("wait").is_none(),
+        "the first run goes on"
+    );
     child.kill().expect("kill -9");
     child.wait().expect("reaped");
     let after_kill = complete_episodes(&out);

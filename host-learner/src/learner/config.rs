@@ -200,10 +200,11 @@ impl LearnerConfig {
 
     /// Reads and parses a TOML file (checked by [`LearnerConfig::validate`]).
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|source| LearnerError::Io {
-            path: path.to_owned(),
-            source,
-        })?;
+        let text =
+            host_core::config_file::read_config(path).map_err(|source| LearnerError::Io {
+                path: path.to_owned(),
+                source,
+            })?;
         Self::parse(&text, path.to_owned())
     }
 
@@ -252,6 +253,11 @@ impl LearnerConfig {
             ));
         }
         positive_real("correction_bound", self.correction_bound)?;
+        at_most_real(
+            "correction_bound",
+            self.correction_bound,
+            MAX_CORRECTION_BOUND,
+        )?;
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
             return Err(invalid(
                 "gamma",
@@ -263,12 +269,28 @@ impl LearnerConfig {
         }
         positive_real("actor_lr", self.actor_lr)?;
         positive_real("critic_lr", self.critic_lr)?;
+        at_most_real("actor_lr", self.actor_lr, MAX_LEARNING_RATE)?;
+        at_most_real("critic_lr", self.critic_lr, MAX_LEARNING_RATE)?;
         non_negative("target_noise", self.target_noise)?;
         non_negative("target_noise_clip", self.target_noise_clip)?;
+        at_most_real("target_noise", self.target_noise, MAX_NOISE_FRACTION)?;
+        at_most_real(
+            "target_noise_clip",
+            self.target_noise_clip,
+            MAX_NOISE_FRACTION,
+        )?;
         non_negative("w_bc", self.w_bc)?;
         non_negative("w_q", self.w_q)?;
         non_negative("w_smooth", self.w_smooth)?;
+        at_most_real("w_bc", self.w_bc, MAX_LOSS_WEIGHT)?;
+        at_most_real("w_q", self.w_q, MAX_LOSS_WEIGHT)?;
+        at_most_real("w_smooth", self.w_smooth, MAX_LOSS_WEIGHT)?;
         non_negative("exploration_noise", self.exploration_noise)?;
+        at_most_real(
+            "exploration_noise",
+            self.exploration_noise,
+            MAX_NOISE_FRACTION,
+        )?;
         non_negative(
             "exploration_correlation_frames",
             self.exploration_correlation_frames,
@@ -284,6 +306,7 @@ impl LearnerConfig {
         }
         for w in self.w_k {
             non_negative("w_k", w)?;
+            at_most_real("w_k", w, MAX_LOSS_WEIGHT)?;
         }
         Ok(ValidConfig(self))
     }
@@ -309,6 +332,21 @@ impl std::ops::Deref for ValidConfig {
         &self.0
     }
 }
+
+/// Ceiling of `correction_bound`, in action units (radians or metres): a residual of 10
+/// exceeds any joint's range (±π) and any reach; beyond it the residual's products in f32
+/// grow toward overflow.
+pub const MAX_CORRECTION_BOUND: f64 = 10.0;
+/// Ceiling of the noise scales (`target_noise`, `target_noise_clip`, `exploration_noise`),
+/// as fractions of `correction_bound`: ten times the bound is already noise the residual's
+/// clip throws away.
+pub const MAX_NOISE_FRACTION: f64 = 10.0;
+/// Ceiling of `actor_lr` and `critic_lr`: an Adam step moves each weight by about the
+/// rate, and a step of 1 or more per update is no longer learning.
+pub const MAX_LEARNING_RATE: f64 = 1.0;
+/// Ceiling of the loss weights (`w_bc`, `w_q`, `w_smooth`, each `w_k`): far above any
+/// useful value, low enough that a weighted term stays finite in f32.
+pub const MAX_LOSS_WEIGHT: f64 = 1e6;
 
 /// Memory the learner may plan to hold: its parameters in every copy it keeps and one
 /// update's activations ([`LearnerConfig::memory_bytes`]). Configurations beyond it are
@@ -424,6 +462,16 @@ fn positive_real(field: &'static str, value: f64) -> Result<()> {
     Ok(())
 }
 
+fn at_most_real(field: &'static str, value: f64, max: f64) -> Result<()> {
+    if value > max {
+        return Err(invalid(
+            field,
+            format!("{value} is above the ceiling {max}"),
+        ));
+    }
+    Ok(())
+}
+
 fn non_negative(field: &'static str, value: f64) -> Result<()> {
     if !(value.is_finite() && value >= 0.0) {
         return Err(invalid(
@@ -528,6 +576,16 @@ mod tests {
             "gamma = 1.5",
             "tau = 0.0",
             "actor_lr = -1.0",
+            // Upper limits: an f32 overflow in the trainer, or no physical sense.
+            "correction_bound = 1e39",
+            "correction_bound = 11.0",
+            "exploration_noise = 1e39",
+            "target_noise = 20.0",
+            "target_noise_clip = 1e30",
+            "actor_lr = 2.0",
+            "critic_lr = 1e10",
+            "w_bc = 1e7",
+            "w_smooth = 1e300",
             "w_bc = nan",
             "batch_size = 0",
         ] {

@@ -648,7 +648,7 @@ fn robot_episode_specs(
 fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperator> {
     let config = match &args.operator_config {
         Some(path) => {
-            let text = std::fs::read_to_string(path)
+            let text = hil_sim::host_core::config_file::read_config(path)
                 .with_context(|| format!("reading {}", path.display()))?;
             host_operator::OperatorConfig::from_toml_str(&text)
                 .with_context(|| format!("{}", path.display()))?
@@ -1002,8 +1002,8 @@ fn config_source(path: &Option<PathBuf>) -> String {
 /// keys are an error). The values are checked once the run's ablation and seed are in
 /// ([`LearnerConfig::validate`], `OperatorSettings::validate`).
 pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = hil_sim::host_core::config_file::read_config(path)
+        .with_context(|| format!("reading {}", path.display()))?;
     let mut table: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     let simulator: SimulatorSettings = match table.remove("simulator") {
@@ -1110,7 +1110,7 @@ fn openpi_policy(url: &str, config: Option<&Path>) -> anyhow::Result<openpi::Ope
 fn client_config(path: Option<&Path>) -> anyhow::Result<openpi::ClientConfig> {
     match path {
         Some(path) => {
-            let text = std::fs::read_to_string(path)
+            let text = hil_sim::host_core::config_file::read_config(path)
                 .with_context(|| format!("reading {}", path.display()))?;
             openpi::ClientConfig::from_toml_str(&text)
                 .with_context(|| format!("{}", path.display()))
