@@ -6,11 +6,11 @@ use super::checkpoint::{self, RunState};
 use super::{RunError, RunResult};
 use host_core::EpisodeLog;
 use host_learner::learner::diagnostics::CriticDiagnostics;
-use host_learner::learner::{Batch, Counters, EpisodeId, Learner, ReplayStore};
+use host_learner::learner::{Batch, Counters, EpisodeId, Learner, LearnerError, ReplayStore};
 use host_learner::net_actor::ActorSnapshot;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::Instant;
 use tokio::sync::{oneshot, watch};
@@ -35,6 +35,9 @@ pub(super) struct TrainerProgress {
     pub(super) episodes: AtomicU64,
     /// Nanoseconds spent in updates.
     pub(super) update_nanos: AtomicU64,
+    /// Set when the run ends without [`TrainerLink::finish`] (an error): the trainer stops
+    /// at its next batch instead of finishing the episode's updates.
+    pub(super) stop: AtomicBool,
 }
 
 impl TrainerProgress {
@@ -62,8 +65,12 @@ impl Trainer {
             let limit = self.replay.trainable_len_through(id);
             let device = self.learner.device();
             let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
+            let progress = &self.progress;
             let updating = Instant::now();
             let stats = self.learner.train_on_episode(|rng, count| {
+                if progress.stop.load(Ordering::Relaxed) {
+                    return Err(LearnerError::Replay("the run is stopping".to_owned()));
+                }
                 let rows = replay.sample_first(rng, count, limit)?;
                 Batch::from_transitions(&shapes, &rows, device)
             })?;
@@ -116,7 +123,30 @@ pub(super) enum TrainerLink {
         handle: Option<std::thread::JoinHandle<RunResult<()>>>,
         snapshots: watch::Receiver<Arc<ActorSnapshot>>,
         consumed: watch::Receiver<u32>,
+        progress: Arc<TrainerProgress>,
     },
+}
+
+/// A link dropped without [`TrainerLink::finish`] (the run is ending on an error) stops
+/// the trainer at its next batch and joins its thread: no libtorch work may outlive the
+/// run, since a process that exits while a thread is still in libtorch can crash in
+/// libtorch's global destructors (a signal instead of the error and exit 1).
+impl Drop for TrainerLink {
+    fn drop(&mut self) {
+        if let Self::Thread {
+            tx,
+            handle,
+            progress,
+            ..
+        } = self
+        {
+            progress.stop.store(true, Ordering::Relaxed);
+            tx.take();
+            if let Some(h) = handle.take() {
+                let _ = h.join();
+            }
+        }
+    }
 }
 
 /// What the rollout asks of the trainer's thread.
@@ -137,10 +167,14 @@ impl TrainerLink {
         consumed: watch::Receiver<u32>,
     ) -> RunResult<Self> {
         let (tx, rx) = mpsc::channel::<ToTrainer>();
+        let progress = Arc::clone(&trainer.progress);
         let handle = std::thread::Builder::new()
             .name("smoothrl-trainer".into())
             .spawn(move || -> RunResult<()> {
                 while let Ok(msg) = rx.recv() {
+                    if trainer.progress.stop.load(Ordering::Relaxed) {
+                        break;
+                    }
                     match msg {
                         ToTrainer::Appended(index, id) => trainer.appended(index, id)?,
                         ToTrainer::Barrier(reply) => {
@@ -162,6 +196,7 @@ impl TrainerLink {
             handle: Some(handle),
             snapshots,
             consumed,
+            progress,
         })
     }
 
