@@ -210,6 +210,37 @@ pub fn diagnose(
 }
 
 impl CriticDiagnostics {
+    /// Whether every measurement is a finite number. A diverging learner gives NaN or
+    /// infinities, which JSON cannot hold: such a point is reported as not finite and not
+    /// stored.
+    pub fn is_finite(&self) -> bool {
+        let c = &self.calibration;
+        let mut values = vec![
+            c.bias,
+            c.correlation,
+            c.q_mean,
+            c.return_mean,
+            c.ensemble_spread,
+            self.actor_terms.value,
+            self.actor_terms.bc,
+            self.actor_terms.smooth,
+            self.residual.rms_fraction,
+            self.residual.saturated,
+            self.replay_spread.all_rms,
+        ];
+        values.extend(c.auc_by_phase.iter().filter_map(|p| p.auc));
+        values.extend(self.replay_spread.intervened_rms);
+        values.extend(self.replay_spread.other_rms);
+        if let Some(a) = &self.alignment {
+            for r in [&a.at_actor, &a.at_base] {
+                values.extend([r.cos_mean, r.cos_positive, r.q_gap, r.offset_rms]);
+                values.extend(r.q_gap_success);
+                values.extend(r.q_gap_failure);
+            }
+        }
+        values.iter().all(|v| v.is_finite())
+    }
+
     /// One paragraph for a terminal: each measurement with its unit.
     pub fn summary(&self) -> String {
         let c = &self.calibration;
@@ -697,6 +728,17 @@ mod tests {
         .expect("terms");
         assert_eq!(t.value, 0.0);
         assert!(t.bc > 0.0 && t.smooth > 0.0, "{t:?}");
+        let mut d = CriticDiagnostics {
+            calibration: c,
+            alignment: Some(a),
+            actor_terms: t,
+            ..CriticDiagnostics::default()
+        };
+        assert!(d.is_finite());
+        if let Some(a) = d.alignment.as_mut() {
+            a.at_base.q_gap_failure = Some(f64::NAN);
+        }
+        assert!(!d.is_finite());
     }
 
     #[test]

@@ -706,7 +706,7 @@ fn robot_episode_specs(
 fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperator> {
     let config = match &args.operator_config {
         Some(path) => {
-            let text = std::fs::read_to_string(path)
+            let text = hil_sim::host_core::config_file::read_config(path)
                 .with_context(|| format!("reading {}", path.display()))?;
             host_operator::OperatorConfig::from_toml_str(&text)
                 .with_context(|| format!("{}", path.display()))?
@@ -1060,8 +1060,8 @@ fn config_source(path: &Option<PathBuf>) -> String {
 /// keys are an error). The values are checked once the run's ablation and seed are in
 /// ([`LearnerConfig::validate`], `OperatorSettings::validate`).
 pub fn load_run_config(path: &Path) -> anyhow::Result<RunConfig> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = hil_sim::host_core::config_file::read_config(path)
+        .with_context(|| format!("reading {}", path.display()))?;
     let mut table: toml::Table =
         toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     let simulator: SimulatorSettings = match table.remove("simulator") {
@@ -1133,8 +1133,9 @@ impl RunEnvironment {
 }
 
 /// The openpi client of the server at `url` with `config`'s mapping: probes the server
-/// once and says what it serves, the RL token's width included (0: the actor and critic
-/// get zeros in its place).
+/// once and says what it serves, the RL token's width included. Every inference's token
+/// is fitted to the learner's `TOKEN_DIMS` (zeros where the server sends fewer values,
+/// the first `TOKEN_DIMS` where it sends more; all zeros without a token).
 fn openpi_policy(url: &str, config: Option<&Path>) -> anyhow::Result<openpi::OpenpiPolicy> {
     let mut config = client_config(config)?;
     config.url = url.to_owned();
@@ -1147,23 +1148,27 @@ fn openpi_policy(url: &str, config: Option<&Path>) -> anyhow::Result<openpi::Ope
             config.reply.token_key
         ),
         k if k == TOKEN_DIMS => format!("an RL token of {k} dims"),
-        k => format!(
-            "an RL token of {k} dims ({} used, the rest zero)",
-            k.min(TOKEN_DIMS)
-        ),
+        k if k < TOKEN_DIMS => {
+            format!("an RL token of {k} dims (the learner's {TOKEN_DIMS}: these, then zeros)")
+        }
+        k => {
+            format!("an RL token of {k} dims (the learner's {TOKEN_DIMS}: the first {TOKEN_DIMS})")
+        }
     };
     println!(
         "base policy: openpi server {url}, metadata {}, actions {:?}, {token}; deadline {} ms",
         report.metadata, report.action_shape, config.deadline_ms
     );
-    Ok(openpi::OpenpiPolicy::new(config)?)
+    // The learner's networks take TOKEN_DIMS values; what the server sends is fitted to
+    // them at this boundary.
+    Ok(openpi::OpenpiPolicy::new(config)?.with_token_width(TOKEN_DIMS))
 }
 
 /// The openpi client configuration: `path`'s TOML, or the S1 default.
 fn client_config(path: Option<&Path>) -> anyhow::Result<openpi::ClientConfig> {
     match path {
         Some(path) => {
-            let text = std::fs::read_to_string(path)
+            let text = hil_sim::host_core::config_file::read_config(path)
                 .with_context(|| format!("reading {}", path.display()))?;
             openpi::ClientConfig::from_toml_str(&text)
                 .with_context(|| format!("{}", path.display()))
