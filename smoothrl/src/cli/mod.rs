@@ -412,7 +412,7 @@ impl Observer for Progress {
             }
             // In a log: a plain line every few episodes, or after a while.
             None => {
-                if index as usize % RECENT == 0
+                if (index as usize).is_multiple_of(RECENT)
                     || index == self.total
                     || self.last_line.elapsed() >= LINE_EVERY
                 {
