@@ -33,9 +33,23 @@ pub struct EvalPoint {
     #[serde(flatten)]
     pub chunks: ChunkSmoothness,
     /// What the critic knew at this point (`None`: the base policy's point, or a run
-    /// folder written before it was measured).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// folder written before it was measured, or in another layout of the measurements).
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "measurements_if_readable"
+    )]
     pub critic: Option<CriticDiagnostics>,
+}
+
+/// The point's measurements where they read as this version's, else none: they are a
+/// report, and a checkpoint stays loadable whatever its diagnostics' layout.
+fn measurements_if_readable<'de, D>(deserializer: D) -> Result<Option<CriticDiagnostics>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    let value = Option::<serde_json::Value>::deserialize(deserializer)?;
+    Ok(value.and_then(|v| serde_json::from_value(v).ok()))
 }
 
 /// Runs the environment's evaluation set once with `net` in the loop (`None`: the base
@@ -110,4 +124,32 @@ pub fn evaluate_logged(
         critic: None,
     };
     Ok((point, logs))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_point_whose_measurements_do_not_read_still_loads_without_them() {
+        let point = EvalPoint {
+            episodes: 150,
+            successes: 9,
+            trials: 18,
+            rms_acc: 1.0,
+            rms_jerk: 2.0,
+            held_out_successes: 8,
+            held_out_trials: 18,
+            chunks: ChunkSmoothness::default(),
+            critic: Some(CriticDiagnostics::default()),
+        };
+        let mut json = serde_json::to_value(&point).expect("json");
+        let back: EvalPoint = serde_json::from_value(json.clone()).expect("read");
+        assert_eq!(back, point);
+        // Another layout, or a NaN written as null: the point without its measurements.
+        json["critic"]["alignment"] = serde_json::json!({"chunks": 3, "cos_mean": null});
+        let back: EvalPoint = serde_json::from_value(json).expect("read");
+        assert_eq!(back.critic, None);
+        assert_eq!(back.successes, 9);
+    }
 }
