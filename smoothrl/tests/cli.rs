@@ -48,6 +48,27 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
         stdout.contains("critic at 4 episodes: Q on") && stdout.contains("critic at 6 episodes"),
         "{stdout}"
     );
+    // `diagnose` measures the run's last checkpoint the same way, and writes nothing of
+    // its own (SQLite's read-only open of the replay still leaves its `-wal`/`-shm` files).
+    let files = |dir: &std::path::Path| -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .expect("run")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.ends_with("-wal") && !n.ends_with("-shm"))
+            .collect();
+        names.sort();
+        names
+    };
+    let before = files(&out);
+    let diagnosed = stdout_of_success(smoothrl().arg("diagnose").arg(&out));
+    assert!(
+        diagnosed.contains("critic at 6 episodes: Q on") && diagnosed.contains("at the base"),
+        "{diagnosed}"
+    );
+    let json = stdout_of_success(smoothrl().arg("diagnose").arg(&out).arg("--json"));
+    let parsed: serde_json::Value = serde_json::from_str(&json).expect("json");
+    assert_eq!(parsed["episodes"], 6);
+    assert_eq!(files(&out), before);
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))
             .expect("json");

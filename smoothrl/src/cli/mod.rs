@@ -964,11 +964,12 @@ pub fn diagnose(args: &DiagnoseArgs) -> anyhow::Result<()> {
     );
     progress.done();
     let (point, logs) = evaluated?;
-    progress.evaluated(&point);
-    let replay = host_learner::learner::ReplayStore::open_reader(
-        &run::replay_path(&args.run),
-        learner.shapes(),
-    )?;
+    if !args.json {
+        progress.evaluated(&point);
+    }
+    // Read-only, as the exports read: a measurement writes nothing, and a store of an
+    // earlier format (no checksums) is still read.
+    let replay = host_learner::learner::ReplayStore::open_read_only(&run::replay_path(&args.run))?;
     let critic = crate::report::CheckpointDiagnostics {
         episodes: state.trained_through,
         critic: run::diagnostics::diagnose(&learner, &logs, &replay)?,
