@@ -158,9 +158,26 @@ pub struct Report {
     /// Training success and intervention per 10 training episodes.
     #[serde(default)]
     pub training: Vec<TrainingBlock>,
-    /// What the critic knew at each trained evaluation point (`run::diagnostics`).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    /// What the critic knew at each trained evaluation point (`run::diagnostics`). Entries
+    /// in another layout of the measurements (an earlier version's) are left out on
+    /// reading: a report stays readable whatever its diagnostics.
+    #[serde(
+        default,
+        skip_serializing_if = "Vec::is_empty",
+        deserialize_with = "readable_diagnostics"
+    )]
     pub critic: Vec<CheckpointDiagnostics>,
+}
+
+fn readable_diagnostics<'de, D>(deserializer: D) -> Result<Vec<CheckpointDiagnostics>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    let values = Vec::<serde_json::Value>::deserialize(deserializer)?;
+    Ok(values
+        .into_iter()
+        .filter_map(|v| serde_json::from_value(v).ok())
+        .collect())
 }
 
 /// The critic's diagnostics at one evaluation point.
@@ -308,7 +325,9 @@ impl Report {
                     points.iter().copied(),
                     BLUE.stroke_width(2),
                 ))
-                .map_err(plot_error)?;
+                .map_err(plot_error)?
+                .label("nominal set")
+                .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE.stroke_width(2)));
             chart
                 .draw_series(
                     points
@@ -328,7 +347,11 @@ impl Report {
                         held_out.iter().copied(),
                         orange.stroke_width(2),
                     ))
-                    .map_err(plot_error)?;
+                    .map_err(plot_error)?
+                    .label("held-out set (varied resets)")
+                    .legend(move |(x, y)| {
+                        PathElement::new([(x, y), (x + 20, y)], orange.stroke_width(2))
+                    });
                 chart
                     .draw_series(
                         held_out
@@ -337,6 +360,13 @@ impl Report {
                     )
                     .map_err(plot_error)?;
             }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::UpperLeft)
+                .draw()
+                .map_err(plot_error)?;
             Ok(())
         })
     }
@@ -503,6 +533,21 @@ mod tests {
         assert_eq!(value["smoothness"]["rms_jerk"], 30.5);
         let back: Report = serde_json::from_value(value).expect("deserialise");
         assert_eq!(back, report);
+    }
+
+    #[test]
+    fn a_report_reads_without_the_diagnostics_it_cannot_read() {
+        let mut report = sample();
+        report.critic = vec![CheckpointDiagnostics {
+            episodes: 150,
+            critic: Default::default(),
+        }];
+        let mut json = serde_json::to_value(&report).expect("json");
+        let good = json["critic"][0].clone();
+        json["critic"] = serde_json::json!([{"episodes": 100, "alignment": {"cos_mean": 1}}, good]);
+        let back: Report = serde_json::from_value(json).expect("read");
+        assert_eq!(back.critic, report.critic);
+        assert_eq!(back.checkpoints, report.checkpoints);
     }
 
     #[test]
