@@ -202,6 +202,17 @@ fn feasible_stream(c: &Case, rate: f64, cmds: &[[f32; D]]) -> (Vec<Action<D>>, A
     (stream, start)
 }
 
+/// `cases` drawn from the fixed seed `seed`, the same on every run, none persisted: the
+/// verdict of a run does not depend on its draw.
+fn fixed_cases(cases: u32, seed: u64) -> ProptestConfig {
+    ProptestConfig {
+        cases,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(seed),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
 
@@ -386,12 +397,7 @@ proptest! {
     // random cases find, about once in a few thousand, a "feasible" stream on which the
     // servo limiter clamps a few times (it holds its limits; the stream's feasibility
     // margin is what is off; firmware-core/README.md).
-    #![proptest_config(ProptestConfig {
-        cases: 48,
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_5E70),
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    })]
+    #![proptest_config(fixed_cases(48, 0x5EED_5E70))]
 
     #[test]
     fn executor_issues_only_feasible_actions_for_any_chunks(
@@ -513,12 +519,7 @@ proptest! {
     // random cases find, about once in a few thousand, a gap to the reference above
     // `AT_A_JUMP` where the edge search's 8 steps run out on a steep part of a reach (a
     // loss of closeness to the command, never of a limit; firmware-core/README.md).
-    #![proptest_config(ProptestConfig {
-        cases: 48,
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_7E57),
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    })]
+    #![proptest_config(fixed_cases(48, 0x5EED_7E57))]
 
     #[test]
     fn limiter_and_reference_keep_every_limit_on_hostile_streams(
@@ -619,12 +620,7 @@ proptest! {
     // thousand cases find, now and then, more than two steps beyond `SAME_EDGE` in both
     // tests of this kind (where the range is far shorter than the braking distance and the
     // searches' aim, relative to the positions involved, is a larger part of `Q`).
-    #![proptest_config(ProptestConfig {
-        cases: 192,
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_0F7A_11ED),
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    })]
+    #![proptest_config(fixed_cases(192, 0x5EED_0F7A_11ED))]
 
     #[test]
     fn reference_issues_what_the_limiter_does_on_the_limiters_own_stream(
