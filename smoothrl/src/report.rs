@@ -169,15 +169,28 @@ pub struct Report {
     pub critic: Vec<CheckpointDiagnostics>,
 }
 
-fn readable_diagnostics<'de, D>(deserializer: D) -> Result<Vec<CheckpointDiagnostics>, D::Error>
+/// The entries of a list that read as `T`; the others are left out. For measurements whose
+/// layout may change between versions: the file around them stays readable.
+fn readable_diagnostics<'de, D, T>(deserializer: D) -> Result<Vec<T>, D::Error>
 where
     D: serde::Deserializer<'de>,
+    T: serde::de::DeserializeOwned,
 {
     let values = Vec::<serde_json::Value>::deserialize(deserializer)?;
     Ok(values
         .into_iter()
         .filter_map(|v| serde_json::from_value(v).ok())
         .collect())
+}
+
+/// A value that reads as `T`, or none ([`readable_diagnostics`] for one value).
+pub(crate) fn readable_or_none<'de, D, T>(deserializer: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::de::DeserializeOwned,
+{
+    let value = Option::<serde_json::Value>::deserialize(deserializer)?;
+    Ok(value.and_then(|v| serde_json::from_value(v).ok()))
 }
 
 /// The critic's diagnostics at one evaluation point.

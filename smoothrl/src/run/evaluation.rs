@@ -37,19 +37,9 @@ pub struct EvalPoint {
     #[serde(
         default,
         skip_serializing_if = "Option::is_none",
-        deserialize_with = "measurements_if_readable"
+        deserialize_with = "crate::report::readable_or_none"
     )]
     pub critic: Option<CriticDiagnostics>,
-}
-
-/// The point's measurements where they read as this version's, else none: they are a
-/// report, and a checkpoint stays loadable whatever its diagnostics' layout.
-fn measurements_if_readable<'de, D>(deserializer: D) -> Result<Option<CriticDiagnostics>, D::Error>
-where
-    D: serde::Deserializer<'de>,
-{
-    let value = Option::<serde_json::Value>::deserialize(deserializer)?;
-    Ok(value.and_then(|v| serde_json::from_value(v).ok()))
 }
 
 /// Runs the environment's evaluation set once with `net` in the loop (`None`: the base
