@@ -1,30 +1,112 @@
-//! An error in the middle of a run, while the trainer's thread is busy with an update,
-//! ends the process with exit 1 and the error's text, never a signal: the trainer's thread
-//! is stopped and joined before the error leaves the run, so libtorch's global
-//! destructors never run beside it. Each run is a child process (this test binary again),
-//! ended by `std::process::exit` as the `smoothrl` binary's `main` ends on an error; the
-//! child first checks that no trainer thread is left (exit 3 if one is).
+//! Every known error path of a run ends the process with exit 1 and the error's text,
+//! never a signal: the trainer's thread is stopped and joined before the error leaves the
+//! run, so libtorch's global destructors never run beside it.
+//!
+//! Each path runs 20 times, each time in a child process (this test binary again) that
+//! ends with `std::process::exit` as the `smoothrl` binary's `main` ends on an error; the
+//! child first checks that no trainer thread is left (exit 3 if one is). The paths:
+//!
+//! - the robot fails a training episode while the trainer is busy with updates;
+//! - the robot fails an evaluation episode;
+//! - an episode carries a non-finite action (refused before it is stored);
+//! - the checkpoint folder cannot be written (an error on the trainer's thread);
+//! - `--resume` from a damaged learner file;
+//! - another process holds the run folder;
+//! - a fresh run into a folder that holds one.
+//!
+//! A learner that diverges is refused at its checkpoint step as an unwritable checkpoint is
+//! (the same trainer-thread path); learning rates are capped below any rate that diverges
+//! on purpose, so that path's own test poisons the weights (`run::tests`).
 
 use host_core::scripted::ScriptedEnvironment;
 use host_core::{
-    Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, NoOperator, Operator,
+    Actor, DecisionInput, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, NoOperator,
+    Operator,
 };
 use host_learner::learner::LearnerConfig;
-use smoothrl::run::{Quiet, RunOptions, train};
+use protocol::{Intervention, S1Chunk};
+use smoothrl::run::{Quiet, RunOptions, checkpoint_dir, lock_folder, read_run_state, train};
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use tch::Device;
 
 const CHILD_ENV: &str = "SMOOTHRL_CLEAN_EXIT_CHILD";
 const FAILURE: &str = "the robot stopped on purpose";
+const ATTEMPTS: usize = 20;
 
-/// The scripted robot, whose `fail_at`-th training episode fails.
-struct FailingRobot {
+/// A known error path of `train`, and a fragment of the error it must end with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum ErrorPath {
+    TrainingEpisode,
+    EvaluationEpisode,
+    PoisonedEpisode,
+    CheckpointUnwritable,
+    DamagedLearnerFile,
+    FolderInUse,
+    RunExists,
+}
+
+impl ErrorPath {
+    const ALL: [Self; 7] = [
+        Self::TrainingEpisode,
+        Self::EvaluationEpisode,
+        Self::PoisonedEpisode,
+        Self::CheckpointUnwritable,
+        Self::DamagedLearnerFile,
+        Self::FolderInUse,
+        Self::RunExists,
+    ];
+
+    fn name(self) -> String {
+        format!("{self:?}")
+    }
+
+    fn parse(name: &str) -> Self {
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == name)
+            .expect("a known error path")
+    }
+
+    /// What the error's text must contain.
+    fn expected_text(self) -> &'static str {
+        match self {
+            Self::TrainingEpisode | Self::EvaluationEpisode => FAILURE,
+            Self::PoisonedEpisode => "was refused",
+            Self::CheckpointUnwritable => "output folder",
+            Self::DamagedLearnerFile => "cannot resume",
+            Self::FolderInUse => "in use by another process",
+            Self::RunExists => "already holds a run",
+        }
+    }
+}
+
+/// The scripted robot; it fails its `fail_training`-th training episode or its first
+/// evaluation episode after `fail_evaluation_after` training episodes, and before its
+/// `break_checkpoint_at`-th training episode it puts a file where the checkpoint folder is.
+struct FaultyRobot {
     inner: ScriptedEnvironment,
-    fail_at: u32,
+    out: PathBuf,
+    fail_training: Option<u32>,
+    fail_evaluation_after: Option<u32>,
+    break_checkpoint_at: Option<u32>,
     training: u32,
 }
 
-impl Environment for FailingRobot {
+impl FaultyRobot {
+    fn new(out: &Path) -> Self {
+        Self {
+            inner: ScriptedEnvironment::default(),
+            out: out.to_owned(),
+            fail_training: None,
+            fail_evaluation_after: None,
+            break_checkpoint_at: None,
+            training: 0,
+        }
+    }
+}
+
+impl Environment for FaultyRobot {
     fn task(&self) -> &str {
         self.inner.task()
     }
@@ -43,50 +125,144 @@ impl Environment for FailingRobot {
         actor: &mut dyn Actor,
         operator: &mut dyn Operator,
     ) -> Result<EpisodeLog, EnvError> {
-        if episode.phase != EpisodePhase::Evaluation {
-            self.training += 1;
-            if self.training == self.fail_at {
+        if episode.phase == EpisodePhase::Evaluation {
+            if self
+                .fail_evaluation_after
+                .is_some_and(|n| self.training >= n)
+            {
                 return Err(EnvError::Failed(FAILURE.to_owned()));
+            }
+        } else {
+            self.training += 1;
+            if self.fail_training == Some(self.training) {
+                return Err(EnvError::Failed(FAILURE.to_owned()));
+            }
+            if self.break_checkpoint_at == Some(self.training) {
+                let ckpt = checkpoint_dir(&self.out);
+                // Absent until the first checkpoint; either way a file takes its place.
+                let _ = std::fs::remove_dir_all(&ckpt);
+                std::fs::write(&ckpt, b"not a folder").expect("a file in its place");
             }
         }
         self.inner.run_episode(episode, actor, operator)
     }
 }
 
-/// The child: a run whose trainer has long updates to do (many critic iterations per
-/// episode, on its own thread) when the robot fails; exit 1 with the error, as `main` does.
-fn child(out: &str) -> ! {
+/// Intervenes on the first chunk of its `at`-th training episode with NaN actions.
+struct Poisoner {
+    at: u32,
+    seen: u32,
+    first: bool,
+}
+
+impl Operator for Poisoner {
+    fn begin(&mut self, episode: &EpisodeInfo) {
+        if episode.phase != EpisodePhase::Evaluation {
+            self.seen += 1;
+            self.first = true;
+        }
+    }
+
+    fn intervene(&mut self, _: &DecisionInput<'_>, chunk: &mut S1Chunk) -> Intervention {
+        if self.seen == self.at && std::mem::replace(&mut self.first, false) {
+            for frame in chunk.frames.iter_mut() {
+                frame.0[0] = f32::NAN;
+            }
+            Intervention::Absolute
+        } else {
+            Intervention::None
+        }
+    }
+}
+
+/// A run of `episodes`. A `busy` trainer has long updates to do (many critic iterations
+/// per episode, on its own thread): the rollout runs at most one episode ahead of it, so an
+/// error on the 4th training episode meets the trainer in the middle of episode 3's
+/// updates. Otherwise the updates are short, for the paths where the trainer's work does
+/// not matter.
+fn options(out: &Path, episodes: u32, eval_at: Vec<u32>, busy: bool) -> RunOptions {
     let config = LearnerConfig {
         seed: 3,
         hidden_layers: 1,
-        hidden_width: 64,
+        hidden_width: if busy { 64 } else { 16 },
         critics: 3,
         critic_subset: 2,
-        batch_size: 64,
+        batch_size: if busy { 64 } else { 8 },
         seed_episodes: 2,
-        // The rollout runs at most one episode ahead of the trainer: when the 4th training
-        // episode fails, the trainer is in the middle of episode 3's updates.
-        critic_iterations_per_episode: 60,
+        critic_iterations_per_episode: if busy { 60 } else { 2 },
         actor_delay: 2,
         ..LearnerConfig::default()
     }
     .validate()
     .expect("config");
-    let options = RunOptions {
-        episodes: 8,
-        eval_at: vec![8],
+    RunOptions {
+        episodes,
+        eval_at,
         config,
         device: Device::Cpu,
         out: out.into(),
         resume: false,
         sync_updates: false,
-    };
-    let mut robot = FailingRobot {
-        inner: ScriptedEnvironment::default(),
-        fail_at: 4,
-        training: 0,
-    };
-    match train(&options, &mut robot, &mut NoOperator, &mut Quiet) {
+    }
+}
+
+/// A finished short run in `out`.
+fn finished_run(out: &Path) {
+    let mut robot = FaultyRobot::new(out);
+    train(
+        &options(out, 3, vec![3], false),
+        &mut robot,
+        &mut NoOperator,
+        &mut Quiet,
+    )
+    .expect("the first run");
+}
+
+/// The child: the error path `path` in `out`, then exit 1 with the error, as `main` does.
+fn child(path: ErrorPath, out: &Path) -> ! {
+    let mut robot = FaultyRobot::new(out);
+    let mut operator: Box<dyn Operator> = Box::new(NoOperator);
+    let busy = matches!(
+        path,
+        ErrorPath::TrainingEpisode | ErrorPath::PoisonedEpisode
+    );
+    let mut run = options(out, 8, vec![8], busy);
+    let mut _holder = None;
+    match path {
+        ErrorPath::TrainingEpisode => robot.fail_training = Some(4),
+        ErrorPath::EvaluationEpisode => {
+            run.eval_at = vec![4, 8];
+            robot.fail_evaluation_after = Some(4);
+        }
+        ErrorPath::PoisonedEpisode => {
+            operator = Box::new(Poisoner {
+                at: 4,
+                seen: 0,
+                first: false,
+            })
+        }
+        ErrorPath::CheckpointUnwritable => {
+            run.eval_at = vec![4, 8];
+            robot.break_checkpoint_at = Some(3);
+        }
+        ErrorPath::DamagedLearnerFile => {
+            finished_run(out);
+            let ckpt = checkpoint_dir(out);
+            let state = read_run_state(&ckpt).expect("run state");
+            let file = ckpt.join(&state.learner_file);
+            let mut bytes = std::fs::read(&file).expect("learner file");
+            let middle = bytes.len() / 2;
+            bytes[middle] ^= 0x40;
+            std::fs::write(&file, bytes).expect("damage it");
+            run.resume = true;
+        }
+        ErrorPath::FolderInUse => {
+            std::fs::create_dir_all(out).expect("run folder");
+            _holder = Some(lock_folder(out).expect("the holder's lock"));
+        }
+        ErrorPath::RunExists => finished_run(out),
+    }
+    match train(&run, &mut robot, operator.as_mut(), &mut Quiet) {
         Ok(_) => {
             println!("the run finished");
             std::process::exit(0)
@@ -115,30 +291,84 @@ fn live_thread(name: &str) -> Option<String> {
         .find(|comm| comm.starts_with(prefix))
 }
 
-#[test]
-fn an_error_while_the_trainer_is_busy_exits_1_every_time() {
-    if let Ok(out) = std::env::var(CHILD_ENV) {
-        child(&out);
+/// Runs `path` in [`ATTEMPTS`] child processes (this test, `test_name`, again) and checks
+/// each one's exit code and error text.
+fn exits_1_every_time(test_name: &str, path: ErrorPath) {
+    if let Ok(spec) = std::env::var(CHILD_ENV) {
+        let (name, out) = spec.split_once(':').expect("path:out");
+        child(ErrorPath::parse(name), Path::new(out));
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    for attempt in 0..20 {
+    for attempt in 0..ATTEMPTS {
         let out = dir.path().join(format!("run-{attempt}"));
         let output = Command::new(std::env::current_exe().expect("test binary"))
-            .args([
-                "--exact",
-                "an_error_while_the_trainer_is_busy_exits_1_every_time",
-                "--nocapture",
-            ])
-            .env(CHILD_ENV, &out)
+            .args(["--exact", test_name, "--nocapture"])
+            .env(CHILD_ENV, format!("{}:{}", path.name(), out.display()))
             .output()
             .expect("child runs");
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert_eq!(
             output.status.code(),
             Some(1),
-            "attempt {attempt}: {:?} (a signal has no code)\n{stderr}",
+            "{path:?}, attempt {attempt}: {:?} (a signal has no code)\n{stderr}",
             output.status
         );
-        assert!(stderr.contains(FAILURE), "attempt {attempt}: {stderr}");
+        assert!(
+            stderr.contains(path.expected_text()),
+            "{path:?}, attempt {attempt}: {stderr}"
+        );
     }
+}
+
+#[test]
+fn a_failed_training_episode_while_the_trainer_is_busy_exits_1_every_time() {
+    exits_1_every_time(
+        "a_failed_training_episode_while_the_trainer_is_busy_exits_1_every_time",
+        ErrorPath::TrainingEpisode,
+    );
+}
+
+#[test]
+fn a_failed_evaluation_episode_exits_1_every_time() {
+    exits_1_every_time(
+        "a_failed_evaluation_episode_exits_1_every_time",
+        ErrorPath::EvaluationEpisode,
+    );
+}
+
+#[test]
+fn a_poisoned_episode_exits_1_every_time() {
+    exits_1_every_time(
+        "a_poisoned_episode_exits_1_every_time",
+        ErrorPath::PoisonedEpisode,
+    );
+}
+
+#[test]
+fn an_unwritable_checkpoint_exits_1_every_time() {
+    exits_1_every_time(
+        "an_unwritable_checkpoint_exits_1_every_time",
+        ErrorPath::CheckpointUnwritable,
+    );
+}
+
+#[test]
+fn resuming_from_a_damaged_learner_file_exits_1_every_time() {
+    exits_1_every_time(
+        "resuming_from_a_damaged_learner_file_exits_1_every_time",
+        ErrorPath::DamagedLearnerFile,
+    );
+}
+
+#[test]
+fn a_folder_in_use_exits_1_every_time() {
+    exits_1_every_time("a_folder_in_use_exits_1_every_time", ErrorPath::FolderInUse);
+}
+
+#[test]
+fn a_fresh_run_into_a_used_folder_exits_1_every_time() {
+    exits_1_every_time(
+        "a_fresh_run_into_a_used_folder_exits_1_every_time",
+        ErrorPath::RunExists,
+    );
 }

@@ -1,6 +1,6 @@
 //! `cargo xtask test` (the whole suite, with a summary) and `cargo xtask train`.
 
-use crate::process::{cargo, say, status, streamed};
+use crate::process::{cargo, quiet_stdout, say, status, streamed};
 use crate::setup::{self, Environment};
 use crate::vm::TestRun;
 use anyhow::{Context, Result, bail};
@@ -75,9 +75,35 @@ pub fn train(root: &Path, extra: &[String]) -> Result<()> {
     Ok(())
 }
 
+/// Disk a run of the suite from a clean clone fills (`target/`, `.deps/`, the fuzz
+/// builds): about 15 GiB, measured; a margin on top.
+const SUITE_DISK_BYTES: u64 = 20 << 30;
+
+/// Says so before anything is built when the disk under `root` has less free space than a
+/// run from a clean clone fills: short of it, builds fail midway with "No space left on
+/// device" in a step's log. A warning, not an error: a warm `target/` needs far less.
+fn warn_if_short_of_disk(root: &Path) {
+    let free = quiet_stdout(Command::new("df").args(["--output=avail", "-B1"]).arg(root)).and_then(
+        |out| {
+            out.lines()
+                .nth(1)
+                .and_then(|l| l.trim().parse::<u64>().ok())
+        },
+    );
+    if let Some(free) = free.filter(|&f| f < SUITE_DISK_BYTES) {
+        say(format!(
+            "warning: {:.1} GiB free under {}; a run from a clean clone fills about 15 GiB \
+             (target/, .deps/, the fuzz builds), and a build that runs out fails midway",
+            free as f64 / f64::from(1u32 << 30),
+            root.display()
+        ));
+    }
+}
+
 /// `cargo xtask test`: every check, run to the end, then a summary; an error if any failed.
 pub fn test(root: &Path) -> Result<()> {
     let started = Instant::now();
+    warn_if_short_of_disk(root);
     let env = setup::for_tests(root)?;
     let mut suite = Suite::default();
 

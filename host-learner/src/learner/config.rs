@@ -347,11 +347,10 @@ pub const MAX_CORRECTION_BOUND: f64 = 10.0;
 /// as fractions of `correction_bound`: ten times the bound is already noise the residual's
 /// clip throws away.
 pub const MAX_NOISE_FRACTION: f64 = 10.0;
-/// Ceiling of `actor_lr` and `critic_lr`: the largest f32, which the optimiser computes
-/// in. A rate far above any useful one (an Adam step moves each weight by about the rate)
-/// is still accepted below it: the learner then diverges, and the run stops with the
-/// non-finite weights named and its last good checkpoint kept.
-pub const MAX_LEARNING_RATE: f64 = f32::MAX as f64;
+/// Ceiling of `actor_lr` and `critic_lr`. An Adam step moves each weight by about the
+/// rate, so a rate of 1 already moves every weight by its own typical size at each step;
+/// useful rates are 1e-5 to 1e-2.
+pub const MAX_LEARNING_RATE: f64 = 1.0;
 /// Ceiling of the loss weights (`w_bc`, `w_q`, `w_smooth`, each `w_k`): far above any
 /// useful value, low enough that a weighted term stays finite in f32.
 pub const MAX_LOSS_WEIGHT: f64 = 1e6;
@@ -602,6 +601,7 @@ mod tests {
             "target_noise = 20.0",
             "target_noise_clip = 1e30",
             "actor_lr = 1e39",
+            "actor_lr = 1.5",
             "critic_lr = 1e300",
             "w_bc = 1e7",
             "w_smooth = 1e300",

@@ -520,39 +520,35 @@ mod tests {
     }
 
     #[test]
-    fn a_run_whose_learner_diverges_stops_and_keeps_the_last_good_checkpoint() {
+    fn a_learner_whose_weights_diverged_is_refused_and_the_last_good_checkpoint_kept() {
+        // Learning rates are capped far below overflow, so a run cannot be made to diverge
+        // on purpose: the weights of a finished run's learner are poisoned instead, and
+        // the trainer's checkpoint step is asked to save them.
         let dir = tempfile::tempdir().expect("tempdir");
-        let mut options = tiny(dir.path(), 8, vec![8], true);
-        // Adam steps of 1e30 overflow the weights within a few updates.
-        options.config = tiny_config(LearnerConfig {
-            critic_lr: 1e30,
-            actor_lr: 1e30,
-            ..LearnerConfig::default()
+        run_scripted(&tiny(dir.path(), 5, vec![5], true), &mut NoOperator).expect("run");
+        let ckpt = checkpoint_dir(dir.path());
+        let good = read_run_state(&ckpt).expect("run state");
+        let manifest = std::fs::read(ckpt.join("run.json")).expect("run.json");
+        let learner = load_checkpoint(&ckpt, Device::Cpu).expect("loads").learner;
+        let critic = learner.var_stores()[1].trainable_variables();
+        tch::no_grad(|| {
+            let _ = critic[0].shallow_clone().fill_(f64::NAN);
         });
-        let err = run_scripted(&options, &mut NoOperator).expect_err("diverges");
+        let err = checkpoint::write(&ckpt, &learner, 6, good.clone()).expect_err("refused");
         let text = err.to_string();
-        // Either the trainer's checkpoint or the rollout's next episode (with the
-        // diverged actor) meets the non-finite value first.
-        assert!(
-            matches!(
-                err,
-                RunError::Diverged { .. } | RunError::PoisonedEpisode { .. }
-            ),
-            "{text}"
-        );
+        assert!(matches!(err, RunError::Diverged { .. }), "{text}");
         assert!(
             text.contains("non-finite") && text.contains("--resume"),
             "{text}"
         );
-        eprintln!("{text}");
-        // The base point's checkpoint is intact and verified; no NaN reached the replay.
-        let ckpt = checkpoint_dir(dir.path());
-        let state = read_run_state(&ckpt).expect("run state");
-        assert_eq!(state.learner_file, "learner-000000.pt");
-        load_checkpoint(&ckpt, Device::Cpu).expect("the last good checkpoint loads");
-        let check =
-            host_learner::learner::check_store(&replay_path(dir.path()), true).expect("check");
-        assert!(check.problems.is_empty(), "{:?}", check.problems);
+        // The manifest and the learner file it names are the good ones, untouched.
+        assert_eq!(
+            std::fs::read(ckpt.join("run.json")).expect("run.json"),
+            manifest
+        );
+        assert!(!ckpt.join("learner-000006.pt").exists());
+        let kept = load_checkpoint(&ckpt, Device::Cpu).expect("the last good checkpoint loads");
+        assert_eq!(kept.trained_through, Some(good.trained_through));
     }
 
     /// Intervenes on the first chunk of the `at`-th episode it watches with NaN actions.
