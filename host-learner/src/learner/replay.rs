@@ -262,6 +262,43 @@ fn verify_contents(conn: &Connection, path: &Path) -> Result<()> {
     }
 }
 
+/// Opens `path` read-only, leaving its folder as it was: a read-only SQLite connection to a
+/// WAL store creates `-wal` and `-shm` files it cannot remove when it closes. Where no
+/// `-wal` file is there, no writer is connected and none left committed pages behind, so
+/// the main file holds every committed episode: SQLite is told the file is immutable and
+/// makes no side files. Where one is, the writer's files are read through as they are. (A
+/// writer that starts during the read appends to a `-wal` of its own; the main file only
+/// changes at a checkpoint, after about a thousand pages.)
+fn open_leaving_no_side_files(path: &Path) -> rusqlite::Result<Connection> {
+    use rusqlite::OpenFlags;
+    let mut wal = path.as_os_str().to_owned();
+    wal.push("-wal");
+    if Path::new(&wal).exists() {
+        return Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY);
+    }
+    Connection::open_with_flags(
+        format!("file:{}?immutable=1", uri_path(path)),
+        OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_URI,
+    )
+}
+
+/// `path` for a `file:` URI: every byte but unreserved ones and `/` percent-encoded, so
+/// that `?`, `#`, `%` and non-UTF-8 names reach SQLite as the file's name.
+fn uri_path(path: &Path) -> String {
+    use std::fmt::Write as _;
+    use std::os::unix::ffi::OsStrExt as _;
+    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_owned());
+    let mut uri = String::new();
+    for &byte in absolute.as_os_str().as_bytes() {
+        if byte.is_ascii_alphanumeric() || b"/-._~".contains(&byte) {
+            uri.push(char::from(byte));
+        } else {
+            let _ = write!(uri, "%{byte:02X}");
+        }
+    }
+    uri
+}
+
 /// Checks the replay store at `path` without changing it: SQLite's integrity check
 /// (`full`: `integrity_check`, else `quick_check`), the stored layout, each completed
 /// episode's transition count, and every transition's sizes and finiteness. A damaged
@@ -274,7 +311,7 @@ pub fn check_store(path: &Path, full: bool) -> Result<StoreCheck> {
             path.display()
         )));
     }
-    let conn = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let conn = open_leaving_no_side_files(path)?;
     conn.busy_timeout(Duration::from_secs(10))?;
     let level = if full {
         Integrity::Full
@@ -461,7 +498,7 @@ impl ReplayStore {
     }
 
     fn read_only_checked(path: &Path) -> Result<Self> {
-        let conn = Connection::open_with_flags(path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+        let conn = open_leaving_no_side_files(path)?;
         conn.busy_timeout(Duration::from_secs(10))?;
         integrity(&conn, path, Integrity::Quick)?;
         let stored: Option<String> = conn
@@ -1413,6 +1450,44 @@ mod tests {
         assert_eq!(
             store.episode_transitions(episodes[0].id).expect("rows"),
             episode(0)
+        );
+    }
+
+    #[test]
+    fn reads_of_a_closed_store_leave_its_folder_as_they_found_it() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        // A name a URI would misread, unless escaped.
+        let path = dir.path().join("run ?#%1.sqlite");
+        {
+            let mut store = ReplayStore::open(&path, &tiny_shapes()).expect("open");
+            write_episode(&mut store, 0);
+        }
+        let listing = || {
+            let mut names: Vec<_> = std::fs::read_dir(dir.path())
+                .expect("list")
+                .map(|e| e.expect("entry").file_name())
+                .collect();
+            names.sort();
+            names
+        };
+        let before = listing();
+        assert_eq!(before.len(), 1, "{before:?}");
+        let bytes = std::fs::read(&path).expect("read");
+        assert_eq!(
+            check_store(&path, true).expect("check").complete_episodes,
+            1
+        );
+        let store = ReplayStore::open_read_only(&path).expect("read-only");
+        assert_eq!(store.episodes().expect("episodes").len(), 1);
+        drop(store);
+        assert_eq!(listing(), before);
+        assert_eq!(std::fs::read(&path).expect("read"), bytes);
+        // Beside a live writer the reads go through its `-wal`: they see its episodes.
+        let mut writer = ReplayStore::open(&path, &tiny_shapes()).expect("writer");
+        write_episode(&mut writer, 1);
+        assert_eq!(
+            check_store(&path, true).expect("check").complete_episodes,
+            2
         );
     }
 
