@@ -3,8 +3,8 @@
 
 use clap::{Parser, Subcommand};
 use smoothrl::cli::{
-    self, DiagnoseArgs, EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ServeArgs,
-    TrainArgs, diagnose, eval, export, keygen, policy, replay, serve, train,
+    self, DiagnoseArgs, EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ReportArgs,
+    ServeArgs, TrainArgs, diagnose, eval, export, keygen, policy, replay, report, serve, train,
 };
 use std::process::ExitCode;
 
@@ -24,6 +24,8 @@ enum Command {
     Eval(EvalArgs),
     /// What a run's critic knows: calibration, action ranking, the actor loss's terms.
     Diagnose(DiagnoseArgs),
+    /// Print a finished run's table and draw its CSV and learning curve again.
+    Report(ReportArgs),
     /// Serve the actor (or the base policy) to a real-time controller process over TCP.
     Serve(ServeArgs),
     /// Inspect a run's replay store.
@@ -73,6 +75,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Diagnose(args)) => diagnose(&args),
+        Some(Command::Report(args)) => report(&args),
         Some(Command::Serve(args)) => serve(&args),
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Export(args)) => export(&args),

@@ -221,11 +221,22 @@ impl Report {
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let json = dir.join("report.json");
         write_atomically(&json, serde_json::to_string_pretty(self)?.as_bytes())?;
+        self.write_views(dir)
+    }
+
+    /// Writes only what is drawn from `report.json`: `report.csv` and
+    /// `learning_curve.png` in `dir` (the JSON, which may hold fields this version does
+    /// not read, is left as it is).
+    pub fn write_views(&self, dir: &Path) -> Result<ReportFiles> {
         let csv = dir.join("report.csv");
         write_atomically(&csv, self.to_csv().as_bytes())?;
         let plot = dir.join("learning_curve.png");
         self.plot(&plot)?;
-        Ok(ReportFiles { json, csv, plot })
+        Ok(ReportFiles {
+            json: dir.join("report.json"),
+            csv,
+            plot,
+        })
     }
 
     /// Reads a `report.json`.
@@ -328,51 +339,50 @@ impl Report {
                 "cumulative episodes (seed episodes included)",
                 "success rate, %",
             )?;
-            let points: Vec<(u32, f64)> = self
+            let nominal: Vec<RatePoint> = self
                 .checkpoints
                 .iter()
-                .map(|p| (p.episodes, 100.0 * p.success_rate))
+                .map(|p| RatePoint::new(p.episodes, p.successes, p.trials))
                 .collect();
-            chart
-                .draw_series(LineSeries::new(
-                    points.iter().copied(),
-                    BLUE.stroke_width(2),
-                ))
-                .map_err(plot_error)?
-                .label("nominal set")
-                .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE.stroke_width(2)));
-            chart
-                .draw_series(
-                    points
-                        .iter()
-                        .map(|&(x, y)| Circle::new((x, y), 4, BLUE.filled())),
-                )
-                .map_err(plot_error)?;
-            let held_out: Vec<(u32, f64)> = self
+            let held_out: Vec<RatePoint> = self
                 .checkpoints
                 .iter()
-                .filter_map(|p| p.held_out_rate().map(|r| (p.episodes, 100.0 * r)))
+                .filter(|p| p.held_out_trials > 0)
+                .map(|p| RatePoint::new(p.episodes, p.held_out_successes, p.held_out_trials))
                 .collect();
+            let trials = |points: &[RatePoint]| points.first().map_or(0, |p| p.trials);
+            // Two sets at equal rates would hide each other: each is drawn a few pixels to
+            // its side of the episode it was measured at.
+            let dodge = if held_out.is_empty() { 0 } else { -4 };
+            draw_rates(
+                root,
+                &mut chart,
+                &nominal,
+                dodge,
+                (BLUE, 4),
+                &format!("nominal set ({} episodes a point)", trials(&nominal)),
+            )?;
             if !held_out.is_empty() {
-                let orange = RGBColor(230, 120, 20);
-                chart
-                    .draw_series(LineSeries::new(
-                        held_out.iter().copied(),
-                        orange.stroke_width(2),
-                    ))
-                    .map_err(plot_error)?
-                    .label("held-out set (varied resets)")
-                    .legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 20, y)], orange.stroke_width(2))
-                    });
-                chart
-                    .draw_series(
-                        held_out
-                            .iter()
-                            .map(|&(x, y)| TriangleMarker::new((x, y), 5, orange.filled())),
-                    )
-                    .map_err(plot_error)?;
+                draw_rates(
+                    root,
+                    &mut chart,
+                    &held_out,
+                    -dodge,
+                    (RGBColor(230, 120, 20), 2),
+                    &format!(
+                        "held-out set, varied resets ({} a point)",
+                        trials(&held_out)
+                    ),
+                )?;
             }
+            // The bars' key, as a series without points.
+            chart
+                .draw_series(std::iter::empty::<Circle<(u32, f64), i32>>())
+                .map_err(plot_error)?
+                .label("bars: 95 % Wilson interval")
+                .legend(|(x, y)| {
+                    PathElement::new([(x + 10, y - 6), (x + 10, y + 6)], BLACK.stroke_width(1))
+                });
             chart
                 .configure_series_labels()
                 .background_style(WHITE.mix(0.8))
@@ -383,6 +393,86 @@ impl Report {
             Ok(())
         })
     }
+}
+
+/// A success rate measured at an evaluation point: `successes` of `trials` after
+/// `episodes`.
+#[derive(Debug, Clone, Copy)]
+struct RatePoint {
+    episodes: u32,
+    successes: u32,
+    trials: u32,
+}
+
+impl RatePoint {
+    fn new(episodes: u32, successes: u32, trials: u32) -> Self {
+        Self {
+            episodes,
+            successes,
+            trials,
+        }
+    }
+
+    /// The rate and its 95 % Wilson interval, in percent.
+    fn percent(&self) -> (f64, f64, f64) {
+        let interval = crate::study::wilson(self.successes, self.trials);
+        (
+            100.0 * rate(self.successes, self.trials),
+            100.0 * interval.lo,
+            100.0 * interval.hi,
+        )
+    }
+}
+
+/// One set of rates on `chart`, `dodge` pixels beside the episodes they were measured at:
+/// the line (`width` pixels: a wider line drawn first shows around a narrower one over it),
+/// a marker per point and the point's 95 % Wilson interval as a capped bar, with
+/// `label` in the legend. Drawn in pixels on `root`, the chart's own page.
+fn draw_rates(
+    root: &DrawingArea<BitMapBackend<'_>, Shift>,
+    chart: &mut PercentChart<'_, '_>,
+    points: &[RatePoint],
+    dodge: i32,
+    (color, width): (RGBColor, u32),
+    label: &str,
+) -> Result<()> {
+    let pixel = |episodes: u32, percent: f64| {
+        let (x, y) = chart.plotting_area().map_coordinate(&(episodes, percent));
+        (x + dodge, y)
+    };
+    let centres: Vec<(i32, i32)> = points
+        .iter()
+        .map(|p| pixel(p.episodes, p.percent().0))
+        .collect();
+    root.draw(&PathElement::new(
+        centres.clone(),
+        color.stroke_width(width),
+    ))
+    .map_err(plot_error)?;
+    let bar = color.mix(0.6).stroke_width(2);
+    for p in points {
+        let (_, lo, hi) = p.percent();
+        let (x, top) = pixel(p.episodes, hi);
+        let (_, bottom) = pixel(p.episodes, lo);
+        for path in [
+            vec![(x, top), (x, bottom)],
+            vec![(x - 4, top), (x + 4, top)],
+            vec![(x - 4, bottom), (x + 4, bottom)],
+        ] {
+            root.draw(&PathElement::new(path, bar))
+                .map_err(plot_error)?;
+        }
+    }
+    for &centre in &centres {
+        root.draw(&Circle::new(centre, 4, color.filled()))
+            .map_err(plot_error)?;
+    }
+    chart
+        .draw_series(std::iter::empty::<Circle<(u32, f64), i32>>())
+        .map_err(plot_error)?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], color.stroke_width(width)));
+    Ok(())
 }
 
 /// A chart with its mesh drawn: `0..x_max` across, a percentage up.
@@ -582,6 +672,43 @@ mod tests {
             png.len() > 2000,
             "an 800x500 chart is more than a blank header"
         );
+    }
+
+    #[test]
+    fn the_learning_curve_draws_each_rate_with_its_interval() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let files = sample().write(dir.path()).expect("write report");
+        let decoder = png::Decoder::new(std::io::BufReader::new(
+            fs::File::open(&files.plot).expect("png"),
+        ));
+        let mut reader = decoder.read_info().expect("png header");
+        let mut pixels = vec![0; reader.output_buffer_size()];
+        let frame = reader.next_frame(&mut pixels).expect("png frame");
+        assert_eq!(frame.color_type, png::ColorType::Rgb);
+        let (width, height) = (frame.width as usize, frame.height as usize);
+        let at = |x: usize, y: usize| {
+            let i = 3 * (y * width + x);
+            (pixels[i], pixels[i + 1], pixels[i + 2])
+        };
+        // The bars are the sets' colours at 60 % on white; a column through a bar holds
+        // its length less the marker's. The nominal set's widest interval is 7 of 18 at
+        // the base (Wilson 20–61 %), the held-out set's only one 15 of 18 (61–94 %): 41 %
+        // and 33 % of the 0–100 % axis, whose plotting area is most of the 500-pixel
+        // height.
+        // (Blended over a grid line, a bar's pixel is a few levels darker.)
+        let near = |(r, g, b): (u8, u8, u8), (wr, wg, wb): (u8, u8, u8)| {
+            r.abs_diff(wr) <= 14 && g.abs_diff(wg) <= 14 && b.abs_diff(wb) <= 14
+        };
+        let tallest_bar = |colour: (u8, u8, u8)| {
+            (0..width)
+                .map(|x| (0..height).filter(|&y| near(at(x, y), colour)).count())
+                .max()
+                .unwrap_or(0)
+        };
+        let nominal_bar = tallest_bar((103, 103, 255));
+        let held_out_bar = tallest_bar((241, 175, 115));
+        assert!(nominal_bar > 120, "nominal set's bars: {nominal_bar} px");
+        assert!(held_out_bar > 90, "held-out set's bars: {held_out_bar} px");
     }
 
     #[test]

@@ -49,12 +49,11 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
         "{stdout}"
     );
     // `diagnose` measures the run's last checkpoint the same way, and writes nothing of
-    // its own (SQLite's read-only open of the replay still leaves its `-wal`/`-shm` files).
+    // its own, not even SQLite's `-wal`/`-shm` files beside the replay.
     let files = |dir: &std::path::Path| -> Vec<String> {
         let mut names: Vec<String> = std::fs::read_dir(dir)
             .expect("run")
             .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
-            .filter(|n| !n.ends_with("-wal") && !n.ends_with("-shm"))
             .collect();
         names.sort();
         names
@@ -68,6 +67,18 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
     let json = stdout_of_success(smoothrl().arg("diagnose").arg(&out).arg("--json"));
     let parsed: serde_json::Value = serde_json::from_str(&json).expect("json");
     assert_eq!(parsed["episodes"], 6);
+    assert_eq!(files(&out), before);
+    // `report` prints the table and draws the CSV and the plot again, from a JSON it
+    // leaves as it is.
+    let json_bytes = std::fs::read(out.join("report.json")).expect("report.json");
+    std::fs::remove_file(out.join("learning_curve.png")).expect("remove the plot");
+    let table = stdout_of_success(smoothrl().arg("report").arg(&out));
+    assert!(table.contains("toss (seed 3)"), "{table}");
+    assert!(out.join("learning_curve.png").is_file());
+    assert_eq!(
+        std::fs::read(out.join("report.json")).expect("report.json"),
+        json_bytes
+    );
     assert_eq!(files(&out), before);
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).expect("report.json"))

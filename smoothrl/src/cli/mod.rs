@@ -921,6 +921,24 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `smoothrl report`.
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// A run folder (its `report.json`).
+    pub run: PathBuf,
+}
+
+/// `smoothrl report`: a finished run's table, and its `report.csv` and
+/// `learning_curve.png` drawn again from its `report.json` (by this version's code; the
+/// JSON itself is not rewritten).
+pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
+    let report = crate::report::Report::read(&args.run.join("report.json"))?;
+    let files = report.write_views(&args.run)?;
+    println!("{}", report.table());
+    println!("drew {} and {}", files.csv.display(), files.plot.display());
+    Ok(())
+}
+
 /// `smoothrl diagnose`.
 #[derive(Debug, Args)]
 pub struct DiagnoseArgs {
