@@ -10,7 +10,7 @@
 //! that corrects the error turns failures into successes.
 
 use crate::Action;
-use crate::actor::Actor;
+use crate::actor::{Actor, DecisionInput};
 use crate::decision::decide;
 use crate::environment::{EnvError, Environment};
 use crate::episode_log::{EpisodeInfo, EpisodeLog, EpisodePhase, Reset};
@@ -18,7 +18,9 @@ use crate::operator::Operator;
 use crate::policy::{BasePolicy, Inference, PolicyError};
 use core::time::Duration;
 use protocol::s1::{HORIZON, REGION_FRAMES};
-use protocol::{Chunk, ClampCounts, ExecReport, Intervention, ReportFlags, S1ChunkRequest};
+use protocol::{
+    Chunk, ClampCounts, ExecReport, Intervention, ReportFlags, S1Chunk, S1ChunkRequest,
+};
 
 /// The scripted base policy: a ramp towards the configuration's target, short of it by a
 /// fixed systematic error; its RL token encodes the configuration and the phase.
@@ -201,5 +203,43 @@ impl Environment for ScriptedEnvironment {
             end_frame: Self::DECISIONS * n,
             smoothness: None,
         })
+    }
+}
+
+/// An operator that steps in once, with NaN actions: on the first chunk of the `at`-th
+/// episode (1-based) it watches. For tests of what a run does with a non-finite value.
+#[derive(Debug, Clone)]
+pub struct PoisoningOperator {
+    at: usize,
+    seen: usize,
+    first: bool,
+}
+
+impl PoisoningOperator {
+    /// Poisons the first chunk of the `at`-th episode it watches.
+    pub fn new(at: usize) -> Self {
+        Self {
+            at,
+            seen: 0,
+            first: false,
+        }
+    }
+}
+
+impl Operator for PoisoningOperator {
+    fn begin(&mut self, _: &EpisodeInfo) {
+        self.seen += 1;
+        self.first = true;
+    }
+
+    fn intervene(&mut self, _: &DecisionInput<'_>, chunk: &mut S1Chunk) -> Intervention {
+        if self.seen == self.at && core::mem::replace(&mut self.first, false) {
+            for frame in chunk.frames.iter_mut() {
+                frame.0[0] = f32::NAN;
+            }
+            Intervention::Absolute
+        } else {
+            Intervention::None
+        }
     }
 }

@@ -18,13 +18,11 @@
 //! (the same trainer-thread path); learning rates are capped below any rate that diverges
 //! on purpose, so that path's own test poisons the weights (`run::tests`).
 
-use host_core::scripted::ScriptedEnvironment;
+use host_core::scripted::{PoisoningOperator, ScriptedEnvironment};
 use host_core::{
-    Actor, DecisionInput, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, NoOperator,
-    Operator,
+    Actor, EnvError, Environment, EpisodeInfo, EpisodeLog, EpisodePhase, NoOperator, Operator,
 };
 use host_learner::learner::LearnerConfig;
-use protocol::{Intervention, S1Chunk};
 use smoothrl::run::{Quiet, RunOptions, checkpoint_dir, lock_folder, read_run_state, train};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -148,33 +146,6 @@ impl Environment for FaultyRobot {
     }
 }
 
-/// Intervenes on the first chunk of its `at`-th training episode with NaN actions.
-struct Poisoner {
-    at: u32,
-    seen: u32,
-    first: bool,
-}
-
-impl Operator for Poisoner {
-    fn begin(&mut self, episode: &EpisodeInfo) {
-        if episode.phase != EpisodePhase::Evaluation {
-            self.seen += 1;
-            self.first = true;
-        }
-    }
-
-    fn intervene(&mut self, _: &DecisionInput<'_>, chunk: &mut S1Chunk) -> Intervention {
-        if self.seen == self.at && std::mem::replace(&mut self.first, false) {
-            for frame in chunk.frames.iter_mut() {
-                frame.0[0] = f32::NAN;
-            }
-            Intervention::Absolute
-        } else {
-            Intervention::None
-        }
-    }
-}
-
 /// A run of `episodes`. A `busy` trainer has long updates to do (many critic iterations
 /// per episode, on its own thread): the rollout runs at most one episode ahead of it, so an
 /// error on the 4th training episode meets the trainer in the middle of episode 3's
@@ -235,11 +206,8 @@ fn child(path: ErrorPath, out: &Path) -> ! {
             robot.fail_evaluation_after = Some(4);
         }
         ErrorPath::PoisonedEpisode => {
-            operator = Box::new(Poisoner {
-                at: 4,
-                seen: 0,
-                first: false,
-            })
+            // Evaluations run without the operator: its 4th episode is the 4th training one.
+            operator = Box::new(PoisoningOperator::new(4))
         }
         ErrorPath::CheckpointUnwritable => {
             run.eval_at = vec![4, 8];

@@ -303,7 +303,7 @@ async fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use host_core::scripted::ScriptedEnvironment;
+    use host_core::scripted::{PoisoningOperator, ScriptedEnvironment};
     use host_core::{DecisionInput, EpisodeInfo, EpisodePhase, NoOperator};
     use host_learner::learner::{LearnerConfig, UpdateUnit};
     use protocol::{Intervention, S1Chunk};
@@ -551,39 +551,10 @@ mod tests {
         assert_eq!(kept.trained_through, Some(good.trained_through));
     }
 
-    /// Intervenes on the first chunk of the `at`-th episode it watches with NaN actions.
-    struct Poisoner {
-        at: usize,
-        seen: usize,
-        first: bool,
-    }
-
-    impl Operator for Poisoner {
-        fn begin(&mut self, _: &EpisodeInfo) {
-            self.seen += 1;
-            self.first = true;
-        }
-
-        fn intervene(&mut self, _: &DecisionInput<'_>, chunk: &mut S1Chunk) -> Intervention {
-            if self.seen == self.at && std::mem::replace(&mut self.first, false) {
-                for frame in chunk.frames.iter_mut() {
-                    frame.0[0] = f32::NAN;
-                }
-                Intervention::Absolute
-            } else {
-                Intervention::None
-            }
-        }
-    }
-
     #[test]
     fn a_poisoned_episode_stops_the_run_before_anything_of_it_is_stored() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let mut operator = Poisoner {
-            at: 2,
-            seen: 0,
-            first: false,
-        };
+        let mut operator = PoisoningOperator::new(2);
         let err =
             run_scripted(&tiny(dir.path(), 5, vec![5], true), &mut operator).expect_err("poisoned");
         assert!(
