@@ -1197,14 +1197,8 @@ mod tests {
     #[test]
     fn a_damaged_store_is_refused_and_never_appended_to() {
         let dir = tempfile::tempdir().expect("temp dir");
-        let path = dir.path().join("r.sqlite");
         let shapes = tiny_shapes();
-        {
-            let mut store = ReplayStore::open(&path, &shapes).expect("open");
-            for e in 0..40 {
-                write_episode(&mut store, e);
-            }
-        }
+        let path = closed_store(&dir.path().join("r.sqlite"), 40);
         let healthy = check_store(&path, true).expect("check");
         assert_eq!(
             (
@@ -1243,6 +1237,16 @@ mod tests {
         std::fs::write(&junk, vec![7u8; 3 * 4096]).expect("write");
         let err = ReplayStore::open(&junk, &shapes).expect_err("junk");
         assert!(matches!(err, LearnerError::ReplayDamaged { .. }), "{err}");
+    }
+
+    /// A store at `path` with `episodes` complete episodes, closed (its WAL checkpointed
+    /// into the file).
+    fn closed_store(path: &Path, episodes: u32) -> PathBuf {
+        let mut store = ReplayStore::open(path, &tiny_shapes()).expect("open");
+        for e in 0..episodes {
+            write_episode(&mut store, e);
+        }
+        path.to_owned()
     }
 
     /// Every table's rows as SQLite returns them (the schema included), in rowid order:
@@ -1311,13 +1315,7 @@ mod tests {
             ),
         ];
         for (i, (sql, why)) in cases.into_iter().enumerate() {
-            let path = dir.path().join(format!("r{i}.sqlite"));
-            {
-                let mut store = ReplayStore::open(&path, &shapes).expect("open");
-                for e in 0..5 {
-                    write_episode(&mut store, e);
-                }
-            }
+            let path = closed_store(&dir.path().join(format!("r{i}.sqlite")), 5);
             assert!(check_store(&path, true).expect("check").problems.is_empty());
             tamper(&path, sql);
             let check = check_store(&path, false).expect("check");
@@ -1352,14 +1350,8 @@ mod tests {
     fn a_random_flip_campaign_is_detected_or_changes_no_stored_value() {
         use rand::{Rng, SeedableRng};
         let dir = tempfile::tempdir().expect("temp dir");
-        let path = dir.path().join("r.sqlite");
         let shapes = tiny_shapes();
-        {
-            let mut store = ReplayStore::open(&path, &shapes).expect("open");
-            for e in 0..40 {
-                write_episode(&mut store, e);
-            }
-        }
+        let path = closed_store(&dir.path().join("r.sqlite"), 40);
         let original = std::fs::read(&path).expect("read");
         let contents = dump(&path).expect("dump");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(26);
