@@ -18,10 +18,10 @@ const STEPS: [&str; 2] = ["critic_step", "actor_step"];
 /// How the comparison runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Options {
-    passes: usize,
-    threads: usize,
-    warmup: usize,
-    iters: usize,
+    passes: u64,
+    threads: u64,
+    warmup: u64,
+    iters: u64,
 }
 
 impl Default for Options {
@@ -36,30 +36,18 @@ impl Default for Options {
 }
 
 fn parse_options(args: &[String]) -> Result<Options> {
-    let mut options = Options::default();
-    let mut rest = args.iter();
-    while let Some(flag) = rest.next() {
-        let slot = match flag.as_str() {
-            "--passes" => &mut options.passes,
-            "--threads" => &mut options.threads,
-            "--warmup" => &mut options.warmup,
-            "--iters" => &mut options.iters,
-            other => bail!(
-                "bench-compare: unknown argument `{other}` \
-                 (expected --passes, --threads, --warmup or --iters N)"
-            ),
-        };
-        let value = rest
-            .next()
-            .with_context(|| format!("bench-compare: {flag} needs a number"))?;
-        *slot = value
-            .parse()
-            .with_context(|| format!("bench-compare: {flag} {value}"))?;
-        if *slot == 0 {
-            bail!("bench-compare: {flag} must be at least 1");
-        }
-    }
-    Ok(options)
+    let mut o = Options::default();
+    crate::args::counts(
+        "bench-compare",
+        args,
+        &mut [
+            ("--passes", &mut o.passes),
+            ("--threads", &mut o.threads),
+            ("--warmup", &mut o.warmup),
+            ("--iters", &mut o.iters),
+        ],
+    )?;
+    Ok(o)
 }
 
 /// One side's timings of one pass: median and minimum milliseconds per step kind.

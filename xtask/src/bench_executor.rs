@@ -20,7 +20,7 @@ use std::time::Duration;
 /// How the comparison runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Options {
-    passes: usize,
+    passes: u64,
     ticks: u64,
     samples: u64,
     callgrind_ticks: u64,
@@ -38,30 +38,18 @@ impl Default for Options {
 }
 
 fn parse_options(args: &[String]) -> Result<Options> {
-    let mut options = Options::default();
-    let mut rest = args.iter();
-    while let Some(flag) = rest.next() {
-        let value = rest
-            .next()
-            .with_context(|| format!("bench-compare executor: {flag} needs a number"))?;
-        let n: u64 = value
-            .parse()
-            .with_context(|| format!("bench-compare executor: {flag} {value}"))?;
-        if n == 0 {
-            bail!("bench-compare executor: {flag} must be at least 1");
-        }
-        match flag.as_str() {
-            "--passes" => options.passes = usize::try_from(n)?,
-            "--ticks" => options.ticks = n,
-            "--samples" => options.samples = n,
-            "--callgrind-ticks" => options.callgrind_ticks = n,
-            other => bail!(
-                "bench-compare executor: unknown argument `{other}` (expected --passes, \
-                 --ticks, --samples or --callgrind-ticks N)"
-            ),
-        }
-    }
-    Ok(options)
+    let mut o = Options::default();
+    crate::args::counts(
+        "bench-compare executor",
+        args,
+        &mut [
+            ("--passes", &mut o.passes),
+            ("--ticks", &mut o.ticks),
+            ("--samples", &mut o.samples),
+            ("--callgrind-ticks", &mut o.callgrind_ticks),
+        ],
+    )?;
+    Ok(o)
 }
 
 fn captured(command: &mut Command, what: &str) -> Result<String> {

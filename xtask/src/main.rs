@@ -10,6 +10,7 @@
 //! - `cargo xtask bench-compare`  times the learner's steps against the PyTorch reference;
 //!   `cargo xtask bench-compare executor` the executor's decision frame against Ruckig.
 
+mod args;
 mod bench_compare;
 mod bench_executor;
 mod cortex_m7;
