@@ -49,28 +49,35 @@ fn probe_prints_one_json_line_and_a_server_error_exits_non_zero() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("failed (its text above)"));
 }
 
-#[test]
-fn train_and_eval_run_through_the_policy_server() {
-    let server = policy_server(false);
-    let dir = tempfile::tempdir().expect("tempdir");
-    let config = dir.path().join("tiny.toml");
+/// A tiny `train` of toss against the policy server at `url`: `episodes`, evaluated at the
+/// last, in `dir/run`; the run folder and the binary's output.
+fn train_through(
+    url: &str,
+    dir: &std::path::Path,
+    seed: u32,
+    episodes: u32,
+) -> (std::path::PathBuf, String) {
+    let config = dir.join("tiny.toml");
     std::fs::write(&config, TINY).expect("config");
-    let out_dir = dir.path().join("run");
+    let out_dir = dir.join("run");
+    let episodes = episodes.to_string();
     let stdout = stdout_of_success(
         smoothrl()
-            .args(["train", "--task", "toss", "--seed", "1", "--episodes", "4"])
-            .args([
-                "--eval-at",
-                "4",
-                "--sync-updates",
-                "--base-policy",
-                &server.url,
-            ])
-            .arg("--config")
+            .args(["train", "--task", "toss", "--seed", &seed.to_string()])
+            .args(["--episodes", &episodes, "--eval-at", &episodes])
+            .args(["--sync-updates", "--base-policy", url, "--config"])
             .arg(&config)
             .arg("--out")
             .arg(&out_dir),
     );
+    (out_dir, stdout)
+}
+
+#[test]
+fn train_and_eval_run_through_the_policy_server() {
+    let server = policy_server(false);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (out_dir, stdout) = train_through(&server.url, dir.path(), 1, 4);
     assert!(stdout.contains("base policy: openpi server"), "{stdout}");
     assert!(stdout.contains("an RL token of 256 dims"), "{stdout}");
     assert!(
@@ -121,24 +128,7 @@ fn train_and_eval_run_against_a_stock_openpi_server_without_a_token_or_with_a_na
             return;
         };
         let dir = tempfile::tempdir().expect("tempdir");
-        let config = dir.path().join("tiny.toml");
-        std::fs::write(&config, TINY).expect("config");
-        let out_dir = dir.path().join("run");
-        let stdout = stdout_of_success(
-            smoothrl()
-                .args(["train", "--task", "toss", "--seed", "2", "--episodes", "5"])
-                .args([
-                    "--eval-at",
-                    "5",
-                    "--sync-updates",
-                    "--base-policy",
-                    &server.url,
-                ])
-                .arg("--config")
-                .arg(&config)
-                .arg("--out")
-                .arg(&out_dir),
-        );
+        let (out_dir, stdout) = train_through(&server.url, dir.path(), 2, 5);
         assert!(stdout.contains(line), "{stdout}");
         assert!(stdout.contains("0 unusable replies"), "{stdout}");
         let report: serde_json::Value = serde_json::from_str(
