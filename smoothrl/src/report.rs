@@ -383,13 +383,7 @@ impl Report {
                 .legend(|(x, y)| {
                     PathElement::new([(x + 10, y - 6), (x + 10, y + 6)], BLACK.stroke_width(1))
                 });
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::UpperLeft)
-                .draw()
-                .map_err(plot_error)?;
+            draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
             Ok(())
         })
     }
@@ -503,6 +497,20 @@ pub(crate) fn percent_chart<'a, 'b>(
         .draw()
         .map_err(plot_error)?;
     Ok(chart)
+}
+
+/// The legend of a chart's labelled series, in a framed box at `position`.
+pub(crate) fn draw_legend<'a, 'b: 'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'b>, CT>,
+    position: SeriesLabelPosition,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(position)
+        .draw()
+        .map_err(plot_error)
 }
 
 /// Draws a `size` PNG at `path` with `draw` on a white page, through a temporary file and a

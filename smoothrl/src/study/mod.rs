@@ -13,7 +13,7 @@
 //! interval that resamples each condition's seeds independently.
 
 use crate::report::{
-    CheckpointResult, ChunkSmoothness, Report, percent_chart, plot_error, write_png,
+    CheckpointResult, ChunkSmoothness, Report, draw_legend, percent_chart, plot_error, write_png,
 };
 use anyhow::{Context, Result};
 use plotters::prelude::*;
@@ -585,13 +585,7 @@ impl StudySummary {
                         PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
                     });
             }
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::LowerRight)
-                .draw()
-                .map_err(plot_error)?;
+            draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
             Ok(())
         })
     }
@@ -719,13 +713,7 @@ impl StudySummary {
                     ))
                     .map_err(plot_error)?;
             }
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::UpperLeft)
-                .draw()
-                .map_err(plot_error)?;
+            draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
             Ok(())
         })
     }
