@@ -855,6 +855,13 @@ impl ReplayStore {
         self.eligible_episode.partition_point(|&e| e <= episode.0)
     }
 
+    /// Trainable transitions of `episode` alone (as far as this connection has
+    /// [`ReplayStore::refresh`]ed), from the index in memory: no row is read.
+    pub fn trainable_len_of(&self, episode: EpisodeId) -> usize {
+        self.trainable_len_through(episode)
+            - self.eligible_episode.partition_point(|&e| e < episode.0)
+    }
+
     /// `count` trainable transitions drawn uniformly with replacement.
     pub fn sample(&self, rng: &mut LearnerRng, count: usize) -> Result<Vec<Transition>> {
         self.sample_first(rng, count, self.eligible.len())
@@ -1481,6 +1488,28 @@ mod tests {
             check_store(&path, true).expect("check").complete_episodes,
             2
         );
+    }
+
+    #[test]
+    fn an_episodes_trainable_count_is_its_rows_not_excluded() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = closed_store(&dir.path().join("r.sqlite"), 3);
+        let store = ReplayStore::open_reader(&path, &tiny_shapes()).expect("reader");
+        let episodes = store.episodes().expect("episodes");
+        let counts: Vec<usize> = episodes
+            .iter()
+            .map(|e| store.trainable_len_of(e.id))
+            .collect();
+        let read: Vec<usize> = episodes
+            .iter()
+            .map(|e| {
+                let rows = store.episode_transitions(e.id).expect("rows");
+                rows.iter().filter(|t| !t.excluded).count()
+            })
+            .collect();
+        assert_eq!(counts, read);
+        assert_eq!(counts.iter().sum::<usize>(), store.trainable_len());
+        assert!(counts.contains(&3) && counts.contains(&4), "{counts:?}");
     }
 
     #[test]

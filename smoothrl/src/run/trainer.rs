@@ -6,9 +6,7 @@ use super::checkpoint::{self, RunState};
 use super::{RunError, RunResult};
 use host_core::EpisodeLog;
 use host_learner::learner::diagnostics::CriticDiagnostics;
-use host_learner::learner::{
-    Batch, Counters, EpisodeId, Learner, LearnerError, ReplayStore, UpdateUnit,
-};
+use host_learner::learner::{Batch, Counters, EpisodeId, Learner, LearnerError, ReplayStore};
 use host_learner::net_actor::ActorSnapshot;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -67,16 +65,7 @@ impl Trainer {
             let limit = self.replay.trainable_len_through(id);
             let device = self.learner.device();
             let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
-            // Only a schedule that counts transitions needs the episode's count.
-            let transitions = match self.learner.config().critic_iterations_per {
-                UpdateUnit::Episode => 0,
-                UpdateUnit::Transition => self
-                    .replay
-                    .episode_transitions(id)?
-                    .iter()
-                    .filter(|t| !t.excluded)
-                    .count(),
-            };
+            let transitions = self.replay.trainable_len_of(id);
             let progress = &self.progress;
             let updating = Instant::now();
             let stats = self.learner.train_on_episode(transitions, |rng, count| {
