@@ -79,6 +79,11 @@ pub struct LearnerConfig {
     /// Scale the value term by `1 / mean |Q|` of the batch (detached), as TD3+BC does, so
     /// `w_q` weighs it against BC whatever the return's scale.
     pub q_normalised: bool,
+    /// `β` of the guarded value term: the actor maximises the ensemble's lower bound
+    /// `mean_i Q_i − β · std_i Q_i` on each sample, so it cannot climb where the critics
+    /// disagree (where the actor would run into one critic's error). 0, the default, is
+    /// the paper's ensemble mean.
+    pub value_lower_bound: f64,
     /// What the critics see of the committed frames `[0, n)` (the `no-committed` and
     /// `no-truncation` ablations change it).
     pub committed_input: CommittedInput,
@@ -184,6 +189,7 @@ impl Default for LearnerConfig {
             w_q: 1.0,
             bc_per_frame: false,
             q_normalised: false,
+            value_lower_bound: 0.0,
             committed_input: CommittedInput::Recorded,
             critic_actions: CriticActions::Absolute,
             w_smooth: 1.0,
@@ -291,6 +297,12 @@ impl LearnerConfig {
         at_most_real("w_bc", self.w_bc, MAX_LOSS_WEIGHT)?;
         at_most_real("w_q", self.w_q, MAX_LOSS_WEIGHT)?;
         at_most_real("w_smooth", self.w_smooth, MAX_LOSS_WEIGHT)?;
+        non_negative("value_lower_bound", self.value_lower_bound)?;
+        at_most_real(
+            "value_lower_bound",
+            self.value_lower_bound,
+            MAX_LOWER_BOUND_WIDTH,
+        )?;
         non_negative("exploration_noise", self.exploration_noise)?;
         at_most_real(
             "exploration_noise",
@@ -351,6 +363,9 @@ pub const MAX_NOISE_FRACTION: f64 = 10.0;
 /// rate, so a rate of 1 already moves every weight by its own typical size at each step;
 /// useful rates are 1e-5 to 1e-2.
 pub const MAX_LEARNING_RATE: f64 = 1.0;
+/// Ceiling of `value_lower_bound`, in ensemble standard deviations: ten already ranks
+/// actions by the critics' disagreement alone.
+pub const MAX_LOWER_BOUND_WIDTH: f64 = 10.0;
 /// Ceiling of the loss weights (`w_bc`, `w_q`, `w_smooth`, each `w_k`): far above any
 /// useful value, low enough that a weighted term stays finite in f32.
 pub const MAX_LOSS_WEIGHT: f64 = 1e6;
@@ -605,6 +620,8 @@ mod tests {
             "critic_lr = 1e300",
             "w_bc = 1e7",
             "w_smooth = 1e300",
+            "value_lower_bound = -1.0",
+            "value_lower_bound = 11.0",
             "w_bc = nan",
             "batch_size = 0",
         ] {

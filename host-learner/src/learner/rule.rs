@@ -7,7 +7,8 @@
 //! critic:  a'  = clamp( π⁻(z', s', ā') + clip(ε, ±c),  ā' ± b ),    ε ~ N(0, σ²)
 //!          y   = r + γ^{2n} (1 − done) · min_{i∈M} Q⁻_i(z', s', ã'[0,n), a'[n,2n))
 //!          L_Q = Σ_i mean_B ( Q_i(z, s, ã[0,n), a[n,2n)) − y )²
-//! actor:   L_π = − w_q · mean_i Q_i(z, s, sg[ã[0,n)], a[n,2n))
+//! actor:   L_π = − w_q · mean_i Q_i(z, s, sg[ã[0,n)], a[n,2n))   (or, guarded,
+//!                  − w_q · (mean_i Q_i − β·std_i Q_i) per sample: `value_lower_bound`)
 //!                + w_bc · ‖a − a_target‖²_[0,2n)
 //!                + w_smooth · Σ_{k=1..3} w_k ‖Δ^k (sg[ã[0,n)] ++ a[n,2n))‖²
 //! ```
@@ -211,6 +212,9 @@ pub struct ActorWeights {
     pub q: f64,
     /// Scale the value term by `1 / mean |Q|` (detached), as TD3+BC does.
     pub q_normalised: bool,
+    /// `β`: the value term is the ensemble's lower bound `mean_i Q_i − β·std_i Q_i` per
+    /// sample (0: the ensemble mean).
+    pub lower_bound: f64,
     /// `w_bc` (divided by `2n·A` when the configuration asks for the per-frame mean).
     pub bc: f64,
     /// `w_smooth`.
@@ -226,6 +230,7 @@ impl ActorWeights {
         Self {
             q: config.w_q,
             q_normalised: config.q_normalised,
+            lower_bound: config.value_lower_bound,
             bc: if config.bc_per_frame {
                 config.w_bc / frames_dims as f64
             } else {
@@ -275,9 +280,11 @@ pub struct GatheredValue {
     /// The frames the critics value, as they take them ([`CriticEnsemble::actions`]),
     /// with the actor's autograd history: from [`first_valued_frame`] on.
     pub valued: Tensor,
-    /// `Σ_i ∂ mean_B Q_i / ∂ valued`, summed in member order (no autograd history).
+    /// `Σ_i ∂ mean_B Q_i / ∂ valued`, summed in member order (no autograd history); with
+    /// the lower bound, each member's rows weighted by [`lower_bound_member_weights`], so
+    /// that it is `N ∂ mean_B LB / ∂ valued`.
     pub gradient_sum: Tensor,
-    /// `Σ_i mean_B Q_i`.
+    /// `Σ_i mean_B Q_i`; with the lower bound, `N mean_B LB`.
     pub q_sum: Tensor,
     /// `Σ_i mean_B |Q_i|` (measured only for [`ActorWeights::q_normalised`]).
     pub abs_sum: Tensor,
@@ -332,6 +339,33 @@ pub fn q_values(
         executed: &executed,
         reference: &reference.detach(),
     })
+}
+
+/// Keeps the ensemble's standard deviation off zero, so that its gradient stays finite
+/// where every critic agrees.
+const STD_FLOOR_VARIANCE: f64 = 1e-12;
+
+/// The value term per sample, guarded: `mean_i Q_i − β·std_i Q_i` over the ensemble's
+/// `values [N, B, 1]` (population std), `[B, 1]`. At `β = 0` the ensemble mean of Eq. 5.
+/// The actor cannot raise it by moving where the critics disagree, which is where one
+/// critic's overestimate would lead it.
+pub fn ensemble_lower_bound(values: &Tensor, beta: f64) -> Tensor {
+    let mean = values.mean_dim(0, false, Kind::Float);
+    if beta == 0.0 {
+        return mean;
+    }
+    let variance = (values - &mean).square().mean_dim(0, false, Kind::Float);
+    mean - (variance + STD_FLOOR_VARIANCE).sqrt() * beta
+}
+
+/// `∂(N · ensemble_lower_bound)/∂Q_i` for `values [N, B, 1]`: `1 − β (Q_i − μ)/σ`, the
+/// weight of each member's value gradient on each sample when the members' gradients are
+/// summed into the lower bound's (all ones at `β = 0`: the plain sum).
+pub fn lower_bound_member_weights(values: &Tensor, beta: f64) -> Tensor {
+    let mean = values.mean_dim(0, true, Kind::Float);
+    let deviation = values - &mean;
+    let std = (deviation.square().mean_dim(0, true, Kind::Float) + STD_FLOOR_VARIANCE).sqrt();
+    (deviation / std) * (-beta) + 1.0
 }
 
 /// TD3+BC's normaliser: `mean |Q|` of a batch, detached, kept away from zero.
@@ -420,8 +454,12 @@ pub fn actor_loss(
     weights: &ActorWeights,
 ) -> ActorLoss {
     let (q, q_weight) = match &value {
-        ValueTerm::Autograd(values) => (
+        ValueTerm::Autograd(values) if weights.lower_bound == 0.0 => (
             values.mean(Kind::Float),
+            weights.value_weight(|| values.abs().mean(Kind::Float).double_value(&[])),
+        ),
+        ValueTerm::Autograd(values) => (
+            ensemble_lower_bound(values, weights.lower_bound).mean(Kind::Float),
             weights.value_weight(|| values.abs().mean(Kind::Float).double_value(&[])),
         ),
         ValueTerm::Gathered(g) => (
@@ -511,6 +549,7 @@ mod tests {
         let weights = ActorWeights {
             q: 1.0,
             q_normalised: false,
+            lower_bound: 0.0,
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],
@@ -534,6 +573,7 @@ mod tests {
         let bc_only = ActorWeights {
             q: 0.0,
             q_normalised: false,
+            lower_bound: 0.0,
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],
@@ -561,6 +601,39 @@ mod tests {
         .total
         .backward();
         assert!(max_abs(&(with_q.grad().narrow(1, n, n) - plain.grad().narrow(1, n, n))) > 1e-6);
+    }
+
+    #[test]
+    fn the_lower_bound_is_mean_less_beta_std_and_its_member_weights_are_its_gradient() {
+        // Three critics on two samples: they disagree on the first, agree on the second.
+        let values = Tensor::from_slice(&[1.0f32, 0.0, 2.0, 0.0, 3.0, 0.0])
+            .view([3, 2, 1])
+            .set_requires_grad(true);
+        let beta = 0.5;
+        let lb = ensemble_lower_bound(&values, beta);
+        let std = (2.0f64 / 3.0).sqrt();
+        assert!((lb.double_value(&[0, 0]) - (2.0 - beta * std)).abs() < 1e-5);
+        assert!(
+            lb.double_value(&[1, 0]).abs() < 1e-5,
+            "agreement costs nothing"
+        );
+        let grad = Tensor::run_backward(&[&(lb.sum(Kind::Float) * 3.0)], &[&values], false, false);
+        let weights = lower_bound_member_weights(&values.detach(), beta);
+        assert!(
+            max_abs(&(&grad[0] - &weights)) < 1e-5,
+            "{grad:?} vs {weights:?}"
+        );
+        // The most optimistic critic counts least, and the weights still sum to N.
+        assert!(weights.double_value(&[2, 0, 0]) < weights.double_value(&[0, 0, 0]));
+        let total = weights.sum_dim_intlist(0, false, Kind::Float);
+        assert!(max_abs(&(total - 3.0)) < 1e-5);
+        // At β = 0 it is the ensemble mean, and every weight is 1.
+        let mean = ensemble_lower_bound(&values.detach(), 0.0);
+        assert!((mean.double_value(&[0, 0]) - 2.0).abs() < 1e-6);
+        assert_eq!(
+            max_abs(&(lower_bound_member_weights(&values.detach(), 0.0) - 1.0)),
+            0.0
+        );
     }
 
     #[test]

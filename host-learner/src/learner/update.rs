@@ -357,19 +357,46 @@ impl Learner {
         // gathered for them enters the actor's backward through it.
         let valued = self.critics.actions(&frames, &batch.reference, first);
         let members = self.critics.members();
-        let results =
-            self.backend
-                .value_gradients(self.critics.mlp(), &fixed, &valued.detach(), with_abs);
+        let beta = self.rule.actor.lower_bound;
+        let results = self.backend.value_gradients(
+            self.critics.mlp(),
+            &fixed,
+            &valued.detach(),
+            (with_abs, beta > 0.0),
+        );
         // Summed in member order, whatever thread computed each.
         let (gradient_sum, q_sum, abs_sum) = tch::no_grad(|| {
             let mut gradient_sum = valued.zeros_like();
             let mut q_sum = Tensor::zeros([], (Kind::Float, self.device));
             let mut abs_sum = Tensor::zeros([], (Kind::Float, self.device));
-            for (grad, q, abs) in results {
-                gradient_sum += grad;
-                q_sum += q;
-                if with_abs {
-                    abs_sum += abs;
+            if beta > 0.0 {
+                // The guarded term: each member's per-sample gradients weighted by its
+                // share of the lower bound's.
+                let q: Vec<Tensor> = results
+                    .iter()
+                    .filter_map(|r| r.q.as_ref())
+                    .map(Tensor::shallow_clone)
+                    .collect();
+                let values = Tensor::stack(&q, 0);
+                let member_weights = rule::lower_bound_member_weights(&values, beta);
+                let rows = [valued.size()[0]]
+                    .into_iter()
+                    .chain(std::iter::repeat_n(1, valued.dim() - 1))
+                    .collect::<Vec<i64>>();
+                for (i, r) in (0i64..).zip(&results) {
+                    gradient_sum += &r.gradient * member_weights.get(i).view(rows.as_slice());
+                }
+                q_sum +=
+                    rule::ensemble_lower_bound(&values, beta).mean(Kind::Float) * members as f64;
+            } else {
+                for r in &results {
+                    gradient_sum += &r.gradient;
+                    q_sum += &r.q_mean;
+                }
+            }
+            if with_abs {
+                for r in &results {
+                    abs_sum += &r.abs_mean;
                 }
             }
             (gradient_sum, q_sum, abs_sum)
@@ -977,6 +1004,27 @@ mod tests {
         let weights = with.rule().actor;
         let frames_dims = 2 * with.shapes.region_frames * with.shapes.trainable_dims.len();
         assert!((weights.bc * frames_dims as f64 - config.w_bc).abs() < 1e-12);
+    }
+
+    #[test]
+    fn actor_step_with_the_ensemble_lower_bound_equals_autograd() {
+        let config = LearnerConfig {
+            value_lower_bound: 1.5,
+            w_q: 4.0,
+            ..tiny_config()
+        };
+        actor_step_matches_autograd(config.clone());
+        // The guard changes the step: the critics of a perturbed learner disagree.
+        let (mut with, batch) = perturbed_learner_with(config);
+        let (mut without, _) = perturbed_learner_with(LearnerConfig {
+            w_q: 4.0,
+            ..tiny_config()
+        });
+        let (a, b) = (with.actor_step(&batch), without.actor_step(&batch));
+        assert!(
+            a.q < b.q,
+            "the lower bound is below the mean: {a:?} vs {b:?}"
+        );
     }
 
     fn actor_step_matches_autograd(config: LearnerConfig) {

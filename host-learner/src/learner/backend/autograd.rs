@@ -3,7 +3,7 @@
 
 use super::adam::{AdamSlice, AdamStep};
 use super::parallel::compute_then_finish;
-use super::{Backend, Trained};
+use super::{Backend, MemberValue, Trained};
 use crate::learner::nets::{EnsembleMlp, MemberMlp};
 use crate::learner::rule;
 use tch::{Kind, Tensor};
@@ -51,8 +51,8 @@ pub(super) fn value_gradients(
     critics: &EnsembleMlp,
     fixed: &Tensor,
     valued: &Tensor,
-    with_abs: bool,
-) -> Vec<(Tensor, Tensor, Tensor)> {
+    (with_abs, with_rows): (bool, bool),
+) -> Vec<MemberValue> {
     let jobs: Vec<ValueJob> = (0..critics.members())
         .map(|i| ValueJob {
             net: critics.member(i, false),
@@ -60,6 +60,7 @@ pub(super) fn value_gradients(
             // A tensor of its own per job: each marks its copy as requiring grad.
             valued: valued.detach(),
             with_abs,
+            with_rows,
         })
         .collect();
     compute_then_finish(backend.threads, jobs, ValueJob::compute, |r| r)
@@ -95,25 +96,32 @@ struct ValueJob {
     valued: Tensor,
     /// Whether to measure the mean |Q| (for the TD3+BC normalisation).
     with_abs: bool,
+    /// Whether to keep every sample's `Q` (for the ensemble's lower bound).
+    with_rows: bool,
 }
 
 impl ValueJob {
-    /// `∂ mean(Q_i)/∂ valued`, `mean(Q_i)` and, if asked, `mean |Q_i|`.
-    fn compute(self) -> (Tensor, Tensor, Tensor) {
+    /// `∂ mean(Q_i)/∂ valued`, `mean(Q_i)` and, if asked, `mean |Q_i|` and each `Q_i`.
+    fn compute(self) -> MemberValue {
         let varying = self.valued.set_requires_grad(true);
         let values = self.net.forward_split(&self.fixed, &varying);
         let q = values.mean(Kind::Float);
-        let grad = Tensor::run_backward(&[&q], &[&varying], false, false)
+        let gradient = Tensor::run_backward(&[&q], &[&varying], false, false)
             .into_iter()
             .next()
             .unwrap_or_else(|| varying.zeros_like());
         tch::no_grad(|| {
-            let abs = if self.with_abs {
+            let abs_mean = if self.with_abs {
                 values.detach().abs().mean(Kind::Float)
             } else {
                 q.zeros_like()
             };
-            (grad, q.detach(), abs)
+            MemberValue {
+                gradient,
+                q_mean: q.detach(),
+                abs_mean,
+                q: self.with_rows.then(|| values.detach()),
+            }
         })
     }
 }

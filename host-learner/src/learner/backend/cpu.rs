@@ -5,7 +5,7 @@
 use super::adam::{AdamSlice, AdamStep};
 use super::by_hand::{self, Input, floats};
 use super::parallel::compute_then_finish;
-use super::{ActorNet, ActorPass, Backend, Trained};
+use super::{ActorNet, ActorPass, Backend, MemberValue, Trained};
 use crate::learner::batch::Batch;
 use crate::learner::nets::{Actor, CriticArgs, CriticEnsemble, EnsembleMlp, MemberMlp};
 use crate::learner::rule;
@@ -155,7 +155,8 @@ pub(super) fn value_gradients(
     critics: &EnsembleMlp,
     fixed: &Tensor,
     valued: &Tensor,
-) -> Vec<(Tensor, Tensor, Tensor)> {
+    with_rows: bool,
+) -> Vec<MemberValue> {
     let rows = fixed.size()[0];
     let fixed_columns = fixed.size()[1];
     let pool = &backend.workspaces;
@@ -180,14 +181,30 @@ pub(super) fn value_gradients(
         let count = q.len().max(1) as f64;
         let q_sum: f64 = q.iter().map(|&q| f64::from(q)).sum();
         let abs_sum: f64 = q.iter().map(|&q| f64::from(q.abs())).sum();
+        let per_sample = with_rows.then(|| Tensor::from_slice(q).view([rows, 1]));
         // The gradient of mean_B Q_i with respect to each Q_i.
         grad.fill((1.0 / count) as f32);
         let input_grad = by_hand::input_gradient(&net, fixed_columns, &mut ws);
         pool.give_back(ws);
         let scalar = |v: f64| Tensor::from(v as f32);
-        (input_grad, scalar(q_sum / count), scalar(abs_sum / count))
+        (
+            input_grad,
+            scalar(q_sum / count),
+            scalar(abs_sum / count),
+            per_sample,
+        )
     };
-    compute_then_finish(backend.threads, jobs, compute, |r| r)
+    compute_then_finish(
+        backend.threads,
+        jobs,
+        compute,
+        |(gradient, q_mean, abs_mean, q)| MemberValue {
+            gradient,
+            q_mean,
+            abs_mean,
+            q,
+        },
+    )
 }
 
 /// One network's forward by hand on `x`'s rows in [`ROW_PARTS`] parts, split over the

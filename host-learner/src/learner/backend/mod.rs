@@ -164,19 +164,22 @@ impl Backend {
     }
 
     /// For each critic, on the input `[fixed, valued]` (columns; `valued` without
-    /// autograd history): `∂ mean_B Q_i / ∂ valued`, `mean_B Q_i` and, with `with_abs`,
-    /// `mean_B |Q_i|` (else zero or measured anyway), in member order. The critics take no
-    /// gradient, and their first layer's input gradient is computed for `valued` only.
+    /// autograd history): `∂ mean_B Q_i / ∂ valued`, `mean_B Q_i`, with `with_abs`
+    /// `mean_B |Q_i|` (else zero or measured anyway) and with `with_rows` every sample's
+    /// `Q_i`, in member order. The critics take no gradient, and their first layer's input
+    /// gradient is computed for `valued` only.
     pub(crate) fn value_gradients(
         &self,
         critics: &EnsembleMlp,
         fixed: &Tensor,
         valued: &Tensor,
-        with_abs: bool,
-    ) -> Vec<(Tensor, Tensor, Tensor)> {
+        (with_abs, with_rows): (bool, bool),
+    ) -> Vec<MemberValue> {
         match self.executor {
-            Executor::ByHand => cpu::value_gradients(self, critics, fixed, valued),
-            Executor::Autograd => autograd::value_gradients(self, critics, fixed, valued, with_abs),
+            Executor::ByHand => cpu::value_gradients(self, critics, fixed, valued, with_rows),
+            Executor::Autograd => {
+                autograd::value_gradients(self, critics, fixed, valued, (with_abs, with_rows))
+            }
         }
     }
 
@@ -201,6 +204,18 @@ impl Backend {
             }
         }
     }
+}
+
+/// One critic's share of the actor's value term, from [`Backend::value_gradients`].
+pub(crate) struct MemberValue {
+    /// `∂ mean_B Q_i / ∂ valued`: each sample's row is its own `∂Q_i/∂valued`, over `B`.
+    pub gradient: Tensor,
+    /// `mean_B Q_i` (a scalar).
+    pub q_mean: Tensor,
+    /// `mean_B |Q_i|` (a scalar; zero where not asked for).
+    pub abs_mean: Tensor,
+    /// Every sample's `Q_i`, `[B, 1]`, where asked for.
+    pub q: Option<Tensor>,
 }
 
 /// The actor's chunk from [`Backend::actor_forward`], and how its network ran.
