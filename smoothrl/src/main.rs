@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 /// Online RL fine-tuning of a pretrained robot policy inside its asynchronous loop.
 #[derive(Parser)]
-#[command(name = "smoothrl", version, about)]
+#[command(name = "smoothrl", version)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,

@@ -138,6 +138,26 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
     assert_eq!(json["checkpoints"][0]["episodes"], 6);
     assert_eq!(json["checkpoints"][0]["successes"], points[2]["successes"]);
 
+    // A checkpoint folder records its run's task and seed: without them, the same report.
+    let recorded_out = dir.path().join("eval-recorded");
+    stdout_of_success(
+        smoothrl()
+            .args(["eval", "--checkpoint"])
+            .arg(out.join("checkpoint"))
+            .arg("--out")
+            .arg(&recorded_out),
+    );
+    assert_eq!(report_json(&recorded_out), report_json(&eval_out));
+    // A bare learner file records neither.
+    fails_with(
+        smoothrl()
+            .args(["eval", "--seed", "3", "--checkpoint"])
+            .arg(out.join("checkpoint/learner-000006.pt"))
+            .arg("--out")
+            .arg(dir.path().join("eval-no-task")),
+        "--task is needed",
+    );
+
     // The bare learner file: the same actor, labelled by its counters, not "base".
     let bare_out = dir.path().join("eval-bare");
     let stdout = stdout_of_success(

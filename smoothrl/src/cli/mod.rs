@@ -102,12 +102,13 @@ pub struct TrainArgs {
 /// `smoothrl eval`.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Simulated task.
+    /// Simulated task [default with a checkpoint folder: its run's task].
     #[arg(long, value_enum)]
-    pub task: Task,
-    /// Seed of the evaluation (the same seed as a training run gives its evaluation set).
+    pub task: Option<Task>,
+    /// Seed of the evaluation (the same seed as a training run gives its evaluation set)
+    /// [default with a checkpoint folder: its run's seed].
     #[arg(long)]
-    pub seed: u64,
+    pub seed: Option<u64>,
     /// A checkpoint folder (`<run>/checkpoint`) or learner file; without it, the base
     /// policy alone.
     #[arg(long)]
@@ -867,26 +868,43 @@ fn not_a_run_folder(out: &Path) -> anyhow::Result<()> {
 /// `seed_episodes`-th episode), and at least 1, since 0 labels the base policy alone.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     set_threads(1);
-    let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/{}-seed{}-eval",
-            task_name(args.task),
-            args.seed
-        ))
-    });
+    let loaded = match &args.checkpoint {
+        Some(path) => Some(load_checkpoint(path, tch::Device::Cpu)?),
+        None => None,
+    };
+    // What a checkpoint folder's manifest records fills in what is not given.
+    let recorded = |what: &str| match &args.checkpoint {
+        Some(path) => anyhow::anyhow!(
+            "--{what} is needed: {} is a bare learner file, which does not record its run's {what}",
+            path.display()
+        ),
+        None => anyhow::anyhow!("--{what} is needed to evaluate the base policy"),
+    };
+    let task = match (args.task, loaded.as_ref().and_then(|l| l.task.as_deref())) {
+        (Some(task), Some(recorded)) if recorded != task_name(task) => anyhow::bail!(
+            "{} is a checkpoint of task {recorded}, not of --task {}",
+            args.checkpoint
+                .as_deref()
+                .unwrap_or(Path::new(""))
+                .display(),
+            task_name(task)
+        ),
+        (Some(task), _) => task,
+        (None, Some(recorded)) => Task::from_str(recorded, false)
+            .map_err(|_| anyhow::anyhow!("the checkpoint's run is of unknown task {recorded:?}"))?,
+        (None, None) => return Err(recorded("task")),
+    };
+    let seed = args
+        .seed
+        .or_else(|| loaded.as_ref().and_then(|l| l.seed))
+        .ok_or_else(|| recorded("seed"))?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-seed{seed}-eval", task_name(task))));
     not_a_run_folder(&out)?;
-    let (net, episodes) = match &args.checkpoint {
-        Some(path) => {
-            let loaded = load_checkpoint(path, tch::Device::Cpu)?;
-            if let Some(task) = &loaded.task
-                && task != task_name(args.task)
-            {
-                anyhow::bail!(
-                    "{} is a checkpoint of task {task}, not of --task {}",
-                    path.display(),
-                    task_name(args.task)
-                );
-            }
+    let (net, episodes) = match loaded {
+        Some(loaded) => {
             let episodes = loaded.trained_through.unwrap_or_else(|| {
                 let c = loaded.learner.counters();
                 let seed = u64::from(loaded.learner.config().seed_episodes);
@@ -902,18 +920,18 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     };
     writable_out(&out)?;
     let mut env = RunEnvironment::new(
-        SimEnvironment::new(args.task.kind()),
+        SimEnvironment::new(task.kind()),
         args.base_policy.as_deref(),
         args.policy_config.as_deref(),
     )?;
     let mut progress = Progress::new();
     progress.start(0, 0);
-    let point = run::evaluate(env.get(), args.seed, episodes, net.as_ref(), &mut progress);
+    let point = run::evaluate(env.get(), seed, episodes, net.as_ref(), &mut progress);
     progress.done();
     env.print_policy_counters();
     let point = point?;
     progress.evaluated(&point);
-    let report: Report = report_of(args.task.kind().name(), args.seed, &[point], &[]);
+    let report: Report = report_of(task.kind().name(), seed, &[point], &[]);
     report
         .write(&out)
         .with_context(|| format!("writing the report into {}", out.display()))?;

@@ -123,6 +123,8 @@ pub struct LoadedCheckpoint {
     pub trained_through: Option<u32>,
     /// The run's task (from the manifest; a bare file does not say).
     pub task: Option<String>,
+    /// The run's seed (from the manifest; a bare file does not say).
+    pub seed: Option<u64>,
 }
 
 /// Loads the learner a checkpoint names: `path` is a checkpoint folder (with `run.json`,
@@ -142,12 +144,14 @@ pub fn load_checkpoint(path: &Path, device: Device) -> RunResult<LoadedCheckpoin
             learner,
             trained_through: Some(state.trained_through),
             task: Some(state.task),
+            seed: Some(state.seed),
         })
     } else if path.is_file() {
         Ok(LoadedCheckpoint {
             learner: Learner::load_checkpoint(path, device)?,
             trained_through: None,
             task: None,
+            seed: None,
         })
     } else {
         Err(missing())
