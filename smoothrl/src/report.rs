@@ -249,22 +249,34 @@ impl Report {
     /// One row per checkpoint; the smoothness repeats on every row so each row stands alone.
     pub fn to_csv(&self) -> String {
         let mut csv = String::from(
-            "task,seed,episodes,successes,trials,success_rate,held_out_successes,\
-             held_out_trials,rms_acc,rms_jerk,right_chunk_acc,right_chunk_jerk,\
-             right_boundary_jerk\n",
+            "task,seed,episodes,successes,trials,success_rate,success_low,success_high,\
+             held_out_successes,held_out_trials,held_out_low,held_out_high,rms_acc,rms_jerk,\
+             right_chunk_acc,right_chunk_jerk,right_boundary_jerk\n",
         );
         for point in &self.checkpoints {
+            let nominal = crate::study::wilson(point.successes, point.trials);
+            // No held-out set: the interval's cells stay empty.
+            let held_out = if point.held_out_trials > 0 {
+                let i = crate::study::wilson(point.held_out_successes, point.held_out_trials);
+                (format!("{:.4}", i.lo), format!("{:.4}", i.hi))
+            } else {
+                (String::new(), String::new())
+            };
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{:.4},{},{},{:.6},{:.6},{:.6},{:.6},{:.6}",
+                "{},{},{},{},{},{:.4},{:.4},{:.4},{},{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6}",
                 self.task,
                 self.seed,
                 point.episodes,
                 point.successes,
                 point.trials,
                 point.success_rate,
+                nominal.lo,
+                nominal.hi,
                 point.held_out_successes,
                 point.held_out_trials,
+                held_out.0,
+                held_out.1,
                 point.rms_acc,
                 point.rms_jerk,
                 point.chunks.right_chunk_acc,
@@ -278,29 +290,42 @@ impl Report {
     /// The final table for the terminal.
     pub fn table(&self) -> String {
         let mut table = format!("{} (seed {})\n", self.task, self.seed);
-        table.push_str("  episodes  successes  success rate  held-out (varied resets)\n");
+        table.push_str(
+            "  episodes  successes  success rate [95 % Wilson]    held-out (varied resets)\n",
+        );
+        let cell = |successes: u32, trials: u32| {
+            let i = crate::study::wilson(successes, trials);
+            format!(
+                "{successes:>4} / {trials:<4} {:>6.1} % [{:>5.1}, {:>5.1}]",
+                100.0 * rate(successes, trials),
+                100.0 * i.lo,
+                100.0 * i.hi
+            )
+        };
         for point in &self.checkpoints {
             let label = if point.episodes == 0 {
                 "base".to_owned()
             } else {
                 point.episodes.to_string()
             };
-            let held_out = point.held_out_rate().map_or(String::new(), |r| {
+            let held_out = if point.held_out_trials > 0 {
                 format!(
-                    "  {:>4} / {:<4} {:>6.1} %",
-                    point.held_out_successes,
-                    point.held_out_trials,
-                    100.0 * r
+                    "  {}",
+                    cell(point.held_out_successes, point.held_out_trials)
                 )
-            });
+            } else {
+                String::new()
+            };
             let _ = writeln!(
                 table,
-                "  {label:>8}  {:>4} / {:<4} {:>8.1} %{held_out}",
-                point.successes,
-                point.trials,
-                100.0 * point.success_rate
+                "  {label:>8}  {}{held_out}",
+                cell(point.successes, point.trials)
             );
         }
+        table.push_str(
+            "  (an 18-episode set moves by about ±20 points within its interval: compare \
+             points whose intervals do not overlap)\n",
+        );
         if !self.training.is_empty() {
             table.push_str("  training episodes: success / operator intervened, per block\n  ");
             for (k, b) in self.training.iter().enumerate() {
@@ -617,6 +642,15 @@ mod tests {
             "{table}"
         );
         assert!(table.contains("15 / 18"), "held-out column: {table}");
+        // Every rate carries its Wilson interval: 7 of 18 is 38.9 % [20.3, 61.4].
+        assert!(
+            table.contains("7 / 18     38.9 % [ 20.3,  61.4]"),
+            "base row: {table}"
+        );
+        assert!(
+            table.contains("[ 60.8,  94.2]"),
+            "held-out interval: {table}"
+        );
     }
 
     #[test]
@@ -668,11 +702,21 @@ mod tests {
         assert_eq!(Report::read(&files.json).expect("read"), sample());
         let csv = fs::read_to_string(&files.csv).expect("csv");
         assert_eq!(csv.lines().count(), 4, "header + 3 checkpoints:\n{csv}");
+        // 17 of 18: Wilson 95 % [74.2, 99.0] %; 15 of 18 held out: [60.8, 94.2] %.
         assert!(
             csv.lines()
                 .nth(3)
                 .expect("row")
-                .starts_with("toss,7,250,17,18,0.9444,")
+                .starts_with("toss,7,250,17,18,0.9444,0.7424,0.9901,15,18,0.6078,0.9416,"),
+            "{csv}"
+        );
+        // No held-out set at 150: its interval's cells are empty, not zero.
+        assert!(
+            csv.lines()
+                .nth(2)
+                .expect("row")
+                .starts_with("toss,7,150,14,18,0.7778,0.5479,0.9100,0,0,,,"),
+            "{csv}"
         );
         let png = fs::read(&files.plot).expect("png");
         assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "not a PNG");

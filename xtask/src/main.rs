@@ -1,8 +1,9 @@
 //! `cargo xtask`: SmoothRL's project automation.
 //!
-//! - `cargo xtask setup`  installs what the build and tests need (idempotent).
-//! - `cargo xtask train`  setup if needed, then the main job: a simulated training run.
-//! - `cargo xtask test`   setup if needed, then the whole suite, with a summary.
+//! - `cargo xtask setup`  installs what the build and tests need (idempotent); it lists
+//!   the Debian packages it lacks and asks first, `--yes` agrees ahead.
+//! - `cargo xtask train`  libtorch if needed, then the main job: a simulated training run.
+//! - `cargo xtask test`   setup if needed (`--yes` as for setup), then the whole suite.
 //! - `cargo xtask test --under-load`  the vcan tests only, with two CPU-bound processes
 //!   beside them.
 //! - `cargo xtask fuzz --hours H`  runs every fuzz target, `H` hours in all.
@@ -18,21 +19,26 @@ mod fuzz;
 mod process;
 mod setup;
 mod suite;
+mod system_packages;
 mod vm;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use system_packages::Consent;
 
 const USAGE: &str = "\
 usage: cargo xtask <command>
 
 commands:
-  setup              install libtorch (and, where the kernel has no vcan, QEMU and a kernel),
-                     and for the tests the thumbv7em-none-eabihf target and qemu-system-arm
-  train [ARGS...]    setup, then `smoothrl train` (extra ARGS are passed on)
-  test               setup, then fmt, clippy, all tests, the no_std proof, the Cortex-M7
+  setup [--yes]      install what the test suite needs: libtorch and python packages under
+                     .deps/, the thumbv7em-none-eabihf target, and the Debian packages it
+                     lacks (QEMU, can-utils, libudev-dev...), which it lists and asks for
+                     first; --yes agrees ahead (CI)
+  train [ARGS...]    install libtorch only, then `smoothrl train` (extra ARGS are passed on)
+  test [--yes]       setup, then fmt, clippy, all tests, the no_std proof, the Cortex-M7
                      firmware on QEMU, the vcan tests and a short run of every fuzz target
-  test --under-load  setup, then the vcan tests only, with two CPU-bound processes beside
+  test --under-load [--yes]
+                     setup, then the vcan tests only, with two CPU-bound processes beside
                      them (a loaded machine: every deadline must still hold)
   fuzz --hours H     run every cargo-fuzz target in fuzz/ (nightly), H hours in all split
                      evenly, on fuzz/corpus/<target> and the tracked seeds fuzz/seeds/<target>
@@ -48,15 +54,21 @@ commands:
   help               this text";
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
+    let raw: Vec<String> = std::env::args().skip(1).collect();
     let root = workspace_root();
+    // `train`'s arguments are smoothrl's; it installs nothing system-wide.
+    let (consent, args) = if raw.first().map(String::as_str) == Some("train") {
+        (Consent::Ask, raw)
+    } else {
+        Consent::take_from(&raw)
+    };
     let result = match args.first().map(String::as_str) {
-        Some("setup") => setup::for_tests(&root).map(|_| ()),
+        Some("setup") if args.len() == 1 => setup::for_tests(&root, consent).map(|_| ()),
         Some("train") => suite::train(&root, &args[1..]),
         Some("test") => match args.get(1).map(String::as_str) {
-            None => suite::test(&root),
+            None => suite::test(&root, consent),
             Some("--under-load") if args.len() == 2 => {
-                suite::vcan_under_load(&root, suite::LOAD_PROCESSES)
+                suite::vcan_under_load(&root, suite::LOAD_PROCESSES, consent)
             }
             Some(other) => Err(anyhow::anyhow!(
                 "`test` takes no argument or `--under-load`, not `{other}`\n\n{USAGE}"
@@ -65,7 +77,7 @@ fn main() -> ExitCode {
         // The CPU-bound process of `test --under-load` (not for people).
         Some(suite::BURN_COMMAND) => suite::burn_cpu(),
         Some("fuzz") => fuzz::command(&root, &args[1..]),
-        Some("vm-test") => vm_test(&root, &args[1..]),
+        Some("vm-test") => vm_test(&root, &args[1..], consent),
         Some("bench-compare") => bench_compare::run(&root, &args[1..]),
         Some("help" | "-h" | "--help") | None => {
             println!("{USAGE}");
@@ -82,11 +94,11 @@ fn main() -> ExitCode {
     }
 }
 
-fn vm_test(root: &std::path::Path, args: &[String]) -> anyhow::Result<()> {
+fn vm_test(root: &std::path::Path, args: &[String], consent: Consent) -> anyhow::Result<()> {
     let (binary, rest) = args
         .split_first()
         .ok_or_else(|| anyhow::anyhow!("vm-test needs a test binary\n\n{USAGE}"))?;
-    let env = setup::run(root)?;
+    let env = setup::run(root, consent)?;
     let vm = env
         .vm
         .ok_or_else(|| anyhow::anyhow!("this host has vcan: run the binary directly"))?;

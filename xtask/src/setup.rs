@@ -1,5 +1,11 @@
 //! `cargo xtask setup`: everything the build and tests need, installed idempotently.
 //!
+//! The Debian packages among them (QEMU, busybox-static, can-utils, pkg-config and
+//! libudev-dev, qemu-system-arm) are installed in one step, after setup has listed what is
+//! missing, why, and what apt would install or upgrade for it, and the user has agreed
+//! (`--yes`, or an answer on the terminal): [`crate::system_packages`]. The rest goes under
+//! `.deps/` or the user's Rust toolchain.
+//!
 //! 1. libtorch for `tch` 0.27: the PyTorch 2.15.0 wheel from PyPI, into `.deps/pytorch`
 //!    (ignored by git; `.cargo/config.toml` points `LIBTORCH` at it).
 //! 2. vcan for the hardware-in-the-loop tests: the host's own where the kernel can create
@@ -34,6 +40,7 @@
 //!    executor's decision frame is compared with.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
+use crate::system_packages::{self, Consent, Need};
 use crate::vm::MicroVm;
 use anyhow::{Context, Result, bail};
 use std::fs;
@@ -60,8 +67,12 @@ pub struct Environment {
 pub const CORTEX_M_TARGET: &str = "thumbv7em-none-eabihf";
 
 /// [`run`], then what only the test suite needs: the Cortex-M target and QEMU for ARM.
-pub fn for_tests(root: &Path) -> Result<Environment> {
-    let mut env = run(root)?;
+pub fn for_tests(root: &Path, consent: Consent) -> Result<Environment> {
+    let qemu_arm = which("qemu-system-arm").is_none().then(|| Need {
+        package: "qemu-system-arm".to_owned(),
+        why: "runs the Cortex-M7 firmware on QEMU's mps2-an500 board model",
+    });
+    let mut env = run_with(root, consent, qemu_arm.into_iter().collect())?;
     env.cortex_m = ensure_cortex_m();
     match &env.cortex_m {
         Ok(qemu) => say(format!(
@@ -89,17 +100,9 @@ fn ensure_cortex_m() -> Result<PathBuf, String> {
             ));
         }
     }
-    if let Some(qemu) = which("qemu-system-arm") {
-        return Ok(qemu);
-    }
-    Apt::default().install("qemu-system-arm").map_err(|error| {
-        format!(
-            "qemu-system-arm is missing and could not be installed ({error:#}); on Debian: \
-             `apt-get install qemu-system-arm`"
-        )
-    })?;
-    which("qemu-system-arm")
-        .ok_or_else(|| "qemu-system-arm installed, yet no qemu-system-arm on PATH".to_owned())
+    which("qemu-system-arm").ok_or_else(|| {
+        "no qemu-system-arm on PATH (Debian: `apt-get install qemu-system-arm`)".to_owned()
+    })
 }
 
 /// The PyPI release of Ruckig the executor is compared with, pinned.
@@ -143,11 +146,20 @@ pub fn for_training(root: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Runs every setup step and reports what it found.
-pub fn run(root: &Path) -> Result<Environment> {
+/// Runs every setup step the vcan tests need and reports what it found.
+pub fn run(root: &Path, consent: Consent) -> Result<Environment> {
+    run_with(root, consent, Vec::new())
+}
+
+/// [`run`], with `extra` system packages installed in the same agreed step.
+fn run_with(root: &Path, consent: Consent, extra: Vec<Need>) -> Result<Environment> {
     ensure_libtorch(root)?;
+    let host_vcan = host_has_vcan()?;
+    let mut needs = missing_system_packages(host_vcan);
+    needs.extend(extra);
+    system_packages::install(&needs, consent)?;
     ensure_udev()?;
-    let vm = if host_has_vcan()? {
+    let vm = if host_vcan {
         say(format!(
             "vcan: {VCAN} is up on this host; vcan tests run here directly"
         ));
@@ -170,17 +182,59 @@ pub fn run(root: &Path) -> Result<Environment> {
     })
 }
 
+/// The Debian packages the suite needs that this machine lacks, each with its reason.
+fn missing_system_packages(host_vcan: bool) -> Vec<Need> {
+    let mut needs = Vec::new();
+    if cfg!(target_os = "linux") && !has_udev() {
+        if which("pkg-config").is_none() {
+            needs.push(Need {
+                package: "pkg-config".to_owned(),
+                why: "finds libudev when the gamepad support (gilrs) is built",
+            });
+        }
+        needs.push(Need {
+            package: system_packages::libudev_dev(),
+            why: "the gamepad support of host-operator links libudev",
+        });
+    }
+    if !host_vcan {
+        if which("qemu-system-x86_64").is_none() {
+            needs.push(Need {
+                package: "qemu-system-x86".to_owned(),
+                why: "the micro-VM the vcan tests run in (this kernel has no CAN)",
+            });
+        }
+        if !is_static_busybox(Path::new("/bin/busybox")) {
+            needs.push(Need {
+                package: "busybox-static".to_owned(),
+                why: "the micro-VM's init and shell",
+            });
+        }
+    }
+    if which("candump").is_none() {
+        needs.push(Need {
+            package: "can-utils".to_owned(),
+            why: "candump records the bus in the vcan tests",
+        });
+    }
+    needs
+}
+
+/// Whether `pkg-config` finds libudev.
+fn has_udev() -> bool {
+    which("pkg-config").is_some()
+        && Command::new("pkg-config")
+            .args(["--exists", "libudev"])
+            .status()
+            .is_ok_and(|s| s.success())
+}
+
 /// Debian's `can-utils` (`candump`): the vcan tests record the bus with it and decode the
 /// log with the shipped DBC.
 fn ensure_can_utils() -> Result<()> {
-    if let Some(candump) = which("candump") {
-        say(format!("can-utils: {} found", candump.display()));
-        return Ok(());
-    }
-    Apt::default()
-        .install("can-utils")
-        .context("can-utils (candump) is needed by the vcan tests")?;
-    say("can-utils: installed");
+    let candump = which("candump")
+        .context("no candump on PATH: the vcan tests need can-utils (Debian: can-utils)")?;
+    say(format!("can-utils: {} found", candump.display()));
     Ok(())
 }
 
@@ -190,30 +244,14 @@ fn ensure_udev() -> Result<()> {
     if !cfg!(target_os = "linux") {
         return Ok(());
     }
-    let has_udev = || {
-        which("pkg-config").is_some()
-            && Command::new("pkg-config")
-                .args(["--exists", "libudev"])
-                .status()
-                .is_ok_and(|s| s.success())
-    };
-    if has_udev() {
-        say("libudev: found (pkg-config)");
-        return Ok(());
-    }
-    let mut apt = Apt::default();
-    for package in ["pkg-config", "libudev-dev"] {
-        apt.install(package).with_context(|| {
-            format!(
-                "{package} is needed to build the gamepad support of host-operator (gilrs); \
-                 or build without it: `--no-default-features` on smoothrl and host-operator"
-            )
-        })?;
-    }
     if !has_udev() {
-        bail!("pkg-config and libudev-dev installed, yet `pkg-config --exists libudev` fails");
+        bail!(
+            "`pkg-config --exists libudev` fails: the gamepad support of host-operator \
+             (gilrs) needs pkg-config and libudev-dev; or build without it: \
+             `--no-default-features` on smoothrl and host-operator"
+        );
     }
-    say("libudev: installed");
+    say("libudev: found (pkg-config)");
     Ok(())
 }
 
@@ -477,29 +515,18 @@ fn host_has_vcan() -> Result<bool> {
 /// QEMU, a static busybox and an unpacked Debian 6.1 kernel with its CAN modules.
 fn ensure_vm(root: &Path) -> Result<MicroVm> {
     let mut apt = Apt::default();
-    let qemu = match which("qemu-system-x86_64") {
-        Some(qemu) => {
-            say(format!("vm: {} found", qemu.display()));
-            qemu
-        }
-        None => {
-            apt.install("qemu-system-x86")?;
-            which("qemu-system-x86_64")
-                .context("qemu-system-x86 installed, yet no qemu-system-x86_64")?
-        }
-    };
+    let qemu = which("qemu-system-x86_64")
+        .context("no qemu-system-x86_64 for the vcan micro-VM (Debian: qemu-system-x86)")?;
+    say(format!("vm: {} found", qemu.display()));
     let busybox = PathBuf::from("/bin/busybox");
-    if is_static_busybox(&busybox) {
-        say(format!("vm: static {} found", busybox.display()));
-    } else {
-        apt.install("busybox-static")?;
-        if !is_static_busybox(&busybox) {
-            bail!(
-                "busybox-static installed, yet {} is not a static busybox",
-                busybox.display()
-            );
-        }
+    if !is_static_busybox(&busybox) {
+        bail!(
+            "{} is not a static busybox, which the vcan micro-VM needs (Debian: \
+             busybox-static)",
+            busybox.display()
+        );
     }
+    say(format!("vm: static {} found", busybox.display()));
 
     let vm_dir = root.join(".deps").join("vm");
     let kernel_root = vm_dir.join("kernel");
@@ -625,10 +652,9 @@ impl Apt {
     fn ensure_available(&self) -> Result<()> {
         if which("apt-get").is_none() || which("dpkg").is_none() {
             bail!(
-                "setup needs Debian's apt-get and dpkg to install what is missing (the vcan \
-                 micro-VM's qemu-system-x86, busybox-static and linux-image-6.1 kernel; \
-                 pkg-config and libudev-dev for the gamepad); install those by hand, or run \
-                 the vcan tests on a kernel with CAN (`ip link add dev vcan0 type vcan`)"
+                "setup needs Debian's apt-get and dpkg to fetch the vcan micro-VM's \
+                 linux-image-6.1 kernel; or run the vcan tests on a kernel with CAN \
+                 (`ip link add dev vcan0 type vcan`)"
             );
         }
         Ok(())
@@ -643,17 +669,6 @@ impl Apt {
             self.updated = true;
         }
         Ok(())
-    }
-
-    fn install(&mut self, package: &str) -> Result<()> {
-        self.update_once()?;
-        say(format!("apt: installing {package}"));
-        checked(
-            Command::new("apt-get")
-                .args(["install", "-y", "-q", "--no-install-recommends", package])
-                .env("DEBIAN_FRONTEND", "noninteractive"),
-        )
-        .with_context(|| format!("apt-get install {package} (needs root)"))
     }
 
     /// The newest `linux-image-6.1.0-N-amd64-unsigned` the package lists know.

@@ -2,6 +2,7 @@
 
 use crate::process::{cargo, quiet_stdout, say, status, streamed};
 use crate::setup::{self, Environment};
+use crate::system_packages::Consent;
 use crate::vm::TestRun;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
@@ -101,10 +102,10 @@ fn warn_if_short_of_disk(root: &Path) {
 }
 
 /// `cargo xtask test`: every check, run to the end, then a summary; an error if any failed.
-pub fn test(root: &Path) -> Result<()> {
+pub fn test(root: &Path, consent: Consent) -> Result<()> {
     let started = Instant::now();
     warn_if_short_of_disk(root);
-    let env = setup::for_tests(root)?;
+    let env = setup::for_tests(root, consent)?;
     let mut suite = Suite::default();
 
     suite.run("cargo fmt --check", || {
@@ -194,9 +195,9 @@ pub const BURN_COMMAND: &str = "__burn-cpu";
 /// `cargo xtask test --under-load`: setup, then the vcan tests with `processes` CPU-bound
 /// processes running beside them, as on a machine that trains while it tests. Every
 /// deadline of the link (handshake, silence, the controller's own) must hold there too.
-pub fn vcan_under_load(root: &Path, processes: usize) -> Result<()> {
+pub fn vcan_under_load(root: &Path, processes: usize, consent: Consent) -> Result<()> {
     let started = Instant::now();
-    let env = setup::run(root)?;
+    let env = setup::run(root, consent)?;
     let mut suite = Suite::default();
     // Built before the load starts: the load is for the tests, not the compiler.
     let name = format!(

@@ -12,11 +12,10 @@
 //! A gap between two conditions is the difference of their seed means, with a bootstrap
 //! interval that resamples each condition's seeds independently.
 
-use crate::report::{
-    CheckpointResult, ChunkSmoothness, Report, draw_legend, percent_chart, plot_error, write_png,
-};
+mod plots;
+
+use crate::report::{CheckpointResult, ChunkSmoothness, Report};
 use anyhow::{Context, Result};
-use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -173,6 +172,13 @@ pub struct CheckpointSummary {
     /// seeds whose reports measured it (0: none did).
     #[serde(flatten)]
     pub chunks: ChunkSmoothness,
+    /// Bootstrap 95 % intervals across those seeds of the three [`ChunkSmoothness`]
+    /// measures, in their order; `None` where no report measured them.
+    #[serde(default)]
+    pub chunk_intervals: Option<[Interval; 3]>,
+    /// Seeds whose reports hold no per-chunk smoothness here (they predate it).
+    #[serde(default)]
+    pub chunks_unmeasured: Vec<u64>,
 }
 
 /// Training episodes `first..=last`, over the seeds.
@@ -186,6 +192,20 @@ pub struct TrainingSummary {
     pub success_rate: f64,
     /// Mean fraction of episodes the operator intervened in.
     pub intervention_rate: f64,
+    /// Episodes in the block over every seed.
+    #[serde(default)]
+    pub episodes: u32,
+    /// Wilson 95 % interval of the success rate on the pooled episodes.
+    #[serde(default = "no_interval")]
+    pub success_interval: Interval,
+    /// Wilson 95 % interval of the intervention rate on the pooled episodes.
+    #[serde(default = "no_interval")]
+    pub intervention_interval: Interval,
+}
+
+/// What a field without an interval reads as: the whole `[0, 1]`.
+fn no_interval() -> Interval {
+    Interval { lo: 0.0, hi: 1.0 }
 }
 
 /// One (task, condition).
@@ -251,6 +271,16 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
         let checkpoints = at
             .into_iter()
             .filter_map(|(episodes, points)| {
+                let chunks_unmeasured: Vec<u64> = group
+                    .iter()
+                    .filter(|run| {
+                        run.report
+                            .checkpoints
+                            .iter()
+                            .any(|c| c.episodes == episodes && !c.chunks.measured())
+                    })
+                    .map(|run| run.seed)
+                    .collect();
                 let nominal: Vec<(u32, u32)> =
                     points.iter().map(|c| (c.successes, c.trials)).collect();
                 let held: Vec<(u32, u32)> = points
@@ -270,6 +300,14 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                 let mean_measured = |f: fn(&ChunkSmoothness) -> f64| {
                     mean(&measured.iter().map(|c| f(c)).collect::<Vec<_>>())
                 };
+                let interval_measured = |f: fn(&ChunkSmoothness) -> f64| {
+                    bootstrap_mean(&measured.iter().map(|c| f(c)).collect::<Vec<_>>())
+                };
+                let chunk_intervals = CHUNK_MEASURES
+                    .map(|m| interval_measured(m.1))
+                    .into_iter()
+                    .collect::<Option<Vec<Interval>>>()
+                    .and_then(|v| <[Interval; 3]>::try_from(v).ok());
                 Some(CheckpointSummary {
                     episodes,
                     seeds: points.len(),
@@ -282,26 +320,41 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                         right_chunk_jerk: mean_measured(|c| c.right_chunk_jerk),
                         right_boundary_jerk: mean_measured(|c| c.right_boundary_jerk),
                     },
+                    chunk_intervals,
+                    chunks_unmeasured,
                 })
             })
             .collect();
-        let mut blocks: BTreeMap<(u32, u32), Vec<(f64, f64)>> = BTreeMap::new();
+        let mut blocks: BTreeMap<(u32, u32), Vec<&crate::report::TrainingBlock>> = BTreeMap::new();
         for run in &group {
             for b in &run.report.training {
-                let n = f64::from(b.episodes().max(1));
-                blocks
-                    .entry((b.first, b.last))
-                    .or_default()
-                    .push((f64::from(b.successes) / n, f64::from(b.intervened) / n));
+                blocks.entry((b.first, b.last)).or_default().push(b);
             }
         }
         let training = blocks
             .into_iter()
-            .map(|((first, last), v)| TrainingSummary {
-                first,
-                last,
-                success_rate: mean(&v.iter().map(|x| x.0).collect::<Vec<_>>()),
-                intervention_rate: mean(&v.iter().map(|x| x.1).collect::<Vec<_>>()),
+            .map(|((first, last), v)| {
+                let rate_of = |count: u32, n: u32| f64::from(count) / f64::from(n.max(1));
+                let episodes: u32 = v.iter().map(|b| b.episodes()).sum();
+                let successes: u32 = v.iter().map(|b| b.successes).sum();
+                let intervened: u32 = v.iter().map(|b| b.intervened).sum();
+                TrainingSummary {
+                    first,
+                    last,
+                    success_rate: mean(
+                        &v.iter()
+                            .map(|b| rate_of(b.successes, b.episodes()))
+                            .collect::<Vec<_>>(),
+                    ),
+                    intervention_rate: mean(
+                        &v.iter()
+                            .map(|b| rate_of(b.intervened, b.episodes()))
+                            .collect::<Vec<_>>(),
+                    ),
+                    episodes,
+                    success_interval: wilson(successes, episodes),
+                    intervention_interval: wilson(intervened, episodes),
+                }
             })
             .collect();
         conditions.push(ConditionSummary {
@@ -351,8 +404,8 @@ fn gaps_of(conditions: &[ConditionSummary]) -> Vec<Gap> {
 }
 
 /// The right end effector's smoothness measures: label, accessor, decimals in the table.
-type ChunkMeasure = (&'static str, fn(&ChunkSmoothness) -> f64, usize);
-const CHUNK_MEASURES: [ChunkMeasure; 3] = [
+pub(crate) type ChunkMeasure = (&'static str, fn(&ChunkSmoothness) -> f64, usize);
+pub(crate) const CHUNK_MEASURES: [ChunkMeasure; 3] = [
     ("per-chunk RMS acceleration, m/s²", |c| c.right_chunk_acc, 3),
     ("per-chunk RMS jerk, m/s³", |c| c.right_chunk_jerk, 2),
     (
@@ -372,7 +425,9 @@ fn change(a: f64, b: f64) -> String {
 }
 
 /// A condition's base-policy checkpoint and its last one, when it has both.
-fn base_and_tuned(c: &ConditionSummary) -> Option<(&CheckpointSummary, &CheckpointSummary)> {
+pub(crate) fn base_and_tuned(
+    c: &ConditionSummary,
+) -> Option<(&CheckpointSummary, &CheckpointSummary)> {
     let (base, last) = (c.checkpoints.first()?, c.checkpoints.last()?);
     (base.episodes == 0 && last.episodes > 0).then_some((base, last))
 }
@@ -509,8 +564,10 @@ impl StudySummary {
         t
     }
 
-    /// Writes `study.json`, `table.md`, `curves-<task>.png`, `training-<task>.png` and
-    /// `smoothness-<task>.png` into `dir`; returns the paths written.
+    /// Writes `study.json`, `table.md`, and per task `curves-<task>.png`,
+    /// `training-<task>.png` and `smoothness-<task>.png` into `dir`; returns the paths
+    /// written. A plot with no data to draw is not written: after writing everything
+    /// else, that is an error naming the runs that lack it.
     pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let mut written = Vec::new();
@@ -522,200 +579,33 @@ impl StudySummary {
         written.push(table);
         let mut tasks: Vec<&str> = self.conditions.iter().map(|c| c.task.as_str()).collect();
         tasks.dedup();
+        let mut refused = Vec::new();
         for task in tasks {
-            let path = dir.join(format!("curves-{task}.png"));
-            self.plot_curves(task, &path)?;
-            written.push(path);
-            let path = dir.join(format!("training-{task}.png"));
-            self.plot_training(task, &path)?;
-            written.push(path);
-            let path = dir.join(format!("smoothness-{task}.png"));
-            self.plot_smoothness(task, &path)?;
-            written.push(path);
-        }
-        Ok(written)
-    }
-
-    /// Learning curves of `task`: mean nominal success per condition with its bootstrap
-    /// band.
-    fn plot_curves(&self, task: &str, path: &Path) -> Result<()> {
-        let conditions: Vec<&ConditionSummary> =
-            self.conditions.iter().filter(|c| c.task == task).collect();
-        let max = conditions
-            .iter()
-            .flat_map(|c| c.checkpoints.iter().map(|p| p.episodes))
-            .max()
-            .unwrap_or(1)
-            .max(1);
-        let caption = format!("{task}: success on the nominal set (bootstrap 95 % bands)");
-        write_png(path, (900, 540), |root| {
-            let mut chart = percent_chart(
-                root,
-                &caption,
-                max + max / 20 + 1,
-                "cumulative episodes (seed episodes included)",
-                "success rate, %",
-            )?;
-            for (k, c) in conditions.iter().enumerate() {
-                let colour = Palette99::pick(k).to_rgba();
-                let mut band: Vec<(u32, f64)> = c
-                    .checkpoints
-                    .iter()
-                    .map(|p| (p.episodes, 100.0 * p.nominal.bootstrap.hi))
-                    .collect();
-                band.extend(
-                    c.checkpoints
-                        .iter()
-                        .rev()
-                        .map(|p| (p.episodes, 100.0 * p.nominal.bootstrap.lo)),
-                );
-                chart
-                    .draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15))))
-                    .map_err(plot_error)?;
-                let line: Vec<(u32, f64)> = c
-                    .checkpoints
-                    .iter()
-                    .map(|p| (p.episodes, 100.0 * p.nominal.mean))
-                    .collect();
-                chart
-                    .draw_series(LineSeries::new(line, colour.stroke_width(2)))
-                    .map_err(plot_error)?
-                    .label(format!("{} ({} seeds)", c.condition, c.seeds.len()))
-                    .legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-                    });
-            }
-            draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
-            Ok(())
-        })
-    }
-
-    /// Smoothness bars of `task`: per condition, the base policy's and the last
-    /// checkpoint's right end-effector RMS acceleration and jerk per chunk, and its jerk
-    /// across chunk handovers, one panel each. Conditions whose reports predate these
-    /// measures are left out (the panels say so when none has them).
-    fn plot_smoothness(&self, task: &str, path: &Path) -> Result<()> {
-        let bars: Vec<(&str, &CheckpointSummary, &CheckpointSummary)> = self
-            .conditions
-            .iter()
-            .filter(|c| c.task == task)
-            .filter_map(|c| Some((c.condition.as_str(), base_and_tuned(c)?)))
-            .filter(|(_, (base, _))| base.chunks.measured())
-            .map(|(name, (base, last))| (name, base, last))
-            .collect();
-        let panels = CHUNK_MEASURES.map(|(label, measure, _)| (label, measure));
-        write_png(path, (1200, 460), |root| {
-            let title = if bars.is_empty() {
-                format!("{task}: right end effector (no report holds per-chunk smoothness)")
-            } else {
-                format!("{task}: right end effector, base (light) against tuned (dark)")
-            };
-            let root = root
-                .titled(&title, ("sans-serif", 22))
-                .map_err(plot_error)?;
-            for (area, (label, measure)) in root.split_evenly((1, 3)).iter().zip(panels) {
-                let top = bars
-                    .iter()
-                    .flat_map(|(_, b, l)| [measure(&b.chunks), measure(&l.chunks)])
-                    .fold(0.0, f64::max)
-                    .max(1e-9)
-                    * 1.15;
-                let slots = bars.len().max(1) as f64;
-                let names: Vec<String> = bars.iter().map(|(n, _, _)| (*n).to_owned()).collect();
-                let mut chart = ChartBuilder::on(area)
-                    .caption(label, ("sans-serif", 16))
-                    .margin(10)
-                    .x_label_area_size(40)
-                    .y_label_area_size(55)
-                    .build_cartesian_2d(0f64..slots, 0f64..top)
-                    .map_err(plot_error)?;
-                chart
-                    .configure_mesh()
-                    .disable_x_mesh()
-                    .x_labels(bars.len().max(1) * 2 + 1)
-                    .x_label_formatter(&|x| {
-                        let slot = x.floor() as usize;
-                        if (x - x.floor() - 0.5).abs() < 0.01 {
-                            names.get(slot).cloned().unwrap_or_default()
-                        } else {
-                            String::new()
-                        }
-                    })
-                    .label_style(("sans-serif", 13))
-                    .draw()
-                    .map_err(plot_error)?;
-                for (k, (_, base, last)) in bars.iter().enumerate() {
-                    let colour = Palette99::pick(k).to_rgba();
-                    let x = k as f64;
-                    chart
-                        .draw_series([
-                            Rectangle::new(
-                                [(x + 0.12, 0.0), (x + 0.48, measure(&base.chunks))],
-                                colour.mix(0.35).filled(),
-                            ),
-                            Rectangle::new(
-                                [(x + 0.52, 0.0), (x + 0.88, measure(&last.chunks))],
-                                colour.filled(),
-                            ),
-                        ])
-                        .map_err(plot_error)?;
+            let plots: [(&str, plots::Plot); 3] = [
+                ("curves", plots::curves),
+                ("training", plots::training),
+                ("smoothness", plots::smoothness),
+            ];
+            for (name, plot) in plots {
+                let path = dir.join(format!("{name}-{task}.png"));
+                match plot(self, task, &path)? {
+                    plots::Drawn::Yes => written.push(path),
+                    plots::Drawn::NoData(why) => {
+                        // A stale picture from an earlier study would pass for this one.
+                        let _ = std::fs::remove_file(&path);
+                        refused.push(format!("{}: {why}", path.display()));
+                    }
                 }
             }
-            Ok(())
-        })
-    }
-
-    /// Training success and intervention rate per 10 episodes of `task`'s default method.
-    fn plot_training(&self, task: &str, path: &Path) -> Result<()> {
-        let conditions: Vec<&ConditionSummary> =
-            self.conditions.iter().filter(|c| c.task == task).collect();
-        let max = conditions
-            .iter()
-            .flat_map(|c| c.training.iter().map(|b| b.last))
-            .max()
-            .unwrap_or(1)
-            .max(1);
-        let caption =
-            format!("{task}: training episodes per 10 (solid: success, dashed: intervened)");
-        write_png(path, (900, 540), |root| {
-            let mut chart = percent_chart(
-                root,
-                &caption,
-                max + 1,
-                "training episode",
-                "% of episodes in the block",
-            )?;
-            for (k, c) in conditions.iter().enumerate() {
-                let colour = Palette99::pick(k).to_rgba();
-                let mid = |b: &TrainingSummary| (b.first + b.last) / 2;
-                chart
-                    .draw_series(LineSeries::new(
-                        c.training
-                            .iter()
-                            .map(|b| (mid(b), 100.0 * b.success_rate))
-                            .collect::<Vec<_>>(),
-                        colour.stroke_width(2),
-                    ))
-                    .map_err(plot_error)?
-                    .label(c.condition.clone())
-                    .legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-                    });
-                chart
-                    .draw_series(DashedLineSeries::new(
-                        c.training
-                            .iter()
-                            .map(|b| (mid(b), 100.0 * b.intervention_rate))
-                            .collect::<Vec<_>>(),
-                        6,
-                        4,
-                        colour.stroke_width(1),
-                    ))
-                    .map_err(plot_error)?;
-            }
-            draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
-            Ok(())
-        })
+        }
+        if !refused.is_empty() {
+            anyhow::bail!(
+                "wrote {} files, but these plots have no data and were not written:\n  {}",
+                written.len(),
+                refused.join("\n  ")
+            );
+        }
+        Ok(written)
     }
 }
 
@@ -857,10 +747,159 @@ mod tests {
         let files = study.write(dir.path()).expect("write");
         assert_eq!(files.len(), 5);
         assert!(files[4].ends_with("smoothness-toss.png"));
-        assert!(std::fs::metadata(&files[4]).expect("png").len() > 1000);
         let back: StudySummary =
             serde_json::from_str(&std::fs::read_to_string(&files[0]).expect("json"))
                 .expect("parse");
         assert_eq!(back, study);
+    }
+
+    /// The pixels of a PNG the study wrote, and a count of those near a colour.
+    struct Picture {
+        width: usize,
+        pixels: Vec<u8>,
+    }
+
+    impl Picture {
+        fn read(path: &Path) -> Self {
+            let decoder = png::Decoder::new(std::io::BufReader::new(
+                std::fs::File::open(path).expect("png"),
+            ));
+            let mut reader = decoder.read_info().expect("png header");
+            let mut pixels = vec![0; reader.output_buffer_size()];
+            let frame = reader.next_frame(&mut pixels).expect("png frame");
+            assert_eq!(frame.color_type, png::ColorType::Rgb);
+            Self {
+                width: frame.width as usize,
+                pixels,
+            }
+        }
+
+        /// Pixels within a few levels of `colour` in rows `rows`.
+        fn count(&self, (r, g, b): (u8, u8, u8), rows: std::ops::Range<usize>) -> usize {
+            self.pixels
+                .chunks_exact(3)
+                .enumerate()
+                .filter(|(i, _)| rows.contains(&(i / self.width)))
+                .filter(|(_, p)| {
+                    p[0].abs_diff(r) <= 6 && p[1].abs_diff(g) <= 6 && p[2].abs_diff(b) <= 6
+                })
+                .count()
+        }
+    }
+
+    /// `colour` at `alpha` over white, as plotters blends it.
+    fn over_white((r, g, b): (u8, u8, u8), alpha: f64) -> (u8, u8, u8) {
+        let mix = |c: u8| (f64::from(c) * alpha + 255.0 * (1.0 - alpha)).round() as u8;
+        (mix(r), mix(g), mix(b))
+    }
+
+    /// Two conditions on toss, each run with 200 training episodes in blocks of 10.
+    fn fixture() -> Vec<StudyRun> {
+        let mut runs = vec![
+            run("toss", "default", 0, &[(7, 18), (14, 18), (16, 18)]),
+            run("toss", "default", 1, &[(8, 18), (12, 18), (17, 18)]),
+            run("toss", "default", 2, &[(6, 18), (13, 18), (15, 18)]),
+            run("toss", "bc-only", 0, &[(7, 18), (10, 18), (9, 18)]),
+            run("toss", "bc-only", 1, &[(8, 18), (11, 18), (12, 18)]),
+        ];
+        for (k, run) in runs.iter_mut().enumerate() {
+            let episodes: Vec<(bool, bool)> = (0..200usize)
+                // bc-only (runs 3 and 4) succeeds less and is helped more.
+                .map(|e| {
+                    let (success, help) = if k < 3 { (3, 3) } else { (1, 7) };
+                    ((e * 7 + k) % 10 < success + e / 40, (e * 3 + k) % 10 < help)
+                })
+                .collect();
+            run.report.training = TrainingBlock::blocks(&episodes, 10);
+        }
+        runs
+    }
+
+    const DEFAULT: (u8, u8, u8) = (20, 80, 200);
+    const FIRST_OTHER: (u8, u8, u8) = (230, 120, 20);
+
+    #[test]
+    fn the_curves_draw_the_default_with_its_band_the_others_the_base_and_the_paper() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        summarise(&fixture()).write(dir.path()).expect("write");
+        let picture = Picture::read(&dir.path().join("curves-toss.png"));
+        let all = 0..600;
+        // The default's 4-pixel line across most of the chart, and its band.
+        assert!(picture.count(DEFAULT, all.clone()) > 1500, "default line");
+        assert!(
+            picture.count(over_white(DEFAULT, 0.2), all.clone()) > 3000,
+            "default band"
+        );
+        assert!(
+            picture.count(FIRST_OTHER, all.clone()) > 600,
+            "bc-only line"
+        );
+        // The paper's four triangles and its dotted line; the base policy's dashed line.
+        assert!(
+            picture.count((200, 30, 30), all.clone()) > 150,
+            "paper points"
+        );
+        assert!(picture.count((110, 110, 110), all) > 500, "base line");
+    }
+
+    #[test]
+    fn the_training_plot_draws_success_and_interventions_in_two_panels() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        summarise(&fixture()).write(dir.path()).expect("write");
+        let picture = Picture::read(&dir.path().join("training-toss.png"));
+        // Title, then two panels of about 360 rows each: the default's line in both,
+        // its Wilson band in both.
+        for rows in [40..400, 400..760] {
+            assert!(picture.count(DEFAULT, rows.clone()) > 200, "{rows:?}: line");
+            assert!(
+                picture.count(over_white(DEFAULT, 0.2), rows.clone()) > 2000,
+                "{rows:?}: band"
+            );
+            assert!(
+                picture.count(FIRST_OTHER, rows.clone()) > 100,
+                "{rows:?}: bc-only"
+            );
+        }
+    }
+
+    #[test]
+    fn the_smoothness_plot_draws_base_and_tuned_bars_per_condition() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        summarise(&fixture()).write(dir.path()).expect("write");
+        let picture = Picture::read(&dir.path().join("smoothness-toss.png"));
+        for (colour, name) in [(DEFAULT, "default"), (FIRST_OTHER, "bc-only")] {
+            // Three panels of filled bars, light (base) and dark (tuned).
+            assert!(picture.count(colour, 0..900) > 5000, "{name}: tuned bars");
+            assert!(
+                picture.count(over_white(colour, 0.35), 0..900) > 5000,
+                "{name}: base bars"
+            );
+        }
+    }
+
+    #[test]
+    fn a_plot_without_data_is_an_error_that_names_the_runs_not_an_empty_picture() {
+        let mut runs = fixture();
+        for run in &mut runs {
+            for c in &mut run.report.checkpoints {
+                c.chunks = ChunkSmoothness::default();
+            }
+        }
+        let dir = tempfile::tempdir().expect("temp dir");
+        // A stale picture of an earlier study is not left to pass for this one.
+        std::fs::write(dir.path().join("smoothness-toss.png"), b"stale").expect("stale");
+        let error = summarise(&runs)
+            .write(dir.path())
+            .expect_err("no per-chunk smoothness");
+        let message = format!("{error:#}");
+        assert!(message.contains("smoothness-toss.png"), "{message}");
+        assert!(
+            message.contains("default seeds 0, 1, 2") && message.contains("bc-only seeds 0, 1"),
+            "{message}"
+        );
+        assert!(!dir.path().join("smoothness-toss.png").exists());
+        // The rest is written.
+        assert!(dir.path().join("curves-toss.png").exists());
+        assert!(dir.path().join("table.md").exists());
     }
 }
