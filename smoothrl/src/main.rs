@@ -4,7 +4,7 @@
 use clap::{Parser, Subcommand};
 use smoothrl::cli::{
     self, DiagnoseArgs, EvalArgs, ExportArgs, KeygenArgs, PolicyCommand, ReplayCommand, ReportArgs,
-    ServeArgs, TrainArgs, diagnose, eval, export, keygen, policy, replay, report, serve, train,
+    ServeCommand, TrainArgs, diagnose, eval, export, keygen, policy, replay, report, serve, train,
 };
 use std::process::ExitCode;
 
@@ -26,8 +26,10 @@ enum Command {
     Diagnose(DiagnoseArgs),
     /// Print a finished run's table and draw its CSV and learning curve again.
     Report(ReportArgs),
-    /// Serve the actor (or the base policy) to a real-time controller process over TCP.
-    Serve(ServeArgs),
+    /// Serve the actor (or the base policy) to a real-time controller process over TCP:
+    /// in the simulated world (`serve sim`) or at a real robot (`serve robot`).
+    #[command(subcommand)]
+    Serve(ServeCommand),
     /// Inspect a run's replay store.
     #[command(subcommand)]
     Replay(ReplayCommand),
@@ -76,7 +78,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Diagnose(args)) => diagnose(&args),
         Some(Command::Report(args)) => report(&args),
-        Some(Command::Serve(args)) => serve(&args),
+        Some(Command::Serve(command)) => serve(command),
         Some(Command::Replay(command)) => replay(&command),
         Some(Command::Export(args)) => export(&args),
         Some(Command::Keygen(args)) => keygen(&args),

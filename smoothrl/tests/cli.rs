@@ -43,7 +43,22 @@ fn train_on_a_tiny_config_writes_the_documented_report() {
         "a line per evaluation off a terminal: {stdout}"
     );
     // Progress in a log, and what the critic knows at each trained point.
-    assert!(stdout.contains("episode 6/6: "), "{stdout}");
+    // The last line counts the recent episodes' successes and interventions (the
+    // operator steps in on toss) and the trainer's steps.
+    let last = stdout
+        .lines()
+        .find(|l| l.starts_with("episode 6/6: "))
+        .unwrap_or_else(|| panic!("no line for the last episode: {stdout}"));
+    assert!(
+        last.contains("last 6: success ") && last.contains(", operator in "),
+        "{last}"
+    );
+    assert!(
+        last.contains("critic ") && last.contains(" actor "),
+        "{last}"
+    );
+    // Every rate printed carries its interval.
+    assert!(stdout.contains("% ["), "{stdout}");
     assert!(
         stdout.contains("critic at 4 episodes: Q on") && stdout.contains("critic at 6 episodes"),
         "{stdout}"

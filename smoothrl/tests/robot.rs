@@ -1,4 +1,4 @@
-//! `smoothrl serve --base-policy ws://…`: a real robot's session with no simulated plant on
+//! `smoothrl serve robot --base-policy ws://…`: a real robot's session with no simulated plant on
 //! the host. The base policy is an openpi server (the simulated policy served over
 //! openpi's protocol, as `hil-policy-server` does, on a thread here), the controller is
 //! the real-time one with its motor nodes on the in-process bus, and a scripted operator
@@ -21,7 +21,7 @@ use common::{PolicyServer, in_process_controller, policy_server, smoothrl, start
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
 
-/// Runs `smoothrl serve --task toss --base-policy URL --operator script:SCRIPT ARGS` (stdin
+/// Runs `smoothrl serve robot --task toss --base-policy URL --operator script:SCRIPT ARGS` (stdin
 /// not a terminal) against an in-process real-time controller; its stdout once it has
 /// exited successfully.
 fn serve_with_controller(url: &str, script: &std::path::Path, args: &[&str]) -> String {
@@ -29,6 +29,7 @@ fn serve_with_controller(url: &str, script: &std::path::Path, args: &[&str]) -> 
     command
         .args([
             "serve",
+            "robot",
             "--task",
             "toss",
             "--base-policy",
@@ -259,10 +260,21 @@ fn a_real_robot_session_without_a_terminal_fails_at_once_and_bad_options_are_ref
             vec!["--operator-config", bad_map.to_str().expect("utf-8")],
             "key `f` is mapped twice",
         ),
-        (vec!["--configuration", "2"], "cannot be used with"),
+        // The simulated world's flags are not a robot session's.
+        (
+            vec!["--configuration", "2"],
+            "unexpected argument '--configuration'",
+        ),
     ] {
         let output = smoothrl()
-            .args(["serve", "--task", "toss", "--accept-timeout-s", "1"])
+            .args([
+                "serve",
+                "robot",
+                "--task",
+                "toss",
+                "--accept-timeout-s",
+                "1",
+            ])
             .args(["--base-policy", "ws://127.0.0.1:9"])
             .args(&args)
             .stdin(Stdio::null())
@@ -278,17 +290,23 @@ fn a_real_robot_session_without_a_terminal_fails_at_once_and_bad_options_are_ref
             "{args:?} listened: {stdout}"
         );
     }
-    // --operator without --base-policy is refused.
-    let output = smoothrl()
-        .args(["serve", "--task", "toss", "--operator", "keyboard"])
-        .output()
-        .expect("serve runs");
-    assert!(!output.status.success());
-    assert!(
-        String::from_utf8_lossy(&output.stderr).contains("--base-policy"),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    // A robot session without its base policy is refused, and the simulated world has no
+    // person at the robot.
+    for (args, needle) in [
+        (
+            vec!["serve", "robot", "--task", "toss", "--operator", "keyboard"],
+            "serve robot needs --base-policy",
+        ),
+        (
+            vec!["serve", "sim", "--task", "toss", "--operator", "keyboard"],
+            "unexpected argument '--operator'",
+        ),
+    ] {
+        let output = smoothrl().args(&args).output().expect("serve runs");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?}");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+    }
 }
 
 /// Lines of a child's output, read on a thread, waited for with a timeout.
@@ -378,7 +396,7 @@ fn policy_server_for_a_terminal() -> Option<PolicyServer> {
 /// an address of the system's choosing, as a shell command line.
 fn serve_line(server: &PolicyServer, operator: &str, episodes: u32) -> String {
     format!(
-        "\"{}\" serve --task toss --base-policy {} --operator {operator} --episodes {episodes} \
+        "\"{}\" serve robot --task toss --base-policy {} --operator {operator} --episodes {episodes} \
          --listen 127.0.0.1:0",
         env!("CARGO_BIN_EXE_smoothrl"),
         server.url

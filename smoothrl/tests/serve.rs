@@ -53,7 +53,7 @@ fn serve_with_controllers(
 ) -> String {
     let mut command = smoothrl();
     command
-        .arg("serve")
+        .args(["serve", "sim"])
         .args(args)
         .args(extra)
         .args(["--listen", "127.0.0.1:0", "--accept-timeout-s", "30"])
@@ -209,7 +209,7 @@ fn serve_refuses_bad_input_with_a_clear_error() {
         (vec!["--config", "x.toml"], "--learn"),
     ] {
         let output = smoothrl()
-            .args(["serve", "--task", "toss", "--accept-timeout-s", "1"])
+            .args(["serve", "sim", "--task", "toss", "--accept-timeout-s", "1"])
             .args(&args)
             .current_dir(dir.path())
             .output()
@@ -245,14 +245,14 @@ fn keygen_writes_a_private_key_once_and_serve_refuses_a_shared_one() {
         let mode = std::fs::metadata(&key).expect("key").permissions().mode() & 0o777;
         assert_eq!(mode, 0o600);
         std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o644)).expect("chmod");
-        let shared = run(&["serve", "--task", "toss", "--key"], &key);
+        let shared = run(&["serve", "sim", "--task", "toss", "--key"], &key);
         assert!(!shared.status.success());
         let stderr = String::from_utf8_lossy(&shared.stderr);
         assert!(stderr.contains("group or others"), "{stderr}");
     }
     // Without a key, only loopback.
     let open = smoothrl()
-        .args(["serve", "--task", "toss", "--listen", "0.0.0.0:0"])
+        .args(["serve", "sim", "--task", "toss", "--listen", "0.0.0.0:0"])
         .args(["--accept-timeout-s", "1"])
         .output()
         .expect("serve runs");

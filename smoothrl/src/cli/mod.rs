@@ -5,7 +5,9 @@
 pub mod study;
 
 use crate::report::Report;
-use crate::run::{self, EvalPoint, Observer, RunError, RunOptions, load_checkpoint, report_of};
+use crate::run::{
+    self, EvalPoint, Observer, RunError, RunOptions, TrainingEpisode, load_checkpoint, report_of,
+};
 use crate::serve::{LearnOptions, ServeOptions};
 use anyhow::Context;
 use clap::builder::PossibleValue;
@@ -27,7 +29,7 @@ use std::rc::Rc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-/// The simulator's tasks (`hil-sim/README.md`).
+/// The simulated tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Task {
     /// Toss an object into a bin: release velocity built over a continuous swing.
@@ -64,8 +66,9 @@ pub struct TrainArgs {
     /// Evaluation points (cumulative episodes), besides the base policy's at 0.
     #[arg(long, value_delimiter = ',', default_value = "150,200,250")]
     pub eval_at: Vec<u32>,
-    /// Learner hyper-parameters (TOML; keys left out keep their defaults).
-    #[arg(long)]
+    /// The run's settings: a TOML file of learner keys and `[operator]` and
+    /// `[simulator]` tables (keys left out keep their defaults).
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// libtorch device of the trainer: `cpu` or `cuda` (the rollout's actor runs on CPU).
     #[arg(long, default_value_t = DeviceChoice::Cpu)]
@@ -88,14 +91,25 @@ pub struct TrainArgs {
     /// ablation].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// An openpi policy server as the base policy (`ws://HOST:PORT`, such as
-    /// `hil-policy-server --task toss`) instead of the in-process simulated one; the
-    /// simulated cameras' picture goes to it as `observation/scene`.
-    #[arg(long)]
-    pub base_policy: Option<String>,
-    /// The openpi client configuration with `--base-policy` (TOML, `openpi/README.md`);
-    /// its `url` is replaced by `--base-policy`.
-    #[arg(long, requires = "base_policy")]
+    /// Where the base policy comes from.
+    #[command(flatten)]
+    pub base: BasePolicyArgs,
+}
+
+/// The base policy: the simulated one in this process, or a VLA behind an openpi policy
+/// server (the same flags in `train`, `eval` and `serve robot`).
+#[derive(Debug, Clone, Default, Args)]
+#[command(next_help_heading = "Base policy")]
+pub struct BasePolicyArgs {
+    /// An openpi policy server as the base policy, `ws://HOST:PORT` (such as a pi0.5
+    /// server, or `hil-policy-server --task toss`), instead of the simulated one. In
+    /// simulation the cameras' picture goes to it as `observation/scene`.
+    #[arg(long = "base-policy", value_name = "URL")]
+    pub url: Option<String>,
+    /// The openpi client's settings with `--base-policy` (a TOML file: the observation
+    /// keys and image sizes the server expects, the action mapping, the reply deadline;
+    /// its `url` is replaced by `--base-policy`).
+    #[arg(long, value_name = "FILE", requires = "url")]
     pub policy_config: Option<PathBuf>,
 }
 
@@ -116,13 +130,9 @@ pub struct EvalArgs {
     /// Output folder [default: runs/<task>-seed<seed>-eval].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// An openpi policy server as the base policy (`ws://HOST:PORT`), as with `train`:
-    /// the checkpoint's actor corrects the served chunks.
-    #[arg(long)]
-    pub base_policy: Option<String>,
-    /// The openpi client configuration with `--base-policy` (TOML, `openpi/README.md`).
-    #[arg(long, requires = "base_policy")]
-    pub policy_config: Option<PathBuf>,
+    /// Where the base policy comes from (the checkpoint's actor corrects its chunks).
+    #[command(flatten)]
+    pub base: BasePolicyArgs,
 }
 
 /// `smoothrl replay`.
@@ -167,32 +177,24 @@ pub struct ExportArgs {
     pub robot_type: String,
 }
 
-/// `smoothrl serve`.
-#[derive(Debug, Args)]
-pub struct ServeArgs {
-    /// Simulated task whose plant and base policy this side runs; with `--base-policy`,
-    /// the task the robot does (it labels the replay, sets the episode length and must be
-    /// the checkpoint's).
+/// `smoothrl serve`: a real-time host session for a controller process.
+#[derive(Debug, Subcommand)]
+pub enum ServeCommand {
+    /// The simulated world: the simulated base policy and plant, for a controller
+    /// (`hil-controller`) on vcan or in this process.
+    Sim(ServeSimArgs),
+    /// A real robot: the base policy behind an openpi server, the state from the
+    /// controller's requests, each outcome and reset from the person at the robot.
+    Robot(ServeRobotArgs),
+}
+
+/// What both kinds of `smoothrl serve` session take.
+#[derive(Debug, Clone, Args)]
+pub struct SessionArgs {
+    /// The task: the simulated world's, or the one the robot does (it labels the replay,
+    /// sets the episode length and must be the checkpoint's).
     #[arg(long, value_enum)]
     pub task: Task,
-    /// A real robot: the base policy behind this openpi policy server (`ws://HOST:PORT`),
-    /// the state from the controller's requests, each outcome from the person at the robot
-    /// (`--operator`), who resets the scene between episodes. No simulated plant.
-    #[arg(long, conflicts_with_all = ["configuration", "no_reset", "overrun_probability"])]
-    pub base_policy: Option<String>,
-    /// With `--base-policy`: the openpi client's mapping (TOML, `openpi/README.md`).
-    #[arg(long, requires = "base_policy")]
-    pub policy_config: Option<PathBuf>,
-    /// With `--base-policy`: who labels the episodes and intervenes: `keyboard` (the
-    /// terminal), `gamepad` (sticks for interventions, the keyboard for the rest; the
-    /// keyboard alone without a gamepad), or `script:FILE` (timed events from a file, for
-    /// tests and automation; `host-operator/README.md`).
-    #[arg(long, requires = "base_policy", default_value = "keyboard")]
-    pub operator: OperatorChoice,
-    /// With `--base-policy`: the key and gamepad mapping and the teleoperation source
-    /// (TOML, `host-operator/README.md`).
-    #[arg(long, requires = "base_policy")]
-    pub operator_config: Option<PathBuf>,
     /// Address to listen on for the controller (`hil-controller --host`).
     #[arg(long, default_value = "127.0.0.1:7878")]
     pub listen: String,
@@ -200,11 +202,8 @@ pub struct ServeArgs {
     /// without it, the base policy alone.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// One configuration of the evaluation set (default: all of them in turn).
-    #[arg(long)]
-    pub configuration: Option<usize>,
-    /// Episodes to run [default: one per configuration; with `--base-policy` as many as
-    /// the task has configurations, 18 for toss (the person may quit sooner)].
+    /// Episodes to run [default: one per configuration of the task's evaluation set, 18
+    /// for toss; at a robot the person may quit sooner].
     #[arg(long)]
     pub episodes: Option<u32>,
     /// Base seed of the episodes.
@@ -213,13 +212,6 @@ pub struct ServeArgs {
     /// End each episode after this many frames at most.
     #[arg(long)]
     pub max_frames: Option<u32>,
-    /// Skip the move to each task's start pose before its episode.
-    #[arg(long)]
-    pub no_reset: bool,
-    /// Probability that a base-policy inference overruns the latency budget [default: S1's
-    /// 0.02].
-    #[arg(long)]
-    pub overrun_probability: Option<f64>,
     /// Seconds to wait for the controller to connect.
     #[arg(long, default_value_t = 60.0)]
     pub accept_timeout_s: f64,
@@ -227,8 +219,9 @@ pub struct ServeArgs {
     /// train after each one (base policy alone for the first `seed_episodes`).
     #[arg(long)]
     pub learn: bool,
-    /// Learner hyper-parameters with `--learn` (TOML; keys left out keep their defaults).
-    #[arg(long, requires = "learn")]
+    /// The run's settings with `--learn`: the same TOML file as `train --config` (keys
+    /// left out keep their defaults).
+    #[arg(long, value_name = "FILE", requires = "learn")]
     pub config: Option<PathBuf>,
     /// Run folder with `--learn` [default: runs/<task>-serve-seed<seed>].
     #[arg(long, requires = "learn")]
@@ -239,7 +232,98 @@ pub struct ServeArgs {
     pub key: Option<PathBuf>,
 }
 
-/// Who is at the robot in a `serve --base-policy` session.
+/// `smoothrl serve sim`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeSimArgs {
+    /// What every session takes.
+    #[command(flatten)]
+    pub session: SessionArgs,
+    /// One configuration of the evaluation set (default: all of them in turn).
+    #[arg(long)]
+    pub configuration: Option<usize>,
+    /// Skip the move to each task's start pose before its episode.
+    #[arg(long)]
+    pub no_reset: bool,
+    /// Probability that a base-policy inference overruns the latency budget [default:
+    /// 0.02, as measured on S1].
+    #[arg(long)]
+    pub overrun_probability: Option<f64>,
+}
+
+/// `smoothrl serve robot`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeRobotArgs {
+    /// What every session takes.
+    #[command(flatten)]
+    pub session: SessionArgs,
+    /// The base policy (`--base-policy` is required here).
+    #[command(flatten)]
+    pub base: BasePolicyArgs,
+    /// Who labels the episodes and intervenes: `keyboard` (the terminal), `gamepad`
+    /// (sticks for interventions, the keyboard for the rest; the keyboard alone without
+    /// a gamepad), or `script:FILE` (timed events from a file, for tests and automation).
+    #[arg(long, default_value = "keyboard")]
+    pub operator: OperatorChoice,
+    /// The key and gamepad mapping and the teleoperation source (a TOML file; `smoothrl
+    /// serve robot` prints the mapping in use when it starts).
+    #[arg(long, value_name = "FILE")]
+    pub operator_config: Option<PathBuf>,
+}
+
+/// A `serve` session as it runs: a simulated world, or a robot.
+#[derive(Debug, Clone)]
+pub struct ServeArgs {
+    session: SessionArgs,
+    world: ServeWorld,
+}
+
+#[derive(Debug, Clone)]
+enum ServeWorld {
+    Sim {
+        configuration: Option<usize>,
+        no_reset: bool,
+        overrun_probability: Option<f64>,
+    },
+    Robot {
+        url: String,
+        policy_config: Option<PathBuf>,
+        operator: OperatorChoice,
+        operator_config: Option<PathBuf>,
+    },
+}
+
+impl TryFrom<ServeCommand> for ServeArgs {
+    type Error = anyhow::Error;
+
+    fn try_from(command: ServeCommand) -> anyhow::Result<Self> {
+        Ok(match command {
+            ServeCommand::Sim(a) => Self {
+                session: a.session,
+                world: ServeWorld::Sim {
+                    configuration: a.configuration,
+                    no_reset: a.no_reset,
+                    overrun_probability: a.overrun_probability,
+                },
+            },
+            ServeCommand::Robot(a) => Self {
+                session: a.session,
+                world: ServeWorld::Robot {
+                    url: a.base.url.ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "serve robot needs --base-policy ws://HOST:PORT: the openpi \
+                             server of the robot's base policy"
+                        )
+                    })?,
+                    policy_config: a.base.policy_config,
+                    operator: a.operator,
+                    operator_config: a.operator_config,
+                },
+            },
+        })
+    }
+}
+
+/// Who is at the robot in a `serve robot` session.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum OperatorChoice {
     /// The terminal's keyboard.
@@ -288,10 +372,10 @@ pub struct ProbeArgs {
     /// configuration's mapping builds.
     #[arg(long)]
     pub request: Option<PathBuf>,
-    /// The client configuration (TOML, `openpi/README.md`); its `url` is replaced by
-    /// `--url`.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    /// The openpi client's settings, as `--policy-config` of `train` (a TOML file; its
+    /// `url` is replaced by `--url`).
+    #[arg(long, value_name = "FILE")]
+    pub policy_config: Option<PathBuf>,
     /// Seconds to wait for each reply (the probe measures, so it waits past the latency
     /// budget).
     #[arg(long, default_value_t = 10.0)]
@@ -321,20 +405,23 @@ fn task_name(task: Task) -> &'static str {
     task.kind().name()
 }
 
-/// Progress on a terminal (bars), or one line per evaluation elsewhere.
+/// Progress on a terminal (a bar), or a plain line every [`RECENT`] episodes or
+/// [`LINE_EVERY`] elsewhere (a log, CI).
 struct Progress {
     bar: Option<ProgressBar>,
-    /// The last [`RECENT`] training episodes' outcomes.
-    recent: std::collections::VecDeque<bool>,
+    /// The last [`RECENT`] training episodes.
+    recent: std::collections::VecDeque<TrainingEpisode>,
     /// When a plain line last went out (off a terminal).
     last_line: std::time::Instant,
+    /// When this process started on its episodes, and how many were done before it.
+    started: (std::time::Instant, u32),
     total: u32,
 }
 
-/// Training episodes the running success rate is taken over.
+/// Training episodes the running rates are taken over.
 const RECENT: usize = 10;
 /// Off a terminal, a progress line goes out every [`RECENT`] episodes and after the last,
-/// or after this long.
+/// or once this long has passed since the last line, whatever the run is doing.
 const LINE_EVERY: Duration = Duration::from_secs(30);
 
 impl Progress {
@@ -352,16 +439,30 @@ impl Progress {
             bar,
             recent: std::collections::VecDeque::with_capacity(RECENT),
             last_line: std::time::Instant::now(),
+            started: (std::time::Instant::now(), 0),
             total: 0,
         }
     }
 
-    /// `k/n` successes over the recent training episodes.
-    fn recent_success(&self) -> String {
-        let wins = self.recent.iter().filter(|&&s| s).count();
+    /// Success and intervention counts over the recent training episodes.
+    fn recent_rates(&self) -> String {
+        let n = self.recent.len();
+        let wins = self.recent.iter().filter(|e| e.success).count();
+        let helped = self.recent.iter().filter(|e| e.intervened).count();
+        format!("last {n}: success {wins}/{n}, operator in {helped}/{n}")
+    }
+
+    /// The time left at this process's pace so far, evaluations included.
+    fn eta(&self, index: u32) -> String {
+        let (since, first) = self.started;
+        let done = index.saturating_sub(first);
+        if done == 0 || index >= self.total {
+            return "eta -".to_owned();
+        }
+        let left = since.elapsed().as_secs_f64() / f64::from(done) * f64::from(self.total - index);
         format!(
-            "{wins}/{} of the last episodes succeeded",
-            self.recent.len()
+            "eta {}",
+            indicatif::HumanDuration(Duration::from_secs_f64(left))
         )
     }
 
@@ -382,6 +483,7 @@ impl Progress {
 impl Observer for Progress {
     fn start(&mut self, done: u32, total: u32) {
         self.total = total;
+        self.started = (std::time::Instant::now(), done);
         if let Some(bar) = &self.bar {
             bar.set_prefix("episodes");
             bar.set_length(u64::from(total));
@@ -392,14 +494,14 @@ impl Observer for Progress {
     fn episode(
         &mut self,
         index: u32,
-        success: Option<bool>,
+        how: Option<TrainingEpisode>,
         counters: host_learner::learner::Counters,
     ) {
-        if let Some(success) = success {
+        if let Some(how) = how {
             if self.recent.len() == RECENT {
                 self.recent.pop_front();
             }
-            self.recent.push_back(success);
+            self.recent.push_back(how);
         }
         match &self.bar {
             Some(bar) => {
@@ -407,21 +509,21 @@ impl Observer for Progress {
                 bar.set_position(u64::from(index));
                 bar.set_message(format!(
                     "{}; {}",
-                    self.recent_success(),
+                    self.recent_rates(),
                     fmt_counters(counters)
                 ));
             }
-            // In a log: a plain line every few episodes, or after a while.
             None => {
                 if (index as usize).is_multiple_of(RECENT)
                     || index == self.total
                     || self.last_line.elapsed() >= LINE_EVERY
                 {
                     println!(
-                        "episode {index}/{}: {}; {}",
+                        "episode {index}/{}: {}; {}; {}",
                         self.total,
-                        self.recent_success(),
-                        fmt_counters(counters)
+                        self.recent_rates(),
+                        fmt_counters(counters),
+                        self.eta(index)
                     );
                     self.last_line = std::time::Instant::now();
                 }
@@ -430,8 +532,14 @@ impl Observer for Progress {
     }
 
     fn evaluating(&mut self, episodes: u32, done: usize, total: usize) {
-        if let Some(bar) = &self.bar {
-            bar.set_message(format!("evaluating @{episodes}: {done}/{total}"));
+        match &self.bar {
+            Some(bar) => bar.set_message(format!("evaluating @{episodes}: {done}/{total}")),
+            None => {
+                if self.last_line.elapsed() >= LINE_EVERY {
+                    println!("evaluating after {episodes} episodes: {done}/{total} episodes run");
+                    self.last_line = std::time::Instant::now();
+                }
+            }
         }
     }
 
@@ -441,11 +549,14 @@ impl Observer for Progress {
         } else {
             format!("{} episodes", p.episodes)
         };
+        let interval = crate::study::wilson(p.successes, p.trials);
         self.line(&format!(
-            "eval {label}: {}/{} success ({:.1} %)",
+            "eval {label}: {}/{} success ({:.1} % [{:.1}, {:.1}] Wilson 95 %)",
             p.successes,
             p.trials,
-            100.0 * f64::from(p.successes) / f64::from(p.trials.max(1))
+            100.0 * f64::from(p.successes) / f64::from(p.trials.max(1)),
+            100.0 * interval.lo,
+            100.0 * interval.hi
         ));
     }
 
@@ -551,8 +662,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     );
     let mut env = RunEnvironment::new(
         simulator.environment(args.task.kind()),
-        args.base_policy.as_deref(),
-        args.policy_config.as_deref(),
+        args.base.url.as_deref(),
+        args.base.policy_config.as_deref(),
     )?;
     let mut sim_operator = operator.operator(args.task.kind());
     let operator: &mut dyn Operator = match sim_operator.as_mut() {
@@ -582,74 +693,92 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `smoothrl serve`: the actor (or the base policy) for a real-time controller over TCP;
-/// with `--base-policy`, a real robot's session.
-pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+/// `smoothrl serve sim|robot`: the actor (or the base policy) for a real-time controller
+/// over TCP, in the simulated world or at a real robot.
+pub fn serve(command: ServeCommand) -> anyhow::Result<()> {
+    let args = ServeArgs::try_from(command)?;
+    let session = &args.session;
     set_threads(1);
-    let kind = args.task.kind();
-    let accept_timeout = Duration::try_from_secs_f64(args.accept_timeout_s).map_err(|_| {
+    let kind = session.task.kind();
+    let accept_timeout = Duration::try_from_secs_f64(session.accept_timeout_s).map_err(|_| {
         anyhow::anyhow!(
             "--accept-timeout-s {}: not a duration",
-            args.accept_timeout_s
+            session.accept_timeout_s
         )
     })?;
-    let tasks = TaskConfig::selection(kind, args.configuration).map_err(|size| {
-        anyhow::anyhow!(
-            "--configuration {}: {} has configurations 0..{size}",
-            args.configuration.unwrap_or_default(),
-            kind.name()
-        )
-    })?;
-    let episodes = args.episodes.unwrap_or(match args.configuration {
-        Some(_) => 1,
-        None => kind.eval_size() as u32,
-    });
-    let run_config = match &args.config {
+    let run_config = match &session.config {
         Some(path) => load_run_config(path)?,
         None => RunConfig::default(),
     };
-    let learn = if args.learn {
+    let learn = if session.learn {
         let mut config = run_config.learner.clone();
-        config.seed = args.seed;
+        config.seed = session.seed;
         let config = config
             .validate()
-            .with_context(|| config_source(&args.config))?;
-        let out = args.out.clone().unwrap_or_else(|| {
-            PathBuf::from(format!("runs/{}-serve-seed{}", kind.name(), args.seed))
+            .with_context(|| config_source(&session.config))?;
+        let out = session.out.clone().unwrap_or_else(|| {
+            PathBuf::from(format!("runs/{}-serve-seed{}", kind.name(), session.seed))
         });
         Some(LearnOptions { out, config })
     } else {
         None
     };
-    let key = hil_sim::host_core::session::key_or_public(args.key.as_deref())
+    let key = hil_sim::host_core::session::key_or_public(session.key.as_deref())
         .map_err(|e| anyhow::anyhow!("--key: {e}"))?;
-    let mut latency = LatencyModel::S1;
-    if let Some(p) = args.overrun_probability {
-        if !(0.0..=1.0).contains(&p) {
-            anyhow::bail!("--overrun-probability {p}: must be in [0, 1]");
+    let (episodes, specs) = match &args.world {
+        ServeWorld::Sim {
+            configuration,
+            no_reset,
+            ..
+        } => {
+            let tasks = TaskConfig::selection(kind, *configuration).map_err(|size| {
+                anyhow::anyhow!(
+                    "--configuration {}: {} has configurations 0..{size}",
+                    configuration.unwrap_or_default(),
+                    kind.name()
+                )
+            })?;
+            let episodes = session.episodes.unwrap_or(match configuration {
+                Some(_) => 1,
+                None => kind.eval_size() as u32,
+            });
+            let specs = episode_specs(
+                &tasks,
+                episodes,
+                session.seed,
+                session.max_frames,
+                !no_reset,
+            );
+            (episodes, specs)
         }
-        latency.overrun_probability = p;
-    }
-    let specs = match &args.base_policy {
-        Some(_) => robot_episode_specs(kind, episodes, args.seed, args.max_frames, args.learn),
-        None => episode_specs(&tasks, episodes, args.seed, args.max_frames, !args.no_reset),
+        ServeWorld::Robot { .. } => {
+            let episodes = session.episodes.unwrap_or(kind.eval_size() as u32);
+            let specs = robot_episode_specs(
+                kind,
+                episodes,
+                session.seed,
+                session.max_frames,
+                session.learn,
+            );
+            (episodes, specs)
+        }
     };
     let options = ServeOptions {
         learn,
-        listen: args.listen.clone(),
+        listen: session.listen.clone(),
         loop_config: hil_sim::protocol::s1::LOOP,
         task: kind.name().to_owned(),
         token_dims: TOKEN_DIMS,
         episodes: specs,
         accept_timeout,
         key,
-        checkpoint: args.checkpoint.clone(),
+        checkpoint: session.checkpoint.clone(),
     };
     let banner = format!(
         "smoothrl serve: task {}, {} episodes, {}{}",
         kind.name(),
         episodes,
-        match &args.checkpoint {
+        match &session.checkpoint {
             Some(p) => format!("actor of {}", p.display()),
             None => "base policy alone".to_owned(),
         },
@@ -658,19 +787,43 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             None => String::new(),
         }
     );
-    if let Some(url) = &args.base_policy {
-        return serve_robot(args, url, &options, &banner);
+    match &args.world {
+        ServeWorld::Robot {
+            url,
+            policy_config,
+            operator,
+            operator_config,
+        } => serve_robot(
+            (operator, operator_config.as_deref()),
+            (url, policy_config.as_deref()),
+            &options,
+            &banner,
+        ),
+        ServeWorld::Sim {
+            overrun_probability,
+            ..
+        } => {
+            let mut latency = LatencyModel::S1;
+            if let Some(p) = *overrun_probability {
+                if !(0.0..=1.0).contains(&p) {
+                    anyhow::bail!("--overrun-probability {p}: must be in [0, 1]");
+                }
+                latency.overrun_probability = p;
+            }
+            println!("{banner}");
+            // The simulated world: its plant behind the policy's cameras and the watcher's
+            // eyes.
+            let world = SimWorld::new(kind);
+            let mut policy = PlantPolicy::new(world.clone())
+                .with_latency(latency)
+                .with_faults(run_config.episodes.simulator.base_policy.faults(kind));
+            let mut watcher = PlantWatcher::new(world);
+            let report =
+                crate::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
+            print!("{report}");
+            Ok(())
+        }
     }
-    println!("{banner}");
-    // The simulated world: its plant behind the policy's cameras and the watcher's eyes.
-    let world = SimWorld::new(kind);
-    let mut policy = PlantPolicy::new(world.clone())
-        .with_latency(latency)
-        .with_faults(run_config.episodes.simulator.base_policy.faults(kind));
-    let mut watcher = PlantWatcher::new(world);
-    let report = crate::serve::serve(&options, &mut policy, &mut watcher, &AtomicBool::new(false))?;
-    print!("{report}");
-    Ok(())
 }
 
 /// A real robot's episodes: numbered from 1, seeds `seed + e`, the task's episode length
@@ -704,8 +857,10 @@ fn robot_episode_specs(
 }
 
 /// The person at the robot that `--operator` names, with `--operator-config`'s mapping.
-fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperator> {
-    let config = match &args.operator_config {
+fn human_operator(
+    (choice, mapping): (&OperatorChoice, Option<&Path>),
+) -> anyhow::Result<host_operator::HumanOperator> {
+    let config = match mapping {
         Some(path) => {
             let text = hil_sim::host_core::config_file::read_config(path)
                 .with_context(|| format!("reading {}", path.display()))?;
@@ -717,7 +872,7 @@ fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperat
     let keys = config.key_help();
     let pad = config.gamepad_help();
     let teleop = config.teleop_help();
-    let operator = match &args.operator {
+    let operator = match choice {
         OperatorChoice::Keyboard => {
             let op = host_operator::keyboard_operator(config).context("--operator keyboard")?;
             println!("{keys}");
@@ -749,20 +904,20 @@ fn human_operator(args: &ServeArgs) -> anyhow::Result<host_operator::HumanOperat
     Ok(operator)
 }
 
-/// `smoothrl serve --base-policy URL`: a real robot's session. The base policy is the
-/// openpi server, the state comes from the controller's requests, the outcomes and resets
-/// from the person at the robot.
+/// `smoothrl serve robot`: a real robot's session. The base policy is the openpi server,
+/// the state comes from the controller's requests, the outcomes and resets from the person
+/// at the robot.
 fn serve_robot(
-    args: &ServeArgs,
-    url: &str,
+    operator: (&OperatorChoice, Option<&Path>),
+    (url, policy_config): (&str, Option<&Path>),
     options: &ServeOptions,
     banner: &str,
 ) -> anyhow::Result<()> {
     // The person first: without a terminal the session fails here, before anything
     // connects.
-    let mut operator = human_operator(args)?;
+    let mut operator = human_operator(operator)?;
     println!("{banner}; a real robot, outcomes from the operator");
-    let mut policy = openpi_policy(url, args.policy_config.as_deref())?;
+    let mut policy = openpi_policy(url, policy_config)?;
     let report = crate::serve::serve(options, &mut policy, &mut operator, &AtomicBool::new(false));
     if let Some(line) = operator.teleop_report() {
         println!("{line}");
@@ -921,8 +1076,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     writable_out(&out)?;
     let mut env = RunEnvironment::new(
         SimEnvironment::new(task.kind()),
-        args.base_policy.as_deref(),
-        args.policy_config.as_deref(),
+        args.base.url.as_deref(),
+        args.base.policy_config.as_deref(),
     )?;
     let mut progress = Progress::new();
     progress.start(0, 0);
@@ -1217,7 +1372,7 @@ fn client_config(path: Option<&Path>) -> anyhow::Result<openpi::ClientConfig> {
 /// `smoothrl policy ...`.
 pub fn policy(command: &PolicyCommand) -> anyhow::Result<()> {
     let PolicyCommand::Probe(args) = command;
-    let mut config = client_config(args.config.as_deref())?;
+    let mut config = client_config(args.policy_config.as_deref())?;
     config.url = args.url.clone();
     config.validate()?;
     let timeout = Duration::try_from_secs_f64(args.timeout_s)

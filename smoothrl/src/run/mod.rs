@@ -52,7 +52,7 @@ pub use checkpoint::{LoadedCheckpoint, RunState, load_checkpoint, load_learner, 
 pub use error::{RunError, RunResult};
 pub use evaluation::{EvalPoint, evaluate, evaluate_logged};
 pub use folder::{FolderLock, checkpoint_dir, lock_folder, replay_path};
-pub use observer::{Observer, Quiet};
+pub use observer::{Observer, Quiet, TrainingEpisode};
 pub use report::{TRAINING_BLOCK, report_of};
 
 use crate::report::Report;
@@ -238,11 +238,11 @@ async fn run(
     }
     observer.start(trained_through, options.episodes);
     for index in trained_through + 1..=options.episodes {
-        let (id, success) = match stored.get(index as usize - 1) {
+        let (id, how) = match stored.get(index as usize - 1) {
             // Already in the replay (a resumed run): the trainer catches up on it.
             Some(&id) => (id, None),
             None => {
-                let (id, success) = rollout
+                let (id, how) = rollout
                     .episode(index, &mut link, env, operator, &mut replay)
                     .await
                     .map_err(|e| match e {
@@ -255,14 +255,14 @@ async fn run(
                         }
                         e => e,
                     })?;
-                (id, Some(success))
+                (id, Some(how))
             }
         };
         link.appended(index, id)?;
         if sync_updates {
             tokio::task::yield_now().await;
         }
-        observer.episode(index, success, progress.counters());
+        observer.episode(index, how, progress.counters());
         if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
             let snapshot = link.barrier().await?;
             rollout.load(&snapshot)?;

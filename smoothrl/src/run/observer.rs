@@ -4,13 +4,22 @@ use super::EvalPoint;
 use host_learner::learner::Counters;
 use host_learner::learner::diagnostics::CriticDiagnostics;
 
+/// How a training episode went, as a progress display tells it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TrainingEpisode {
+    /// The task succeeded.
+    pub success: bool,
+    /// The operator took over at least one chunk.
+    pub intervened: bool,
+}
+
 /// What a run reports while it goes (a progress bar, log lines, a test's counter).
 pub trait Observer {
     /// The run starts at `done` of `total` episodes.
     fn start(&mut self, _done: u32, _total: u32) {}
-    /// Episode `index` (1-based) is in the replay; whether it succeeded (`None`: it was
-    /// already there, a resumed run catching up), the trainer's counters.
-    fn episode(&mut self, _index: u32, _success: Option<bool>, _counters: Counters) {}
+    /// Episode `index` (1-based) is in the replay; how it went (`None`: it was already
+    /// there, a resumed run catching up), the trainer's counters.
+    fn episode(&mut self, _index: u32, _how: Option<TrainingEpisode>, _counters: Counters) {}
     /// An evaluation is running (`done` of `total` episodes).
     fn evaluating(&mut self, _episodes: u32, _done: usize, _total: usize) {}
     /// An evaluation point finished.

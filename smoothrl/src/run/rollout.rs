@@ -3,6 +3,7 @@
 //! built from the controller's execution reports and appended to the replay whole.
 
 use super::RunResult;
+use super::observer::TrainingEpisode;
 use super::trainer::TrainerLink;
 use host_core::{Environment, EpisodeInfo, EpisodePhase, Operator};
 use host_learner::exploration::Exploration;
@@ -42,7 +43,8 @@ pub(super) struct Rollout {
 
 impl Rollout {
     /// Runs training episode `index` in `env` (base policy alone while seeding, else the
-    /// newest published actor), and appends it to the replay. Returns its row and success.
+    /// newest published actor), and appends it to the replay. Returns its row and how it
+    /// went.
     pub(super) async fn episode(
         &mut self,
         index: u32,
@@ -50,7 +52,7 @@ impl Rollout {
         env: &mut dyn Environment,
         operator: &mut dyn Operator,
         replay: &mut ReplayStore,
-    ) -> RunResult<(EpisodeId, bool)> {
+    ) -> RunResult<(EpisodeId, TrainingEpisode)> {
         let config = &self.config;
         let online = index > config.seed_episodes;
         let info = training_info(env, self.seed, index, config.seed_episodes);
@@ -84,7 +86,13 @@ impl Rollout {
             seed: info.seed,
         })?;
         replay.finish_episode(id, log.outcome, interventions, &transitions)?;
-        Ok((id, log.succeeded()))
+        Ok((
+            id,
+            TrainingEpisode {
+                success: log.succeeded(),
+                intervened: interventions > 0,
+            },
+        ))
     }
 
     /// Loads `snapshot` into the rollout's network (a new one if an episode still holds
