@@ -19,7 +19,9 @@ use crate::run::{RunError, load_checkpoint};
 use host_core::session::{EpisodeSpec, EpisodeSummary, HostError, HostReport, SessionRunner};
 use host_core::{BasePolicy, Operator};
 use host_learner::learner::transition::transitions_from_log;
-use host_learner::learner::{EpisodeMeta, Learner, LearnerError, ReplayStore, Shapes, ValidConfig};
+use host_learner::learner::{
+    Batch, EpisodeMeta, Learner, LearnerError, ReplayStore, Shapes, ValidConfig,
+};
 use host_learner::net_actor::{NetActor, PolicyNet};
 use protocol::{Key, LoopConfig};
 use std::path::PathBuf;
@@ -143,8 +145,13 @@ impl Learning {
             let device = self.learner.device();
             let reader = &self.reader;
             let trainable = transitions.iter().filter(|t| !t.excluded).count();
+            let (fraction, shapes) = (
+                self.learner.config().intervened_fraction,
+                self.learner.shapes().clone(),
+            );
             self.learner.train_on_episode(trainable, |rng, count| {
-                reader.sample_batch(rng, count, device)
+                let rows = reader.sample_symmetric(rng, count, id, fraction)?;
+                Batch::from_transitions(&shapes, &rows, device)
             })?;
         }
         self.learner.save_checkpoint(&self.out.join("learner.pt"))?;

@@ -96,6 +96,12 @@ pub struct LearnerConfig {
     /// 3 (jerk). Velocity is weighted lowest because the literal `‖Δ¹a‖²` also penalises
     /// the base policy's own motion, not only a jump at the chunk boundary.
     pub w_k: [f64; 3],
+    /// Fraction of every batch drawn from the intervened transitions, the rest from the
+    /// whole replay (symmetric sampling, as RLPD and HIL-SERL mix demonstrations and
+    /// online data at 0.5). 0, the default, samples the replay uniformly, as the paper
+    /// does. The operator's chunks are the replay's largest action contrast and a few
+    /// per cent of it; this is how much of each critic and actor step sees them.
+    pub intervened_fraction: f64,
     /// Base-policy-only episodes that seed the replay before any update (paper: 50).
     pub seed_episodes: u32,
     /// Standard deviation of the Gaussian exploration noise added to the actor's residual
@@ -194,6 +200,7 @@ impl Default for LearnerConfig {
             critic_actions: CriticActions::Absolute,
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
+            intervened_fraction: 0.0,
             seed_episodes: 50,
             exploration_noise: 0.0,
             exploration_correlation_frames: 0.0,
@@ -326,6 +333,8 @@ impl LearnerConfig {
             non_negative("w_k", w)?;
             at_most_real("w_k", w, MAX_LOSS_WEIGHT)?;
         }
+        non_negative("intervened_fraction", self.intervened_fraction)?;
+        at_most_real("intervened_fraction", self.intervened_fraction, 1.0)?;
         Ok(ValidConfig(self))
     }
 }

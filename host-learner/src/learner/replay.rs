@@ -438,6 +438,11 @@ pub struct ReplayStore {
     /// episode's transitions together, so the transitions of episodes up to any id form a
     /// prefix of `eligible`).
     eligible_episode: Vec<i64>,
+    /// The intervened among `eligible`, with their episodes, in the same order: what
+    /// [`ReplayStore::sample_symmetric`] draws its intervened share from.
+    eligible_intervened: Vec<i64>,
+    /// The episode of each entry of `eligible_intervened`.
+    eligible_intervened_episode: Vec<i64>,
     /// Highest transition id already scanned.
     scanned: i64,
 }
@@ -527,6 +532,8 @@ impl ReplayStore {
             shapes,
             eligible: Vec::new(),
             eligible_episode: Vec::new(),
+            eligible_intervened: Vec::new(),
+            eligible_intervened_episode: Vec::new(),
             scanned: 0,
         };
         store.refresh()?;
@@ -596,6 +603,8 @@ impl ReplayStore {
             shapes: shapes.clone(),
             eligible: Vec::new(),
             eligible_episode: Vec::new(),
+            eligible_intervened: Vec::new(),
+            eligible_intervened_episode: Vec::new(),
             scanned: 0,
         })
     }
@@ -759,22 +768,27 @@ impl ReplayStore {
     /// Picks up transitions of episodes completed since the last look (by any process).
     pub fn refresh(&mut self) -> Result<()> {
         let mut stmt = self.conn.prepare_cached(
-            "SELECT t.id, t.excluded, t.episode FROM transitions t JOIN episodes e \
-             ON t.episode = e.id WHERE e.complete = 1 AND t.id > ?1 ORDER BY t.id",
+            "SELECT t.id, t.excluded, t.episode, t.intervened FROM transitions t JOIN \
+             episodes e ON t.episode = e.id WHERE e.complete = 1 AND t.id > ?1 ORDER BY t.id",
         )?;
         let rows = stmt.query_map([self.scanned], |r| {
             Ok((
                 r.get::<_, i64>(0)?,
                 r.get::<_, bool>(1)?,
                 r.get::<_, i64>(2)?,
+                r.get::<_, bool>(3)?,
             ))
         })?;
         for row in rows {
-            let (id, excluded, episode) = row?;
+            let (id, excluded, episode, intervened) = row?;
             self.scanned = self.scanned.max(id);
             if !excluded {
                 self.eligible.push(id);
                 self.eligible_episode.push(episode);
+                if intervened {
+                    self.eligible_intervened.push(id);
+                    self.eligible_intervened_episode.push(episode);
+                }
             }
         }
         Ok(())
@@ -894,6 +908,47 @@ impl ReplayStore {
             out.push(t);
         }
         Ok(out)
+    }
+
+    /// Symmetric sampling (RLPD, HIL-SERL): of `count` transitions of the complete
+    /// episodes up to and including `through`, `round(intervened_fraction × count)` are
+    /// drawn uniformly from the intervened ones and the rest uniformly from all of them,
+    /// so the operator's corrections, the replay's only large action contrast, are not
+    /// drowned by the base policy's chunks. With no intervened transition yet, all are
+    /// drawn uniformly. `intervened_fraction` is in `[0, 1]`.
+    pub fn sample_symmetric(
+        &self,
+        rng: &mut LearnerRng,
+        count: usize,
+        through: EpisodeId,
+        intervened_fraction: f64,
+    ) -> Result<Vec<Transition>> {
+        let limit = self.trainable_len_through(through);
+        let intervened_limit = self
+            .eligible_intervened_episode
+            .partition_point(|&e| e <= through.0);
+        let from_intervened = if intervened_limit == 0 {
+            0
+        } else {
+            ((intervened_fraction.clamp(0.0, 1.0) * count as f64).round() as usize).min(count)
+        };
+        let mut out = self.sample_first(rng, count - from_intervened, limit)?;
+        let mut stmt = self
+            .conn
+            .prepare_cached(&format!("{SELECT_TRANSITION} WHERE id = ?1"))?;
+        for _ in 0..from_intervened {
+            let id = self.eligible_intervened[rng.index(intervened_limit)];
+            let t = stmt.query_row([id], read_row)?;
+            t.check(&self.shapes)?;
+            out.push(t);
+        }
+        Ok(out)
+    }
+
+    /// Intervened trainable transitions (as far as this connection has
+    /// [`ReplayStore::refresh`]ed).
+    pub fn intervened_len(&self) -> usize {
+        self.eligible_intervened.len()
     }
 
     /// [`ReplayStore::sample`] stacked into a [`Batch`] on `device`.
@@ -1098,6 +1153,79 @@ mod tests {
         assert_eq!(batch.committed.size(), [5, 2, 2]);
         assert_eq!(batch.next_reference.size(), [5, 4, 2]);
         assert_eq!(batch.reward.size(), [5, 1]);
+    }
+
+    #[test]
+    fn symmetric_sampling_draws_its_share_from_intervened_transitions_through_an_episode() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let shapes = tiny_shapes();
+        let mut store = ReplayStore::open(&dir.path().join("r.sqlite"), &shapes).expect("open");
+        // Episodes 0 and 1: 7 trainable transitions, seq 1 of each intervened.
+        write_episode(&mut store, 0);
+        write_episode(&mut store, 1);
+        let first = EpisodeId(1);
+        assert_eq!(store.intervened_len(), 2);
+        let rows = store
+            .sample_symmetric(&mut LearnerRng::from_seed(5), 400, first, 0.5)
+            .expect("sample");
+        assert_eq!(rows.len(), 400);
+        // Through the first episode only: nothing of the second is drawn.
+        assert!(
+            rows.iter().all(|t| t.state[0] < 1000.0),
+            "a later episode was drawn"
+        );
+        // Half from the intervened one, plus its uniform share (1 in 4) of the other half.
+        let intervened = rows.iter().filter(|t| t.intervened).count();
+        assert!(
+            (200 + 25..=200 + 80).contains(&intervened),
+            "{intervened} of 400 intervened"
+        );
+        // Uniformly, 1 in 4 (episode 0's seq 1 of its 4).
+        let uniform = store
+            .sample_symmetric(&mut LearnerRng::from_seed(5), 400, first, 0.0)
+            .expect("sample");
+        let uniform_intervened = uniform.iter().filter(|t| t.intervened).count();
+        assert!(
+            (60..=140).contains(&uniform_intervened),
+            "{uniform_intervened} of 400"
+        );
+        // At 0 it is the plain prefix sampler, draw for draw.
+        let limit = store.trainable_len_through(first);
+        assert_eq!(
+            uniform,
+            store
+                .sample_first(&mut LearnerRng::from_seed(5), 400, limit)
+                .expect("sample")
+        );
+        // All of it from the intervened ones, through both episodes.
+        let all = store
+            .sample_symmetric(&mut LearnerRng::from_seed(6), 50, EpisodeId(2), 1.0)
+            .expect("sample");
+        assert!(all.iter().all(|t| t.intervened && t.seq == 1));
+        assert!(
+            all.iter().any(|t| t.state[0] >= 1000.0),
+            "episode 1 drawn too"
+        );
+    }
+
+    #[test]
+    fn symmetric_sampling_without_an_intervened_transition_is_uniform() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let shapes = tiny_shapes();
+        let mut store = ReplayStore::open(&dir.path().join("r.sqlite"), &shapes).expect("open");
+        let id = store.begin_episode(&meta(0)).expect("begin");
+        let mut rows = episode(0);
+        for t in &mut rows {
+            t.intervened = false;
+        }
+        store
+            .finish_episode(id, Outcome::Success, 0, &rows)
+            .expect("finish");
+        let drawn = store
+            .sample_symmetric(&mut LearnerRng::from_seed(1), 40, id, 0.5)
+            .expect("sample");
+        assert_eq!(drawn.len(), 40);
+        assert_eq!(store.intervened_len(), 0);
     }
 
     #[test]

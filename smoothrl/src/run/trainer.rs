@@ -62,7 +62,7 @@ impl Trainer {
         }
         self.replay.refresh()?;
         if index >= self.seed_episodes {
-            let limit = self.replay.trainable_len_through(id);
+            let fraction = self.learner.config().intervened_fraction;
             let device = self.learner.device();
             let (replay, shapes) = (&self.replay, self.learner.shapes().clone());
             let transitions = self.replay.trainable_len_of(id);
@@ -72,7 +72,7 @@ impl Trainer {
                 if progress.stop.load(Ordering::Relaxed) {
                     return Err(LearnerError::Replay("the run is stopping".to_owned()));
                 }
-                let rows = replay.sample_first(rng, count, limit)?;
+                let rows = replay.sample_symmetric(rng, count, id, fraction)?;
                 Batch::from_transitions(&shapes, &rows, device)
             })?;
             let nanos = u64::try_from(updating.elapsed().as_nanos()).unwrap_or(u64::MAX);
