@@ -20,7 +20,7 @@ use host_core::session::{EpisodeSpec, EpisodeSummary, HostError, HostReport, Ses
 use host_core::{BasePolicy, Operator};
 use host_learner::learner::transition::transitions_from_log;
 use host_learner::learner::{
-    Batch, EpisodeMeta, Learner, LearnerError, ReplayStore, Shapes, ValidConfig,
+    Batch, EpisodeMeta, Learner, LearnerError, LearnerRng, ReplayStore, Shapes, ValidConfig,
 };
 use host_learner::net_actor::{NetActor, PolicyNet};
 use protocol::{Key, LoopConfig};
@@ -149,10 +149,15 @@ impl Learning {
                 self.learner.config().intervened_fraction,
                 self.learner.shapes().clone(),
             );
-            self.learner.train_on_episode(trainable, |rng, count| {
+            let mut sample = |rng: &mut LearnerRng, count| {
                 let rows = reader.sample_symmetric(rng, count, id, fraction)?;
                 Batch::from_transitions(&shapes, &rows, device)
-            })?;
+            };
+            // The last seed episode is in: the critics' initial fit first.
+            if self.episodes == config.seed_episodes {
+                self.learner.prefit_critics(&mut sample)?;
+            }
+            self.learner.train_on_episode(trainable, &mut sample)?;
         }
         self.learner.save_checkpoint(&self.out.join("learner.pt"))?;
         Ok(())

@@ -20,6 +20,9 @@ use std::path::{Path, PathBuf};
 /// and both grippers. Torso and head keep the base policy's actions.
 pub const S1_TRAINABLE_DIMS: [usize; protocol::s1::TRAINABLE] = protocol::s1::TRAINABLE_DIMS;
 
+/// Most critic iterations of the initial fit (hours of updates on a CPU).
+pub const MAX_PREFIT_ITERATIONS: u32 = 1_000_000;
+
 /// Hyper-parameters of the actor–critic update (paper §3.3–3.4, §4.3, Algorithm 1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -102,6 +105,11 @@ pub struct LearnerConfig {
     /// does. The operator's chunks are the replay's largest action contrast and a few
     /// per cent of it; this is how much of each critic and actor step sees them.
     pub intervened_fraction: f64,
+    /// The critics' initial fit: critic iterations (each a critic step and the soft
+    /// target update) run once on the seed episodes, before the first regular update
+    /// and the actor's first step. The paper's seed episodes "provide the critic with an
+    /// initial fit"; with `G` per episode that is 5 steps. 0, the default, runs none.
+    pub critic_prefit_iterations: u32,
     /// Base-policy-only episodes that seed the replay before any update (paper: 50).
     pub seed_episodes: u32,
     /// Standard deviation of the Gaussian exploration noise added to the actor's residual
@@ -201,6 +209,7 @@ impl Default for LearnerConfig {
             w_smooth: 1.0,
             w_k: [0.1, 1.0, 1.0],
             intervened_fraction: 0.0,
+            critic_prefit_iterations: 0,
             seed_episodes: 50,
             exploration_noise: 0.0,
             exploration_correlation_frames: 0.0,
@@ -332,6 +341,15 @@ impl LearnerConfig {
         for w in self.w_k {
             non_negative("w_k", w)?;
             at_most_real("w_k", w, MAX_LOSS_WEIGHT)?;
+        }
+        if self.critic_prefit_iterations > MAX_PREFIT_ITERATIONS {
+            return Err(invalid(
+                "critic_prefit_iterations",
+                format!(
+                    "{} is more than {MAX_PREFIT_ITERATIONS}",
+                    self.critic_prefit_iterations
+                ),
+            ));
         }
         non_negative("intervened_fraction", self.intervened_fraction)?;
         at_most_real("intervened_fraction", self.intervened_fraction, 1.0)?;

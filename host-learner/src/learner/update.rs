@@ -434,6 +434,22 @@ impl Learner {
         IterationStats { critic, actor }
     }
 
+    /// The critics' initial fit on the seed episodes: `critic_prefit_iterations` critic
+    /// steps on batches drawn by `sample`, each followed by the soft target update (the
+    /// actor has not moved, so its target stays where it is). Run once, before the first
+    /// [`Learner::train_on_episode`].
+    pub fn prefit_critics<F>(&mut self, mut sample: F) -> Result<()>
+    where
+        F: FnMut(&mut LearnerRng, usize) -> Result<Batch>,
+    {
+        for _ in 0..self.config.critic_prefit_iterations {
+            let batch = sample(&mut self.rng, self.config.batch_size)?;
+            self.critic_step(&batch);
+            self.soft_update_targets();
+        }
+        Ok(())
+    }
+
     /// Critic iterations an appended episode of `transitions` trainable transitions is
     /// owed: `G`, or `G × transitions` when `G` counts transitions.
     pub fn iterations_for(&self, transitions: usize) -> u64 {
@@ -517,7 +533,7 @@ mod tests {
     use super::*;
     use crate::learner::LearnerConfig;
     use crate::learner::backend::Executor;
-    use crate::learner::config::{CommittedInput, CriticActions};
+    use crate::learner::config::{CommittedInput, CriticActions, MAX_PREFIT_ITERATIONS};
     use crate::learner::nets::weight_fingerprint;
     use crate::learner::test_support::{tiny_config, tiny_learner, tiny_shapes};
 
@@ -635,6 +651,48 @@ mod tests {
         assert_eq!(stats.len(), 5);
         assert_eq!(l.counters().episodes, 1);
         assert!(!l.ready_to_train(49) && l.ready_to_train(50));
+    }
+
+    #[test]
+    fn the_initial_fit_steps_the_critics_and_their_targets_and_leaves_the_actor() {
+        let config = LearnerConfig {
+            critic_prefit_iterations: 7,
+            ..tiny_config()
+        }
+        .validate()
+        .expect("valid");
+        let mut l = Learner::new(config, tiny_shapes(), Device::Cpu).expect("learner");
+        let shapes = tiny_shapes();
+        let flat = |vs: &nn::VarStore| {
+            Tensor::cat(
+                &vs.trainable_variables()
+                    .iter()
+                    .map(|t| t.flatten(0, -1))
+                    .collect::<Vec<_>>(),
+                0,
+            )
+        };
+        let [actor, _, critics, critic_targets] = l.var_stores();
+        let before = (flat(actor), flat(critics), flat(critic_targets));
+        l.prefit_critics(|rng, b| Ok(Batch::synthetic(&shapes, b, rng, Device::Cpu)))
+            .expect("initial fit");
+        assert_eq!(l.counters().critic_steps, 7);
+        assert_eq!(l.counters().actor_steps, 0);
+        let [actor, _, critics, critic_targets] = l.var_stores();
+        assert!(flat(actor).equal(&before.0), "the actor moved");
+        assert!(!flat(critics).equal(&before.1), "the critics did not move");
+        assert!(
+            !flat(critic_targets).equal(&before.2),
+            "the critic targets did not follow"
+        );
+        assert!(
+            LearnerConfig {
+                critic_prefit_iterations: MAX_PREFIT_ITERATIONS + 1,
+                ..tiny_config()
+            }
+            .validate()
+            .is_err()
+        );
     }
 
     #[test]

@@ -445,6 +445,20 @@ mod tests {
     }
 
     #[test]
+    fn the_initial_fit_runs_once_when_the_seed_episodes_are_in() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut options = tiny(dir.path(), 6, vec![6], true);
+        options.config = tiny_config(LearnerConfig {
+            critic_prefit_iterations: 9,
+            ..LearnerConfig::default()
+        });
+        let summary = run_scripted(&options, &mut NoOperator).expect("run");
+        let regular = counters_after(6, 3, 2, 2);
+        assert_eq!(summary.counters.critic_steps, regular.critic_steps + 9);
+        assert_eq!(summary.counters.episodes, regular.episodes);
+    }
+
+    #[test]
     fn every_trained_evaluation_point_has_the_critics_diagnostics() {
         let dir = tempfile::tempdir().expect("tempdir");
         let options = tiny(dir.path(), 6, vec![5, 6], true);

@@ -6,7 +6,9 @@ use super::checkpoint::{self, RunState};
 use super::{RunError, RunResult};
 use host_core::EpisodeLog;
 use host_learner::learner::diagnostics::CriticDiagnostics;
-use host_learner::learner::{Batch, Counters, EpisodeId, Learner, LearnerError, ReplayStore};
+use host_learner::learner::{
+    Batch, Counters, EpisodeId, Learner, LearnerError, LearnerRng, ReplayStore,
+};
 use host_learner::net_actor::ActorSnapshot;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -68,13 +70,18 @@ impl Trainer {
             let transitions = self.replay.trainable_len_of(id);
             let progress = &self.progress;
             let updating = Instant::now();
-            let stats = self.learner.train_on_episode(transitions, |rng, count| {
+            let mut sample = |rng: &mut LearnerRng, count| {
                 if progress.stop.load(Ordering::Relaxed) {
                     return Err(LearnerError::Replay("the run is stopping".to_owned()));
                 }
                 let rows = replay.sample_symmetric(rng, count, id, fraction)?;
                 Batch::from_transitions(&shapes, &rows, device)
-            })?;
+            };
+            // The last seed episode is in: the critics' initial fit first.
+            if index == self.seed_episodes {
+                self.learner.prefit_critics(&mut sample)?;
+            }
+            let stats = self.learner.train_on_episode(transitions, &mut sample)?;
             let nanos = u64::try_from(updating.elapsed().as_nanos()).unwrap_or(u64::MAX);
             self.progress
                 .update_nanos
