@@ -95,6 +95,9 @@ pub struct LearnerConfig {
     pub critic_actions: CriticActions,
     /// Overall weight of the smoothness penalty (Eq. 5).
     pub w_smooth: f64,
+    /// What the smoothness penalty is taken over: the executed actions (the paper's
+    /// term) or the actor's residual on them.
+    pub smoothness_of: SmoothnessOf,
     /// Relative weights `w_k` of `‖Δ^k a‖²` for k = 1 (velocity), 2 (acceleration),
     /// 3 (jerk). Velocity is weighted lowest because the literal `‖Δ¹a‖²` also penalises
     /// the base policy's own motion, not only a jump at the chunk boundary.
@@ -168,6 +171,20 @@ pub enum CriticActions {
     Offset,
 }
 
+/// What the smoothness penalty differentiates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SmoothnessOf {
+    /// The executed sequence `sg[ã[0,n)] ++ a[n,2n)`, as Eq. 5 writes it: the base
+    /// policy's own motion is penalised too.
+    #[default]
+    Action,
+    /// What the actor adds to it: `sg[ã[0,n) − ā[0,n)] ++ (a − ā)[n,2n)`. The base
+    /// policy's motion costs nothing; a wobble the actor adds, and a step at the seam
+    /// against the base policy's continuation, do.
+    Residual,
+}
+
 impl LearnerConfig {
     /// The critics' input width for `shapes`: `Z + S + 2n·A`, or `Z + S + n·A` without
     /// the committed frames.
@@ -207,6 +224,7 @@ impl Default for LearnerConfig {
             committed_input: CommittedInput::Recorded,
             critic_actions: CriticActions::Absolute,
             w_smooth: 1.0,
+            smoothness_of: SmoothnessOf::Action,
             w_k: [0.1, 1.0, 1.0],
             intervened_fraction: 0.0,
             critic_prefit_iterations: 0,

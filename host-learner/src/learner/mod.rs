@@ -38,7 +38,9 @@ pub mod update;
 
 pub use ablation::{Ablation, TrainingConditions};
 pub use batch::Batch;
-pub use config::{CommittedInput, CriticActions, LearnerConfig, Shapes, UpdateUnit, ValidConfig};
+pub use config::{
+    CommittedInput, CriticActions, LearnerConfig, Shapes, SmoothnessOf, UpdateUnit, ValidConfig,
+};
 pub use error::{LearnerError, Result};
 pub use replay::{
     EpisodeId, EpisodeMeta, EpisodeRecord, Integrity, ReplayStore, StoreCheck, check_store,

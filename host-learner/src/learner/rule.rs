@@ -11,6 +11,7 @@
 //!                  − w_q · (mean_i Q_i − β·std_i Q_i) per sample: `value_lower_bound`)
 //!                + w_bc · ‖a − a_target‖²_[0,2n)
 //!                + w_smooth · Σ_{k=1..3} w_k ‖Δ^k (sg[ã[0,n)] ++ a[n,2n))‖²
+//!                  (or of the residual, sg[ã − ā][0,n) ++ (a − ā)[n,2n): `smoothness_of`)
 //! ```
 //!
 //! `a = π_θ(z, s, ā)` is the actor's chunk over `[0, 2n)`, `ã` the committed frames the
@@ -33,7 +34,7 @@
 //! (Algorithm 1 sums over the batch; the mean only rescales the step).
 
 use super::batch::Batch;
-use super::config::{CommittedInput, LearnerConfig, Shapes};
+use super::config::{CommittedInput, LearnerConfig, Shapes, SmoothnessOf};
 use super::nets::{CriticArgs, CriticEnsemble};
 use super::rng::LearnerRng;
 use super::update::ActorStats;
@@ -221,6 +222,8 @@ pub struct ActorWeights {
     pub smooth: f64,
     /// `w_k`, k = 1..3.
     pub orders: [f64; 3],
+    /// What the smoothness term is taken over ([`smoothed_sequence`]).
+    pub smoothness_of: SmoothnessOf,
 }
 
 impl ActorWeights {
@@ -238,6 +241,7 @@ impl ActorWeights {
             },
             smooth: config.w_smooth,
             orders: config.w_k,
+            smoothness_of: config.smoothness_of,
         }
     }
 
@@ -387,6 +391,20 @@ pub fn executed_sequence(committed: &Tensor, chunk: &Tensor, n: i64) -> Tensor {
     Tensor::cat(&[committed.detach(), chunk.narrow(1, n, n)], 1)
 }
 
+/// The sequence the smoothness term differentiates: the executed one (Eq. 5), or under
+/// [`SmoothnessOf::Residual`] what the actor adds to it, `sg[ã[0,n) − ā[0,n)] ++ (a −
+/// ā)[n,2n)`, with `ā` the decision's reference.
+pub fn smoothed_sequence(batch: &Batch, chunk: &Tensor, n: i64, of: SmoothnessOf) -> Tensor {
+    match of {
+        SmoothnessOf::Action => executed_sequence(&batch.committed, chunk, n),
+        SmoothnessOf::Residual => executed_sequence(
+            &(&batch.committed - batch.reference.narrow(1, 0, n)),
+            &(chunk - batch.reference.detach()),
+            n,
+        ),
+    }
+}
+
 /// `Σ_k w_k ‖Δ^k x‖²` with `Δ` the difference between consecutive frames of `x [B, F, A]`.
 /// Orders with no difference left (`k ≥ F`) contribute nothing.
 pub fn smoothness_term(sequence: &Tensor, weights: [f64; 3]) -> Tensor {
@@ -469,7 +487,7 @@ pub fn actor_loss(
     };
     let bc = bc_term(chunk, &batch.target);
     let smooth = smoothness_term(
-        &executed_sequence(&batch.committed, chunk, n),
+        &smoothed_sequence(batch, chunk, n, weights.smoothness_of),
         weights.orders,
     );
     let value_part = match value {
@@ -553,6 +571,7 @@ mod tests {
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],
+            smoothness_of: SmoothnessOf::Action,
         };
         let value = ValueTerm::through_critics(learner.critics(), &batch, &chunk, n);
         let loss = actor_loss(&batch, &chunk, value, n, &weights);
@@ -561,6 +580,33 @@ mod tests {
         // d/da of w_bc · mean_B Σ (a − a_target)² is 2 w_bc (a − a_target) / B.
         let want = (chunk.narrow(1, 0, n) - batch.target.narrow(1, 0, n)) * (2.0 * 0.7 / 4.0);
         assert!(max_abs(&(grad - want)) < 1e-6);
+    }
+
+    #[test]
+    fn smoothness_of_the_residual_costs_nothing_for_the_base_policys_own_motion() {
+        tch::manual_seed(4);
+        let mut learner = tiny_learner();
+        let shapes = tiny_shapes();
+        let mut batch = Batch::synthetic(&shapes, 4, learner.rng_mut(), Device::Cpu);
+        let n = 2;
+        // A rough reference, executed exactly: the committed frames are its first n.
+        batch.committed = batch.reference.narrow(1, 0, n).copy();
+        let on_base = batch.reference.copy();
+        let of = |what| smoothness_term(&smoothed_sequence(&batch, &on_base, n, what), [1.0; 3]);
+        assert!(of(SmoothnessOf::Action).double_value(&[]) > 1e-3);
+        assert_eq!(of(SmoothnessOf::Residual).double_value(&[]), 0.0);
+        // A step the actor adds at the seam is penalised, and its gradient reaches only
+        // the execution region.
+        let chunk = (&on_base + 0.01).set_requires_grad(true);
+        let s = smoothness_term(
+            &smoothed_sequence(&batch, &chunk, n, SmoothnessOf::Residual),
+            [1.0; 3],
+        );
+        assert!(s.double_value(&[]) > 0.0);
+        s.backward();
+        let grad = chunk.grad();
+        assert_eq!(max_abs(&grad.narrow(1, 0, n)), 0.0);
+        assert!(max_abs(&grad.narrow(1, n, n)) > 0.0);
     }
 
     #[test]
@@ -577,6 +623,7 @@ mod tests {
             bc: 0.7,
             smooth: 3.0,
             orders: [1.0, 1.0, 1.0],
+            smoothness_of: SmoothnessOf::Action,
         };
         let chunk = randn(&[4, 2 * n, 2]).set_requires_grad(true);
         let value = ValueTerm::through_critics(learner.critics(), &batch, &chunk, n);

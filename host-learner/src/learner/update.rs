@@ -1161,6 +1161,10 @@ mod tests {
                     q: 0.0,
                     ..configured
                 },
+                ActorWeights {
+                    smoothness_of: crate::learner::SmoothnessOf::Residual,
+                    ..configured
+                },
             ] {
                 let (fast, plain, batch) = fast_and_plain(tiny_config(), pass, rows);
                 let changed =
