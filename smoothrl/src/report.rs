@@ -228,6 +228,15 @@ impl Report {
     /// `learning_curve.png` in `dir` (the JSON, which may hold fields this version does
     /// not read, is left as it is).
     pub fn write_views(&self, dir: &Path) -> Result<ReportFiles> {
+        // A learning curve without a point would be an empty picture.
+        if self.checkpoints.is_empty() {
+            bail!(
+                "the {} report of seed {} has no evaluation point: nothing to tabulate or \
+                 plot (a run writes its report after the base policy's evaluation)",
+                self.task,
+                self.seed
+            );
+        }
         let csv = dir.join("report.csv");
         write_atomically(&csv, self.to_csv().as_bytes())?;
         let plot = dir.join("learning_curve.png");
@@ -761,6 +770,21 @@ mod tests {
         let held_out_bar = tallest_bar((241, 175, 115));
         assert!(nominal_bar > 120, "nominal set's bars: {nominal_bar} px");
         assert!(held_out_bar > 90, "held-out set's bars: {held_out_bar} px");
+    }
+
+    #[test]
+    fn a_report_without_an_evaluation_point_draws_no_empty_curve() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let empty = Report {
+            checkpoints: Vec::new(),
+            ..sample()
+        };
+        let error = empty.write(dir.path()).expect_err("nothing to draw");
+        assert!(
+            format!("{error:#}").contains("no evaluation point"),
+            "{error:#}"
+        );
+        assert!(!dir.path().join("learning_curve.png").exists());
     }
 
     #[test]
