@@ -64,6 +64,10 @@ fn main() -> ExitCode {
     };
     let result = match args.first().map(String::as_str) {
         Some("setup") if args.len() == 1 => setup::for_tests(&root, consent).map(|_| ()),
+        Some("setup") => Err(anyhow::anyhow!(
+            "`setup` takes no argument but `--yes`, not `{}`\n\n{USAGE}",
+            args[1..].join(" ")
+        )),
         Some("train") => suite::train(&root, &args[1..]),
         Some("test") => match args.get(1).map(String::as_str) {
             None => suite::test(&root, consent),
