@@ -16,7 +16,7 @@ use super::{
     CHUNK_MEASURES, CheckpointSummary, ConditionSummary, DEFAULT_CONDITION, Interval, StudySummary,
     base_and_tuned,
 };
-use crate::report::{plot_error, write_png};
+use crate::report::{percent_chart, plot_error, write_png};
 use anyhow::Result;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -231,23 +231,13 @@ pub(super) fn curves(study: &StudySummary, task: &str, path: &Path) -> Result<Dr
     let dodge = |k: usize| (k as u32 + 1) * spread;
     write_png(path, (1200, 600), |root| {
         let (left, right) = root.split_horizontally(1200 - LEGEND_WIDTH);
-        let mut chart = ChartBuilder::on(&left)
-            .caption(
-                format!("{task}: success on the nominal evaluation set"),
-                ("sans-serif", 22),
-            )
-            .margin(15)
-            .x_label_area_size(45)
-            .y_label_area_size(55)
-            .build_cartesian_2d(0u32..x_max, 0f64..100f64)
-            .map_err(plot_error)?;
-        chart
-            .configure_mesh()
-            .x_desc("cumulative episodes (seed episodes included)")
-            .y_desc("success rate, %")
-            .label_style(("sans-serif", 14))
-            .draw()
-            .map_err(plot_error)?;
+        let mut chart = percent_chart(
+            &left,
+            &format!("{task}: success on the nominal evaluation set"),
+            x_max,
+            "cumulative episodes (seed episodes included)",
+            "success rate, %",
+        )?;
         let mut keys = Vec::new();
         if let Some((rate, seeds)) = base {
             chart
