@@ -413,8 +413,9 @@ struct Progress {
     recent: std::collections::VecDeque<TrainingEpisode>,
     /// When a plain line last went out (off a terminal).
     last_line: std::time::Instant,
-    /// When this process started on its episodes, and how many were done before it.
-    started: (std::time::Instant, u32),
+    /// When the trainer's first update was seen, and the episode then: the ETA is taken
+    /// from the pace since (seed episodes run far faster than online ones).
+    training_since: Option<(std::time::Instant, u32)>,
     total: u32,
 }
 
@@ -439,7 +440,7 @@ impl Progress {
             bar,
             recent: std::collections::VecDeque::with_capacity(RECENT),
             last_line: std::time::Instant::now(),
-            started: (std::time::Instant::now(), 0),
+            training_since: None,
             total: 0,
         }
     }
@@ -452,9 +453,12 @@ impl Progress {
         format!("last {n}: success {wins}/{n}, operator in {helped}/{n}")
     }
 
-    /// The time left at this process's pace so far, evaluations included.
+    /// The time left at the pace since training began, evaluations included; none while
+    /// the seed episodes run.
     fn eta(&self, index: u32) -> String {
-        let (since, first) = self.started;
+        let Some((since, first)) = self.training_since else {
+            return "eta after the seed episodes".to_owned();
+        };
         let done = index.saturating_sub(first);
         if done == 0 || index >= self.total {
             return "eta -".to_owned();
@@ -483,7 +487,6 @@ impl Progress {
 impl Observer for Progress {
     fn start(&mut self, done: u32, total: u32) {
         self.total = total;
-        self.started = (std::time::Instant::now(), done);
         if let Some(bar) = &self.bar {
             bar.set_prefix("episodes");
             bar.set_length(u64::from(total));
@@ -497,6 +500,9 @@ impl Observer for Progress {
         how: Option<TrainingEpisode>,
         counters: host_learner::learner::Counters,
     ) {
+        if self.training_since.is_none() && counters.critic_steps > 0 {
+            self.training_since = Some((std::time::Instant::now(), index));
+        }
         if let Some(how) = how {
             if self.recent.len() == RECENT {
                 self.recent.pop_front();
@@ -1405,6 +1411,34 @@ pub fn policy(command: &PolicyCommand) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_eta_waits_for_training_and_then_counts_from_its_pace() {
+        let mut progress = Progress::new();
+        progress.start(0, 100);
+        let idle = host_learner::learner::Counters::default();
+        let how = Some(TrainingEpisode {
+            success: true,
+            intervened: false,
+        });
+        progress.episode(10, how, idle);
+        // Seed episodes run far faster than online ones: no estimate from their pace.
+        assert_eq!(progress.eta(10), "eta after the seed episodes");
+        let training = host_learner::learner::Counters {
+            critic_steps: 5,
+            ..idle
+        };
+        progress.episode(51, how, training);
+        assert_eq!(progress.training_since.map(|t| t.1), Some(51));
+        std::thread::sleep(Duration::from_millis(20));
+        let eta = progress.eta(52);
+        assert!(eta.starts_with("eta ") && eta != "eta -", "{eta}");
+        assert_eq!(progress.eta(100), "eta -");
+        assert_eq!(
+            progress.recent_rates(),
+            "last 2: success 2/2, operator in 0/2"
+        );
+    }
 
     #[test]
     fn each_ablation_is_its_name_and_the_episode_ones_change_only_their_key() {
