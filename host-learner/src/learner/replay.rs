@@ -897,17 +897,30 @@ impl ReplayStore {
                 "no trainable transitions to sample".to_owned(),
             ));
         }
+        let mut out = Vec::with_capacity(count);
+        self.read_drawn(&self.eligible[..limit], count, rng, &mut out)?;
+        Ok(out)
+    }
+
+    /// Appends `count` rows drawn uniformly with replacement from `ids` to `out`, each
+    /// checked against the shapes: one draw, then one read, per row.
+    fn read_drawn(
+        &self,
+        ids: &[i64],
+        count: usize,
+        rng: &mut LearnerRng,
+        out: &mut Vec<Transition>,
+    ) -> Result<()> {
         let mut stmt = self
             .conn
             .prepare_cached(&format!("{SELECT_TRANSITION} WHERE id = ?1"))?;
-        let mut out = Vec::with_capacity(count);
         for _ in 0..count {
-            let id = self.eligible[rng.index(limit)];
+            let id = ids[rng.index(ids.len())];
             let t = stmt.query_row([id], read_row)?;
             t.check(&self.shapes)?;
             out.push(t);
         }
-        Ok(out)
+        Ok(())
     }
 
     /// Symmetric sampling (RLPD, HIL-SERL): of `count` transitions of the complete
@@ -933,15 +946,12 @@ impl ReplayStore {
             ((intervened_fraction.clamp(0.0, 1.0) * count as f64).round() as usize).min(count)
         };
         let mut out = self.sample_first(rng, count - from_intervened, limit)?;
-        let mut stmt = self
-            .conn
-            .prepare_cached(&format!("{SELECT_TRANSITION} WHERE id = ?1"))?;
-        for _ in 0..from_intervened {
-            let id = self.eligible_intervened[rng.index(intervened_limit)];
-            let t = stmt.query_row([id], read_row)?;
-            t.check(&self.shapes)?;
-            out.push(t);
-        }
+        self.read_drawn(
+            &self.eligible_intervened[..intervened_limit],
+            from_intervened,
+            rng,
+            &mut out,
+        )?;
         Ok(out)
     }
 
