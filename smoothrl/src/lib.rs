@@ -6,6 +6,8 @@
 //! * [`report`]: a run's report (JSON, CSV, the learning-curve plot);
 //! * [`study`]: many runs pooled, with intervals, tables and plots;
 //! * [`export`]: a run's replay as a dataset (LeRobotDataset v3.0);
+//! * [`record`]: episodes played again from a checkpoint, as recordings for the Rerun
+//!   viewer;
 //! * [`ladder`]: the checks a learner must pass, from a one-decision task up;
 //! * [`serve`]: the real-time host session with the actor in the loop, learning or not;
 //! * [`cli`]: the subcommands, which choose the environment (the simulator's tasks, or a
@@ -15,6 +17,7 @@
 pub mod cli;
 pub mod export;
 pub mod ladder;
+pub mod record;
 pub mod report;
 pub mod run;
 pub mod serve;

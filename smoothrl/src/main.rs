@@ -24,6 +24,10 @@ enum Command {
     Eval(EvalArgs),
     /// What a run's critic knows: calibration, action ranking, the actor loss's terms.
     Diagnose(DiagnoseArgs),
+    /// Play chosen episodes of a run again from its checkpoint and write each as a Rerun
+    /// recording (`.rrd`): paths, chunk regions, reference and issued actions,
+    /// interventions, the critics' Q and the limiter's clamps.
+    Record(cli::record::RecordArgs),
     /// Print a finished run's table and draw its CSV and learning curve again.
     Report(ReportArgs),
     /// Serve the actor (or the base policy) to a real-time controller process over TCP:
@@ -77,6 +81,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Train(args)) => train(&args),
         Some(Command::Eval(args)) => eval(&args),
         Some(Command::Diagnose(args)) => diagnose(&args),
+        Some(Command::Record(args)) => cli::record::record(&args),
         Some(Command::Report(args)) => report(&args),
         Some(Command::Serve(command)) => serve(command),
         Some(Command::Replay(command)) => replay(&command),

@@ -19,7 +19,7 @@
 //!    `.deps/python-openpi`: the `openpi` crate's golden and interoperability tests run
 //!    openpi's own msgpack-numpy and the packaged policy server. A folder of their own, so
 //!    their dependencies never replace the versions `cantools` was installed with.
-//! 6. `pkg-config` and `libudev-dev` (Linux): the gamepad of `host-operator` (gilrs, in
+//! 7. `pkg-config` and `libudev-dev` (Linux): the gamepad of `host-operator` (gilrs, in
 //!    the default build) links libudev and finds it with pkg-config at build time.
 //!
 //! For `cargo xtask train` only step 1 runs ([`for_training`]): training needs libtorch
@@ -28,16 +28,20 @@
 //!
 //! For the test suite only ([`for_tests`], not for training):
 //!
-//! 7. the `thumbv7em-none-eabihf` Rust target (`rustup target add`) and Debian's
+//! 8. the `thumbv7em-none-eabihf` Rust target (`rustup target add`) and Debian's
 //!    `qemu-system-arm` (QEMU's ARM system emulator: the `mps2-an500` Cortex-M7 board
 //!    model and its few shared libraries): the Cortex-M7 firmware (`cortex-m7/`) is built
 //!    for that target and run on that model. Neither is an error when it cannot be had:
 //!    the step says it skipped, and why.
 //!
+//! 9. python `rerun-sdk` in `.deps/python-rerun`, where the Rust toolchain is new enough
+//!    for the `rerun` crate (1.95): the recordings' test (`smoothrl record`, built with the
+//!    `rerun` feature) reads the files back with Rerun's own reader.
+//!
 //! For `cargo xtask bench-compare executor` only ([`ensure_ruckig`]):
 //!
-//! 8. python `ruckig` in `.deps/python`: the jerk-limited trajectory generator the
-//!    executor's decision frame is compared with.
+//! 10. python `ruckig` in `.deps/python`: the jerk-limited trajectory generator the
+//!     executor's decision frame is compared with.
 
 use crate::process::{cargo, checked, quiet_stdout, say, status, which};
 use crate::system_packages::{self, Consent, Need};
@@ -61,6 +65,9 @@ pub struct Environment {
     pub fuzzer: Result<(), String>,
     /// QEMU's ARM system emulator, with the Cortex-M target installed, or why not.
     pub cortex_m: Result<PathBuf, String>,
+    /// A Rust new enough for the `rerun` crate and Python's `rerun-sdk` to read its
+    /// recordings back, or why not.
+    pub rerun: Result<(), String>,
 }
 
 /// The Rust target of the Cortex-M7 firmware (Cortex-M4F/M7, hard-float ABI).
@@ -73,6 +80,10 @@ pub fn for_tests(root: &Path, consent: Consent) -> Result<Environment> {
         why: "runs the Cortex-M7 firmware on QEMU's mps2-an500 board model",
     });
     let mut env = run_with(root, consent, qemu_arm.into_iter().collect())?;
+    env.rerun = ensure_rerun(root)?;
+    if let Err(reason) = &env.rerun {
+        say(format!("rerun: {reason}"));
+    }
     env.cortex_m = ensure_cortex_m();
     match &env.cortex_m {
         Ok(qemu) => say(format!(
@@ -179,6 +190,7 @@ fn run_with(root: &Path, consent: Consent, extra: Vec<Need>) -> Result<Environme
         vm,
         fuzzer,
         cortex_m: Err("set up for the test suite only (`cargo xtask setup` or `test`)".into()),
+        rerun: Err("set up for the test suite only (`cargo xtask setup` or `test`)".into()),
     })
 }
 
@@ -320,6 +332,54 @@ fn ensure_pyarrow(root: &Path) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The PyPI package that reads `smoothrl record`'s files back, pinned to the version of
+/// the `rerun` crate that writes them.
+pub const RERUN_PACKAGE: &str = "rerun-sdk==0.36.3";
+
+/// The oldest Rust the `rerun` crate builds with.
+const RERUN_RUST: (u32, u32) = (1, 95);
+
+/// What the recordings' test needs (test suite only): a Rust of at least [`RERUN_RUST`]
+/// (else why not, and the step is skipped), and Python's `rerun-sdk` under
+/// `.deps/python-rerun`, a folder of its own (it brings its own numpy and pyarrow),
+/// installed with pip when missing.
+fn ensure_rerun(root: &Path) -> Result<Result<(), String>> {
+    let rustc = std::env::var("RUSTC").unwrap_or_else(|_| "rustc".to_owned());
+    let version = quiet_stdout(Command::new(&rustc).arg("--version")).unwrap_or_default();
+    let release = version.split_whitespace().nth(1).and_then(|v| {
+        let mut parts = v.split('.').map(str::parse::<u32>);
+        Some((parts.next()?.ok()?, parts.next()?.ok()?))
+    });
+    match release {
+        Some(r) if r >= RERUN_RUST => {}
+        _ => {
+            return Ok(Err(format!(
+                "the `rerun` crate needs Rust {}.{} or newer; `{rustc} --version` says {:?}",
+                RERUN_RUST.0,
+                RERUN_RUST.1,
+                version.trim()
+            )));
+        }
+    }
+    let target = root.join(".deps/python-rerun");
+    if target.join("rerun_sdk").is_dir() {
+        say(format!("rerun-sdk: {} found", target.display()));
+        return Ok(Ok(()));
+    }
+    say(format!(
+        "rerun-sdk: installing {RERUN_PACKAGE} from PyPI into {}",
+        target.display()
+    ));
+    if !pip_install("python3", &target, &[RERUN_PACKAGE])? {
+        bail!(
+            "rerun-sdk: `python3 -m pip install --target {} {RERUN_PACKAGE}` failed; the \
+             recordings' test reads them back with it",
+            target.display()
+        );
+    }
+    Ok(Ok(()))
 }
 
 /// The PyPI packages of openpi's client and server, pinned: the `openpi` crate's tests

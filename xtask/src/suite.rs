@@ -153,6 +153,34 @@ pub fn test(root: &Path, consent: Consent) -> Result<()> {
     suite.run("unit, integration and doc tests", || {
         counted(cargo().current_dir(root).args(["test", "--workspace"]))
     });
+    match &env.rerun {
+        Ok(()) => suite.run(
+            "Rerun recordings (smoothrl --features rerun), read back with rerun-sdk",
+            || {
+                plain(cargo().current_dir(root).args([
+                    "clippy",
+                    "--package",
+                    "smoothrl",
+                    "--features",
+                    "rerun",
+                    "--all-targets",
+                    "--",
+                    "-D",
+                    "warnings",
+                ]))?;
+                counted(cargo().current_dir(root).args([
+                    "test",
+                    "--package",
+                    "smoothrl",
+                    "--features",
+                    "rerun",
+                    "--test",
+                    "record",
+                ]))
+            },
+        ),
+        Err(reason) => suite.skip("Rerun recordings", reason),
+    }
     suite.run(
         "no_std proof (firmware-core + protocol, no std/alloc)",
         || plain(&mut nostd_proof(root, false)),

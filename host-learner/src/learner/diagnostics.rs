@@ -325,6 +325,17 @@ fn q_mean_spread(learner: &Learner, batch: &Batch) -> (Vec<f64>, Vec<f64>) {
     })
 }
 
+/// The critics' value of each transition's own, executed action: the ensemble mean of `Q`
+/// and its standard deviation across the members, one pair per row, in order.
+pub fn ensemble_q(learner: &Learner, rows: &[Transition]) -> super::Result<Vec<(f64, f64)>> {
+    let mut out = Vec::with_capacity(rows.len());
+    for rows in rows.chunks(256) {
+        let (mean, spread) = q_mean_spread(learner, &batch_of(learner, rows)?);
+        out.extend(mean.into_iter().zip(spread));
+    }
+    Ok(out)
+}
+
 fn calibration(learner: &Learner, held_out: &[HeldOutDecision]) -> super::Result<Calibration> {
     if held_out.is_empty() {
         return Ok(Calibration::default());
@@ -639,6 +650,21 @@ mod tests {
             let _ = weight.zero_();
             let _ = bias.fill_(f64::from(value));
         });
+    }
+
+    #[test]
+    fn ensemble_q_gives_every_row_its_value_across_batches() {
+        let learner = tiny_learner();
+        // More rows than one batch of 256 takes, so the second batch is read as well.
+        let rows: Vec<Transition> = (0..300).map(|k| transition(k, 0.0, false, 0.1)).collect();
+        set_constant_critics(&learner, 0.75);
+        let q = ensemble_q(&learner, &rows).expect("Q of every row");
+        assert_eq!(q.len(), rows.len());
+        for (mean, spread) in q {
+            assert!((mean - 0.75).abs() < 1e-6, "mean {mean}");
+            assert!(spread.abs() < 1e-6, "spread {spread}");
+        }
+        assert!(ensemble_q(&learner, &[]).expect("no rows").is_empty());
     }
 
     #[test]

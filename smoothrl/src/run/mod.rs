@@ -62,7 +62,8 @@ use host_core::{Environment, Operator};
 use host_learner::learner::{Counters, LearnerError, ReplayStore, Shapes, ValidConfig};
 use host_learner::net_actor::{ActorSnapshot, PolicyNet};
 use report::write_report;
-use rollout::{Rollout, training_info};
+use rollout::Rollout;
+pub use rollout::{training_actor, training_info};
 use std::path::PathBuf;
 use std::rc::Rc;
 use std::sync::Arc;
@@ -214,7 +215,6 @@ async fn run(
 
     let mut rollout = Rollout {
         net: Rc::new(PolicyNet::new(&shapes, &config)),
-        noise_std: (config.exploration_noise * config.correction_bound) as f32,
         shapes,
         config,
         task: task.clone(),

@@ -16,7 +16,7 @@ use host_learner::net_actor::{ActorSnapshot, NetActor, PolicyNet};
 use std::rc::Rc;
 
 /// Training episode `index` of run `seed`, phased as seeding or online.
-pub(super) fn training_info(
+pub fn training_info(
     env: &dyn Environment,
     seed: u64,
     index: u32,
@@ -31,12 +31,29 @@ pub(super) fn training_info(
     info
 }
 
+/// The actor of a training episode: the base policy alone while seeding (`net` is then
+/// ignored), else `net` with the exploration noise the learner's configuration asks for,
+/// drawn from the episode's own seed, so that the episode played again draws it again.
+pub fn training_actor(info: &EpisodeInfo, net: &Rc<PolicyNet>, config: &ValidConfig) -> NetActor {
+    if info.phase == EpisodePhase::Seed {
+        return NetActor::new(None, None);
+    }
+    let noise_std = (config.exploration_noise * config.correction_bound) as f32;
+    let noise = (noise_std > 0.0).then(|| {
+        Exploration::new(
+            LearnerRng::from_seed(info.seed ^ EXPLORATION_NOISE),
+            noise_std,
+            config.exploration_correlation_frames as f32,
+        )
+    });
+    NetActor::new(Some(Rc::clone(net)), noise)
+}
+
 /// Process 1's own state: its copy of the actor and what it needs to run an episode.
 pub(super) struct Rollout {
     pub(super) net: Rc<PolicyNet>,
     pub(super) shapes: Shapes,
     pub(super) config: ValidConfig,
-    pub(super) noise_std: f32,
     pub(super) task: String,
     pub(super) seed: u64,
 }
@@ -56,24 +73,15 @@ impl Rollout {
         let config = &self.config;
         let online = index > config.seed_episodes;
         let info = training_info(env, self.seed, index, config.seed_episodes);
-        let mut actor = if online {
+        if online {
             link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
                 .await?;
             let newest = link.newest();
             if newest.actor_steps != self.net.actor_steps() || index == config.seed_episodes + 1 {
                 self.load(&newest)?;
             }
-            let noise = (self.noise_std > 0.0).then(|| {
-                Exploration::new(
-                    LearnerRng::from_seed(info.seed ^ EXPLORATION_NOISE),
-                    self.noise_std,
-                    self.config.exploration_correlation_frames as f32,
-                )
-            });
-            NetActor::new(Some(Rc::clone(&self.net)), noise)
-        } else {
-            NetActor::new(None, None)
-        };
+        }
+        let mut actor = training_actor(&info, &self.net, &self.config);
         let log = env.run_episode(&info, &mut actor, operator)?;
         drop(actor);
         operator.end(&info, log.outcome);
