@@ -301,6 +301,28 @@ print(json.dumps({"rows": rows, "static": static,
         for (entity, rows) in expected_rows(&want) {
             assert_eq!(got.rows.get(&entity), Some(&rows), "{entity}");
         }
+        for (episodes, says) in [("0", "numbered from 1"), ("1,x", "invalid value")] {
+            let o = smoothrl()
+                .args(["record", "--episodes", episodes, "--run"])
+                .arg(&run)
+                .output()
+                .expect("the binary runs");
+            assert!(!o.status.success());
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(err.contains(says), "--episodes {episodes}: {err}");
+        }
+        // A folder that is not a run: a short error, and nothing written into it.
+        let empty = dir.path().join("empty");
+        std::fs::create_dir(&empty).expect("a folder");
+        let o = smoothrl()
+            .args(["record", "--episodes", "1", "--run"])
+            .arg(&empty)
+            .output()
+            .expect("the binary runs");
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("checkpoint"), "{err}");
+        assert_eq!(std::fs::read_dir(&empty).expect("a folder").count(), 0);
         let o = smoothrl()
             .args(["record", "--evaluation", "--episodes", "999", "--run"])
             .arg(&run)

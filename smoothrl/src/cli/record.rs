@@ -32,7 +32,8 @@ pub struct RecordArgs {
     /// The run's ablation, for the conditions it changes (`no-operator`, `sync`).
     #[arg(long, value_enum, default_value = "default")]
     pub ablation: AblationArg,
-    /// Folder for the `.rrd` files [default: <run>/recordings].
+    /// Folder for the `.rrd` files (a recording of the same episode there is replaced)
+    /// [default: <run>/recordings].
     #[arg(long)]
     pub out: Option<PathBuf>,
 }

@@ -306,7 +306,10 @@ mod tests {
         let n = BUDGET as u32;
         assert_eq!(r.frames[0].frame, log.decisions[0].chunk.first_frame + n);
         let last = r.frames.last().expect("frames").frame;
-        assert!(last < log.end_frame && last + 2 * n > log.end_frame, "{last}");
+        assert!(
+            last < log.end_frame && last + 2 * n > log.end_frame,
+            "{last}"
+        );
         // Each report's frames, at the window after its decision's committed region.
         for report in &log.reports {
             let d = log
