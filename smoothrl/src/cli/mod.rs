@@ -1133,17 +1133,23 @@ pub struct DiagnoseArgs {
     pub json: bool,
 }
 
-/// `smoothrl diagnose`: what a run's checkpoint's critic knows, measured as the run does
-/// at its evaluation points (`run::diagnostics`): the checkpoint's actor is evaluated on
-/// the run seed's evaluation sets, and the replay's recent episodes are read.
-pub fn diagnose(args: &DiagnoseArgs) -> anyhow::Result<()> {
-    set_threads(2);
-    let ckpt = run::checkpoint_dir(&args.run);
+/// A run folder's checkpoint folder, its manifest, and its run's simulated task.
+pub fn run_checkpoint(run: &Path) -> anyhow::Result<(PathBuf, run::RunState, TaskKind)> {
+    let ckpt = run::checkpoint_dir(run);
     let state = run::read_run_state(&ckpt)?;
     let kind = TaskKind::ALL
         .into_iter()
         .find(|k| k.name() == state.task)
         .with_context(|| format!("{}: unknown task {:?}", ckpt.display(), state.task))?;
+    Ok((ckpt, state, kind))
+}
+
+/// `smoothrl diagnose`: what a run's checkpoint's critic knows, measured as the run does
+/// at its evaluation points (`run::diagnostics`): the checkpoint's actor is evaluated on
+/// the run seed's evaluation sets, and the replay's recent episodes are read.
+pub fn diagnose(args: &DiagnoseArgs) -> anyhow::Result<()> {
+    set_threads(2);
+    let (ckpt, state, kind) = run_checkpoint(&args.run)?;
     let simulator = match &args.config {
         Some(path) => load_run_config(path)?.episodes.simulator,
         None => SimulatorSettings::default(),

@@ -1,13 +1,12 @@
 //! `smoothrl record`: chosen episodes of a run played again from its checkpoint, each
 //! written as a recording for the Rerun viewer ([`crate::record`]).
 
-use crate::cli::{AblationArg, RunConfig, SimulatedEpisodes, load_run_config};
+use crate::cli::{AblationArg, RunConfig, SimulatedEpisodes, load_run_config, run_checkpoint};
 use crate::record::play::{EpisodeSet, play};
-use crate::run::{self, load_checkpoint};
+use crate::run::load_checkpoint;
 use anyhow::Context;
 use clap::Args;
 use hil_sim::host_core::{NoOperator, Operator};
-use hil_sim::tasks::TaskKind;
 use host_learner::learner::LearnerConfig;
 use std::path::PathBuf;
 
@@ -48,12 +47,7 @@ pub fn record(args: &RecordArgs) -> anyhow::Result<()> {
         anyhow::bail!("--episodes: name at least one episode");
     }
     tch::set_num_threads(1);
-    let ckpt = run::checkpoint_dir(&args.run);
-    let state = run::read_run_state(&ckpt)?;
-    let kind = TaskKind::ALL
-        .into_iter()
-        .find(|k| k.name() == state.task)
-        .with_context(|| format!("{}: unknown task {:?}", ckpt.display(), state.task))?;
+    let (ckpt, state, kind) = run_checkpoint(&args.run)?;
     let RunConfig { mut episodes, .. } = match &args.config {
         Some(path) => load_run_config(path)?,
         None => RunConfig::default(),
