@@ -29,6 +29,7 @@ fn main() -> anyhow::Result<()> {
         out: out.clone(),
         resume: false,
         sync_updates: true,
+        wait_tick: run::WAIT_TICK,
     };
     let started = std::time::Instant::now();
     let summary = run::train(&options, &mut env, &mut NoOperator, &mut Quiet)?;

@@ -174,6 +174,7 @@ fn options(out: &Path, episodes: u32, eval_at: Vec<u32>, busy: bool) -> RunOptio
         out: out.into(),
         resume: false,
         sync_updates: false,
+        wait_tick: smoothrl::run::WAIT_TICK,
     }
 }
 

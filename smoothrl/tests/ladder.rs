@@ -28,6 +28,7 @@ fn the_unchanged_learner_finds_the_contextual_tasks_best_correction_from_the_rew
         out: dir.path().to_owned(),
         resume: false,
         sync_updates: true,
+        wait_tick: run::WAIT_TICK,
     };
     let summary = run::train(
         &options,

@@ -538,6 +538,23 @@ impl Observer for Progress {
         }
     }
 
+    fn waiting(&mut self, after: u32, waited: Duration, counters: host_learner::learner::Counters) {
+        let text = format!(
+            "waiting {} for the trainer after episode {after} ({} so far)",
+            indicatif::HumanDuration(waited),
+            fmt_counters(counters)
+        );
+        match &self.bar {
+            Some(bar) => bar.set_message(text),
+            None => {
+                if self.last_line.elapsed() >= LINE_EVERY {
+                    println!("{text}");
+                    self.last_line = std::time::Instant::now();
+                }
+            }
+        }
+    }
+
     fn evaluating(&mut self, episodes: u32, done: usize, total: usize) {
         match &self.bar {
             Some(bar) => bar.set_message(format!("evaluating @{episodes}: {done}/{total}")),
@@ -643,6 +660,7 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         out: out.clone(),
         resume: args.resume,
         sync_updates: args.sync_updates,
+        wait_tick: run::WAIT_TICK,
     };
     run::validate(&options)?;
     writable_out(&out)?;

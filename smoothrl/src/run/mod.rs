@@ -73,6 +73,34 @@ use tch::Device;
 use tokio::sync::watch;
 use trainer::{Trainer, TrainerLink, TrainerProgress};
 
+/// How often a rollout waiting for its trainer says so ([`Observer::waiting`]), by default.
+pub const WAIT_TICK: Duration = Duration::from_secs(1);
+
+/// How a rollout says it is waiting: `tick` with the time waited so far, every `every`.
+pub(super) struct Waiting<'a> {
+    pub(super) every: Duration,
+    pub(super) tick: &'a mut dyn FnMut(Duration),
+}
+
+/// Awaits `work`, calling `tick` with the time waited so far every `every` until it is
+/// done: a log then shows a run that waits minutes for its trainer (the critics' initial
+/// fit, many updates per episode) as alive.
+async fn while_waiting<T>(
+    work: impl Future<Output = T>,
+    every: Duration,
+    tick: &mut dyn FnMut(Duration),
+) -> T {
+    let started = Instant::now();
+    tokio::pin!(work);
+    let mut ticks = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+    loop {
+        tokio::select! {
+            done = &mut work => return done,
+            _ = ticks.tick() => tick(started.elapsed()),
+        }
+    }
+}
+
 /// Everything a training run needs besides its environment and operator.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -91,6 +119,9 @@ pub struct RunOptions {
     pub resume: bool,
     /// Run the updates inline after each episode (exactly reproducible).
     pub sync_updates: bool,
+    /// How often a rollout that waits for its trainer tells the observer
+    /// ([`Observer::waiting`]); [`WAIT_TICK`] for a person.
+    pub wait_tick: Duration,
 }
 
 impl RunOptions {
@@ -145,6 +176,7 @@ pub fn train(
 ) -> RunResult<RunSummary> {
     validate(options)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
         .build()
         .map_err(|e| RunError::Trainer(format!("tokio runtime: {e}")))?;
     runtime.block_on(run(options, env, operator, observer))
@@ -242,8 +274,13 @@ async fn run(
             // Already in the replay (a resumed run): the trainer catches up on it.
             Some(&id) => (id, None),
             None => {
+                let mut waiting = |waited| observer.waiting(index - 1, waited, progress.counters());
+                let waiting = Waiting {
+                    every: options.wait_tick,
+                    tick: &mut waiting,
+                };
                 let (id, how) = rollout
-                    .episode(index, &mut link, env, operator, &mut replay)
+                    .episode(index, &mut link, env, operator, &mut replay, waiting)
                     .await
                     .map_err(|e| match e {
                         RunError::Learner(cause @ LearnerError::NonFinite { .. }) => {
@@ -264,7 +301,8 @@ async fn run(
         }
         observer.episode(index, how, progress.counters());
         if options.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
-            let snapshot = link.barrier().await?;
+            let mut waiting = |waited| observer.waiting(index, waited, progress.counters());
+            let snapshot = while_waiting(link.barrier(), options.wait_tick, &mut waiting).await?;
             rollout.load(&snapshot)?;
             let (mut point, logs) =
                 evaluate_logged(env, options.seed(), index, Some(&rollout.net), observer)?;
@@ -286,7 +324,9 @@ async fn run(
     let counters = match &link {
         TrainerLink::Inline(t) => t.learner.counters(),
         TrainerLink::Thread { .. } => {
-            link.barrier().await?;
+            let mut waiting =
+                |waited| observer.waiting(options.episodes, waited, progress.counters());
+            while_waiting(link.barrier(), options.wait_tick, &mut waiting).await?;
             progress.counters()
         }
     };
@@ -319,6 +359,7 @@ mod tests {
             out: out.to_owned(),
             resume: false,
             sync_updates,
+            wait_tick: WAIT_TICK,
         }
     }
 
@@ -456,6 +497,76 @@ mod tests {
         let regular = counters_after(6, 3, 2, 2);
         assert_eq!(summary.counters.critic_steps, regular.critic_steps + 9);
         assert_eq!(summary.counters.episodes, regular.episodes);
+    }
+
+    #[test]
+    fn waiting_on_work_ticks_until_it_is_done() {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .expect("a runtime");
+        let mut waited = Vec::new();
+        let slow = async {
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            7
+        };
+        let every = Duration::from_millis(20);
+        let out = runtime.block_on(while_waiting(slow, every, &mut |w| waited.push(w)));
+        assert_eq!(out, 7);
+        assert!(waited.len() >= 3, "{waited:?}");
+        assert!(waited[0] >= every && waited.windows(2).all(|w| w[0] <= w[1]));
+        // Work that is ready at once is never ticked for.
+        let mut ticks = 0;
+        runtime.block_on(while_waiting(async {}, every, &mut |_| ticks += 1));
+        assert_eq!(ticks, 0);
+    }
+
+    /// Records when the rollout said it was waiting.
+    #[derive(Default)]
+    struct Waits(Vec<(u32, Duration)>);
+
+    impl Observer for Waits {
+        fn waiting(&mut self, index: u32, waited: Duration, _: Counters) {
+            self.0.push((index, waited));
+        }
+    }
+
+    #[test]
+    fn a_rollout_waiting_for_the_initial_fit_says_so_while_it_waits() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        // A trainer on its own thread, ticking every 5 ms, and an initial fit that takes
+        // many ticks even on a fast machine.
+        let mut options = tiny(dir.path(), 5, vec![5], false);
+        options.wait_tick = Duration::from_millis(5);
+        options.config = tiny_config(LearnerConfig {
+            critic_prefit_iterations: 400,
+            max_trainer_lag: 0,
+            ..LearnerConfig::default()
+        });
+        let mut waits = Waits::default();
+        let started = Instant::now();
+        train(
+            &options,
+            &mut ScriptedEnvironment::default(),
+            &mut NoOperator,
+            &mut waits,
+        )
+        .expect("run");
+        let took = started.elapsed();
+        assert!(
+            took > 10 * options.wait_tick,
+            "the fit took only {took:?}: make it longer"
+        );
+        // The first online episode (4) waits for the fit after episode 3, and is told
+        // about the wait as it goes.
+        let after_seeding = waits.0.iter().filter(|(i, _)| *i == 3).count();
+        assert!(after_seeding >= 2, "{:?}", waits.0);
+        assert!(
+            waits
+                .0
+                .windows(2)
+                .all(|w| w[0].0 < w[1].0 || w[0].1 <= w[1].1)
+        );
     }
 
     #[test]

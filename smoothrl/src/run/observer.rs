@@ -3,6 +3,7 @@
 use super::EvalPoint;
 use host_learner::learner::Counters;
 use host_learner::learner::diagnostics::CriticDiagnostics;
+use std::time::Duration;
 
 /// How a training episode went, as a progress display tells it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,6 +21,11 @@ pub trait Observer {
     /// Episode `index` (1-based) is in the replay; how it went (`None`: it was already
     /// there, a resumed run catching up), the trainer's counters.
     fn episode(&mut self, _index: u32, _how: Option<TrainingEpisode>, _counters: Counters) {}
+    /// With `after` episodes appended, the rollout has been waiting `waited` for the
+    /// trainer (its initial fit, the updates it owes, an evaluation's catch-up); called
+    /// every [`super::RunOptions::wait_tick`] while it waits, with the trainer's counters
+    /// as last shared.
+    fn waiting(&mut self, _after: u32, _waited: Duration, _counters: Counters) {}
     /// An evaluation is running (`done` of `total` episodes).
     fn evaluating(&mut self, _episodes: u32, _done: usize, _total: usize) {}
     /// An evaluation point finished.

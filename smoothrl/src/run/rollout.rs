@@ -2,9 +2,9 @@
 //! the newest published actor (the base policy alone while seeding), its transitions
 //! built from the controller's execution reports and appended to the replay whole.
 
-use super::RunResult;
 use super::observer::TrainingEpisode;
 use super::trainer::TrainerLink;
+use super::{RunResult, Waiting, while_waiting};
 use host_core::{Environment, EpisodeInfo, EpisodePhase, Operator};
 use host_learner::exploration::Exploration;
 use host_learner::learner::seeds::EXPLORATION_NOISE;
@@ -69,13 +69,14 @@ impl Rollout {
         env: &mut dyn Environment,
         operator: &mut dyn Operator,
         replay: &mut ReplayStore,
+        waiting: Waiting<'_>,
     ) -> RunResult<(EpisodeId, TrainingEpisode)> {
         let config = &self.config;
         let online = index > config.seed_episodes;
         let info = training_info(env, self.seed, index, config.seed_episodes);
         if online {
-            link.wait_consumed(index.saturating_sub(1 + config.max_trainer_lag))
-                .await?;
+            let owed = index.saturating_sub(1 + config.max_trainer_lag);
+            while_waiting(link.wait_consumed(owed), waiting.every, waiting.tick).await?;
             let newest = link.newest();
             if newest.actor_steps != self.net.actor_steps() || index == config.seed_episodes + 1 {
                 self.load(&newest)?;
