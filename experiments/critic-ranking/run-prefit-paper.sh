@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The initial fit on Algorithm 1's schedule (prefit-paper.toml), check 2's setting: toss,
-# 150 episodes, seeds 0 and 1 side by side, then `smoothrl diagnose` on each (about 40
-# minutes a run on a 2-core machine). Resumable: a run whose report is final is skipped.
+# 150 episodes, seeds 0 and 1 side by side, then `smoothrl diagnose` on each (72 minutes
+# a run on a 2-core machine with the test suite beside). Resumable: a finished run is skipped.
 # Usage: experiments/critic-ranking/run-prefit-paper.sh [SMOOTHRL]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
