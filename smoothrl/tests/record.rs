@@ -41,19 +41,7 @@ mod with_rerun {
 
     /// A tiny toss run of 6 episodes (3 seed episodes, the operator stepping in).
     fn tiny_run(dir: &Path) -> PathBuf {
-        let config = dir.join("tiny.toml");
-        std::fs::write(&config, TINY).expect("config");
-        let out = dir.join("run");
-        let o = smoothrl()
-            .args(["train", "--task", "toss", "--seed", "3", "--episodes", "6"])
-            .args(["--eval-at", "6", "--sync-updates", "--config"])
-            .arg(&config)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .expect("the binary runs");
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        out
+        super::common::train_tiny(dir, TINY, 3, 6)
     }
 
     /// `python3` that imports `rerun` from `.deps/python-rerun` (or `RERUN_PYTHONPATH`),

@@ -11,30 +11,14 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 mod common;
-use common::{in_process_controller, smoothrl, start_serve};
+use common::{in_process_controller, smoothrl, start_serve, train_tiny};
 
 const TINY: &str = "hidden_layers = 1\nhidden_width = 32\ncritics = 3\nbatch_size = 16\n\
                     seed_episodes = 2\ncritic_iterations_per_episode = 2\nactor_delay = 1\n";
 
 /// A checkpoint of a tiny run whose actor has taken some steps.
 fn tiny_checkpoint(dir: &Path) -> PathBuf {
-    let config = dir.join("tiny.toml");
-    std::fs::write(&config, TINY).expect("config");
-    let out = dir.join("run");
-    let output = smoothrl()
-        .args(["train", "--task", "toss", "--seed", "2", "--episodes", "4"])
-        .args(["--eval-at", "4", "--sync-updates", "--config"])
-        .arg(&config)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("train runs");
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    out.join("checkpoint")
+    train_tiny(dir, TINY, 2, 4).join("checkpoint")
 }
 
 /// Runs `smoothrl serve ARGS` against an in-process real-time controller; returns its

@@ -43,9 +43,6 @@ pub fn record(args: &RecordArgs) -> anyhow::Result<()> {
     if !cfg!(feature = "rerun") {
         return Err(without_rerun());
     }
-    if args.episodes.is_empty() {
-        anyhow::bail!("--episodes: name at least one episode");
-    }
     tch::set_num_threads(1);
     let (ckpt, state, kind) = run_checkpoint(&args.run)?;
     let RunConfig { mut episodes, .. } = match &args.config {

@@ -34,7 +34,9 @@ pub mod rrd;
 
 use hil_sim::geometry::Vec3;
 use hil_sim::host_core::EpisodeLog;
-use hil_sim::layout::{Effector, LEFT_GRIPPER, RIGHT_GRIPPER, position};
+use hil_sim::layout::{
+    Action, BUDGET, Effector, LEFT_GRIPPER, RIGHT_GRIPPER, position, state_position,
+};
 use hil_sim::protocol::{ClampCounts, Intervention, Outcome};
 
 /// A point in the world frame, metres.
@@ -187,16 +189,16 @@ impl EpisodeRecording {
         homes: [Vec3; 2],
         values: Vec<ChunkValue>,
     ) -> Result<Self, RecordError> {
-        let world = |action: &hil_sim::layout::Action, arm: usize| -> Point {
-            let p = homes[arm] + position(action, ARMS[arm].effector());
-            [p[0] as f32, p[1] as f32, p[2] as f32]
+        let n = BUDGET;
+        let point = |p: Vec3| -> Point { [p[0] as f32, p[1] as f32, p[2] as f32] };
+        let world = |action: &Action, arm: usize| {
+            point(homes[arm] + position(action, ARMS[arm].effector()))
         };
-        let per_arm = |action: &hil_sim::layout::Action| [world(action, 0), world(action, 1)];
-        let grippers = |action: &hil_sim::layout::Action| ARMS.map(|arm| action.0[arm.gripper()]);
+        let per_arm = |action: &Action| [world(action, 0), world(action, 1)];
+        let grippers = |action: &Action| ARMS.map(|arm| action.0[arm.gripper()]);
         let mut chunks = Vec::with_capacity(log.decisions.len());
         for d in &log.decisions {
             let frames = &d.chunk.frames;
-            let n = hil_sim::layout::BUDGET;
             let region = |range: core::ops::Range<usize>| {
                 [0, 1].map(|arm| {
                     frames[range.clone()]
@@ -205,11 +207,8 @@ impl EpisodeRecording {
                         .collect()
                 })
             };
-            let state = &d.request.state.0;
             let measured = [0, 1].map(|arm| {
-                let b = ARMS[arm].effector().base();
-                let h = homes[arm];
-                [0, 1, 2].map(|k| (h[k] + f64::from(state[b + k])) as f32)
+                point(homes[arm] + state_position(&d.request.state, ARMS[arm].effector()))
             });
             chunks.push(ChunkRegions {
                 seq: d.request.seq,
@@ -229,7 +228,6 @@ impl EpisodeRecording {
                 .iter()
                 .find(|d| d.request.seq == report.seq)
                 .ok_or(RecordError::ReportWithoutDecision { seq: report.seq })?;
-            let n = report.issued.len();
             let start = decision.chunk.first_frame.saturating_add(n as u32);
             clamps.push(WindowClamps {
                 frame: start,
@@ -277,7 +275,7 @@ mod tests {
     use super::*;
     use hil_sim::environment::SimEnvironment;
     use hil_sim::host_core::{Environment, NoOperator};
-    use hil_sim::layout::{BUDGET, HORIZON};
+    use hil_sim::layout::HORIZON;
     use hil_sim::tasks::TaskKind;
     use host_learner::net_actor::NetActor;
 

@@ -22,6 +22,42 @@ pub fn smoothrl() -> Command {
     Command::new(env!("CARGO_BIN_EXE_smoothrl"))
 }
 
+/// A tiny toss run in `dir/run` with learner keys `config`: `--seed seed --episodes
+/// episodes`, evaluated at the last episode, updates inline (so it repeats exactly).
+pub fn train_tiny(
+    dir: &std::path::Path,
+    config: &str,
+    seed: u64,
+    episodes: u32,
+) -> std::path::PathBuf {
+    let file = dir.join("tiny.toml");
+    std::fs::write(&file, config).expect("config");
+    let out = dir.join("run");
+    let (seed, episodes) = (seed.to_string(), episodes.to_string());
+    let output = smoothrl()
+        .args([
+            "train",
+            "--task",
+            "toss",
+            "--seed",
+            &seed,
+            "--episodes",
+            &episodes,
+        ])
+        .args(["--eval-at", &episodes, "--sync-updates", "--config"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("train runs");
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    out
+}
+
 /// The simulated toss policy served over openpi's protocol on loopback until dropped.
 pub struct PolicyServer {
     /// `ws://127.0.0.1:PORT`.
