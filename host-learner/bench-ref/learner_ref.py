@@ -7,8 +7,10 @@ ensemble layer is one baddbmm, the target path runs under torch.no_grad, the cri
 weights take no gradient in the actor step, Adam is the fused CPU kernel, and the
 process uses a fixed number of intra-op threads.
 
-It also measures the machine's sgemm rate (one large square matmul) and counts each
-step's matmul FLOPs from the shapes, and prints one JSON object on stdout:
+It also measures the machine's sgemm rate (one large square matmul), the rate of the
+products the steps are made of as the learner runs them (one intra-op thread each,
+`--threads` at once), and counts each step's matmul FLOPs from the shapes, and prints one
+JSON object on stdout:
     python3 learner_ref.py [--threads 2] [--warmup 5] [--iters 20]
 """
 
@@ -228,6 +230,55 @@ def sgemm_rate(size=2048, reps=20):
     return 2 * size**3 / best / 1e9
 
 
+def layer_product_rate(threads, reps=20, inner=10):
+    """GFLOP/s of one thread's products of the steps' hidden-layer shape (batch 256, width
+    512: the forward, the weight gradient and the input gradient orientations), with
+    `threads` threads at once, each at one intra-op thread, as the learner runs its critics
+    member by member: the best of `reps`. No fp32 step built on these products can run
+    faster than its FLOPs at `threads` times this rate."""
+    import threading
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    operands = [
+        (torch.randn(BATCH, WIDTH), torch.randn(WIDTH, WIDTH), torch.randn(BATCH, WIDTH))
+        for _ in range(threads)
+    ]
+    start = threading.Barrier(threads + 1)
+    done = threading.Barrier(threads + 1)
+    stop = [False]
+
+    def work(x, w, g):
+        torch.set_num_threads(1)
+        out, w_grad, x_grad = torch.empty(BATCH, WIDTH), torch.empty(WIDTH, WIDTH), torch.empty(BATCH, WIDTH)
+        while True:
+            start.wait()
+            if stop[0]:
+                return
+            for _ in range(inner):
+                torch.mm(x, w, out=out)
+                torch.mm(x.t(), g, out=w_grad)
+                torch.mm(g, w.t(), out=x_grad)
+            done.wait()
+
+    workers = [threading.Thread(target=work, args=ops) for ops in operands]
+    for worker in workers:
+        worker.start()
+    best = math.inf
+    for _ in range(reps + 1):
+        t0 = time.perf_counter()
+        start.wait()
+        done.wait()
+        best = min(best, time.perf_counter() - t0)
+    stop[0] = True
+    start.wait()
+    for worker in workers:
+        worker.join()
+    torch.set_num_threads(previous)
+    flops = inner * 3 * 2 * BATCH * WIDTH * WIDTH
+    return flops / best / 1e9
+
+
 def time_step(step, batch, warmup, iters):
     for _ in range(warmup):
         step(batch)
@@ -254,6 +305,7 @@ def main():
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "sgemm_gflops": sgemm_rate(),
+        "layer_gflops_per_thread": layer_product_rate(args.threads),
         "flops": step_flops(),
         "critic_step": time_step(learner.critic_step, batch, args.warmup, args.iters),
         "actor_step": time_step(learner.actor_step, batch, args.warmup, args.iters),

@@ -277,7 +277,44 @@ pub fn run(root: &Path, args: &[String]) -> Result<()> {
         "times are medians per step; ref/ours > 1 means ours is faster; floor = matmul FLOPs / \
          sgemm rate, and a/floor = floor / a's time"
     );
+    let per_thread = reference_passes
+        .iter()
+        .filter_map(|pass| pass["layer_gflops_per_thread"].as_f64())
+        .fold(f64::NAN, f64::max);
+    if per_thread.is_finite() && per_thread > 0.0 {
+        println!();
+        println!(
+            "products alone: {per_thread:.1} GFLOP/s per thread at the steps' 256 × 512 × 512 \
+             layer products, {} threads at once (best pass); no fp32 step made of them is faster \
+             than its FLOPs at that rate:",
+            options.threads
+        );
+        for step in STEPS {
+            let flops = first["flops"][step].as_f64().unwrap_or(f64::NAN);
+            let reference = best(&reference_passes, step)?;
+            println!(
+                "{}",
+                product_bound_row(step, flops, per_thread, options.threads, reference)
+            );
+        }
+    }
     Ok(())
+}
+
+/// The time of `step`'s products alone, at `per_thread` GFLOP/s on each of `threads`
+/// threads, and the most `reference / ours` could then be.
+fn product_bound_row(
+    step: &str,
+    flops: f64,
+    per_thread: f64,
+    threads: u64,
+    reference: Timing,
+) -> String {
+    let products_ms = flops / (per_thread * 1e9 * threads as f64) * 1e3;
+    format!(
+        "{step:<12} products {products_ms:>6.1} ms: ref/ours at most {:.2}x",
+        reference.median_ms / products_ms
+    )
 }
 
 #[cfg(test)]
@@ -326,5 +363,20 @@ mod tests {
         assert!(row.contains("100.0 ms"), "{row}");
         assert!(row.contains("2.00x"), "{row}");
         assert!(row.contains("50 %") && row.contains("25 %"), "{row}");
+        // 10 GFLOP on 2 threads of 50 GFLOP/s: 100 ms of products, against 150 ms.
+        let bound = product_bound_row(
+            "critic_step",
+            10e9,
+            50.0,
+            2,
+            Timing {
+                median_ms: 150.0,
+                min_ms: 140.0,
+            },
+        );
+        assert!(
+            bound.contains("100.0 ms") && bound.contains("1.50x"),
+            "{bound}"
+        );
     }
 }

@@ -35,6 +35,9 @@ pub struct Batch {
     pub next_committed: Tensor,
     /// 1 where the transition ends its episode, `[B, 1]`.
     pub done: Tensor,
+    /// 1 where the operator intervened on the chunk (its `executed` frames are the
+    /// operator's), `[B, 1]`.
+    pub intervened: Tensor,
 }
 
 impl Batch {
@@ -103,11 +106,17 @@ impl Batch {
                 rows.iter().map(|r| f32::from(u8::from(r.done))).collect(),
                 1,
             ),
+            intervened: column(
+                rows.iter()
+                    .map(|r| f32::from(u8::from(r.intervened)))
+                    .collect(),
+                1,
+            ),
         })
     }
 
     /// A batch of random values of the right shapes (benchmarks and tests): rewards in
-    /// {0, 1}, about one transition in ten terminal.
+    /// {0, 1}, about one transition in ten terminal and another one in ten intervened.
     pub fn synthetic(shapes: &Shapes, size: usize, rng: &mut LearnerRng, device: Device) -> Self {
         let b = size as i64;
         let n = shapes.region_frames as i64;
@@ -131,6 +140,8 @@ impl Batch {
         let coin = normal(&[b, 1], 1.0);
         let reward = coin.gt(0.0).to_kind(Kind::Float);
         let done = coin.gt(1.28).to_kind(Kind::Float);
+        // From the same draw, so the batch's other values stay as they were.
+        let intervened = coin.lt(-1.28).to_kind(Kind::Float);
         Self {
             z,
             state,
@@ -144,6 +155,7 @@ impl Batch {
             next_reference,
             next_committed,
             done,
+            intervened,
         }
     }
 }

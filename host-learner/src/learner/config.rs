@@ -20,6 +20,10 @@ use std::path::{Path, PathBuf};
 /// and both grippers. Torso and head keep the base policy's actions.
 pub const S1_TRAINABLE_DIMS: [usize; protocol::s1::TRAINABLE] = protocol::s1::TRAINABLE_DIMS;
 
+/// Largest intervention margin `κ`: the return lost per bound of distance from the
+/// operator's frames. Returns lie in `[0, 1]`, so beyond 10 a margin row says nothing more.
+pub const MAX_INTERVENTION_MARGIN: f64 = 10.0;
+
 /// Most critic iterations of the initial fit (hours of updates on a CPU).
 pub const MAX_PREFIT_ITERATIONS: u32 = 1_000_000;
 
@@ -108,6 +112,12 @@ pub struct LearnerConfig {
     /// does. The operator's chunks are the replay's largest action contrast and a few
     /// per cent of it; this is how much of each critic and actor step sees them.
     pub intervened_fraction: f64,
+    /// `κ` of the intervention margin (`rule::margin_targets`): at each intervened chunk
+    /// of a batch, the actor's own execution frames are valued at the operator's TD
+    /// target less `κ` times their RMS distance from the operator's frames in units of
+    /// `correction_bound`, beside the regular rows. 0, the default, adds no row, as the
+    /// paper. At most [`MAX_INTERVENTION_MARGIN`].
+    pub intervention_margin: f64,
     /// The critics' initial fit: critic iterations (each a critic step and the soft
     /// target update) run once on the seed episodes, before the first regular update
     /// and the actor's first step. The paper's seed episodes "provide the critic with an
@@ -227,6 +237,7 @@ impl Default for LearnerConfig {
             smoothness_of: SmoothnessOf::Action,
             w_k: [0.1, 1.0, 1.0],
             intervened_fraction: 0.0,
+            intervention_margin: 0.0,
             critic_prefit_iterations: 0,
             seed_episodes: 50,
             exploration_noise: 0.0,
@@ -371,6 +382,12 @@ impl LearnerConfig {
         }
         non_negative("intervened_fraction", self.intervened_fraction)?;
         at_most_real("intervened_fraction", self.intervened_fraction, 1.0)?;
+        non_negative("intervention_margin", self.intervention_margin)?;
+        at_most_real(
+            "intervention_margin",
+            self.intervention_margin,
+            MAX_INTERVENTION_MARGIN,
+        )?;
         Ok(ValidConfig(self))
     }
 }
@@ -667,6 +684,8 @@ mod tests {
             "w_smooth = 1e300",
             "value_lower_bound = -1.0",
             "value_lower_bound = 11.0",
+            "intervention_margin = -0.5",
+            "intervention_margin = 10.5",
             "w_bc = nan",
             "batch_size = 0",
         ] {

@@ -7,6 +7,8 @@
 //! critic:  a'  = clamp( π⁻(z', s', ā') + clip(ε, ±c),  ā' ± b ),    ε ~ N(0, σ²)
 //!          y   = r + γ^{2n} (1 − done) · min_{i∈M} Q⁻_i(z', s', ã'[0,n), a'[n,2n))
 //!          L_Q = Σ_i mean_B ( Q_i(z, s, ã[0,n), a[n,2n)) − y )²
+//!          (κ > 0, `intervention_margin`: each intervened row adds the row
+//!           ( z, s, ã[0,n), π(z, s, ā)[n,2n) ) with target y − κ·rms(π − a)[n,2n) / b)
 //! actor:   L_π = − w_q · mean_i Q_i(z, s, sg[ã[0,n)], a[n,2n))   (or, guarded,
 //!                  − w_q · (mean_i Q_i − β·std_i Q_i) per sample: `value_lower_bound`)
 //!                + w_bc · ‖a − a_target‖²_[0,2n)
@@ -60,6 +62,8 @@ pub struct Rule {
     pub subset: usize,
     /// What the critics take for the committed region (the truncation's ablations).
     pub committed_input: CommittedInput,
+    /// `κ` of the intervention margin ([`margin_targets`]); 0 adds no row.
+    pub margin: f64,
     /// The actor loss's weights.
     pub actor: ActorWeights,
 }
@@ -76,6 +80,7 @@ impl Rule {
             critics: config.critics,
             subset: config.critic_subset,
             committed_input: config.committed_input,
+            margin: config.intervention_margin,
             actor: ActorWeights::new(config, shapes),
         }
     }
@@ -200,6 +205,33 @@ pub fn critic_loss_and_gradient(q: &[f32], y: &[f32], grad: &mut [f32]) -> (f64,
         *g = scale * d;
     }
     (loss / rows as f64, q_sum / rows as f64)
+}
+
+/// The targets of the intervention margin's rows (off in the paper's rule: `κ = 0`).
+///
+/// At an intervened chunk the operator's frames `a[n,2n)` were issued instead of the
+/// actor's, and their row keeps its TD target `y`. The margin adds a row for the actor's
+/// own choice there, `π(z, s, ā)[n,2n)` with the same `z, s, ã[0,n)`, valued at
+/// `y − κ·d`, where `d` is the RMS over frames and dims of `π − a` in units of the bound
+/// `b`. It is the large-margin loss of learning from demonstrations (DQfD), on the
+/// operator's corrections: the operator stepped in because the actor's choice was worse,
+/// by more the further it was from the correction, and by nothing where they agree. It
+/// gives the critics the one contrast the replay lacks, two actions at the same decision.
+///
+/// `y` is `[R, 1]`, `actor` and `operator` `[R, n, A]` for the `R` intervened rows.
+pub fn margin_targets(
+    y: &Tensor,
+    actor: &Tensor,
+    operator: &Tensor,
+    kappa: f64,
+    bound: f64,
+) -> Tensor {
+    let distance = ((actor - operator) / bound)
+        .square()
+        .mean_dim([1i64, 2].as_slice(), false, Kind::Float)
+        .sqrt()
+        .unsqueeze(1);
+    y - distance * kappa
 }
 
 // ---------------------------------------------------------------------------------------
@@ -680,6 +712,26 @@ mod tests {
         assert_eq!(
             max_abs(&(lower_bound_member_weights(&values.detach(), 0.0) - 1.0)),
             0.0
+        );
+    }
+
+    #[test]
+    fn the_margin_values_the_actors_frames_below_the_operators_by_their_distance() {
+        let y = Tensor::from_slice(&[0.5f32, 0.9]).view([2, 1]);
+        let operator = Tensor::zeros([2, 2, 3], (Kind::Float, Device::Cpu));
+        // Row 0 agrees with the operator; row 1 is off by the whole bound everywhere.
+        let actor = Tensor::cat(
+            &[
+                Tensor::zeros([1, 2, 3], (Kind::Float, Device::Cpu)),
+                Tensor::full([1, 2, 3], 0.05, (Kind::Float, Device::Cpu)),
+            ],
+            0,
+        );
+        let targets = margin_targets(&y, &actor, &operator, 0.3, 0.05);
+        let got = Vec::<f32>::try_from(targets.view([-1])).expect("floats");
+        assert!(
+            (got[0] - 0.5).abs() < 1e-6 && (got[1] - 0.6).abs() < 1e-6,
+            "{got:?}"
         );
     }
 

@@ -7,7 +7,7 @@ use super::backend::{Backend, Slot, Trained, optimiser_slots};
 use super::batch::Batch;
 use super::config::{Shapes, UpdateUnit, ValidConfig};
 use super::error::{LearnerError, Result};
-use super::nets::{Actor, CriticEnsemble, soft_update};
+use super::nets::{Actor, CriticArgs, CriticEnsemble, soft_update};
 use super::rng::LearnerRng;
 use super::rule::{self, ActorWeights, GatheredValue, Rule, ValueTerm};
 use super::seeds::LEARNER_STREAM;
@@ -281,7 +281,15 @@ impl Learner {
         let _threads = self.backend.step_threads();
         let (subset, noise) = self.draw_target_randomness(batch);
         let y = self.td_target(batch, &subset, &noise);
+        let target_mean = y.mean(Kind::Float).double_value(&[]);
         let x = self.critics.input(batch.critic_args());
+        let (x, y) = match self.margin_rows(batch, &y) {
+            Some((x_margin, y_margin)) => (
+                Tensor::cat(&[x, x_margin], 0),
+                Tensor::cat(&[y, y_margin], 0),
+            ),
+            None => (x, y),
+        };
         let step = self.critic_opt.begin_step();
         let critics = Trained {
             mlp: self.critics.mlp(),
@@ -293,8 +301,45 @@ impl Learner {
         CriticStats {
             loss,
             q_mean: q_sum / self.critics.members() as f64,
-            target_mean: y.mean(Kind::Float).double_value(&[]),
+            target_mean,
         }
+    }
+
+    /// The intervention margin's critic inputs and targets for `batch`'s intervened rows
+    /// ([`rule::margin_targets`]), the actor's own execution frames valued beside the
+    /// operator's; `None` when the margin is off or no row was intervened.
+    fn margin_rows(&self, batch: &Batch, y: &Tensor) -> Option<(Tensor, Tensor)> {
+        if self.rule.margin == 0.0 {
+            return None;
+        }
+        let rows = batch.intervened.view([-1]).gt(0.5).nonzero().view([-1]);
+        if rows.numel() == 0 {
+            return None;
+        }
+        let pick = |t: &Tensor| t.index_select(0, &rows);
+        let (z, state, reference) = (pick(&batch.z), pick(&batch.state), pick(&batch.reference));
+        let (committed, operator) = (pick(&batch.committed), pick(&batch.executed));
+        let n = self.rule.n;
+        let actor = tch::no_grad(|| {
+            self.backend
+                .target_chunk(&self.actor, &z, &state, &reference)
+                .narrow(1, n, n)
+        });
+        let targets = rule::margin_targets(
+            &pick(y),
+            &actor,
+            &operator,
+            self.rule.margin,
+            self.rule.bound,
+        );
+        let x = self.critics.input(CriticArgs {
+            z: &z,
+            state: &state,
+            committed: &committed,
+            executed: &actor,
+            reference: &reference,
+        });
+        Some((x, targets))
     }
 
     /// One gradient step of the actor on Eq. 5 (Algorithm 1, line 30) with the
@@ -816,6 +861,16 @@ mod tests {
 
     /// [`perturbed_learner_with`] and a batch of `rows` rows.
     fn perturbed_learner_on_rows(config: LearnerConfig, rows: usize) -> (Learner, Batch) {
+        perturbed_learner_on(config, rows, Device::Cpu)
+    }
+
+    /// [`perturbed_learner_on_rows`] on `device`: the same weights and the same batch on
+    /// any device, as every draw is made on the CPU from seeded streams.
+    fn perturbed_learner_on(
+        config: LearnerConfig,
+        rows: usize,
+        device: Device,
+    ) -> (Learner, Batch) {
         // 128 units: the 128 × 128 weight rows are updated row by row as each member's
         // backward ends, the smaller tensors staged (see `Slot`); both paths are checked.
         let config = LearnerConfig {
@@ -826,7 +881,7 @@ mod tests {
         let mut l = Learner::new(
             config.validate().expect("valid config"),
             tiny_shapes(),
-            Device::Cpu,
+            device,
         )
         .expect("learner");
         // From a stream of this test's own (libtorch's global generator is shared with
@@ -840,15 +895,65 @@ mod tests {
                         let mut values = vec![0f32; t.numel()];
                         rng.fill_normal(&mut values);
                         let noise = Tensor::from_slice(&values).reshape(t.size());
-                        t.copy_(&(noise * 0.5 + 0.5));
+                        t.copy_(&(noise * 0.5 + 0.5).to_device(device));
                     } else if name.starts_with("actor.out") {
                         t *= 300.0;
                     }
                 }
             }
         });
-        let batch = Batch::synthetic(&tiny_shapes(), rows, l.rng_mut(), Device::Cpu);
+        let batch = Batch::synthetic(&tiny_shapes(), rows, l.rng_mut(), device);
         (l, batch)
+    }
+
+    /// `--device cuda` runs the same rule: from the same weights, one critic step and then
+    /// one actor step on a CUDA learner (libtorch's operations and autograd) see the CPU
+    /// learner's gradients (its by-hand passes) on the same batch, and report the same
+    /// losses. It needs a CUDA device that libtorch sees; without one it says so and checks
+    /// nothing.
+    #[test]
+    fn the_cuda_steps_equal_the_cpu_steps_where_a_gpu_is_present() {
+        if !tch::Cuda::is_available() {
+            eprintln!("skipped: libtorch sees no CUDA device, so the CUDA steps went unchecked");
+            return;
+        }
+        let (mut cpu, cpu_batch) = perturbed_learner_on(tiny_config(), 8, Device::Cpu);
+        let (mut gpu, gpu_batch) = perturbed_learner_on(tiny_config(), 8, Device::Cuda(0));
+        assert_eq!(cpu.backend_mut().executor(), Executor::ByHand);
+        assert_eq!(gpu.backend_mut().executor(), Executor::Autograd);
+        let on_cpu = |opt: &Adam| -> Vec<(String, Tensor)> {
+            first_step_gradients(opt)
+                .into_iter()
+                .map(|(name, t)| (name, t.to_device(Device::Cpu)))
+                .collect()
+        };
+        let close = |a: f64, b: f64, what: &str| {
+            assert!(
+                (a - b).abs() <= 1e-4 * a.abs().max(1.0),
+                "{what}: cpu {a}, cuda {b}"
+            );
+        };
+        let (c, g) = (cpu.critic_step(&cpu_batch), gpu.critic_step(&gpu_batch));
+        assert_close(
+            &on_cpu(&gpu.critic_opt),
+            &on_cpu(&cpu.critic_opt),
+            "critic gradient on cuda",
+        );
+        close(c.loss, g.loss, "critic loss");
+        close(c.target_mean, g.target_mean, "target mean");
+        let (c, g) = (cpu.actor_step(&cpu_batch), gpu.actor_step(&gpu_batch));
+        assert_close(
+            &on_cpu(&gpu.actor_opt),
+            &on_cpu(&cpu.actor_opt),
+            "actor gradient on cuda",
+        );
+        for (a, b, what) in [
+            (c.loss, g.loss, "actor loss"),
+            (c.q, g.q, "value term"),
+            (c.bc, g.bc, "bc term"),
+        ] {
+            close(a, b, what);
+        }
     }
 
     /// Each way of computing the critics' and the actor's passes, and the rows of the
@@ -1038,6 +1143,77 @@ mod tests {
             (stats.target_mean - y_mean).abs() < 1e-5,
             "{stats:?} vs {y_mean}"
         );
+    }
+
+    /// The intervention margin: each intervened row adds a row for the actor's own
+    /// frames valued at the margin's target, and every executor's step is that loss's
+    /// gradient through autograd. A batch with no intervened row steps as without it.
+    #[test]
+    fn the_intervention_margin_adds_the_actors_rows_and_keeps_the_steps_exact() {
+        let config = LearnerConfig {
+            intervention_margin: 0.8,
+            ..tiny_config()
+        };
+        for (pass, rows) in PASSES {
+            let (mut fast, mut plain, mut batch) = fast_and_plain(config.clone(), pass, rows);
+            let marks: Vec<f32> = (0..rows).map(|r| f32::from(u8::from(r % 3 == 0))).collect();
+            batch.intervened = Tensor::from_slice(&marks).view([rows as i64, 1]);
+            let (subset, noise) = plain.draw_target_randomness(&batch);
+            let y = plain.td_target(&batch, &subset, &noise);
+            let picked =
+                Tensor::from_slice(&(0..rows as i64).filter(|r| r % 3 == 0).collect::<Vec<_>>());
+            let pick = |t: &Tensor| t.index_select(0, &picked);
+            let n = plain.rule().n;
+            let actor = tch::no_grad(|| {
+                plain
+                    .actor
+                    .forward(
+                        &pick(&batch.z),
+                        &pick(&batch.state),
+                        &pick(&batch.reference),
+                    )
+                    .narrow(1, n, n)
+            });
+            let y_margin =
+                rule::margin_targets(&pick(&y), &actor, &pick(&batch.executed), 0.8, 0.05);
+            plain.critic_opt.zero_grad();
+            let q = plain.critics.forward(batch.critic_args());
+            let (z, state, committed, reference) = (
+                pick(&batch.z),
+                pick(&batch.state),
+                pick(&batch.committed),
+                pick(&batch.reference),
+            );
+            let q_margin = plain.critics.forward(CriticArgs {
+                z: &z,
+                state: &state,
+                committed: &committed,
+                executed: &actor,
+                reference: &reference,
+            });
+            let loss = rule::critic_loss(
+                &Tensor::cat(&[q, q_margin], 1),
+                &Tensor::cat(&[&y, &y_margin], 0),
+            );
+            loss.backward();
+            let want = grads_of(&plain.critic_vs);
+            let stats = fast.critic_step(&batch);
+            assert_close(
+                &first_step_gradients(&fast.critic_opt),
+                &want,
+                &format!("critic gradient with the margin, {pass:?} on {rows} rows"),
+            );
+            assert!((stats.loss - loss.double_value(&[])).abs() < 1e-4 * stats.loss.abs().max(1.0));
+            // The margin's targets sit below the operator's wherever the actor differs.
+            assert!((&pick(&y) - &y_margin).min().double_value(&[]) > 0.0);
+        }
+        // No intervened row: the margin adds nothing.
+        let (mut with, mut batch) = perturbed_learner_with(config);
+        let (mut without, _) = perturbed_learner_with(tiny_config());
+        batch.intervened = Tensor::zeros([batch.size(), 1], (Kind::Float, Device::Cpu));
+        assert_eq!(with.critic_step(&batch), without.critic_step(&batch));
+        batch.intervened = Tensor::ones([batch.size(), 1], (Kind::Float, Device::Cpu));
+        assert_ne!(with.critic_step(&batch), without.critic_step(&batch));
     }
 
     #[test]

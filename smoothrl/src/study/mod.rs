@@ -14,7 +14,7 @@
 
 mod plots;
 
-use crate::report::{CheckpointResult, ChunkSmoothness, Report};
+use crate::report::{CheckpointResult, ChunkSmoothness, Report, TrainingBlock};
 use anyhow::{Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -221,6 +221,11 @@ pub struct ConditionSummary {
     pub checkpoints: Vec<CheckpointSummary>,
     /// Training curve per block of 10 episodes.
     pub training: Vec<TrainingSummary>,
+    /// Per seed, in seed order: the training episodes the operator intervened in, and
+    /// the training episodes run. The operator's data volume, which a comparison of
+    /// conditions has to state beside their success.
+    #[serde(default)]
+    pub interventions: Vec<(u32, u32)>,
 }
 
 /// The default method against another condition at the last common checkpoint.
@@ -325,7 +330,7 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                 })
             })
             .collect();
-        let mut blocks: BTreeMap<(u32, u32), Vec<&crate::report::TrainingBlock>> = BTreeMap::new();
+        let mut blocks: BTreeMap<(u32, u32), Vec<&TrainingBlock>> = BTreeMap::new();
         for run in &group {
             for b in &run.report.training {
                 blocks.entry((b.first, b.last)).or_default().push(b);
@@ -357,12 +362,23 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                 }
             })
             .collect();
+        let interventions = group
+            .iter()
+            .map(|run| {
+                let blocks = &run.report.training;
+                (
+                    blocks.iter().map(|b| b.intervened).sum(),
+                    blocks.iter().map(TrainingBlock::episodes).sum(),
+                )
+            })
+            .collect();
         conditions.push(ConditionSummary {
             seeds: group.iter().map(|r| r.seed).collect(),
             task,
             condition,
             checkpoints,
             training,
+            interventions,
         });
     }
     let gaps = gaps_of(&conditions);
@@ -503,6 +519,29 @@ impl StudySummary {
         }
         let _ = writeln!(
             t,
+            "\nOperator interventions during training: the episodes the operator stepped \
+             into, per run (mean over seeds, each seed's in brackets), and per 100 training \
+             episodes.\n"
+        );
+        let _ = writeln!(t, "| task | condition | episodes intervened | per 100 |");
+        let _ = writeln!(t, "|---|---|---|---|");
+        for c in &self.conditions {
+            let counts: Vec<f64> = c.interventions.iter().map(|&(n, _)| f64::from(n)).collect();
+            let intervened: u32 = c.interventions.iter().map(|r| r.0).sum();
+            let episodes: u32 = c.interventions.iter().map(|r| r.1).sum();
+            let each: Vec<String> = c.interventions.iter().map(|r| r.0.to_string()).collect();
+            let _ = writeln!(
+                t,
+                "| {} | {} | {:.1} ({}) | {:.1} |",
+                c.task,
+                c.condition,
+                mean(&counts),
+                each.join(", "),
+                100.0 * f64::from(intervened) / f64::from(episodes.max(1))
+            );
+        }
+        let _ = writeln!(
+            t,
             "\nSmoothness on the nominal set, right and left end effectors (RMS, mean over \
              seeds): base policy against the last checkpoint.\n"
         );
@@ -612,7 +651,7 @@ impl StudySummary {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::{Smoothness, TrainingBlock};
+    use crate::report::Smoothness;
 
     #[test]
     fn wilson_matches_the_textbook_values() {
@@ -735,6 +774,12 @@ mod tests {
         );
         assert!(table.contains("| toss | bc-only | 250 |"), "{table}");
         assert!(table.contains("-50 %"), "smoothness change: {table}");
+        // Each seed's operator stepped into 2 of its 3 training episodes.
+        assert_eq!(default.interventions, [(2, 3), (2, 3)]);
+        assert!(
+            table.contains("| toss | default | 2.0 (2, 2) | 66.7 |"),
+            "{table}"
+        );
         // The right end effector per chunk and across handovers: -50 %, -25 %, -75 %.
         assert!(
             table.contains(
