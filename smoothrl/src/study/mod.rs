@@ -243,6 +243,22 @@ pub struct Gap {
     pub interval: Interval,
 }
 
+/// One condition against the base policy on the same seeds, at its last checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Gain {
+    /// Task.
+    pub task: String,
+    /// Condition.
+    pub condition: String,
+    /// Checkpoint (cumulative episodes).
+    pub episodes: u32,
+    /// The mean over seeds of each seed's success there minus its base policy's, on the
+    /// nominal set.
+    pub gain: f64,
+    /// Bootstrap interval of that mean across seeds (the differences paired by seed).
+    pub interval: Interval,
+}
+
 /// `study.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StudySummary {
@@ -250,6 +266,9 @@ pub struct StudySummary {
     pub conditions: Vec<ConditionSummary>,
     /// The default method against each other condition.
     pub gaps: Vec<Gap>,
+    /// Each condition against the base policy.
+    #[serde(default)]
+    pub gains: Vec<Gain>,
 }
 
 /// The condition every gap is measured from.
@@ -382,7 +401,31 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
         });
     }
     let gaps = gaps_of(&conditions);
-    StudySummary { conditions, gaps }
+    let gains = conditions.iter().filter_map(gain_of).collect();
+    StudySummary {
+        conditions,
+        gaps,
+        gains,
+    }
+}
+
+/// `c`'s last checkpoint against its base policy, seed by seed; `None` without both or
+/// where they were reached by different seeds.
+fn gain_of(c: &ConditionSummary) -> Option<Gain> {
+    let base = c.checkpoints.iter().find(|p| p.episodes == 0)?;
+    let last = c.checkpoints.last().filter(|p| p.episodes > 0)?;
+    let (before, after) = (&base.nominal.per_seed, &last.nominal.per_seed);
+    if before.len() != after.len() || base.seeds != last.seeds {
+        return None;
+    }
+    let differences: Vec<f64> = after.iter().zip(before).map(|(a, b)| a - b).collect();
+    Some(Gain {
+        task: c.task.clone(),
+        condition: c.condition.clone(),
+        episodes: last.episodes,
+        gain: mean(&differences),
+        interval: bootstrap_mean(&differences)?,
+    })
 }
 
 fn gaps_of(conditions: &[ConditionSummary]) -> Vec<Gap> {
@@ -517,10 +560,31 @@ impl StudySummary {
                 );
             }
         }
+        if !self.gains.is_empty() {
+            let _ = writeln!(
+                t,
+                "\nEach condition minus the base policy on the same seeds (paired), nominal \
+                 set, points of success rate [bootstrap 95 %].\n"
+            );
+            let _ = writeln!(t, "| task | condition | episodes | gain |");
+            let _ = writeln!(t, "|---|---|---|---|");
+            for g in &self.gains {
+                let _ = writeln!(
+                    t,
+                    "| {} | {} | {} | {} [{}, {}] |",
+                    g.task,
+                    g.condition,
+                    g.episodes,
+                    pct(g.gain),
+                    pct(g.interval.lo),
+                    pct(g.interval.hi)
+                );
+            }
+        }
         let _ = writeln!(
             t,
             "\nOperator interventions during training: the episodes the operator stepped \
-             into, per run (mean over seeds, each seed's in brackets), and per 100 training \
+             into, per run (mean over seeds, each seed's in parentheses), and per 100 training \
              episodes.\n"
         );
         let _ = writeln!(t, "| task | condition | episodes intervened | per 100 |");
@@ -774,6 +838,18 @@ mod tests {
         );
         assert!(table.contains("| toss | bc-only | 250 |"), "{table}");
         assert!(table.contains("-50 %"), "smoothness change: {table}");
+        // Seed 0 went from 7 to 18 of 18, seed 1 from 8 to 17: 11 and 9 more, 10 in the mean.
+        let gain = &study.gains[0];
+        assert_eq!((gain.condition.as_str(), gain.episodes), ("bc-only", 250));
+        assert!(
+            (study.gains[1].gain - 10.0 / 18.0).abs() < 1e-12,
+            "{:?}",
+            study.gains
+        );
+        assert!(
+            table.contains("| toss | default | 250 | 55.6 [50.0, 61.1] |"),
+            "{table}"
+        );
         // Each seed's operator stepped into 2 of its 3 training episodes.
         assert_eq!(default.interventions, [(2, 3), (2, 3)]);
         assert!(
