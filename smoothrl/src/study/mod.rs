@@ -226,6 +226,75 @@ pub struct ConditionSummary {
     /// conditions has to state beside their success.
     #[serde(default)]
     pub interventions: Vec<(u32, u32)>,
+    /// What the critic knew at the last checkpoint, over the seeds whose reports hold
+    /// its diagnostics there.
+    #[serde(default)]
+    pub critic: Option<CriticSummary>,
+}
+
+/// The critic diagnostics of one (task, condition) at its last checkpoint, each the mean
+/// over the seeds that measured it (`smoothrl/README.md`, "What the critic knows").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CriticSummary {
+    /// Cumulative episodes of the checkpoint.
+    pub episodes: u32,
+    /// Seeds whose reports hold the diagnostics there.
+    pub seeds: usize,
+    /// Mean `Q` minus the Monte-Carlo return on held-out decisions.
+    pub bias: f64,
+    /// At the base policy's action on intervened chunks: the cosine of `∇ₐQ` with the
+    /// operator's correction, and the fraction of chunks where it is positive (seeds with
+    /// intervened chunks only).
+    pub cos_at_base: Option<(f64, f64)>,
+    /// `Q(operator) − Q(base)` on the intervened chunks of episodes that succeeded.
+    pub q_gap_at_base_success: Option<f64>,
+    /// `Q(operator) − Q(actor)` on the intervened chunks of episodes that succeeded.
+    pub q_gap_at_actor_success: Option<f64>,
+    /// The actor loss's value-term gradient over its smoothness-term gradient (RMS).
+    pub value_over_smooth: f64,
+}
+
+impl CriticSummary {
+    /// From the last trained checkpoint of each run in `group` that has diagnostics.
+    fn of(group: &[&StudyRun]) -> Option<Self> {
+        let last: Vec<&crate::report::CheckpointDiagnostics> = group
+            .iter()
+            .filter_map(|r| r.report.critic.last())
+            .collect();
+        let episodes = last.iter().map(|d| d.episodes).max()?;
+        let at: Vec<_> = last
+            .iter()
+            .filter(|d| d.episodes == episodes)
+            .map(|d| &d.critic)
+            .collect();
+        let some_mean = |xs: Vec<f64>| (!xs.is_empty()).then(|| mean(&xs));
+        let alignments: Vec<_> = at.iter().filter_map(|c| c.alignment.as_ref()).collect();
+        Some(Self {
+            episodes,
+            seeds: at.len(),
+            bias: mean(&at.iter().map(|c| c.calibration.bias).collect::<Vec<_>>()),
+            cos_at_base: some_mean(alignments.iter().map(|a| a.at_base.cos_mean).collect()).zip(
+                some_mean(alignments.iter().map(|a| a.at_base.cos_positive).collect()),
+            ),
+            q_gap_at_base_success: some_mean(
+                alignments
+                    .iter()
+                    .filter_map(|a| a.at_base.q_gap_success)
+                    .collect(),
+            ),
+            q_gap_at_actor_success: some_mean(
+                alignments
+                    .iter()
+                    .filter_map(|a| a.at_actor.q_gap_success)
+                    .collect(),
+            ),
+            value_over_smooth: mean(
+                &at.iter()
+                    .map(|c| c.actor_terms.value / c.actor_terms.smooth.max(f64::MIN_POSITIVE))
+                    .collect::<Vec<_>>(),
+            ),
+        })
+    }
 }
 
 /// The default method against another condition at the last common checkpoint.
@@ -391,7 +460,9 @@ pub fn summarise(runs: &[StudyRun]) -> StudySummary {
                 )
             })
             .collect();
+        let critic = CriticSummary::of(&group);
         conditions.push(ConditionSummary {
+            critic,
             seeds: group.iter().map(|r| r.seed).collect(),
             task,
             condition,
@@ -578,6 +649,44 @@ impl StudySummary {
                     pct(g.gain),
                     pct(g.interval.lo),
                     pct(g.interval.hi)
+                );
+            }
+        }
+        if self.conditions.iter().any(|c| c.critic.is_some()) {
+            let _ = writeln!(
+                t,
+                "\nWhat the critic knew at the last checkpoint (mean over seeds): the bias of `Q` \
+                 against the Monte-Carlo return; on intervened chunks, at the base policy's \
+                 action, the cosine of ∇ₐQ with the operator's correction and the share of \
+                 chunks where it is positive, and Q(operator) − Q(base) on successes; \
+                 Q(operator) − Q(actor) on successes; the value term's gradient over the \
+                 smoothness term's.\n"
+            );
+            let _ = writeln!(
+                t,
+                "| task | condition | episodes | seeds | bias | cos at the base | positive | \
+                 Q(op) − Q(base) | Q(op) − Q(actor) | value / smoothness |"
+            );
+            let _ = writeln!(t, "|---|---|---|---|---|---|---|---|---|---|");
+            let signed = |x: Option<f64>| x.map_or("—".to_owned(), |x| format!("{x:+.3}"));
+            for c in &self.conditions {
+                let Some(k) = &c.critic else { continue };
+                let (cos, positive) = k
+                    .cos_at_base
+                    .map_or(("—".to_owned(), "—".to_owned()), |(c, p)| {
+                        (format!("{c:+.2}"), format!("{} %", pct(p)))
+                    });
+                let _ = writeln!(
+                    t,
+                    "| {} | {} | {} | {} | {:+.2} | {cos} | {positive} | {} | {} | {:.2} |",
+                    c.task,
+                    c.condition,
+                    k.episodes,
+                    k.seeds,
+                    k.bias,
+                    signed(k.q_gap_at_base_success),
+                    signed(k.q_gap_at_actor_success),
+                    k.value_over_smooth
                 );
             }
         }
@@ -779,6 +888,73 @@ mod tests {
                 critic: Vec::new(),
             },
         }
+    }
+
+    /// A run's report with the critic's diagnostics at 250 episodes.
+    fn with_critic(mut run: StudyRun, bias: f64, cos: Option<f64>) -> StudyRun {
+        use host_learner::learner::diagnostics::{
+            Alignment, Calibration, CriticDiagnostics, Ranking, TermGradients,
+        };
+        let critic = CriticDiagnostics {
+            calibration: Calibration {
+                bias,
+                ..Calibration::default()
+            },
+            alignment: cos.map(|cos| Alignment {
+                chunks: 10,
+                at_base: Ranking {
+                    cos_mean: cos,
+                    cos_positive: 0.5 + cos,
+                    q_gap_success: Some(0.01),
+                    ..Ranking::default()
+                },
+                at_actor: Ranking::default(),
+            }),
+            actor_terms: TermGradients {
+                value: 1.0,
+                bc: 1.0,
+                smooth: 4.0,
+            },
+            ..CriticDiagnostics::default()
+        };
+        run.report.critic = vec![crate::report::CheckpointDiagnostics {
+            episodes: 250,
+            critic,
+        }];
+        run
+    }
+
+    #[test]
+    fn the_critics_diagnostics_are_averaged_over_the_seeds_that_measured_them() {
+        let rates = [(7, 18), (12, 18), (12, 18)];
+        let runs = vec![
+            with_critic(run("toss", "default", 0, &rates), -0.2, Some(0.3)),
+            with_critic(run("toss", "default", 1, &rates), -0.4, Some(0.1)),
+            // No intervened chunk in this one: no alignment.
+            with_critic(run("toss", "default", 2, &rates), 0.0, None),
+            run("toss", "bc-only", 0, &rates),
+        ];
+        let study = summarise(&runs);
+        let critic = study.conditions[1]
+            .critic
+            .as_ref()
+            .expect("default's critic");
+        assert_eq!((critic.episodes, critic.seeds), (250, 3));
+        assert!((critic.bias + 0.2).abs() < 1e-12);
+        let (cos, positive) = critic.cos_at_base.expect("two seeds measured it");
+        assert!((cos - 0.2).abs() < 1e-12 && (positive - 0.7).abs() < 1e-12);
+        assert!((critic.value_over_smooth - 0.25).abs() < 1e-12);
+        assert!(
+            study.conditions[0].critic.is_none(),
+            "bc-only's reports hold none"
+        );
+        let table = study.table();
+        assert!(
+            table.contains(
+                "| toss | default | 250 | 3 | -0.20 | +0.20 | 70.0 % | +0.010 | — | 0.25 |"
+            ),
+            "{table}"
+        );
     }
 
     #[test]
