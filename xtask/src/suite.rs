@@ -101,6 +101,17 @@ fn warn_if_short_of_disk(root: &Path) {
     }
 }
 
+/// The learner's test that holds its CUDA steps to its CPU steps (`#[ignore]`d: it needs
+/// a GPU).
+const CUDA_TEST: &str =
+    "learner::update::tests::the_cuda_steps_equal_the_cpu_steps_where_a_gpu_is_present";
+
+/// The first NVIDIA device node, if this machine has one: where the CUDA test can run.
+fn cuda_device() -> Option<String> {
+    let node = Path::new("/dev/nvidia0");
+    node.exists().then(|| node.display().to_string())
+}
+
 /// `cargo xtask test`: every check, run to the end, then a summary; an error if any failed.
 pub fn test(root: &Path, consent: Consent) -> Result<()> {
     let started = Instant::now();
@@ -180,6 +191,28 @@ pub fn test(root: &Path, consent: Consent) -> Result<()> {
             },
         ),
         Err(reason) => suite.skip("Rerun recordings", reason),
+    }
+    match cuda_device() {
+        Some(device) => suite.run(
+            format!("the learner's CUDA steps against its CPU steps ({device})"),
+            || {
+                let mut counts = counted(cargo().current_dir(root).args([
+                    "test",
+                    "--package",
+                    "host-learner",
+                    "--lib",
+                    "--",
+                    "--ignored",
+                    CUDA_TEST,
+                ]))?;
+                counts.ran_ignored = counts.passed + counts.failed;
+                Ok(counts)
+            },
+        ),
+        None => suite.skip(
+            "the learner's CUDA steps against its CPU steps",
+            "no CUDA device here (no /dev/nvidia0)",
+        ),
     }
     suite.run(
         "no_std proof (firmware-core + protocol, no std/alloc)",

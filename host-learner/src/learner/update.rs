@@ -909,14 +909,15 @@ mod tests {
     /// `--device cuda` runs the same rule: from the same weights, one critic step and then
     /// one actor step on a CUDA learner (libtorch's operations and autograd) see the CPU
     /// learner's gradients (its by-hand passes) on the same batch, and report the same
-    /// losses. It needs a CUDA device that libtorch sees; without one it says so and checks
-    /// nothing.
+    /// losses. It needs a CUDA device: `cargo xtask test` runs it where one is present and
+    /// reports its step as skipped elsewhere.
     #[test]
+    #[ignore = "needs a CUDA device; cargo xtask test runs it where one is present"]
     fn the_cuda_steps_equal_the_cpu_steps_where_a_gpu_is_present() {
-        if !tch::Cuda::is_available() {
-            eprintln!("skipped: libtorch sees no CUDA device, so the CUDA steps went unchecked");
-            return;
-        }
+        assert!(
+            tch::Cuda::is_available(),
+            "libtorch sees no CUDA device: the CUDA steps cannot be checked here"
+        );
         let (mut cpu, cpu_batch) = perturbed_learner_on(tiny_config(), 8, Device::Cpu);
         let (mut gpu, gpu_batch) = perturbed_learner_on(tiny_config(), 8, Device::Cuda(0));
         assert_eq!(cpu.backend_mut().executor(), Executor::ByHand);
