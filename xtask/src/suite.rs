@@ -211,7 +211,7 @@ pub fn test(root: &Path, consent: Consent) -> Result<()> {
         ),
         None => suite.skip(
             "the learner's CUDA steps against its CPU steps",
-            "no CUDA device here (no /dev/nvidia0)",
+            "no CUDA device here: no /dev/nvidia0",
         ),
     }
     suite.run(
