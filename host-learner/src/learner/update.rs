@@ -1124,16 +1124,13 @@ mod tests {
         plain.critic_opt.zero_grad();
         let q = plain.critics.forward(batch.critic_args());
         let loss = rule::critic_loss(&q, &y);
-        loss.backward();
-        let want = grads_of(&plain.critic_vs);
-
-        let stats = fast.critic_step(&batch);
-        assert_close(
-            &first_step_gradients(&fast.critic_opt),
-            &want,
+        let stats = critic_step_is_the_gradient_of(
+            &mut fast,
+            &plain,
+            &batch,
+            &loss,
             &format!("critic gradient, {pass:?} on {rows} rows"),
         );
-        assert!((stats.loss - loss.double_value(&[])).abs() < 1e-4 * stats.loss.abs().max(1.0));
         let q_mean = q.mean(Kind::Float).double_value(&[]);
         assert!(
             (stats.q_mean - q_mean).abs() < 1e-5,
@@ -1144,6 +1141,24 @@ mod tests {
             (stats.target_mean - y_mean).abs() < 1e-5,
             "{stats:?} vs {y_mean}"
         );
+    }
+
+    /// `fast`'s critic step on `batch`, held to `plain`'s autograd of `loss` (its critics'
+    /// gradients zeroed before `loss` was built): the gradient the step's Adam saw, and the
+    /// loss it reports. Returns the step's statistics.
+    fn critic_step_is_the_gradient_of(
+        fast: &mut Learner,
+        plain: &Learner,
+        batch: &Batch,
+        loss: &Tensor,
+        what: &str,
+    ) -> CriticStats {
+        loss.backward();
+        let want = grads_of(&plain.critic_vs);
+        let stats = fast.critic_step(batch);
+        assert_close(&first_step_gradients(&fast.critic_opt), &want, what);
+        assert!((stats.loss - loss.double_value(&[])).abs() < 1e-4 * stats.loss.abs().max(1.0));
+        stats
     }
 
     /// The intervention margin: each intervened row adds a row for the actor's own
@@ -1164,27 +1179,19 @@ mod tests {
             let picked =
                 Tensor::from_slice(&(0..rows as i64).filter(|r| r % 3 == 0).collect::<Vec<_>>());
             let pick = |t: &Tensor| t.index_select(0, &picked);
-            let n = plain.rule().n;
-            let actor = tch::no_grad(|| {
-                plain
-                    .actor
-                    .forward(
-                        &pick(&batch.z),
-                        &pick(&batch.state),
-                        &pick(&batch.reference),
-                    )
-                    .narrow(1, n, n)
-            });
-            let y_margin =
-                rule::margin_targets(&pick(&y), &actor, &pick(&batch.executed), 0.8, 0.05);
-            plain.critic_opt.zero_grad();
-            let q = plain.critics.forward(batch.critic_args());
             let (z, state, committed, reference) = (
                 pick(&batch.z),
                 pick(&batch.state),
                 pick(&batch.committed),
                 pick(&batch.reference),
             );
+            let n = plain.rule().n;
+            let actor =
+                tch::no_grad(|| plain.actor.forward(&z, &state, &reference).narrow(1, n, n));
+            let y_margin =
+                rule::margin_targets(&pick(&y), &actor, &pick(&batch.executed), 0.8, 0.05);
+            plain.critic_opt.zero_grad();
+            let q = plain.critics.forward(batch.critic_args());
             let q_margin = plain.critics.forward(CriticArgs {
                 z: &z,
                 state: &state,
@@ -1196,15 +1203,13 @@ mod tests {
                 &Tensor::cat(&[q, q_margin], 1),
                 &Tensor::cat(&[&y, &y_margin], 0),
             );
-            loss.backward();
-            let want = grads_of(&plain.critic_vs);
-            let stats = fast.critic_step(&batch);
-            assert_close(
-                &first_step_gradients(&fast.critic_opt),
-                &want,
+            critic_step_is_the_gradient_of(
+                &mut fast,
+                &plain,
+                &batch,
+                &loss,
                 &format!("critic gradient with the margin, {pass:?} on {rows} rows"),
             );
-            assert!((stats.loss - loss.double_value(&[])).abs() < 1e-4 * stats.loss.abs().max(1.0));
             // The margin's targets sit below the operator's wherever the actor differs.
             assert!((&pick(&y) - &y_margin).min().double_value(&[]) > 0.0);
         }
