@@ -197,7 +197,10 @@ fn invalid_shape(field: &'static str, reason: String) -> TransitionError {
 }
 
 /// One transition `τ_t` (full action width; the batch keeps the trainable dims).
-#[derive(Debug, Clone, PartialEq)]
+///
+/// Serialisable for the fleet's episode messages; a decoded one is checked
+/// ([`Transition::check`]) before anything uses it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Transition {
     /// Decision step `k`.
     pub seq: u32,

@@ -19,9 +19,10 @@ use tch::{Device, Tensor, nn};
 
 type Action = host_core::Action;
 
-/// The actor's weights as plain values, so they can cross threads and be loaded into the
-/// rollout's own copy of the network.
-#[derive(Debug, Clone, PartialEq)]
+/// The actor's weights as plain values, so they can cross threads (and, serialised, a
+/// fleet's network) and be loaded into the rollout's own copy of the network.
+/// [`PolicyNet::load`] checks every variable's name, shape, length and values.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ActorSnapshot {
     /// Actor steps the weights have seen (0: the initial actor).
     pub actor_steps: u64,
@@ -80,7 +81,9 @@ impl PolicyNet {
         self.actor_steps
     }
 
-    /// Copies `snapshot`'s weights in; every variable must match by name and shape.
+    /// Copies `snapshot`'s weights in; every variable must match by name, shape and length
+    /// and hold finite values. Everything is checked before anything is copied: a refused
+    /// snapshot leaves the network as it was.
     pub fn load(&mut self, snapshot: &ActorSnapshot) -> Result<()> {
         let mut vars = self.vs.variables();
         if vars.len() != snapshot.vars.len() {
@@ -90,22 +93,31 @@ impl PolicyNet {
                 actual: snapshot.vars.len(),
             });
         }
-        tch::no_grad(|| -> Result<()> {
-            for (name, size, values) in &snapshot.vars {
-                let t = vars.get_mut(name).ok_or_else(|| {
-                    LearnerError::Record(format!("actor snapshot has unknown variable {name}"))
-                })?;
-                if t.size() != *size {
-                    return Err(LearnerError::Shape {
-                        what: format!("actor variable {name}"),
-                        expected: t.numel(),
-                        actual: values.len(),
-                    });
-                }
-                t.copy_(&Tensor::from_slice(values).reshape(size.as_slice()));
+        for (name, size, values) in &snapshot.vars {
+            let t = vars.get(name).ok_or_else(|| {
+                LearnerError::Record(format!("actor snapshot has unknown variable {name}"))
+            })?;
+            if t.size() != *size || t.numel() != values.len() {
+                return Err(LearnerError::Shape {
+                    what: format!("actor variable {name}"),
+                    expected: t.numel(),
+                    actual: values.len(),
+                });
             }
-            Ok(())
-        })?;
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(LearnerError::Record(format!(
+                    "actor snapshot variable {name}[{i}] is {}",
+                    values[i]
+                )));
+            }
+        }
+        tch::no_grad(|| {
+            for (name, size, values) in &snapshot.vars {
+                if let Some(t) = vars.get_mut(name) {
+                    t.copy_(&Tensor::from_slice(values).reshape(size.as_slice()));
+                }
+            }
+        });
         self.actor_steps = snapshot.actor_steps;
         Ok(())
     }
@@ -223,6 +235,32 @@ mod tests {
         let info = env.training_episode(11, 4);
         env.run_episode(&info, actor, &mut NoOperator)
             .expect("episode")
+    }
+
+    #[test]
+    fn a_snapshot_of_the_wrong_length_or_with_a_nan_is_refused_and_the_net_kept() {
+        let config = LearnerConfig {
+            hidden_layers: 1,
+            hidden_width: 8,
+            ..LearnerConfig::default()
+        };
+        let mut net = PolicyNet::new(&shapes(), &config);
+        let good = ActorSnapshot::of(&net.vs, 5).expect("snapshot");
+        let mut short = good.clone();
+        short.vars[0].2.pop();
+        let err = net.load(&short).expect_err("short");
+        assert!(matches!(err, LearnerError::Shape { .. }), "{err}");
+        // A changed first variable and a NaN in the last: the first must not be copied.
+        let mut poisoned = good.clone();
+        poisoned.vars[0].2[0] += 1.0;
+        poisoned.vars.last_mut().expect("variables").2[0] = f32::NAN;
+        let err = net.load(&poisoned).expect_err("NaN");
+        assert!(err.to_string().contains("NaN"), "{err}");
+        assert_eq!(net.actor_steps(), 0, "nothing was applied");
+        let now = ActorSnapshot::of(&net.vs, 5).expect("snapshot");
+        assert_eq!(now, good, "the weights are as they were");
+        net.load(&good).expect("the good one loads");
+        assert_eq!(net.actor_steps(), 5);
     }
 
     #[test]

@@ -35,6 +35,8 @@ const HELLO_LABEL: &[u8] = b"smoothrl-hello";
 const FRAME_LABEL: &[u8] = b"smoothrl-frame";
 /// Domain separation of the leader's pose datagrams (`host-operator`'s pose stream).
 const POSE_LABEL: &[u8] = b"smoothrl-pose";
+/// Domain separation of a fleet's messages (`smoothrl fleet`).
+const FLEET_LABEL: &[u8] = b"smoothrl-fleet";
 
 /// The pre-shared key. Its `Debug` does not show it.
 #[derive(Clone, PartialEq, Eq)]
@@ -173,6 +175,23 @@ pub fn pose_tag(key: &Key, datagram: &[u8]) -> Tag {
 /// Whether `tag` is [`pose_tag`] of `datagram` (compared in constant time).
 pub fn verify_pose_tag(key: &Key, datagram: &[u8], tag: &Tag) -> bool {
     constant_time_eq(&pose_tag(key, datagram).0, &tag.0)
+}
+
+/// `HMAC(key, "smoothrl-fleet" ‖ len(topic) ‖ topic ‖ body)`, truncated: the tag every
+/// message of a fleet (`smoothrl fleet`) carries after its body. The topic (the message's
+/// key expression) is bound in, so a message cannot be replayed under another one.
+pub fn fleet_tag(key: &Key, topic: &[u8], body: &[u8]) -> Tag {
+    let mut mac = key.mac();
+    mac.update(FLEET_LABEL);
+    mac.update(&(topic.len() as u64).to_le_bytes());
+    mac.update(topic);
+    mac.update(body);
+    truncate(mac)
+}
+
+/// Whether `tag` is [`fleet_tag`] of `topic` and `body` (compared in constant time).
+pub fn verify_fleet_tag(key: &Key, topic: &[u8], body: &[u8], tag: &Tag) -> bool {
+    constant_time_eq(&fleet_tag(key, topic, body).0, &tag.0)
 }
 
 /// Why an authenticated frame was refused.
@@ -432,6 +451,24 @@ mod tests {
         mac.update(FRAME_LABEL);
         mac.update(b"SRLP");
         assert_ne!(truncate(mac), tag);
+    }
+
+    #[test]
+    fn fleet_tags_bind_key_topic_body_and_their_domain() {
+        let key = Key::from_bytes([7; KEY_LEN]);
+        let tag = fleet_tag(&key, b"smoothrl/f/ack/a", b"body");
+        assert!(verify_fleet_tag(&key, b"smoothrl/f/ack/a", b"body", &tag));
+        assert!(!verify_fleet_tag(&key, b"smoothrl/f/ack/b", b"body", &tag));
+        assert!(!verify_fleet_tag(&key, b"smoothrl/f/ack/a", b"bodY", &tag));
+        assert!(!verify_fleet_tag(
+            &Key::PUBLIC,
+            b"smoothrl/f/ack/a",
+            b"body",
+            &tag
+        ));
+        // The topic's length is bound: moving a byte between topic and body changes it.
+        assert!(!verify_fleet_tag(&key, b"smoothrl/f/ack/ab", b"ody", &tag));
+        assert_ne!(pose_tag(&key, b"body"), tag);
     }
 
     #[test]

@@ -16,6 +16,7 @@
 
 pub mod cli;
 pub mod export;
+pub mod fleet;
 pub mod ladder;
 pub mod record;
 pub mod report;

@@ -46,6 +46,9 @@ enum Command {
     /// Talk to an openpi policy server.
     #[command(subcommand)]
     Policy(PolicyCommand),
+    /// Many robot hosts feeding one learner over Zenoh (`docs/fleet.md`).
+    #[command(subcommand)]
+    Fleet(cli::fleet::FleetCommand),
 }
 
 fn main() -> ExitCode {
@@ -89,6 +92,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Keygen(args)) => keygen(&args),
         Some(Command::Study(args)) => cli::study::study(&args),
         Some(Command::Policy(command)) => policy(&command),
+        Some(Command::Fleet(command)) => cli::fleet::fleet(&command),
         None => {
             println!("smoothrl {}", env!("CARGO_PKG_VERSION"));
             println!("{}", host_learner::libtorch_summary());

@@ -43,7 +43,8 @@ pub use config::{
 };
 pub use error::{LearnerError, Result};
 pub use replay::{
-    EpisodeId, EpisodeMeta, EpisodeRecord, Integrity, ReplayStore, StoreCheck, check_store,
+    ActorVersion, EpisodeId, EpisodeMeta, EpisodeRecord, Integrity, Origin, ReplayStore,
+    StoreCheck, check_store,
 };
 pub use rng::LearnerRng;
 pub use rule::{ActorWeights, Rule};

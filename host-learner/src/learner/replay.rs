@@ -80,6 +80,54 @@ CREATE TABLE IF NOT EXISTS transitions (
 CREATE INDEX IF NOT EXISTS transitions_by_episode ON transitions(episode);
 ";
 
+/// A fleet learner's store also records where each episode came from: the robot host and
+/// its sequence number (unique together: an episode is ingested at most once), the
+/// SHA-256 of the episode as the host sent it, and the actor snapshot that ran it. Written
+/// in the episode's own transaction, so a stored episode always has its origin. Created
+/// with the store (its schema digest covers it); a plain store is never given it later.
+const ORIGINS_SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS origins (
+    episode             INTEGER PRIMARY KEY REFERENCES episodes(id),
+    host                TEXT    NOT NULL,
+    seq                 INTEGER NOT NULL,
+    content             BLOB    NOT NULL,
+    snapshot_generation INTEGER NOT NULL,
+    snapshot_steps      INTEGER NOT NULL,
+    learner_generation  INTEGER NOT NULL,
+    learner_steps       INTEGER NOT NULL,
+    UNIQUE (host, seq)
+);
+";
+
+/// A version of the actor: the learner's generation (one per start of a fleet learner)
+/// and its actor steps in it. Ordered generation first, so that a restarted learner's
+/// snapshots are newer than any before its restart.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
+)]
+pub struct ActorVersion {
+    /// Starts of the learner so far (0: the untrained initial actor, before any learner).
+    pub generation: u64,
+    /// Actor steps the weights have seen.
+    pub actor_steps: u64,
+}
+
+/// Where a fleet learner's episode came from ([`ReplayStore::finish_episode_from`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Origin {
+    /// The robot host's id.
+    pub host: String,
+    /// The host's sequence number of the episode (from 1).
+    pub seq: u64,
+    /// SHA-256 of the episode as the host sent it.
+    pub content: [u8; 32],
+    /// The actor snapshot the host ran it with.
+    pub snapshot: ActorVersion,
+    /// The learner's actor when it stored the episode: the episode's policy lag is the
+    /// difference in actor steps.
+    pub learner: ActorVersion,
+}
+
 const SELECT_TRANSITION_WITH_ID: &str = "SELECT id, seq, frame, reward, done, intervened, \
      excluded, state, z, committed, executed, target, reference, next_state, next_z, \
      next_reference, next_committed FROM transitions";
@@ -423,7 +471,7 @@ pub fn check_store(path: &Path, full: bool) -> Result<StoreCheck> {
 }
 
 /// An episode's row id.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct EpisodeId(pub i64);
 
 /// The replay store.
@@ -458,7 +506,20 @@ impl ReplayStore {
     /// [`ReplayStore::open`] with the given integrity check: a store that fails it is
     /// [`LearnerError::ReplayDamaged`] and nothing is written to it.
     pub fn open_with(path: &Path, shapes: &Shapes, check: Integrity) -> Result<Self> {
-        let mut store = Self::connect(path, shapes, Some(check))?;
+        Self::open_writer(path, shapes, check, false)
+    }
+
+    /// [`ReplayStore::open`] for a fleet learner: the store records each episode's
+    /// [`Origin`]. A new store is created with its origins table; an existing store
+    /// without one (a `train` run's) is refused, untouched.
+    pub fn open_fleet(path: &Path, shapes: &Shapes) -> Result<Self> {
+        Self::open_writer(path, shapes, Integrity::Full, true)
+    }
+
+    fn open_writer(path: &Path, shapes: &Shapes, check: Integrity, fleet: bool) -> Result<Self> {
+        shapes.validate()?;
+        let mut store =
+            Self::connect_checked(path, shapes, Some(check), fleet).map_err(|e| damage(path, e))?;
         verify_contents(&store.conn, path).map_err(|e| damage(path, e))?;
         let tx = store.conn.transaction()?;
         tx.execute(
@@ -542,15 +603,35 @@ impl ReplayStore {
 
     fn connect(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
         shapes.validate()?;
-        Self::connect_checked(path, shapes, check).map_err(|e| damage(path, e))
+        Self::connect_checked(path, shapes, check, false).map_err(|e| damage(path, e))
     }
 
-    fn connect_checked(path: &Path, shapes: &Shapes, check: Option<Integrity>) -> Result<Self> {
+    fn connect_checked(
+        path: &Path,
+        shapes: &Shapes,
+        check: Option<Integrity>,
+        fleet: bool,
+    ) -> Result<Self> {
         let existed = path.is_file();
         let conn = Connection::open(path)?;
         conn.busy_timeout(Duration::from_secs(10))?;
         if let Some(check) = check.filter(|_| existed) {
             integrity(&conn, path, check)?;
+        }
+        let has_layout = existed && has_table(&conn, "meta")? && {
+            let layout: Option<String> = conn
+                .query_row("SELECT value FROM meta WHERE key = 'layout'", [], |r| {
+                    r.get(0)
+                })
+                .optional()?;
+            layout.is_some()
+        };
+        if fleet && has_layout && !has_table(&conn, "origins")? {
+            return Err(LearnerError::Replay(format!(
+                "{} is not a fleet learner's replay (it records no episode origins); \
+                 give the fleet learner a folder of its own",
+                path.display()
+            )));
         }
         let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
         if !mode.eq_ignore_ascii_case("wal") {
@@ -563,6 +644,9 @@ impl ReplayStore {
         conn.pragma_update(None, "synchronous", "FULL")?;
         conn.pragma_update(None, "foreign_keys", "ON")?;
         conn.execute_batch(SCHEMA)?;
+        if fleet && !has_layout {
+            conn.execute_batch(ORIGINS_SCHEMA)?;
+        }
         let layout = StoredLayout::of(shapes);
         let text = serde_json::to_string(&layout)
             .map_err(|e| LearnerError::Replay(format!("layout: {e}")))?;
@@ -637,7 +721,101 @@ impl ReplayStore {
         interventions: u32,
         transitions: &[Transition],
     ) -> Result<()> {
-        self.finish_episode_observed(id, outcome, interventions, transitions, &mut |_| {})
+        self.finish_episode_observed(id, outcome, interventions, transitions, None, &mut |_| {})
+    }
+
+    /// [`ReplayStore::finish_episode`] for a fleet learner's store
+    /// ([`ReplayStore::open_fleet`]): the episode's [`Origin`] is written in the same
+    /// transaction. An origin already stored (the same host and sequence number) is
+    /// [`LearnerError::Replay`] and nothing of the episode is kept.
+    pub fn finish_episode_from(
+        &mut self,
+        id: EpisodeId,
+        outcome: Outcome,
+        interventions: u32,
+        transitions: &[Transition],
+        origin: &Origin,
+    ) -> Result<()> {
+        self.finish_episode_observed(
+            id,
+            outcome,
+            interventions,
+            transitions,
+            Some(origin),
+            &mut |_| {},
+        )
+    }
+
+    /// The episode stored for `host`'s sequence number `seq`, with the content hash it was
+    /// stored under (a fleet learner's store; `None` in any other).
+    pub fn origin_of(&self, host: &str, seq: u64) -> Result<Option<(EpisodeId, [u8; 32])>> {
+        if !has_table(&self.conn, "origins")? {
+            return Ok(None);
+        }
+        let row: Option<(i64, Vec<u8>)> = self
+            .conn
+            .query_row(
+                "SELECT o.episode, o.content FROM origins o JOIN episodes e ON e.id = o.episode \
+                 WHERE o.host = ?1 AND o.seq = ?2 AND e.complete = 1",
+                params![host, seq_value(seq)?],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .optional()?;
+        row.map(|(id, content)| Ok((EpisodeId(id), hash_of(&content)?)))
+            .transpose()
+    }
+
+    /// Every completed episode's origin, in the order they were stored (empty for a store
+    /// that records none).
+    pub fn origins(&self) -> Result<Vec<(EpisodeId, Origin)>> {
+        if !has_table(&self.conn, "origins")? {
+            return Ok(Vec::new());
+        }
+        let mut stmt = self.conn.prepare_cached(
+            "SELECT o.episode, o.host, o.seq, o.content, o.snapshot_generation, \
+             o.snapshot_steps, o.learner_generation, o.learner_steps \
+             FROM origins o JOIN episodes e ON e.id = o.episode WHERE e.complete = 1 \
+             ORDER BY o.episode",
+        )?;
+        let rows = stmt.query_map([], |r| {
+            Ok((
+                r.get::<_, i64>(0)?,
+                r.get::<_, String>(1)?,
+                r.get::<_, i64>(2)?,
+                r.get::<_, Vec<u8>>(3)?,
+                [
+                    r.get::<_, i64>(4)?,
+                    r.get::<_, i64>(5)?,
+                    r.get::<_, i64>(6)?,
+                    r.get::<_, i64>(7)?,
+                ],
+            ))
+        })?;
+        let mut out = Vec::new();
+        for row in rows {
+            let (id, host, seq, content, v) = row?;
+            let unsigned = |x: i64| {
+                u64::try_from(x)
+                    .map_err(|_| LearnerError::Replay(format!("episode {id}'s origin holds {x}")))
+            };
+            out.push((
+                EpisodeId(id),
+                Origin {
+                    host,
+                    seq: unsigned(seq)?,
+                    content: hash_of(&content)?,
+                    snapshot: ActorVersion {
+                        generation: unsigned(v[0])?,
+                        actor_steps: unsigned(v[1])?,
+                    },
+                    learner: ActorVersion {
+                        generation: unsigned(v[2])?,
+                        actor_steps: unsigned(v[3])?,
+                    },
+                },
+            ));
+        }
+        Ok(out)
     }
 
     /// [`ReplayStore::finish_episode`], calling `after_row` after each row is written
@@ -648,6 +826,7 @@ impl ReplayStore {
         outcome: Outcome,
         interventions: u32,
         transitions: &[Transition],
+        origin: Option<&Origin>,
         after_row: &mut dyn FnMut(usize),
     ) -> Result<()> {
         // The whole episode is checked before anything of it is written: one bad
@@ -759,6 +938,30 @@ impl ReplayStore {
                 "episode {} is not an episode in flight",
                 id.0
             )));
+        }
+        if let Some(o) = origin {
+            let inserted = tx.execute(
+                "INSERT OR IGNORE INTO origins (episode, host, seq, content, snapshot_generation, \
+                 snapshot_steps, learner_generation, learner_steps) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![
+                    id.0,
+                    o.host,
+                    seq_value(o.seq)?,
+                    &o.content[..],
+                    seq_value(o.snapshot.generation)?,
+                    seq_value(o.snapshot.actor_steps)?,
+                    seq_value(o.learner.generation)?,
+                    seq_value(o.learner.actor_steps)?,
+                ],
+            )?;
+            if inserted != 1 {
+                // Dropping `tx` rolls the episode back: it is stored once already.
+                return Err(LearnerError::Replay(format!(
+                    "host {}'s episode {} is stored already",
+                    o.host, o.seq
+                )));
+            }
         }
         tx.commit()?;
         self.refresh()?;
@@ -1020,6 +1223,30 @@ fn floats(r: &rusqlite::Row<'_>, column: usize) -> rusqlite::Result<Vec<f32>> {
         .collect())
 }
 
+/// Whether the store has table `name`.
+fn has_table(conn: &Connection, name: &str) -> Result<bool> {
+    let found: Option<i64> = conn
+        .query_row(
+            "SELECT 1 FROM sqlite_schema WHERE type = 'table' AND name = ?1",
+            [name],
+            |r| r.get(0),
+        )
+        .optional()?;
+    Ok(found.is_some())
+}
+
+/// A sequence number or counter as SQLite's signed integer (beyond `i64::MAX` is refused).
+fn seq_value(x: u64) -> Result<i64> {
+    i64::try_from(x).map_err(|_| LearnerError::Replay(format!("{x} does not fit the store")))
+}
+
+/// A stored SHA-256.
+fn hash_of(bytes: &[u8]) -> Result<[u8; 32]> {
+    bytes
+        .try_into()
+        .map_err(|_| LearnerError::Replay(format!("a stored hash of {} bytes", bytes.len())))
+}
+
 fn outcome_name(outcome: Outcome) -> &'static str {
     match outcome {
         Outcome::Success => "success",
@@ -1097,6 +1324,83 @@ mod tests {
         store
             .finish_episode(id, Outcome::Success, e, &episode(e))
             .expect("finish");
+    }
+
+    fn origin(host: &str, seq: u64) -> Origin {
+        Origin {
+            host: host.to_owned(),
+            seq,
+            content: [seq as u8; 32],
+            snapshot: ActorVersion {
+                generation: 1,
+                actor_steps: seq,
+            },
+            learner: ActorVersion {
+                generation: 2,
+                actor_steps: 3 * seq,
+            },
+        }
+    }
+
+    #[test]
+    fn a_fleet_store_keeps_each_origin_once_with_its_episode() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("replay.sqlite");
+        let shapes = tiny_shapes();
+        {
+            let mut store = ReplayStore::open_fleet(&path, &shapes).expect("create");
+            for (e, (host, seq)) in [("a", 2), ("b", 1), ("a", 1)].into_iter().enumerate() {
+                let id = store.begin_episode(&meta(e as u32 + 1)).expect("begin");
+                store
+                    .finish_episode_from(id, Outcome::Failure, 0, &episode(2), &origin(host, seq))
+                    .expect("finish");
+            }
+            // The same host and sequence again: refused, and nothing of it stays.
+            let id = store.begin_episode(&meta(9)).expect("begin");
+            let err = store
+                .finish_episode_from(id, Outcome::Success, 0, &episode(2), &origin("b", 1))
+                .expect_err("a duplicate");
+            assert!(err.to_string().contains("stored already"), "{err}");
+        }
+        // Reopened (checksums and schema verified), the three are there, in order.
+        let store = ReplayStore::open_fleet(&path, &shapes).expect("reopen");
+        assert_eq!(store.complete_episodes().expect("count"), 3);
+        let origins = store.origins().expect("origins");
+        let keys: Vec<(&str, u64)> = origins
+            .iter()
+            .map(|(_, o)| (o.host.as_str(), o.seq))
+            .collect();
+        assert_eq!(keys, [("a", 2), ("b", 1), ("a", 1)]);
+        assert_eq!(origins[2].1, origin("a", 1));
+        let (id, content) = store.origin_of("b", 1).expect("query").expect("stored");
+        assert_eq!((id, content), (origins[1].0, [1; 32]));
+        assert_eq!(store.origin_of("b", 2).expect("query"), None);
+        assert!(check_store(&path, true).expect("check").problems.is_empty());
+    }
+
+    #[test]
+    fn a_plain_store_is_not_taken_for_a_fleet_store() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("replay.sqlite");
+        let shapes = tiny_shapes();
+        {
+            let mut store = ReplayStore::open(&path, &shapes).expect("create");
+            write_episode(&mut store, 1);
+            assert!(store.origins().expect("none").is_empty());
+        }
+        let before = std::fs::read(&path).expect("read");
+        let err = ReplayStore::open_fleet(&path, &shapes).expect_err("a train run's store");
+        assert!(
+            err.to_string().contains("not a fleet learner's replay"),
+            "{err}"
+        );
+        assert_eq!(
+            std::fs::read(&path).expect("read"),
+            before,
+            "left untouched"
+        );
+        // And the plain store still opens as it was.
+        ReplayStore::open(&path, &shapes).expect("reopens");
     }
 
     #[test]
@@ -1760,7 +2064,7 @@ mod tests {
         let id = store.begin_episode(&meta(2)).expect("begin");
         let rows = episode(2);
         store
-            .finish_episode_observed(id, Outcome::Success, 0, &rows, &mut |i| {
+            .finish_episode_observed(id, Outcome::Success, 0, &rows, None, &mut |i| {
                 if i == 1 {
                     // Half the episode is written inside the open transaction: tell the
                     // parent, then wait for the kill.

@@ -2,6 +2,7 @@
 //! (the simulator's task, or a robot behind an openpi policy server) and calls the library
 //! ([`crate::run`], [`crate::serve`], [`crate::export`], [`crate::study`]).
 
+pub mod fleet;
 pub mod record;
 pub mod study;
 

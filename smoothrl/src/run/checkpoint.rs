@@ -37,12 +37,12 @@ pub struct RunState {
 }
 
 /// Layout version of `run.json`.
-pub(super) const RUN_STATE_FORMAT: u32 = 1;
+pub(crate) const RUN_STATE_FORMAT: u32 = 1;
 
 /// Writes `learner`'s file (verified, refused if not finite), then `run.json` naming
 /// it with its SHA-256 (read back and compared), and only then drops older learner
 /// files: a crash or an error at any point leaves the previous checkpoint loadable.
-pub(super) fn write(
+pub(crate) fn write(
     dir: &Path,
     learner: &Learner,
     trained_through: u32,
@@ -183,7 +183,7 @@ fn load_named_learner(dir: &Path, state: &RunState, device: Device) -> RunResult
 }
 
 /// The learner of a fresh run, or the checkpoint's with its run state on `--resume`.
-pub(super) fn open_learner(
+pub(crate) fn open_learner(
     options: &RunOptions,
     task: &str,
     shapes: &Shapes,

@@ -24,7 +24,7 @@ pub fn replay_path(out: &Path) -> PathBuf {
 }
 
 /// Creates the run folder and checks, before any work, that it is writable.
-pub(super) fn prepare_out(out: &Path) -> RunResult<()> {
+pub(crate) fn prepare_out(out: &Path) -> RunResult<()> {
     std::fs::create_dir_all(out).map_err(|source| RunError::OutDir {
         path: out.to_owned(),
         source,
@@ -78,7 +78,7 @@ pub fn lock_folder(out: &Path) -> RunResult<FolderLock> {
 }
 
 /// Writes `bytes` to `path` through a temporary file that is synced and renamed over it.
-pub(super) fn write_atomically(path: &Path, bytes: &[u8]) -> RunResult<()> {
+pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> RunResult<()> {
     let io = |source| RunError::OutDir {
         path: path.to_owned(),
         source,
@@ -98,7 +98,7 @@ pub(super) fn write_atomically(path: &Path, bytes: &[u8]) -> RunResult<()> {
 
 /// Removes temporary files a killed process left in `dir` (`*.tmp-PID` of a process that
 /// is no longer running, `*.partial` of the report), so a resumed run starts clean.
-pub(super) fn remove_orphan_temps(dir: &Path) {
+pub(crate) fn remove_orphan_temps(dir: &Path) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
@@ -118,7 +118,7 @@ pub(super) fn remove_orphan_temps(dir: &Path) {
 
 /// The replay store and the episodes it already holds, which must cover what the
 /// checkpoint was trained through.
-pub(super) fn open_replay(
+pub(crate) fn open_replay(
     file: &Path,
     shapes: &Shapes,
     trained_through: u32,

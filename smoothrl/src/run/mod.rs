@@ -46,7 +46,7 @@ pub mod folder;
 pub mod observer;
 pub mod report;
 mod rollout;
-mod trainer;
+pub(crate) mod trainer;
 
 pub use checkpoint::{LoadedCheckpoint, RunState, load_checkpoint, load_learner, read_run_state};
 pub use error::{RunError, RunResult};

@@ -45,7 +45,7 @@ pub fn report_of(task: &str, seed: u64, points: &[EvalPoint], training: &[(bool,
 }
 
 /// Writes the run's report of `points` and its replay's training curve into `options.out`.
-pub(super) fn write_report(
+pub(crate) fn write_report(
     options: &RunOptions,
     task: &str,
     points: &[EvalPoint],

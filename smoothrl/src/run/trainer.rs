@@ -18,33 +18,33 @@ use std::time::Instant;
 use tokio::sync::{oneshot, watch};
 
 /// Process 2: the learner and its view of the replay.
-pub(super) struct Trainer {
-    pub(super) learner: Learner,
-    pub(super) replay: ReplayStore,
-    pub(super) seed_episodes: u32,
-    pub(super) trained_through: u32,
-    pub(super) snapshot: Arc<ActorSnapshot>,
-    pub(super) publish: watch::Sender<Arc<ActorSnapshot>>,
-    pub(super) progress: Arc<TrainerProgress>,
-    pub(super) consumed: watch::Sender<u32>,
+pub(crate) struct Trainer {
+    pub(crate) learner: Learner,
+    pub(crate) replay: ReplayStore,
+    pub(crate) seed_episodes: u32,
+    pub(crate) trained_through: u32,
+    pub(crate) snapshot: Arc<ActorSnapshot>,
+    pub(crate) publish: watch::Sender<Arc<ActorSnapshot>>,
+    pub(crate) progress: Arc<TrainerProgress>,
+    pub(crate) consumed: watch::Sender<u32>,
 }
 
 /// Counters the trainer shares with the rollout for progress display.
 #[derive(Debug, Default)]
-pub(super) struct TrainerProgress {
-    pub(super) critic_steps: AtomicU64,
-    pub(super) actor_steps: AtomicU64,
-    pub(super) episodes: AtomicU64,
+pub(crate) struct TrainerProgress {
+    pub(crate) critic_steps: AtomicU64,
+    pub(crate) actor_steps: AtomicU64,
+    pub(crate) episodes: AtomicU64,
     /// Nanoseconds spent in updates.
-    pub(super) update_nanos: AtomicU64,
+    pub(crate) update_nanos: AtomicU64,
     /// Set when the run ends without [`TrainerLink::finish`] (an error): the trainer stops
     /// at its next batch instead of finishing the episode's updates.
-    pub(super) stop: AtomicBool,
+    pub(crate) stop: AtomicBool,
 }
 
 impl TrainerProgress {
     /// The trainer's counters as last shared.
-    pub(super) fn counters(&self) -> Counters {
+    pub(crate) fn counters(&self) -> Counters {
         Counters {
             critic_steps: self.critic_steps.load(Ordering::Relaxed),
             actor_steps: self.actor_steps.load(Ordering::Relaxed),
@@ -55,7 +55,7 @@ impl TrainerProgress {
 
 impl Trainer {
     /// Algorithm 1, process 2, for the `index`-th appended episode (row `id`).
-    pub(super) fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
+    pub(crate) fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
         if index != self.trained_through + 1 {
             return Err(RunError::Trainer(format!(
                 "episode {index} appended after {}",
@@ -112,19 +112,19 @@ impl Trainer {
     }
 
     /// Writes a checkpoint of the learner as trained so far ([`checkpoint::write`]).
-    fn checkpoint(&self, dir: &Path, state: RunState) -> RunResult<()> {
+    pub(crate) fn checkpoint(&self, dir: &Path, state: RunState) -> RunResult<()> {
         checkpoint::write(dir, &self.learner, self.trained_through, state)
     }
 
     /// What the critic knows now, on the evaluation episodes `logs` and the replay as
     /// trained so far ([`super::diagnostics`]).
-    fn diagnose(&self, logs: &[EpisodeLog]) -> RunResult<CriticDiagnostics> {
+    pub(crate) fn diagnose(&self, logs: &[EpisodeLog]) -> RunResult<CriticDiagnostics> {
         super::diagnostics::diagnose(&self.learner, logs, &self.replay)
     }
 }
 
 /// How the rollout reaches the trainer: inline, or over channels to its thread.
-pub(super) enum TrainerLink {
+pub(crate) enum TrainerLink {
     Inline(Box<Trainer>),
     Thread {
         tx: Option<mpsc::Sender<ToTrainer>>,
@@ -158,7 +158,7 @@ impl Drop for TrainerLink {
 }
 
 /// What the rollout asks of the trainer's thread.
-pub(super) enum ToTrainer {
+pub(crate) enum ToTrainer {
     Appended(u32, EpisodeId),
     Barrier(oneshot::Sender<Arc<ActorSnapshot>>),
     Checkpoint(PathBuf, Box<RunState>, oneshot::Sender<RunResult<()>>),
@@ -169,7 +169,7 @@ pub(super) enum ToTrainer {
 }
 
 impl TrainerLink {
-    pub(super) fn spawn(
+    pub(crate) fn spawn(
         mut trainer: Trainer,
         snapshots: watch::Receiver<Arc<ActorSnapshot>>,
         consumed: watch::Receiver<u32>,
@@ -231,7 +231,7 @@ impl TrainerLink {
         if sent { Ok(()) } else { Err(self.failure()) }
     }
 
-    pub(super) fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
+    pub(crate) fn appended(&mut self, index: u32, id: EpisodeId) -> RunResult<()> {
         match self {
             Self::Inline(t) => t.appended(index, id),
             Self::Thread { handle, .. } => {
@@ -244,7 +244,7 @@ impl TrainerLink {
     }
 
     /// The newest published weights, without waiting.
-    pub(super) fn newest(&self) -> Arc<ActorSnapshot> {
+    pub(crate) fn newest(&self) -> Arc<ActorSnapshot> {
         match self {
             Self::Inline(t) => Arc::clone(&t.snapshot),
             Self::Thread { snapshots, .. } => Arc::clone(&snapshots.borrow()),
@@ -252,7 +252,7 @@ impl TrainerLink {
     }
 
     /// Waits until the trainer has consumed the first `episodes` appended episodes.
-    pub(super) async fn wait_consumed(&mut self, episodes: u32) -> RunResult<()> {
+    pub(crate) async fn wait_consumed(&mut self, episodes: u32) -> RunResult<()> {
         let waited = match self {
             Self::Inline(_) => return Ok(()),
             Self::Thread { consumed, .. } => consumed.wait_for(|&c| c >= episodes).await.is_ok(),
@@ -261,7 +261,7 @@ impl TrainerLink {
     }
 
     /// Waits until the trainer has consumed every appended episode; its weights then.
-    pub(super) async fn barrier(&mut self) -> RunResult<Arc<ActorSnapshot>> {
+    pub(crate) async fn barrier(&mut self) -> RunResult<Arc<ActorSnapshot>> {
         if let Self::Inline(t) = self {
             return Ok(Arc::clone(&t.snapshot));
         }
@@ -273,7 +273,7 @@ impl TrainerLink {
         }
     }
 
-    pub(super) async fn checkpoint(&mut self, dir: PathBuf, state: RunState) -> RunResult<()> {
+    pub(crate) async fn checkpoint(&mut self, dir: PathBuf, state: RunState) -> RunResult<()> {
         if let Self::Inline(t) = self {
             return t.checkpoint(&dir, state);
         }
@@ -287,7 +287,7 @@ impl TrainerLink {
 
     /// The critic's diagnostics on the evaluation episodes `logs` (after a barrier: the
     /// trainer has consumed every appended episode).
-    pub(super) async fn diagnose(&mut self, logs: Vec<EpisodeLog>) -> RunResult<CriticDiagnostics> {
+    pub(crate) async fn diagnose(&mut self, logs: Vec<EpisodeLog>) -> RunResult<CriticDiagnostics> {
         if let Self::Inline(t) = self {
             return t.diagnose(&logs);
         }
@@ -300,7 +300,7 @@ impl TrainerLink {
     }
 
     /// Stops the thread and returns its final error, if any.
-    pub(super) fn finish(mut self) -> RunResult<()> {
+    pub(crate) fn finish(mut self) -> RunResult<()> {
         if let Self::Thread { tx, handle, .. } = &mut self {
             tx.take();
             if let Some(h) = handle.take() {
