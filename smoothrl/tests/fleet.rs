@@ -108,6 +108,17 @@ fn keygen(path: &Path) {
 }
 
 fn learner(dir: &Path, port: u16, episodes: u32, key: Option<&Path>, resume: bool) -> Member {
+    learner_with(dir, port, episodes, key, resume, &[])
+}
+
+fn learner_with(
+    dir: &Path,
+    port: u16,
+    episodes: u32,
+    key: Option<&Path>,
+    resume: bool,
+    extra: &[&str],
+) -> Member {
     let mut cmd = smoothrl();
     let n = episodes.to_string();
     cmd.args([
@@ -138,6 +149,7 @@ fn learner(dir: &Path, port: u16, episodes: u32, key: Option<&Path>, resume: boo
     if resume {
         cmd.arg("--resume");
     }
+    cmd.args(extra);
     let log = dir.join(if resume {
         "learner-2.log"
     } else {
@@ -267,7 +279,16 @@ fn a_host_killed_mid_run_restarts_from_its_outbox() {
     let dir = tempfile::tempdir().expect("tempdir");
     let d = dir.path();
     let port = free_port();
-    let mut learner = learner(d, port, 10, None, false);
+    // Snapshots are put once an hour at most: after the first, the host gets every newer
+    // one by asking for it when the learner's status tells it of one.
+    let mut learner = learner_with(
+        d,
+        port,
+        10,
+        None,
+        false,
+        &["--snapshot-every-ms", "3600000"],
+    );
     let mut host = robot(d, "arm-b", 2, port, 10, None);
     wait_until("online episodes", || finished(d, "arm-b").len() >= 5);
     host.kill_9();
@@ -276,6 +297,25 @@ fn a_host_killed_mid_run_restarts_from_its_outbox() {
     assert!(learner.wait(), "{}", learner.log());
     assert_exactly_once(d, &["arm-b"]);
     assert_eq!(finished(d, "arm-b").len(), 10);
+    let host: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(d.join("arm-b/host.json")).expect("host.json"),
+    )
+    .expect("json");
+    let applied: Vec<u64> = host["applied"]
+        .as_array()
+        .expect("applied")
+        .iter()
+        .filter_map(|a| a["version"]["actor_steps"].as_u64())
+        .collect();
+    assert!(applied.len() >= 2, "{host}");
+    assert!(
+        applied.windows(2).all(|w| w[0] < w[1]),
+        "only newer ones: {applied:?}"
+    );
+    assert_eq!(
+        fleet_json(d)["snapshots"].as_u64().map(|n| n > 2),
+        Some(true)
+    );
 }
 
 /// A TCP relay the test can cut: while partitioned, every connection through it is
@@ -425,20 +465,16 @@ fn a_host_with_the_wrong_key_stores_nothing_and_applies_no_snapshot() {
     assert_exactly_once(d, &["arm-d"]);
     let fleet = fleet_json(d);
     assert!(fleet["hosts"].get("arm-x").is_none(), "{fleet}");
-    assert!(
-        fleet["unauthenticated"].as_u64().unwrap_or(0) >= 6,
-        "{fleet}"
-    );
+    // Its session is refused before any message (the key's session password); the tag on
+    // every message is the second layer (`fleet::ingest`'s tests).
+    assert_eq!(fleet["unauthenticated"], 0, "{fleet}");
     let host: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(d.join("arm-x/host.json")).expect("host.json"),
     )
     .expect("json");
     assert_eq!(host["applied"].as_array().map(Vec::len), Some(0), "{host}");
     assert_eq!(host["pending"], 6);
-    assert!(
-        host["rejected_messages"].as_u64().unwrap_or(0) >= 1,
-        "{host}"
-    );
+    assert_eq!(host["rejected_messages"], 0, "nothing reached it: {host}");
     // And without any key, an endpoint beyond loopback is refused outright.
     let out = smoothrl()
         .args([

@@ -111,6 +111,10 @@ pub struct LearnerArgs {
     /// A checkpoint every this many trained episodes (besides the evaluation points).
     #[arg(long, default_value_t = 10)]
     pub checkpoint_every: u32,
+    /// The shortest time between two snapshot puts, in milliseconds (0: every new one);
+    /// hosts told of a newer snapshot than they hold ask for it.
+    #[arg(long, default_value_t = 0)]
+    pub snapshot_every_ms: u64,
     /// The run folder [default: runs/fleet-<task>-seed<seed>].
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -244,6 +248,7 @@ fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         },
         checkpoint_every: args.checkpoint_every,
         status_every: Duration::from_millis(250),
+        snapshot_every: Duration::from_millis(args.snapshot_every_ms),
     };
     println!(
         "smoothrl fleet learner: task {}, seed {}, {} episodes, listening on {} -> {}",

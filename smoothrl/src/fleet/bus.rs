@@ -3,7 +3,10 @@
 //! answers on the LAN). A host keeps retrying its learner in the background, so it starts,
 //! runs and keeps its outbox while the learner is away.
 //!
-//! Every message is authenticated by the fleet key ([`super::wire`]); without a key
+//! With a fleet key, two layers: Zenoh's user-and-password authentication of every
+//! session (a challenge–response; the password is derived from the key, so a peer
+//! without the key cannot open a session with the learner, neither to publish nor to
+//! subscribe), and the key's tag on every message ([`super::wire`]). Without a key
 //! ([`Key::PUBLIC`]) every endpoint must be loopback.
 
 use protocol::auth::Key;
@@ -83,7 +86,38 @@ pub fn open(listen: &[String], connect: &[String], key: &Key) -> Result<zenoh::S
     ] {
         config.insert_json5(path, &value).map_err(z)?;
     }
+    // Kept until the session has read it.
+    let _dictionary = if key.is_public() {
+        None
+    } else {
+        let password = session_password(key);
+        let mut file = tempfile::NamedTempFile::new()
+            .map_err(|e| BusError::Zenoh(format!("the session's password file: {e}")))?;
+        std::io::Write::write_all(&mut file, format!("{SESSION_USER}:{password}\n").as_bytes())
+            .map_err(|e| BusError::Zenoh(format!("the session's password file: {e}")))?;
+        let path = file.path().to_string_lossy().into_owned();
+        for (entry, value) in [
+            ("transport/auth/usrpwd/user", SESSION_USER.to_owned()),
+            ("transport/auth/usrpwd/password", password),
+            ("transport/auth/usrpwd/dictionary_file", path),
+        ] {
+            config
+                .insert_json5(entry, &serde_json::to_string(&value).unwrap_or_default())
+                .map_err(z)?;
+        }
+        Some(file)
+    };
     zenoh::open(config).wait().map_err(z)
+}
+
+/// The Zenoh user of every fleet member.
+const SESSION_USER: &str = "smoothrl-fleet";
+
+/// The Zenoh session password of a fleet key: a tag of the key under its own label, not
+/// the key itself.
+fn session_password(key: &Key) -> String {
+    let tag = protocol::auth::fleet_tag(key, b"zenoh-session", b"");
+    tag.0.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 #[cfg(test)]

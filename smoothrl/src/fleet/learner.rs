@@ -60,6 +60,10 @@ pub struct LearnerOptions {
     pub checkpoint_every: u32,
     /// How often the learner's status goes out.
     pub status_every: Duration,
+    /// The shortest time between two snapshot puts (zero: every new snapshot). A host
+    /// that learns from the status of a newer one than it holds asks for it (a query), so
+    /// with many hosts a cap trades snapshot latency for bandwidth.
+    pub snapshot_every: Duration,
 }
 
 /// What the hosts' episodes looked like, per host.
@@ -301,7 +305,8 @@ pub fn run_learner(
         generation,
         ..FleetReport::default()
     };
-    let publish_snapshot = |trainer: &Trainer, fleet: &mut FleetReport| -> RunResult<()> {
+    let mut last_put: Option<Instant> = None;
+    let mut publish_snapshot = |trainer: &Trainer, fleet: &mut FleetReport| -> RunResult<()> {
         let version = ActorVersion {
             generation,
             actor_steps: trainer.snapshot.actor_steps,
@@ -324,6 +329,11 @@ pub fn run_learner(
         if let Ok(mut latest) = shared.latest.lock() {
             *latest = (version, Some(Arc::clone(&sealed)));
         }
+        if last_put.is_some_and(|t| t.elapsed() < options.snapshot_every) {
+            // The hosts hear of it from the status and ask for it.
+            return Ok(());
+        }
+        last_put = Some(Instant::now());
         session
             .put(topics.snapshot(), sealed.as_slice())
             .wait()
