@@ -92,9 +92,12 @@ pub struct FleetReport {
     /// the episode was stored minus those of the snapshot that ran it (episodes of an
     /// earlier generation, or run before any snapshot, are left out).
     pub lag_actor_steps: LagSummary,
-    /// Stored episodes per second of this invocation's wall time, from the first stored.
+    /// Episodes stored per second once training runs (from the last seed episode's
+    /// storing to the last episode's, in this invocation); the seed episodes before, which
+    /// the hosts run unpaced, are left out.
     pub ingested_per_s: f64,
-    /// Time in updates over wall time, from the first trained episode of this invocation.
+    /// Time in updates over wall time, from the first episode trained on to the last (in
+    /// this invocation; evaluations left out).
     pub learner_utilisation: f64,
     /// Snapshots published in this invocation.
     pub snapshots: u64,
@@ -163,7 +166,8 @@ struct Shared {
     unauthenticated: AtomicU64,
     malformed: AtomicU64,
     episode_bytes: AtomicU64,
-    first_stored: Mutex<Option<Instant>>,
+    /// When each episode of this invocation was stored.
+    stored_at: Mutex<Vec<Instant>>,
     stop: AtomicBool,
 }
 
@@ -344,7 +348,8 @@ pub fn run_learner(
     let mut backlog: std::collections::VecDeque<EpisodeId> =
         stored[trained_from as usize..].iter().copied().collect();
     let mut last_status = Instant::now();
-    let mut training_since: Option<(Instant, u64)> = None;
+    // (first update's start, update time then, last update's end, update time then).
+    let mut training: Option<(Instant, u64, Instant, u64)> = None;
     let result = (|| -> RunResult<()> {
         while trainer.trained_through < run.episodes {
             if last_status.elapsed() >= options.status_every {
@@ -368,11 +373,19 @@ pub fn run_learner(
             };
             let index = trainer.trained_through + 1;
             let before = trainer.snapshot.actor_steps;
-            training_since.get_or_insert((
+            let (start, busy) = (
                 Instant::now(),
                 progress.update_nanos.load(Ordering::Relaxed),
-            ));
+            );
             trainer.appended(index, id)?;
+            if index >= config.seed_episodes {
+                let now = (
+                    Instant::now(),
+                    progress.update_nanos.load(Ordering::Relaxed),
+                );
+                let t = training.get_or_insert((start, busy, now.0, now.1));
+                (t.2, t.3) = now;
+            }
             shared
                 .trained_through
                 .store(u64::from(index), Ordering::Relaxed);
@@ -421,24 +434,25 @@ pub fn run_learner(
     fleet.malformed = shared.malformed.load(Ordering::Relaxed);
     fleet.lag_actor_steps = lag_of(&trainer.replay)?;
     let stored_now: u64 = fleet.hosts.values().map(|t| t.stored).sum();
-    if let Some(first) = shared.first_stored.lock().ok().and_then(|f| *f) {
-        let secs = first.elapsed().as_secs_f64();
-        if secs > 0.0 {
-            fleet.ingested_per_s = stored_now as f64 / secs;
+    if let Ok(times) = shared.stored_at.lock() {
+        // This invocation's seed episodes: those before the replay's seed_episodes-th.
+        let seeds = (config.seed_episodes as usize).saturating_sub(stored.len());
+        let online = times.get(seeds.saturating_sub(1)..).unwrap_or(&[]);
+        if let (Some(first), Some(last)) = (online.first(), online.last()) {
+            let secs = last.duration_since(*first).as_secs_f64();
+            if secs > 0.0 {
+                fleet.ingested_per_s = (online.len() - 1) as f64 / secs;
+            }
         }
     }
     if stored_now > 0 {
         fleet.episode_bytes =
             shared.episode_bytes.load(Ordering::Relaxed) as f64 / stored_now as f64;
     }
-    if let Some((since, nanos)) = training_since {
-        let busy = progress
-            .update_nanos
-            .load(Ordering::Relaxed)
-            .saturating_sub(nanos);
-        let secs = since.elapsed().as_secs_f64();
+    if let Some((start, busy_then, end, busy_now)) = training {
+        let secs = end.duration_since(start).as_secs_f64();
         if secs > 0.0 {
-            fleet.learner_utilisation = busy as f64 * 1e-9 / secs;
+            fleet.learner_utilisation = busy_now.saturating_sub(busy_then) as f64 * 1e-9 / secs;
         }
     }
     let json = serde_json::to_vec_pretty(&fleet)
@@ -535,8 +549,8 @@ fn ingest_loop(
             shared
                 .episode_bytes
                 .fetch_add(message.len() as u64, Ordering::Relaxed);
-            if let Ok(mut first) = shared.first_stored.lock() {
-                first.get_or_insert_with(Instant::now);
+            if let Ok(mut times) = shared.stored_at.lock() {
+                times.push(Instant::now());
             }
             if to_train.send(id).is_err() {
                 return;
