@@ -158,6 +158,8 @@ fn next_generation(out: &Path) -> RunResult<u64> {
 struct Shared {
     /// Replay episodes trained on.
     trained_through: AtomicU64,
+    /// Replay episodes stored.
+    stored: AtomicU64,
     /// The learner's actor steps now.
     actor_steps: AtomicU64,
     /// The newest published snapshot's version and sealed message (the queryable's reply).
@@ -257,6 +259,7 @@ pub fn run_learner(
     shared
         .trained_through
         .store(u64::from(trained_from), Ordering::Relaxed);
+    shared.stored.store(stored.len() as u64, Ordering::Relaxed);
     let session = bus::open(&options.listen, &options.connect, &options.key)
         .map_err(|e| RunError::Trainer(format!("fleet: {e}")))?;
     let zerr = |e: zenoh::Error| RunError::Trainer(format!("fleet: zenoh: {e}"));
@@ -356,6 +359,7 @@ pub fn run_learner(
                 last_status = Instant::now();
                 let status = StatusMessage {
                     trained_through: u64::from(trainer.trained_through),
+                    stored: shared.stored.load(Ordering::Relaxed),
                     latest: shared.latest_version(),
                 };
                 let sealed = wire::seal(&options.key, &topics.status(), &wire::encode(&status));
@@ -545,6 +549,7 @@ fn ingest_loop(
                 }
             }
         }
+        shared.stored.store(ingest.stored(), Ordering::Relaxed);
         if let Some(id) = got.stored {
             shared
                 .episode_bytes
@@ -560,6 +565,7 @@ fn ingest_loop(
             host: got.host.clone(),
             verdicts: vec![(got.seq, got.verdict)],
             trained_through: shared.trained_through.load(Ordering::Relaxed),
+            stored: ingest.stored(),
             latest: shared.latest_version(),
         };
         let topic = topics.ack(&got.host);

@@ -169,6 +169,8 @@ struct Host<'a> {
     /// The learner's replay index of each acknowledged episode of this host.
     index_of: HashMap<u64, u64>,
     trained_through: u64,
+    /// Episodes the learner's replay holds, as last heard.
+    fleet_stored: u64,
     latest: ActorVersion,
     last_sent: HashMap<u64, Instant>,
     last_query: Option<Instant>,
@@ -219,6 +221,7 @@ pub fn run_robot(
         staged: None,
         index_of: HashMap::new(),
         trained_through: 0,
+        fleet_stored: 0,
         latest: ActorVersion::default(),
         last_sent: HashMap::new(),
         last_query: None,
@@ -302,6 +305,7 @@ impl Host<'_> {
                 Verdict::Stored { index } | Verdict::Duplicate { index } => {
                     self.outbox.acknowledged(seq)?;
                     self.index_of.insert(seq, index);
+                    self.fleet_stored = self.fleet_stored.max(index);
                 }
                 Verdict::Refused { reason } => {
                     eprintln!(
@@ -315,17 +319,18 @@ impl Host<'_> {
             }
             self.last_sent.remove(&seq);
         }
-        self.learner_at(ack.trained_through, ack.latest);
+        self.learner_at(ack.trained_through, ack.stored, ack.latest);
         Ok(())
     }
 
     fn status(&mut self, message: &[u8]) {
         if let Some(s) = self.opened::<StatusMessage>(&self.topics.status(), message) {
-            self.learner_at(s.trained_through, s.latest);
+            self.learner_at(s.trained_through, s.stored, s.latest);
         }
     }
 
-    fn learner_at(&mut self, trained_through: u64, latest: ActorVersion) {
+    fn learner_at(&mut self, trained_through: u64, stored: u64, latest: ActorVersion) {
+        self.fleet_stored = self.fleet_stored.max(stored);
         // A restarted learner may report fewer trained episodes for a while (it trains
         // again what its checkpoint did not hold): the newest generation's word counts.
         if latest.generation > self.latest.generation {
@@ -408,7 +413,7 @@ impl Host<'_> {
     /// `seq − 1 − max_trainer_lag`, if that one is online.
     fn pace(&mut self, seq: u64, tx: &mpsc::SyncSender<Inbound>) -> Result<(), RobotError> {
         let config = &self.options.config;
-        if seq <= u64::from(config.seed_episodes) {
+        if self.seed_phase(seq) {
             return Ok(());
         }
         let Some(owed) = seq.checked_sub(1 + u64::from(config.max_trainer_lag)) else {
@@ -432,6 +437,21 @@ impl Host<'_> {
         }
         self.report.waited_s += start.elapsed().as_secs_f64();
         Ok(())
+    }
+
+    /// Whether episode `seq` is a seed episode (the base policy alone): while the host
+    /// holds no snapshot of the learner's, and while seeding lasts, which is up to the
+    /// host's own `seed_episodes`-th episode (as in `train`: a fleet of one seeds as a run
+    /// does) unless the learner's replay already holds `seed_episodes` from all hosts.
+    fn seeding(&self, seq: u64) -> bool {
+        self.running == ActorVersion::default() || self.seed_phase(seq)
+    }
+
+    /// Whether seeding lasts at episode `seq` ([`Host::seeding`]); past it the host is
+    /// paced by the learner, with or without a snapshot.
+    fn seed_phase(&self, seq: u64) -> bool {
+        let seeds = u64::from(self.options.config.seed_episodes);
+        seq <= seeds && self.fleet_stored < seeds
     }
 
     fn apply_staged(&mut self, seq: u64) -> Result<(), RobotError> {
@@ -472,10 +492,11 @@ impl Host<'_> {
         let index = u32::try_from(seq)
             .map_err(|_| RobotError::Invalid(format!("episode {seq} is past u32")))?;
         let mut info = training_info(env, self.options.seed, index, config.seed_episodes);
-        // Without a snapshot of the learner's the host runs the base policy alone.
-        if self.running == ActorVersion::default() {
-            info.phase = EpisodePhase::Seed;
-        }
+        info.phase = if self.seeding(seq) {
+            EpisodePhase::Seed
+        } else {
+            EpisodePhase::Online
+        };
         let mut actor = training_actor(&info, &self.net, config);
         let log = env.run_episode(&info, &mut actor, operator)?;
         drop(actor);

@@ -227,6 +227,9 @@ pub struct AckMessage {
     pub verdicts: Vec<(u64, Verdict)>,
     /// Replay episodes the learner has trained on so far.
     pub trained_through: u64,
+    /// Episodes the learner's replay holds (all hosts'): seeding ends at the
+    /// configuration's `seed_episodes`.
+    pub stored: u64,
     /// The newest snapshot the learner has published.
     pub latest: ActorVersion,
 }
@@ -236,6 +239,8 @@ pub struct AckMessage {
 pub struct StatusMessage {
     /// Replay episodes the learner has trained on so far.
     pub trained_through: u64,
+    /// Episodes the learner's replay holds (all hosts').
+    pub stored: u64,
     /// The newest snapshot the learner has published.
     pub latest: ActorVersion,
 }
@@ -274,6 +279,7 @@ mod tests {
         let topic = topics.ack("arm-1");
         let body = encode(&StatusMessage {
             trained_through: 7,
+            stored: 9,
             latest: ActorVersion::default(),
         });
         let sealed = seal(&key, &topic, &body);
