@@ -76,7 +76,8 @@ pub struct RobotArgs {
     /// Milliseconds before an unacknowledged episode is sent again.
     #[arg(long, default_value_t = 1000)]
     pub resend_ms: u64,
-    /// The longest an online episode waits for the learner to catch up, in seconds.
+    /// The longest the host waits for the learner, in seconds: for its first word at
+    /// start, and before an online episode for it to catch up.
     #[arg(long, default_value_t = 60.0)]
     pub max_wait_s: f64,
     /// After the last episode, how long to go on delivering the outbox, in seconds.

@@ -247,14 +247,6 @@ pub fn run_learner(
         evaluations: evaluations.clone(),
         sync_updates: false,
     };
-    if evaluations.is_empty() {
-        let point = evaluate(env, run.seed(), 0, None, observer)?;
-        observer.evaluated(&point);
-        evaluations.push(point);
-        trainer.checkpoint(&ckpt, run_state(&evaluations))?;
-        write_report(run, &task, &evaluations, &writer)?;
-    }
-
     let shared = Arc::new(Shared::default());
     shared
         .trained_through
@@ -297,11 +289,20 @@ pub fn run_learner(
         let session = session.clone();
         let topics = topics.clone();
         let key = options.key.clone();
+        let status_every = options.status_every;
         std::thread::Builder::new()
             .name("smoothrl-ingest".into())
             .spawn(move || {
                 ingest_loop(
-                    ingest, &received, &to_train, &shared, &session, &topics, &key, generation,
+                    ingest,
+                    &received,
+                    &to_train,
+                    &shared,
+                    &session,
+                    &topics,
+                    &key,
+                    generation,
+                    status_every,
                 )
             })
             .map_err(|e| RunError::Trainer(format!("starting the ingest thread: {e}")))?
@@ -347,24 +348,22 @@ pub fn run_learner(
             .map_err(zerr)
     };
     publish_snapshot(&trainer, &mut fleet)?;
+    // The base policy's evaluation, with the fleet already up: the hosts' seed episodes
+    // are stored meanwhile.
+    if evaluations.is_empty() {
+        let point = evaluate(env, run.seed(), 0, None, observer)?;
+        observer.evaluated(&point);
+        evaluations.push(point);
+        trainer.checkpoint(&ckpt, run_state(&evaluations))?;
+        write_report(run, &task, &evaluations, &trainer.replay)?;
+    }
     observer.start(trained_from, run.episodes);
     let mut backlog: std::collections::VecDeque<EpisodeId> =
         stored[trained_from as usize..].iter().copied().collect();
-    let mut last_status = Instant::now();
     // (first update's start, update time then, last update's end, update time then).
     let mut training: Option<(Instant, u64, Instant, u64)> = None;
     let result = (|| -> RunResult<()> {
         while trainer.trained_through < run.episodes {
-            if last_status.elapsed() >= options.status_every {
-                last_status = Instant::now();
-                let status = StatusMessage {
-                    trained_through: u64::from(trainer.trained_through),
-                    stored: shared.stored.load(Ordering::Relaxed),
-                    latest: shared.latest_version(),
-                };
-                let sealed = wire::seal(&options.key, &topics.status(), &wire::encode(&status));
-                session.put(topics.status(), sealed).wait().map_err(zerr)?;
-            }
             let id = match backlog.pop_front() {
                 Some(id) => id,
                 None => match stored_rx.recv_timeout(options.status_every) {
@@ -503,9 +502,24 @@ fn ingest_loop(
     topics: &Topics,
     key: &Key,
     generation: u64,
+    status_every: Duration,
 ) {
+    let mut last_status: Option<Instant> = None;
     while !shared.stop.load(Ordering::Relaxed) {
-        let Ok((topic, message)) = received.recv_timeout(Duration::from_millis(100)) else {
+        if last_status.is_none_or(|t| t.elapsed() >= status_every) {
+            last_status = Some(Instant::now());
+            let status = StatusMessage {
+                trained_through: shared.trained_through.load(Ordering::Relaxed),
+                stored: ingest.stored(),
+                latest: shared.latest_version(),
+            };
+            let sealed = wire::seal(key, &topics.status(), &wire::encode(&status));
+            // Lost, the next one says the same.
+            let _ = session.put(topics.status(), sealed).wait();
+        }
+        let Ok((topic, message)) =
+            received.recv_timeout(status_every.min(Duration::from_millis(100)))
+        else {
             continue;
         };
         let learner = ActorVersion {

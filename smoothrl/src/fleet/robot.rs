@@ -171,6 +171,8 @@ struct Host<'a> {
     trained_through: u64,
     /// Episodes the learner's replay holds, as last heard.
     fleet_stored: u64,
+    /// Whether an authenticated word of the learner's has arrived.
+    heard: bool,
     latest: ActorVersion,
     last_sent: HashMap<u64, Instant>,
     last_query: Option<Instant>,
@@ -222,6 +224,7 @@ pub fn run_robot(
         index_of: HashMap::new(),
         trained_through: 0,
         fleet_stored: 0,
+        heard: false,
         latest: ActorVersion::default(),
         last_sent: HashMap::new(),
         last_query: None,
@@ -233,6 +236,14 @@ pub fn run_robot(
     };
     host.query_snapshot(&tx);
     host.resend_due(true)?;
+    // Hear from the learner first (at most `max_wait`): how many episodes the fleet has
+    // stored decides whether this host still seeds.
+    let start = Instant::now();
+    while !host.heard && start.elapsed() < options.max_wait {
+        host.pump(&tx)?;
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    host.report.waited_s += start.elapsed().as_secs_f64();
     let task = env.task().to_owned();
     while host.outbox.next_seq() <= options.episodes {
         let seq = host.outbox.next_seq();
@@ -330,6 +341,7 @@ impl Host<'_> {
     }
 
     fn learner_at(&mut self, trained_through: u64, stored: u64, latest: ActorVersion) {
+        self.heard = true;
         self.fleet_stored = self.fleet_stored.max(stored);
         // A restarted learner may report fewer trained episodes for a while (it trains
         // again what its checkpoint did not hold): the newest generation's word counts.
