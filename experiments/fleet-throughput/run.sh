@@ -29,5 +29,6 @@ for n in "${counts[@]}"; do
   done
   for p in "${hosts[@]}"; do wait "$p"; done
   wait "$learner"
+  rm -rf "$out/learner/checkpoint" "$out/learner"/replay.sqlite*
 done
 python3 experiments/fleet-throughput/summary.py
