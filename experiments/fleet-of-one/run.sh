@@ -3,8 +3,8 @@
 # at 150, 200 and 250, the default configuration. Host and learner share the seed, so the
 # host runs `train --seed S`'s training episodes and the learner evaluates on its
 # evaluation sets. The `train` side is the study's default runs (study/vla-faults/toss/
-# default/seedS). One fleet (learner and host) at a time: it loads the machine as one
-# `train` run does. Resumable: a finished seed is skipped.
+# default/seedS). A fleet (learner and host) loads the machine as one
+# `train` run does; two at a time, as the study runs `train`. Resumable: a finished seed is skipped.
 # Usage: experiments/fleet-of-one/run.sh [SMOOTHRL]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
