@@ -1,14 +1,14 @@
 //! `smoothrl fleet robot` and `smoothrl fleet learner`: the two roles of a fleet
-//! (`crate::fleet`), on the simulator as `train` builds it.
+//! (`crate::fleet`), on the simulator as `train` builds it (its base policy in process or
+//! behind an openpi server).
 
 use super::{
-    AblationArg, Progress, RunConfig, RunEnvironment, SimulatedEpisodes, Task, config_source,
-    load_run_config, set_threads, task_name,
+    AblationArg, BasePolicyArgs, Progress, RunEnvironment, SimulatedEpisodes, Task, configured_run,
+    set_threads, task_name,
 };
 use crate::fleet::learner::{LearnerOptions, run_learner};
 use crate::fleet::robot::{RobotOptions, run_robot};
 use crate::run::{self, RunOptions};
-use anyhow::Context;
 use clap::{Args, Subcommand};
 use hil_sim::host_core::{NoOperator, Operator};
 use host_learner::device::DeviceChoice;
@@ -83,6 +83,9 @@ pub struct RobotArgs {
     /// After the last episode, how long to go on delivering the outbox, in seconds.
     #[arg(long, default_value_t = 300.0)]
     pub drain_s: f64,
+    /// The base policy: the simulator's own, or an openpi policy server's.
+    #[command(flatten)]
+    pub base: BasePolicyArgs,
 }
 
 /// `smoothrl fleet learner`.
@@ -123,20 +126,7 @@ pub struct LearnerArgs {
 
 /// The configuration and simulated episodes both roles build from `args` and `seed`.
 fn configured(args: &FleetArgs, seed: u64) -> anyhow::Result<(ValidConfig, SimulatedEpisodes)> {
-    let RunConfig {
-        learner: mut config,
-        mut episodes,
-    } = match &args.config {
-        Some(path) => load_run_config(path)?,
-        None => RunConfig::default(),
-    };
-    config.seed = seed;
-    args.ablation.0.apply(&mut config, &mut episodes);
-    let config = config
-        .validate()
-        .with_context(|| config_source(&args.config))?;
-    episodes.operator.validate()?;
-    Ok((config, episodes))
+    configured_run(args.config.as_deref(), seed, args.ablation)
 }
 
 fn key(args: &FleetArgs) -> anyhow::Result<protocol::auth::Key> {
@@ -191,13 +181,19 @@ fn robot(args: &RobotArgs) -> anyhow::Result<()> {
         args.connect.join(","),
         out.display()
     );
-    let mut env = RunEnvironment::new(simulator.environment(kind), None, None)?;
+    let mut env = RunEnvironment::new(
+        simulator.environment(kind),
+        args.base.url.as_deref(),
+        args.base.policy_config.as_deref(),
+    )?;
     let mut sim_operator = operator.operator(kind);
     let operator: &mut dyn Operator = match sim_operator.as_mut() {
         Some(op) => op,
         None => &mut NoOperator,
     };
-    let report = run_robot(&options, env.get(), operator)?;
+    let report = run_robot(&options, env.get(), operator);
+    env.print_policy_counters();
+    let report = report?;
     println!(
         "smoothrl fleet robot {}: ran {} episodes, {} pending, {} refused, {} snapshots applied; \
          {}",

@@ -22,7 +22,7 @@ use hil_sim::realtime::world::{PlantPolicy, PlantWatcher, SimWorld, episode_spec
 use hil_sim::tasks::{TaskConfig, TaskKind};
 use host_learner::device::DeviceChoice;
 use host_learner::learner::diagnostics::CriticDiagnostics;
-use host_learner::learner::{Ablation, LearnerConfig, TrainingConditions};
+use host_learner::learner::{Ablation, LearnerConfig, TrainingConditions, ValidConfig};
 use host_learner::net_actor::PolicyNet;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
@@ -620,21 +620,7 @@ fn writable_out(dir: &Path) -> Result<(), RunError> {
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     set_threads(args.threads);
     let device = args.device.resolve()?;
-    let RunConfig {
-        learner: mut config,
-        mut episodes,
-    } = match &args.config {
-        Some(path) => load_run_config(path)?,
-        None => RunConfig::default(),
-    };
-    // The run's seed and the ablation change the keys as written; then they are checked,
-    // once.
-    config.seed = args.seed;
-    args.ablation.0.apply(&mut config, &mut episodes);
-    let config = config
-        .validate()
-        .with_context(|| config_source(&args.config))?;
-    episodes.operator.validate()?;
+    let (config, episodes) = configured_run(args.config.as_deref(), args.seed, args.ablation)?;
     let SimulatedEpisodes {
         operator,
         simulator,
@@ -1269,6 +1255,30 @@ impl ValueEnum for AblationArg {
     fn to_possible_value(&self) -> Option<PossibleValue> {
         Some(PossibleValue::new(self.0.name()).help(self.0.summary()))
     }
+}
+
+/// A run's checked configuration and simulated episodes: the file's keys (or the
+/// defaults), then the run's seed and the ablation, which change the keys as written; then
+/// they are checked, once.
+fn configured_run(
+    file: Option<&Path>,
+    seed: u64,
+    ablation: AblationArg,
+) -> anyhow::Result<(ValidConfig, SimulatedEpisodes)> {
+    let RunConfig {
+        learner: mut config,
+        mut episodes,
+    } = match file {
+        Some(path) => load_run_config(path)?,
+        None => RunConfig::default(),
+    };
+    config.seed = seed;
+    ablation.0.apply(&mut config, &mut episodes);
+    let config = config
+        .validate()
+        .with_context(|| config_source(&file.map(Path::to_owned)))?;
+    episodes.operator.validate()?;
+    Ok((config, episodes))
 }
 
 /// Where a run's configuration came from, for its errors.
