@@ -250,8 +250,9 @@ pub struct CriticSummary {
     pub q_gap_at_base_success: Option<f64>,
     /// `Q(operator) − Q(actor)` on the intervened chunks of episodes that succeeded.
     pub q_gap_at_actor_success: Option<f64>,
-    /// The actor loss's value-term gradient over its smoothness-term gradient (RMS).
-    pub value_over_smooth: f64,
+    /// The actor loss's value-term gradient over its smoothness-term gradient (RMS), over
+    /// the runs with a smoothness term (`None` without one: `no-smooth`).
+    pub value_over_smooth: Option<f64>,
 }
 
 impl CriticSummary {
@@ -288,10 +289,11 @@ impl CriticSummary {
                     .filter_map(|a| a.at_actor.q_gap_success)
                     .collect(),
             ),
-            value_over_smooth: mean(
-                &at.iter()
-                    .map(|c| c.actor_terms.value / c.actor_terms.smooth.max(f64::MIN_POSITIVE))
-                    .collect::<Vec<_>>(),
+            value_over_smooth: some_mean(
+                at.iter()
+                    .filter(|c| c.actor_terms.smooth > 0.0)
+                    .map(|c| c.actor_terms.value / c.actor_terms.smooth)
+                    .collect(),
             ),
         })
     }
@@ -678,7 +680,7 @@ impl StudySummary {
                     });
                 let _ = writeln!(
                     t,
-                    "| {} | {} | {} | {} | {:+.2} | {cos} | {positive} | {} | {} | {:.2} |",
+                    "| {} | {} | {} | {} | {:+.2} | {cos} | {positive} | {} | {} | {} |",
                     c.task,
                     c.condition,
                     k.episodes,
@@ -687,6 +689,7 @@ impl StudySummary {
                     signed(k.q_gap_at_base_success),
                     signed(k.q_gap_at_actor_success),
                     k.value_over_smooth
+                        .map_or_else(|| "—".to_owned(), |r| format!("{r:.2}"))
                 );
             }
         }
@@ -943,7 +946,16 @@ mod tests {
         assert!((critic.bias + 0.2).abs() < 1e-12);
         let (cos, positive) = critic.cos_at_base.expect("two seeds measured it");
         assert!((cos - 0.2).abs() < 1e-12 && (positive - 0.7).abs() < 1e-12);
-        assert!((critic.value_over_smooth - 0.25).abs() < 1e-12);
+        let ratio = critic.value_over_smooth.expect("a smoothness term");
+        assert!((ratio - 0.25).abs() < 1e-12);
+        // Without a smoothness term (`no-smooth`) there is no ratio, not a huge one.
+        let mut smooth_off = with_critic(run("toss", "no-smooth", 0, &rates), -0.2, Some(0.3));
+        for p in &mut smooth_off.report.critic {
+            p.critic.actor_terms.smooth = 0.0;
+        }
+        let without = summarise(&[smooth_off]);
+        let no_smooth = without.conditions[0].critic.as_ref().expect("its critic");
+        assert_eq!(no_smooth.value_over_smooth, None);
         assert!(
             study.conditions[0].critic.is_none(),
             "bc-only's reports hold none"
