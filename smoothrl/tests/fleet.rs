@@ -208,7 +208,7 @@ fn stored(dir: &Path) -> (BTreeSet<(String, u64, String)>, usize) {
             (
                 o.host.clone(),
                 o.seq,
-                smoothrl::fleet::outbox::hex(&o.content),
+                smoothrl::fleet::wire::hex(&o.content),
             )
         })
         .collect();
@@ -597,7 +597,7 @@ fn duplicated_and_reordered_deliveries_over_the_network_are_stored_once() {
             (
                 "replayer".to_owned(),
                 m.seq,
-                smoothrl::fleet::outbox::hex(&hash),
+                smoothrl::fleet::wire::hex(&hash),
             )
         })
         .collect();

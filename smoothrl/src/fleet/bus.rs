@@ -116,8 +116,7 @@ const SESSION_USER: &str = "smoothrl-fleet";
 /// The Zenoh session password of a fleet key: a tag of the key under its own label, not
 /// the key itself.
 fn session_password(key: &Key) -> String {
-    let tag = protocol::auth::fleet_tag(key, b"zenoh-session", b"");
-    tag.0.iter().map(|b| format!("{b:02x}")).collect()
+    super::wire::hex(&protocol::auth::fleet_tag(key, b"zenoh-session", b"").0)
 }
 
 #[cfg(test)]

@@ -9,6 +9,7 @@
 //! and its origin are written in one transaction ([`ReplayStore::finish_episode_from`]).
 
 use super::wire::{self, EpisodeMessage, Topics, Verdict, WireError};
+use crate::run::TrainingEpisode;
 use host_learner::learner::{
     ActorVersion, EpisodeId, EpisodeMeta, LearnerError, Origin, ReplayStore,
 };
@@ -45,6 +46,8 @@ pub struct Ingested {
     pub verdict: Verdict,
     /// The replay row of a newly stored episode (to train on).
     pub stored: Option<EpisodeId>,
+    /// How a newly stored episode went (for a progress display).
+    pub went: Option<TrainingEpisode>,
 }
 
 /// The ingest side of a fleet learner: its replay writer and what it checks against.
@@ -120,6 +123,7 @@ impl Ingest {
             seq,
             verdict: Verdict::Refused { reason },
             stored: None,
+            went: None,
         };
         if episode.host != host {
             return Ok(refused(
@@ -138,6 +142,7 @@ impl Ingest {
                     seq: episode.seq,
                     verdict: Verdict::Duplicate { index },
                     stored: None,
+                    went: None,
                 }
             } else {
                 refused(
@@ -197,6 +202,10 @@ impl Ingest {
             seq: episode.seq,
             verdict: Verdict::Stored { index },
             stored: Some(id),
+            went: Some(TrainingEpisode {
+                success: episode.outcome == protocol::messages::Outcome::Success,
+                intervened: episode.interventions > 0,
+            }),
         })
     }
 }

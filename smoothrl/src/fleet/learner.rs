@@ -20,7 +20,7 @@ use super::wire::{
 };
 use crate::report::Report;
 use crate::run::checkpoint::{RUN_STATE_FORMAT, RunState, open_learner};
-use crate::run::folder::{prepare_out, remove_orphan_temps, write_atomically};
+use crate::run::folder::{prepare_out, remove_orphan_temps, stored_covering, write_atomically};
 use crate::run::report::write_report;
 use crate::run::trainer::{Trainer, TrainerProgress};
 use crate::run::{
@@ -33,7 +33,7 @@ use host_learner::net_actor::{ActorSnapshot, PolicyNet};
 use protocol::auth::Key;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
@@ -208,16 +208,7 @@ pub fn run_learner(
         .map_or_else(Vec::new, |s| s.evaluations.clone());
     let generation = next_generation(out)?;
     let hash = config_hash(&config);
-    let stored: Vec<EpisodeId> = writer.episodes()?.into_iter().map(|e| e.id).collect();
-    if (stored.len() as u64) < u64::from(trained_from) {
-        return Err(RunError::Checkpoint {
-            path: ckpt.clone(),
-            reason: format!(
-                "trained through {trained_from} episodes, the replay holds only {}",
-                stored.len()
-            ),
-        });
-    }
+    let stored = stored_covering(&writer, trained_from, &ckpt)?;
     let reader = ReplayStore::open_reader(&replay_path(out), &shapes)?;
     let initial = Arc::new(ActorSnapshot::of(
         learner.var_stores()[0],
@@ -281,7 +272,7 @@ pub fn run_learner(
         .map_err(zerr)?;
 
     // Ingest thread.
-    let (to_train, stored_rx) = mpsc::channel::<EpisodeId>();
+    let (to_train, stored_rx) = mpsc::channel::<(EpisodeId, Option<TrainingEpisode>)>();
     let ingest = Ingest::new(writer, topics.clone(), options.key.clone(), &task, hash)
         .map_err(|e| RunError::Trainer(format!("fleet: {e}")))?;
     let ingest_thread = {
@@ -358,16 +349,21 @@ pub fn run_learner(
         write_report(run, &task, &evaluations, &trainer.replay)?;
     }
     observer.start(trained_from, run.episodes);
-    let mut backlog: std::collections::VecDeque<EpisodeId> =
-        stored[trained_from as usize..].iter().copied().collect();
+    // Already in the replay (a restarted learner catching up): how they went is not told,
+    // as in `train`.
+    let mut backlog: std::collections::VecDeque<(EpisodeId, Option<TrainingEpisode>)> = stored
+        [trained_from as usize..]
+        .iter()
+        .map(|&id| (id, None))
+        .collect();
     // (first update's start, update time then, last update's end, update time then).
     let mut training: Option<(Instant, u64, Instant, u64)> = None;
     let result = (|| -> RunResult<()> {
         while trainer.trained_through < run.episodes {
-            let id = match backlog.pop_front() {
-                Some(id) => id,
+            let (id, how) = match backlog.pop_front() {
+                Some(next) => next,
                 None => match stored_rx.recv_timeout(options.status_every) {
-                    Ok(id) => id,
+                    Ok(next) => next,
                     Err(mpsc::RecvTimeoutError::Timeout) => continue,
                     Err(mpsc::RecvTimeoutError::Disconnected) => {
                         return Err(RunError::Trainer("the ingest thread stopped".into()));
@@ -398,11 +394,6 @@ pub fn run_learner(
             if trainer.snapshot.actor_steps != before {
                 publish_snapshot(&trainer, &mut fleet)?;
             }
-            let record = trainer.replay.episodes()?.into_iter().find(|e| e.id == id);
-            let how = record.map(|e| TrainingEpisode {
-                success: e.outcome == protocol::messages::Outcome::Success,
-                intervened: e.interventions > 0,
-            });
             observer.episode(index, how, progress.counters());
             if run.eval_at.contains(&index) && !evaluations.iter().any(|p| p.episodes == index) {
                 let mut net = PolicyNet::new(&shapes, &config);
@@ -496,7 +487,7 @@ fn lag_of(replay: &ReplayStore) -> RunResult<LagSummary> {
 fn ingest_loop(
     mut ingest: Ingest,
     received: &mpsc::Receiver<(String, Vec<u8>)>,
-    to_train: &mpsc::Sender<EpisodeId>,
+    to_train: &mpsc::Sender<(EpisodeId, Option<TrainingEpisode>)>,
     shared: &Shared,
     session: &zenoh::Session,
     topics: &Topics,
@@ -571,7 +562,7 @@ fn ingest_loop(
             if let Ok(mut times) = shared.stored_at.lock() {
                 times.push(Instant::now());
             }
-            if to_train.send(id).is_err() {
+            if to_train.send((id, got.went)).is_err() {
                 return;
             }
         }
@@ -587,9 +578,4 @@ fn ingest_loop(
         // Lost, the host sends the episode again and is told again.
         let _ = session.put(topic, sealed).wait();
     }
-}
-
-/// The run folder's `fleet.json`.
-pub fn fleet_report_path(out: &Path) -> PathBuf {
-    out.join("fleet.json")
 }

@@ -11,7 +11,7 @@
 //!   its file is in place (and completed from the files when the outbox opens): what the
 //!   host finished, to compare with what the learner stored.
 
-use super::wire::{EpisodeMessage, decode, encode, sha256};
+use super::wire::{EpisodeMessage, decode, encode, hex, sha256};
 use std::fs;
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
@@ -257,11 +257,6 @@ impl Outbox {
         fs::rename(&tmp, path).map_err(io(path))?;
         sync_dir(&self.dir)
     }
-}
-
-/// Lowercase hex of `bytes`.
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// The ledger's entries; a torn last line (a crash inside the append) is left out.

@@ -125,6 +125,17 @@ pub(crate) fn open_replay(
     ckpt: &Path,
 ) -> RunResult<(ReplayStore, Vec<EpisodeId>)> {
     let replay = ReplayStore::open(file, shapes)?;
+    let stored = stored_covering(&replay, trained_through, ckpt)?;
+    Ok((replay, stored))
+}
+
+/// The episodes `replay` holds, which must cover what the checkpoint in `ckpt` was trained
+/// through.
+pub(crate) fn stored_covering(
+    replay: &ReplayStore,
+    trained_through: u32,
+    ckpt: &Path,
+) -> RunResult<Vec<EpisodeId>> {
     let stored: Vec<EpisodeId> = replay.episodes()?.into_iter().map(|e| e.id).collect();
     if (stored.len() as u64) < u64::from(trained_through) {
         return Err(RunError::Checkpoint {
@@ -135,5 +146,5 @@ pub(crate) fn open_replay(
             ),
         });
     }
-    Ok((replay, stored))
+    Ok(stored)
 }
