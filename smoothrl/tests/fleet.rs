@@ -312,6 +312,16 @@ fn a_host_killed_mid_run_restarts_from_its_outbox() {
         applied.windows(2).all(|w| w[0] < w[1]),
         "only newer ones: {applied:?}"
     );
+    // Every online episode records the snapshot that ran it, and the report its lag.
+    let replay = ReplayStore::open_read_only(&d.join("learner/replay.sqlite")).expect("replay");
+    let run_by_snapshot = replay
+        .origins()
+        .expect("origins")
+        .iter()
+        .filter(|(_, o)| o.snapshot.generation == 1)
+        .count();
+    assert!(run_by_snapshot >= 5, "{run_by_snapshot}");
+    assert!(fleet_json(d)["lag_actor_steps"]["episodes"].as_u64() >= Some(5));
     assert_eq!(
         fleet_json(d)["snapshots"].as_u64().map(|n| n > 2),
         Some(true)

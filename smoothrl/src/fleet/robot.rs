@@ -154,6 +154,43 @@ struct Staged {
     published_unix_ns: u64,
 }
 
+/// Why a host does not stage a snapshot it received (under the fleet key).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum SnapshotRefusal {
+    /// Not newer than the one the host runs or has staged.
+    #[error("it is not newer than the host's")]
+    NotNewer,
+    /// Another learner configuration.
+    #[error("the learner's configuration differs from this host's")]
+    Config,
+    /// The weights do not match their SHA-256.
+    #[error("its SHA-256 does not match its weights")]
+    Checksum,
+    /// The weights do not decode.
+    #[error("its weights do not decode")]
+    Weights,
+}
+
+/// The weights of snapshot `s` if it is newer than `newest`, of configuration hash
+/// `config`, and its weights match their SHA-256 and decode. (`PolicyNet::load` then
+/// checks every variable.)
+pub fn check_snapshot(
+    s: &SnapshotMessage,
+    newest: ActorVersion,
+    config: &[u8; 32],
+) -> Result<ActorSnapshot, SnapshotRefusal> {
+    if s.version <= newest {
+        return Err(SnapshotRefusal::NotNewer);
+    }
+    if &s.config != config {
+        return Err(SnapshotRefusal::Config);
+    }
+    if wire::sha256(&s.weights) != s.sha256 {
+        return Err(SnapshotRefusal::Checksum);
+    }
+    wire::decode::<ActorSnapshot>(&s.weights).map_err(|_| SnapshotRefusal::Weights)
+}
+
 /// The host's state between episodes.
 struct Host<'a> {
     options: &'a RobotOptions,
@@ -358,26 +395,15 @@ impl Host<'_> {
             return;
         };
         let newest = self.staged.as_ref().map_or(self.running, |st| st.version);
-        let reject = |why: &str, report: &mut HostReport| {
-            report.rejected_messages += 1;
-            eprintln!("smoothrl fleet robot: a snapshot refused: {why}");
-        };
-        if s.version <= newest {
-            // Not newer: the same snapshot again (a put and a query's reply), or an old
-            // one; nothing to say.
-            return;
-        }
-        if s.config != self.config_hash {
-            return reject(
-                "the learner's configuration differs from this host's",
-                &mut self.report,
-            );
-        }
-        if wire::sha256(&s.weights) != s.sha256 {
-            return reject("its SHA-256 does not match its weights", &mut self.report);
-        }
-        let Ok(snapshot) = wire::decode::<ActorSnapshot>(&s.weights) else {
-            return reject("its weights do not decode", &mut self.report);
+        let snapshot = match check_snapshot(&s, newest, &self.config_hash) {
+            Ok(snapshot) => snapshot,
+            // The same snapshot again (a put and a query's reply), or an old one.
+            Err(SnapshotRefusal::NotNewer) => return,
+            Err(why) => {
+                self.report.rejected_messages += 1;
+                eprintln!("smoothrl fleet robot: a snapshot refused: {why}");
+                return;
+            }
         };
         self.latest = self.latest.max(s.version);
         self.staged = Some(Staged {
@@ -567,5 +593,63 @@ impl Host<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, nn};
+
+    fn message(version: ActorVersion, config: [u8; 32]) -> (SnapshotMessage, ActorSnapshot) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _ = vs.root().ones("w", &[3]);
+        let snapshot = ActorSnapshot::of(&vs, version.actor_steps).expect("snapshot");
+        let weights = wire::encode(&snapshot);
+        let message = SnapshotMessage {
+            version,
+            config,
+            sha256: wire::sha256(&weights),
+            published_unix_ns: 0,
+            weights,
+        };
+        (message, snapshot)
+    }
+
+    #[test]
+    fn a_host_stages_only_a_newer_snapshot_of_its_configuration_with_matching_weights() {
+        let v = |generation, actor_steps| ActorVersion {
+            generation,
+            actor_steps,
+        };
+        let ours = [7; 32];
+        let (good, weights) = message(v(2, 5), ours);
+        assert_eq!(check_snapshot(&good, v(2, 4), &ours), Ok(weights));
+        // A restarted learner's (a later generation) is newer even with fewer steps.
+        let (restarted, _) = message(v(3, 1), ours);
+        assert!(check_snapshot(&restarted, v(2, 9), &ours).is_ok());
+        for newest in [v(2, 5), v(2, 6), v(3, 0)] {
+            assert_eq!(
+                check_snapshot(&good, newest, &ours),
+                Err(SnapshotRefusal::NotNewer)
+            );
+        }
+        assert_eq!(
+            check_snapshot(&good, v(2, 4), &[8; 32]),
+            Err(SnapshotRefusal::Config)
+        );
+        let mut altered = good.clone();
+        altered.weights[0] ^= 1;
+        assert_eq!(
+            check_snapshot(&altered, v(2, 4), &ours),
+            Err(SnapshotRefusal::Checksum)
+        );
+        let mut garbage = good.clone();
+        garbage.weights = vec![0xff; 4];
+        garbage.sha256 = wire::sha256(&garbage.weights);
+        assert_eq!(
+            check_snapshot(&garbage, v(2, 4), &ours),
+            Err(SnapshotRefusal::Weights)
+        );
     }
 }
